@@ -13,6 +13,154 @@ from __future__ import annotations
 # ----------------------------------------------------------------------------
 # Part 1: the paper's augmentation A(I, D̂)
 # ----------------------------------------------------------------------------
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from jpanocal import _validate as v
+from jpanocal import equirect, poses, stretch, warp
+
+#: The original's bounds on ``mean(ln D̂)`` for small / large scenes (DESIGN.md §4).
+LOG_THRESHOLDS = (0.1, 0.9)
+
+
+def scene_scale(
+    depth: Float[ArrayLike, "h w"],
+    *,
+    trigger: str = "log",
+    thresholds: tuple[float, float] = LOG_THRESHOLDS,
+    delta: tuple[float, float] = (1.0, 2.5),
+) -> tuple[Bool[Array, ""], Bool[Array, ""]]:
+    """Is the scene large, is it small? The trigger of Eq. 4 and Eq. 7.
+
+    ``trigger="log"`` (parity, the code): ``m = mean(ln D̂)`` over valid pixels;
+    large if ``m > thresholds[1]``, small if ``m < thresholds[0]`` (0.1 / 0.9, i.e.
+    geometric-mean depth below 1.105 m or above 2.460 m).
+    ``trigger="mean"`` (the paper's text): ``m = avg(D̂)``; large if ``m > delta[1]``,
+    small if ``m < delta[0]``.
+
+    Valid pixels have depth > 0 and finite. A map without valid pixels is neither
+    large nor small (a medium scene). Returns two bool scalars.
+    """
+    v.check_depth("depth", depth)
+    d, mask = equirect.valid_depth(jnp.asarray(depth, jnp.float32))
+    if trigger == "log":
+        values, (lo, hi) = jnp.log(jnp.where(mask, d, 1.0)), thresholds
+    elif trigger == "mean":
+        values, (lo, hi) = d, delta
+    else:
+        raise ValueError(f"expected trigger 'log' or 'mean', got {trigger!r}")
+    count = mask.sum()
+    m = jnp.where(mask, values, 0.0).sum() / jnp.maximum(count, 1)
+    some = count > 0
+    return some & (m > hi), some & (m < lo)
+
+
+def stretch_range(sigma: float, direction: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``((lo, hi) for large scenes, (lo, hi) for small scenes)`` of the augmentation's k.
+
+    ``direction="code"`` (parity): large → ``U[σ⁻³, σ⁻⁴]`` = [1.953, 2.441], small →
+    ``U[σ⁴, σ³]`` = [0.4096, 0.512] for σ = 0.8 (the original makes a large scene
+    larger still, "to aid stretch loss training"). ``direction="paper"`` (Sec. 3.2):
+    large → ``U(σ², σ)`` = [0.64, 0.8], small → ``U(1/σ, 1/σ²)`` = [1.25, 1.5625].
+    """
+    if direction == "code":
+        return (sigma**-3, sigma**-4), (sigma**4, sigma**3)
+    if direction == "paper":
+        return (sigma**2, sigma), (1 / sigma, sigma**-2)
+    raise ValueError(f"expected direction 'code' or 'paper', got {direction!r}")
+
+
+class SynthesisParams(NamedTuple):
+    """The random choices of one A(I, D̂): ``stretched`` (bool scalar, else warped),
+    ``k`` (stretch factor, 1 for a warp), and the pose ``R (3, 3)``, ``t (3,)``."""
+
+    stretched: Bool[Array, ""]
+    k: Float[Array, ""]
+    R: Float[Array, "3 3"]
+    t: Float[Array, "3"]
+
+
+def synthesis_params(
+    key: jax.Array,
+    depth: Float[ArrayLike, "h w"],
+    *,
+    sigma: float = 0.8,
+    delta: tuple[float, float] = (1.0, 2.5),
+    trigger: str = "log",
+    thresholds: tuple[float, float] = LOG_THRESHOLDS,
+    direction: str = "code",
+    max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5),
+    yaw_range: tuple[float, float] = (0.0, 2 * math.pi),
+    pitch_range: tuple[float, float] = (0.0, 0.0),
+    roll_range: tuple[float, float] = (0.0, 0.0),
+) -> SynthesisParams:
+    """Draw the branch, k and pose that :func:`synthesize` uses with the same key."""
+    large, small = scene_scale(depth, trigger=trigger, thresholds=thresholds, delta=delta)
+    (l_lo, l_hi), (s_lo, s_hi) = stretch_range(sigma, direction)
+    k_pose, k_k = jax.random.split(key)
+    R, t = poses.sample_pose(
+        k_pose,
+        max_translation=max_translation,
+        yaw_range=yaw_range,
+        pitch_range=pitch_range,
+        roll_range=roll_range,
+    )
+    u = jax.random.uniform(k_k, (), jnp.float32)
+    k = jnp.where(large, l_lo + u * (l_hi - l_lo), jnp.where(small, s_lo + u * (s_hi - s_lo), 1.0))
+    return SynthesisParams(large | small, k.astype(jnp.float32), R, t)
+
+
+def synthesize(
+    key: jax.Array,
+    image: Float[ArrayLike, "h w c"],
+    depth: Float[ArrayLike, "h w"],
+    *,
+    sigma: float = 0.8,
+    delta: tuple[float, float] = (1.0, 2.5),
+    trigger: str = "log",
+    thresholds: tuple[float, float] = LOG_THRESHOLDS,
+    direction: str = "code",
+    mode: str = "soft",
+    max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5),
+    yaw_range: tuple[float, float] = (0.0, 2 * math.pi),
+    pitch_range: tuple[float, float] = (0.0, 0.0),
+    roll_range: tuple[float, float] = (0.0, 0.0),
+) -> Float[Array, "h w c"]:
+    """The paper's augmentation A(I, D̂) (Eq. 7): one new panorama ``(h, w, C)``.
+
+    A medium scene (:func:`scene_scale` says neither large nor small) is rendered at
+    a random pose ``W(I, D̂; R, t)`` (``warp`` in ``mode``, holes black); a large or
+    small one is stretched, ``S_img^k(I)`` with k from :func:`stretch_range`.
+    Pose ranges default to the paper's: yaw U[0, 2π), ``t ∈ [−0.5, 0.5]³`` m.
+
+    Both branches are computed and the result is selected with ``jnp.where``, so a
+    ``jax.vmap`` over a batch whose images take different branches is exact (and a
+    single call costs one warp plus one stretch). No gradient flows into ``depth``
+    through the warp; the stretch is differentiable in ``image``.
+    """
+    h, w, _ = v.check_image("image", image)
+    if v.check_depth("depth", depth) != (h, w):
+        raise ValueError(f"expected depth of shape {(h, w)} to match image, got {jnp.shape(depth)}")
+    p = synthesis_params(
+        key,
+        depth,
+        sigma=sigma,
+        delta=delta,
+        trigger=trigger,
+        thresholds=thresholds,
+        direction=direction,
+        max_translation=max_translation,
+        yaw_range=yaw_range,
+        pitch_range=pitch_range,
+        roll_range=roll_range,
+    )
+    warped = warp.warp(image, depth, p.R, p.t, mode=mode).image
+    stretched = stretch.stretch_image(image, p.k)
+    return jnp.where(p.stretched, stretched, warped)
 
 
 # ----------------------------------------------------------------------------

@@ -33,3 +33,124 @@ def box_depth(dirs: np.ndarray, lo, hi, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
         t_hi = np.where(d > 0, (hi - o) / d, np.inf)
         t_lo = np.where(d < 0, (lo - o) / d, np.inf)
     return np.minimum(t_hi, t_lo).min(axis=-1)
+
+
+# --- geometry helper (branch geometry): stretch, warp, metrics -------------------------
+
+
+def pano_stretch_original(img: np.ndarray, k: float) -> np.ndarray:
+    """The original's stretch (HorizonNet ``pano_stretch`` with kx = ky = k), float64.
+
+    Output latitude ``v`` (pixel centres, negative at the top) reads the input latitude
+    ``atan(k tan v)`` in the same column, bilinearly with SciPy's legacy
+    ``mode='wrap'`` on both axes. ``img`` is ``(h, w)`` or ``(h, w, C)``.
+    """
+    from scipy.ndimage import map_coordinates
+
+    img = np.asarray(img, np.float64)
+    h, w = img.shape[:2]
+    lat = ((np.arange(h) + 0.5) / h - 0.5) * np.pi
+    src_lat = np.arctan(k * np.tan(lat))
+    rows = (src_lat / np.pi + 0.5) * h - 0.5
+    rr, cc = np.meshgrid(rows, np.arange(w, dtype=np.float64), indexing="ij")
+    chans = img[..., None] if img.ndim == 2 else img
+    out = np.stack(
+        [
+            map_coordinates(chans[..., i], [rr, cc], order=1, mode="wrap")
+            for i in range(chans.shape[-1])
+        ],
+        axis=-1,
+    )
+    return out[..., 0] if img.ndim == 2 else out
+
+
+def stretch_range_factor_original(h: int, k: float) -> np.ndarray:
+    """The original's range correction for stretch factor k: ``1/‖(sinθ/k, sinθ/k, cosθ)‖``
+    with end-point colatitudes ``θ = π r / (h − 1)`` (it divides the ``1/k``-unstretched
+    map by the norm of the sphere point scaled by ``[1/k', 1/k', 1]``)."""
+    th = np.pi * np.arange(h) / (h - 1)
+    return 1.0 / np.sqrt(np.sin(th) ** 2 / k**2 + np.cos(th) ** 2)
+
+
+def project(points: np.ndarray, h: int, w: int):
+    """Float64 (row, col, range) of points ``(..., 3)`` in the DESIGN.md §3 frame."""
+    p = np.asarray(points, np.float64)
+    rng = np.linalg.norm(p, axis=-1)
+    e = np.arctan2(p[..., 2], np.linalg.norm(p[..., :2], axis=-1))
+    a = np.arctan2(p[..., 1], p[..., 0])
+    row = (np.pi / 2 - e) * h / np.pi - 0.5
+    col = np.mod((np.pi - a) * w / (2 * np.pi) - 0.5, w)
+    return row, col, rng
+
+
+def soft_splat(image, depth, R, t, *, wrap=False, max_depth=20.0, thresh=1e-3):
+    """Float64 NumPy forward bilinear splat (the original's ``render``), vectorised with
+    ``np.add.at``. Returns ``(image (h, w, C), range (h, w), mask (h, w))``.
+
+    Each valid source (depth > 0) at ``p = depth · ray`` lands at ``p @ Rᵀ + t`` and
+    splats to floor/floor+1 of its (row, col); a corner keeps bilinear weight ≥ thresh,
+    times ``exp(−2 d / max_depth)``. Without ``wrap``, columns live in [−0.5, w − 0.5)
+    and corners outside the image are dropped. Holes (total ≤ thresh) are 0 / False.
+    """
+    image = np.asarray(image, np.float64)
+    depth = np.asarray(depth, np.float64)
+    h, w, c = image.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    d = np.where(valid, depth, 0.0)
+    pts = d[..., None] * rays(h, w)
+    q = pts.reshape(-1, 3) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+    row, col, rng = project(q, h, w)
+    if not wrap:
+        col = np.where(col >= w - 0.5, col - w, col)
+    r0, c0 = np.floor(row), np.floor(col)
+    fr, fc = row - r0, col - c0
+    dw = np.exp(-2.0 * d.reshape(-1) / max_depth) * valid.reshape(-1)
+    vals = np.concatenate([image.reshape(-1, c), rng[:, None], np.ones((h * w, 1))], axis=1)
+    acc = np.zeros((h, w, c + 2))
+    for dr, dc, wgt in [
+        (0, 0, (1 - fr) * (1 - fc)),
+        (0, 1, (1 - fr) * fc),
+        (1, 0, fr * (1 - fc)),
+        (1, 1, fr * fc),
+    ]:
+        rr = (r0 + dr).astype(int)
+        cc = (c0 + dc).astype(int)
+        ok = (rr >= 0) & (rr < h) & (wgt >= thresh)
+        if wrap:
+            cc = np.mod(cc, w)
+        else:
+            ok &= (cc >= 0) & (cc < w)
+        np.add.at(acc, (rr[ok], cc[ok]), (wgt * dw)[ok, None] * vals[ok])
+    total = acc[..., -1]
+    mask = total > thresh
+    out = np.where(mask[..., None], acc[..., :-1] / np.where(mask, total, 1.0)[..., None], 0.0)
+    return out[..., :c], out[..., c], mask
+
+
+def depth_metrics(pred, gt, mask=None, min_depth=0.1, max_depth=10.0, quirk=False) -> dict:
+    """Float64 NumPy depth metrics of one image, as the original computes them."""
+    pred = np.asarray(pred, np.float64)
+    gt = np.asarray(gt, np.float64)
+    valid = np.isfinite(gt) & (gt > 0) & np.isfinite(pred)
+    if mask is not None:
+        valid &= mask
+    g = gt[valid].copy()
+    p = pred[valid].copy()
+    g[g < min_depth] = min_depth
+    p[p < min_depth] = min_depth
+    g[g > max_depth] = max_depth
+    if quirk:
+        g[p > max_depth] = max_depth
+    thr = np.maximum(g / p, p / g)
+    return {
+        "mae": np.mean(np.abs(g - p)),
+        "abs_rel": np.mean(np.abs(g - p) / g),
+        "sq_rel": np.mean((g - p) ** 2 / g),
+        "rmse": np.sqrt(np.mean((g - p) ** 2)),
+        "rmse_log10": np.sqrt(np.mean((np.log10(g) - np.log10(p)) ** 2)),
+        "rmse_log": np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
+        "delta1": np.mean(thr < 1.25),
+        "delta2": np.mean(thr < 1.25**2),
+        "delta3": np.mean(thr < 1.25**3),
+        "count": int(valid.sum()),
+    }
