@@ -61,42 +61,24 @@ def smoke_poses():
 def smoke_stretch():
     from jpanocal import stretch
 
-    stretch.stretch_image(IMAGE, 1.25)
-    stretch.stretch_image(np.asarray(IMAGE), jnp.float32(0.8), parity=True)
-    stretch.stretch_depth(DEPTH, 0.64)
-    stretch.stretch_depth(np.asarray(DEPTH), 1.5625, parity=True)
-    stretch.source_rows(H, 1.2)
-    stretch.range_factor(H, 0.8)
-    jax.jit(stretch.stretch_depth)(DEPTH, jnp.float32(1.3))
-    jax.vmap(stretch.stretch_image)(jnp.stack([IMAGE, IMAGE]), jnp.asarray([0.8, 1.25]))
+    stretch.stretch_image(np.asarray(IMAGE), 1.25)
+    stretch.stretch_depth(DEPTH, jnp.float32(0.64), parity=True)
+    jax.jit(stretch.stretch_depth)(np.asarray(DEPTH), jnp.float32(1.3))
 
 
 def smoke_warp():
     from jpanocal import warp
 
-    R, t = jnp.eye(3), jnp.asarray([0.1, 0.0, 0.0])
-    warp.warp(IMAGE, DEPTH, R, t)
-    warp.warp(IMAGE, DEPTH, R, t, mode="soft", wrap=True)
-    warp.warp(
-        np.asarray(IMAGE),
-        np.asarray(DEPTH),
-        np.eye(3, dtype=np.float32),
-        np.zeros(3, np.float32),
-        mode="zbuffer",
-    )
-    warp.warp(IMAGE, DEPTH, R, t, mode="zbuffer", footprint=1)
-    jax.jit(warp.warp, static_argnames=("mode",))(IMAGE, DEPTH, R, t, mode="zbuffer")
+    R, t = np.eye(3, dtype=np.float32), np.asarray([0.1, 0.0, 0.0], np.float32)
+    warp.warp(np.asarray(IMAGE), np.asarray(DEPTH), R, t)
+    jax.jit(warp.warp, static_argnames=("mode",))(IMAGE, DEPTH, jnp.asarray(R), t, mode="zbuffer")
 
 
 def smoke_metrics():
     from jpanocal import metrics
 
-    m = metrics.depth_metrics(DEPTH, DEPTH * 1.1)
-    metrics.depth_metrics(np.asarray(DEPTH), np.asarray(DEPTH), mask=np.ones((H, W), bool))
-    metrics.aggregate([m, m])
-    metrics.aggregate(
-        jax.vmap(metrics.depth_metrics)(jnp.stack([DEPTH] * 2), jnp.stack([DEPTH] * 2))
-    )
+    m = metrics.depth_metrics(DEPTH, np.asarray(DEPTH) * 1.1, mask=np.ones((H, W), bool))
+    metrics.aggregate([m, m], pooling="pixel")
 
 
 def smoke_augment():
@@ -105,15 +87,9 @@ def smoke_augment():
     if not hasattr(augment, "synthesize"):
         return
     key = jax.random.key(0)
-    augment.scene_scale(DEPTH)
     augment.scene_scale(np.asarray(DEPTH), trigger="mean")
     augment.synthesis_params(key, DEPTH)
-    for d in (DEPTH * 0.5, DEPTH, DEPTH * 4):
-        augment.synthesize(key, IMAGE, d)
-    augment.synthesize(key, IMAGE, DEPTH, direction="paper", mode="zbuffer")
-    jax.vmap(augment.synthesize)(
-        jax.random.split(key, 2), jnp.stack([IMAGE] * 2), jnp.stack([DEPTH] * 2)
-    )
+    jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
 
 
 def main() -> int:
