@@ -1,0 +1,187 @@
+"""The record every loader returns, and the shared file helpers of the loaders.
+
+A :class:`Panorama` is one panorama with its ground truth:
+
+* ``image``: ``(h, w, 3)`` float32 RGB in ``[0, 1]``;
+* ``depth``: ``(h, w)`` float32 metres, Euclidean ray length, ``0`` where missing;
+* ``room``: the room's name (``"office_3"``, ``"hallway_1"``), used for per-room splits;
+* ``camera_id``: unique within the dataset;
+* ``meta``: a dict (domain, area, room type, source files, pose when known, ...).
+
+Images and depth are NumPy arrays: loaders run on the host, and callers move batches
+to the device. The panorama frame is the one of :mod:`jpanocal.equirect`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "BadFileError",
+    "Panorama",
+    "SkipCounter",
+    "batched",
+    "read_depth_png",
+    "read_depth_npy",
+    "read_rgb",
+    "resize_depth",
+    "resize_rgb",
+    "write_depth_png",
+    "write_rgb",
+]
+
+log = logging.getLogger("jpanocal.data")
+
+# Stanford2D3D stores depth as uint16 in units of 1/512 m; 65535 marks a missing value.
+DEPTH_UNITS_PER_METRE = 512.0
+DEPTH_MISSING = 65535
+
+
+class Panorama(NamedTuple):
+    """One panorama: image ``(h, w, 3)`` float32 in [0, 1], depth ``(h, w)`` metres (0 = missing)."""
+
+    image: np.ndarray
+    depth: np.ndarray
+    room: str
+    camera_id: str
+    meta: dict[str, Any]
+
+
+class BadFileError(ValueError):
+    """A data file that cannot be used; the message names the file."""
+
+
+def _open_png(path: Path):
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise BadFileError(f"{path}: file not found")
+    try:
+        with Image.open(path) as im:
+            im.load()  # decode now: a truncated PNG fails here, not later
+            return im.copy()
+    except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as err:
+        raise BadFileError(f"{path}: unreadable or truncated image ({err})") from err
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An 8- or 16-bit RGB(A)/grey PNG or JPEG → ``(h, w, 3)`` float32 in [0, 1]."""
+    path = Path(path)
+    im = _open_png(path)
+    arr = np.asarray(im)
+    if arr.dtype == np.uint16 or im.mode.startswith("I;16"):
+        arr = arr.astype(np.float32) / 65535.0
+    else:
+        if im.mode not in ("RGB", "RGBA", "L"):
+            im = im.convert("RGB")
+            arr = np.asarray(im)
+        arr = arr.astype(np.float32) / 255.0
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=-1)
+    if arr.ndim != 3 or arr.shape[-1] < 3:
+        raise BadFileError(f"{path}: expected an RGB image, got array of shape {arr.shape}")
+    return np.ascontiguousarray(arr[..., :3])
+
+
+def read_depth_png(
+    path: str | Path, *, scale: float = DEPTH_UNITS_PER_METRE, missing: int | None = DEPTH_MISSING
+) -> np.ndarray:
+    """A single-channel 16-bit depth PNG → ``(h, w)`` float32 metres (``value / scale``).
+
+    ``missing`` (65535 for Stanford2D3D) and 0 become depth 0 (invalid).
+    """
+    path = Path(path)
+    im = _open_png(path)
+    raw = np.asarray(im)
+    if raw.ndim != 2:
+        raise BadFileError(f"{path}: expected a single-channel depth PNG, got shape {raw.shape}")
+    raw = raw.astype(np.int64)
+    depth = raw.astype(np.float64) / float(scale)
+    if missing is not None:
+        depth[raw == missing] = 0.0
+    return depth.astype(np.float32)
+
+
+def read_depth_npy(path: str | Path, *, scale: float = 1.0) -> np.ndarray:
+    """A ``(h, w)`` ``.npy`` depth map → float32 metres (``value / scale``); NaN/neg → 0."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadFileError(f"{path}: file not found")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        raise BadFileError(f"{path}: unreadable or truncated .npy ({err})") from err
+    if arr.ndim != 2:
+        raise BadFileError(f"{path}: expected depth of shape (h, w), got {arr.shape}")
+    depth = arr.astype(np.float64) / float(scale)
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth.astype(np.float32)
+
+
+def write_rgb(path: str | Path, image: np.ndarray) -> None:
+    """``(h, w, 3)`` float in [0, 1] → 8-bit RGB PNG (rounded)."""
+    from PIL import Image
+
+    arr = np.clip(np.round(np.asarray(image, np.float64) * 255.0), 0, 255).astype(np.uint8)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(arr, mode="RGB").save(path)
+
+
+def write_depth_png(path: str | Path, depth: np.ndarray, *, scale: float = DEPTH_UNITS_PER_METRE) -> None:
+    """``(h, w)`` metres → uint16 PNG in units of ``1/scale`` m; 0/NaN and overflow → 65535."""
+    from PIL import Image
+
+    d = np.asarray(depth, np.float64)
+    raw = np.round(np.where(np.isfinite(d), d, 0.0) * scale)
+    bad = ~np.isfinite(d) | (d <= 0) | (raw >= DEPTH_MISSING)
+    raw = np.where(bad, DEPTH_MISSING, raw).astype(np.uint16)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(raw).save(path)  # uint16 → PIL mode "I;16"
+
+
+def resize_rgb(image: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Area (anti-aliased) resize of ``(H, W, 3)`` to ``(h, w, 3)``; identity when equal."""
+    if image.shape[:2] == (h, w):
+        return image
+    from skimage.transform import resize
+
+    out = resize(image, (h, w, image.shape[2]), order=1, anti_aliasing=True, preserve_range=True)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def resize_depth(depth: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Nearest-neighbour resize ``(H, W)`` → ``(h, w)`` by pixel centres (no blending across edges)."""
+    H, W = depth.shape
+    if (H, W) == (h, w):
+        return depth
+    rows = np.minimum(((np.arange(h) + 0.5) * H / h).astype(np.int64), H - 1)
+    cols = np.minimum(((np.arange(w) + 0.5) * W / w).astype(np.int64), W - 1)
+    return np.ascontiguousarray(depth[rows[:, None], cols[None, :]])
+
+
+def batched(iterable: Iterable, n: int) -> Iterator[list]:
+    """Consecutive lists of ``n`` items (the last may be shorter), lazily."""
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"expected n to be a positive int, got {n!r}")
+    it = iter(iterable)
+    while chunk := list(itertools.islice(it, n)):
+        yield chunk
+
+
+class SkipCounter:
+    """Counts and logs bad files when a loader runs with ``skip_bad=True``."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.errors: list[str] = []
+
+    def record(self, err: Exception) -> None:
+        self.count += 1
+        self.errors.append(str(err))
+        log.warning("skipping bad file: %s", err)
