@@ -494,8 +494,8 @@ class _Style:
 
 _STYLE_SOURCE = _Style(
     room_types=("office", "conferenceRoom", "lounge"),
-    width=(2.6, 4.4),
-    length=(3.0, 5.0),
+    width=(3.0, 4.8),
+    length=(3.4, 5.6),
     height=(2.4, 2.9),
     cam_height=(1.0, 1.6),
     n_boxes=(0, 8),
@@ -519,9 +519,9 @@ _STYLES = {
     "large": dataclasses.replace(
         _STYLE_SOURCE,
         room_types=("hallway", "auditorium", "lobby"),
-        width=(7.0, 16.0),
-        length=(8.0, 20.0),
-        height=(3.2, 6.0),
+        width=(8.0, 18.0),
+        length=(10.0, 24.0),
+        height=(3.6, 6.0),
         cam_height=(1.0, 1.6),
         n_boxes=(0, 8),
         light=(6.0, 9.0),
@@ -529,10 +529,10 @@ _STYLES = {
     "small": dataclasses.replace(
         _STYLE_SOURCE,
         room_types=("WC", "pantry", "storage", "copyRoom"),
-        width=(0.9, 1.5),
-        length=(1.0, 1.7),
-        height=(2.0, 2.4),
-        cam_height=(1.0, 1.3),
+        width=(0.8, 1.3),
+        length=(0.9, 1.5),
+        height=(1.9, 2.3),
+        cam_height=(0.9, 1.3),
         n_boxes=(0, 3),
         light=(0.8, 1.1),
     ),
@@ -646,16 +646,23 @@ def _free(p, boxes, lo, hi, margin=0.3):
     )
 
 
+# Free space kept around a camera (walls and furniture): large scenes keep the camera
+# away from the walls, as a person standing in a hallway or lobby would.
+_CAMERA_MARGIN = {"small": 0.25, "large": 1.2}
+
+
 def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomSpec:
     style = _STYLES[domain]
     f32 = np.float32
     room_type = str(rng.choice(style.room_types))
     W, L, H = rng.uniform(*style.width), rng.uniform(*style.length), rng.uniform(*style.height)
     if room_type == "hallway":  # long and narrow, lower ceiling
-        W, L, H = rng.uniform(2.8, 4.0), rng.uniform(14.0, 30.0), rng.uniform(2.8, 3.4)
+        W, L, H = rng.uniform(4.2, 6.0), rng.uniform(18.0, 36.0), rng.uniform(3.2, 4.0)
     lo = np.array([-W / 2, -L / 2, 0.0])
     hi = np.array([W / 2, L / 2, H])
     n_boxes = int(rng.integers(style.n_boxes[0], style.n_boxes[1] + 1))
+    if room_type == "hallway":
+        n_boxes = min(n_boxes, 2)
     boxes = _furniture(rng, style, lo, hi, n_boxes)
     openings = _openings(rng, lo, hi, large=domain == "large")
 
@@ -664,7 +671,7 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
         if len(cams) == n_cameras:
             break
         p = np.array([*rng.uniform(lo[:2], hi[:2]), rng.uniform(*style.cam_height)])
-        if _free(p, boxes, lo, hi, margin=0.25 if domain == "small" else 0.35):
+        if _free(p, boxes, lo, hi, margin=_CAMERA_MARGIN.get(domain, 0.35)):
             cams.append(p)
     if len(cams) < n_cameras:  # crowded room: drop furniture and use the centre area
         boxes = boxes[: len(boxes) // 2]
