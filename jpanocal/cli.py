@@ -3,6 +3,7 @@
 Subcommands:
 
 * ``demo``: the geometry demo on a built-in box room; writes ``geometry_demo.png``.
+* ``synth``: render synthetic rooms of a domain to disk in the Stanford2D3D layout.
 
 Each subcommand reports bad input as one line on stderr and exits with status 2.
 """
@@ -22,10 +23,30 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from jpanocal.data import synthetic
+
+    paths = synthetic.make_dataset(
+        Path(args.out),
+        args.domain,
+        args.rooms,
+        args.cameras,
+        args.height,
+        args.width,
+        args.seed,
+        area=args.area,
+        progress=True,
+    )
+    print(f"wrote {len(paths)} panoramas of domain {args.domain!r} to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
-    parser = argparse.ArgumentParser(prog="jpanocal", description="Test-time calibration of panoramic depth.")
+    parser = argparse.ArgumentParser(
+        prog="jpanocal", description="Test-time calibration of panoramic depth."
+    )
     parser.add_argument("--version", action="version", version=f"jpanocal {__version__}")
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("demo", help="geometry demo on a built-in box room")
@@ -33,6 +54,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
     p.set_defaults(func=_cmd_demo)
+    p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")
+    p.add_argument("--domain", default="source", help="source or one of the ten target domains")
+    p.add_argument("--rooms", type=int, default=10)
+    p.add_argument("--cameras", type=int, default=4, help="cameras per room")
+    p.add_argument("--height", type=int, default=256)
+    p.add_argument("--width", type=int, default=512)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--area", default="area_1", help="area folder name")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_synth)
     return parser
 
 

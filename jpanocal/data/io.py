@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import itertools
 import logging
-from collections.abc import Iterable, Iterator
+import zlib
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -24,9 +25,12 @@ import numpy as np
 
 __all__ = [
     "BadFileError",
+    "Entry",
+    "FileDataset",
     "Panorama",
     "SkipCounter",
     "batched",
+    "split_cameras",
     "read_depth_png",
     "read_depth_npy",
     "read_rgb",
@@ -133,7 +137,9 @@ def write_rgb(path: str | Path, image: np.ndarray) -> None:
     Image.fromarray(arr, mode="RGB").save(path)
 
 
-def write_depth_png(path: str | Path, depth: np.ndarray, *, scale: float = DEPTH_UNITS_PER_METRE) -> None:
+def write_depth_png(
+    path: str | Path, depth: np.ndarray, *, scale: float = DEPTH_UNITS_PER_METRE
+) -> None:
     """``(h, w)`` metres → uint16 PNG in units of ``1/scale`` m; 0/NaN and overflow → 65535."""
     from PIL import Image
 
@@ -185,3 +191,120 @@ class SkipCounter:
         self.count += 1
         self.errors.append(str(err))
         log.warning("skipping bad file: %s", err)
+
+
+class Entry(NamedTuple):
+    """One panorama of an on-disk dataset before it is read: its files and what the name says."""
+
+    camera_id: str
+    room: str
+    files: dict[str, Path]
+    meta: dict[str, Any]
+
+
+class FileDataset:
+    """Base of the on-disk loaders: a list of :class:`Entry`, read lazily one at a time.
+
+    Iterating streams :class:`Panorama` records (nothing is held in memory); with
+    ``skip_bad=True`` a bad file is logged and counted in :attr:`skipped` and the
+    iteration goes on, otherwise it raises :class:`BadFileError` naming the file.
+    Subclasses fill :attr:`entries` and implement :meth:`_read`.
+    """
+
+    name = "dataset"
+
+    def __init__(self, h: int, w: int, *, skip_bad: bool = False, progress: bool = False) -> None:
+        for label, val in (("h", h), ("w", w)):
+            if not isinstance(val, int | np.integer) or val <= 0:
+                raise ValueError(f"expected {label} to be a positive int, got {val!r}")
+        self.h, self.w = int(h), int(w)
+        self.skip_bad = skip_bad
+        self.progress = progress
+        self.skipped = SkipCounter()
+        self.entries: list[Entry] = []
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def _read(self, entry: Entry) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        raise NotImplementedError
+
+    def load(self, index: int | Entry) -> Panorama:
+        """Read one panorama (resized to ``(h, w)``); raises :class:`BadFileError` on bad files."""
+        entry = self.entries[index] if isinstance(index, int | np.integer) else index
+        image, depth, extra = self._read(entry)
+        if image.shape[:2] != depth.shape:
+            raise BadFileError(
+                f"{entry.files.get('rgb')}: RGB of size {image.shape[:2]} but depth "
+                f"{entry.files.get('depth', '')} of size {depth.shape}"
+            )
+        image = resize_rgb(image, self.h, self.w)
+        depth = resize_depth(depth, self.h, self.w)
+        meta = {**entry.meta, **extra, "files": {k: str(v) for k, v in entry.files.items()}}
+        return Panorama(image, depth, entry.room, entry.camera_id, meta)
+
+    def __iter__(self) -> Iterator[Panorama]:
+        entries: Iterable[Entry] = self.entries
+        if self.progress:
+            from tqdm import tqdm
+
+            entries = tqdm(entries, desc=self.name, unit="pano")
+        for entry in entries:
+            try:
+                yield self.load(entry)
+            except BadFileError as err:
+                if not self.skip_bad:
+                    raise
+                self.skipped.record(err)
+
+    def batches(self, n: int) -> Iterator[list[Panorama]]:
+        """Stream lists of ``n`` panoramas."""
+        return batched(iter(self), n)
+
+    def subset(self, entries: Sequence[Entry]) -> FileDataset:
+        """A shallow copy restricted to ``entries`` (e.g. one side of :func:`split_cameras`)."""
+        out = object.__new__(type(self))
+        out.__dict__.update(self.__dict__)
+        out.entries = list(entries)
+        out.skipped = SkipCounter()
+        return out
+
+
+def _room_key(item) -> str:
+    meta = getattr(item, "meta", {}) or {}
+    return f"{meta.get('area', '')}/{item.room}"
+
+
+def split_cameras(panoramas_or_index, fraction: float, seed: int = 0) -> tuple[list, list]:
+    """Per-room split of cameras: about ``fraction`` of each room's cameras for training.
+
+    ``panoramas_or_index`` is a sequence of :class:`Panorama` or :class:`Entry` (anything
+    with ``.room``, ``.camera_id`` and ``.meta``) or a :class:`FileDataset`. Rooms are
+    keyed by ``(meta["area"], room)``, since Stanford2D3D reuses room names across areas.
+    Each room gives ``max(1, round(fraction · n))`` training cameras, always leaving at
+    least one test camera when the room has two or more. Deterministic in ``seed`` and
+    independent of the input order; both lists keep the input order.
+    """
+    items = list(
+        panoramas_or_index.entries
+        if isinstance(panoramas_or_index, FileDataset)
+        else panoramas_or_index
+    )
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"expected fraction in [0, 1], got {fraction!r}")
+    rooms: dict[str, list[int]] = {}
+    for i, item in enumerate(items):
+        rooms.setdefault(_room_key(item), []).append(i)
+    train_idx: set[int] = set()
+    for key, idx in rooms.items():
+        idx = sorted(idx, key=lambda i: items[i].camera_id)
+        rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
+        order = rng.permutation(len(idx))
+        n = len(idx)
+        n_train = max(1, int(round(fraction * n))) if fraction > 0 else 0
+        if n >= 2:
+            n_train = min(n_train, n - 1)
+        train_idx.update(idx[j] for j in order[:n_train])
+    train = [it for i, it in enumerate(items) if i in train_idx]
+    test = [it for i, it in enumerate(items) if i not in train_idx]
+    return train, test

@@ -32,6 +32,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +41,7 @@ from jaxtyping import Array, Float, Int
 
 from jpanocal import _validate as v
 from jpanocal import equirect
-from jpanocal.data.io import Panorama
+from jpanocal.data.io import Panorama, split_cameras, write_depth_png, write_rgb
 
 __all__ = [
     "DOMAINS",
@@ -51,10 +52,12 @@ __all__ = [
     "PHOTOMETRIC_DOMAINS",
     "RoomSpec",
     "box_room",
+    "make_dataset",
     "make_panoramas",
     "render",
     "render_depth",
     "sample_room",
+    "split_cameras",
 ]
 
 MAX_BOXES = 8
@@ -155,8 +158,12 @@ class RoomSpec:
         return int(np.sum(np.asarray(self.box_valid)))
 
 
-_DATA_FIELDS = [f.name for f in dataclasses.fields(RoomSpec) if f.name not in ("domain", "room_type")]
-jax.tree_util.register_dataclass(RoomSpec, data_fields=_DATA_FIELDS, meta_fields=["domain", "room_type"])
+_DATA_FIELDS = [
+    f.name for f in dataclasses.fields(RoomSpec) if f.name not in ("domain", "room_type")
+]
+jax.tree_util.register_dataclass(
+    RoomSpec, data_fields=_DATA_FIELDS, meta_fields=["domain", "room_type"]
+)
 
 
 def box_room(
@@ -181,7 +188,9 @@ def box_room(
     for i, (a, b) in enumerate(openings):
         open_lo[i], open_hi[i] = a, b
     cams = np.asarray(cameras, f32).reshape(-1, 3)
-    rot = np.broadcast_to(np.eye(3, dtype=f32), (len(cams), 3, 3)) if rotations is None else rotations
+    rot = (
+        np.broadcast_to(np.eye(3, dtype=f32), (len(cams), 3, 3)) if rotations is None else rotations
+    )
     lo_a, hi_a = np.asarray(lo, f32), np.asarray(hi, f32)
     return RoomSpec(
         room_lo=lo_a,
@@ -286,7 +295,9 @@ def _world_rays(spec: RoomSpec, camera_index, h: int, w: int):
     return o, d, R
 
 
-def render_depth(spec: RoomSpec, camera_index: Int[Array, ""] | int, h: int, w: int) -> Float[Array, "h w"]:
+def render_depth(
+    spec: RoomSpec, camera_index: Int[Array, ""] | int, h: int, w: int
+) -> Float[Array, "h w"]:
     """Exact Euclidean depth ``(h, w)`` in metres of camera ``camera_index`` (no shading)."""
     v.check_size(h, w)
     o, d, _ = _world_rays(spec, camera_index, h, w)
@@ -363,7 +374,10 @@ def _albedo(spec: RoomSpec, surface, p, axis):
     tint = 0.85 + 0.3 * _hash(jnp.floor(u / s), jnp.floor(v / s), seed)
     tiles = jnp.where(grout[:, None], c2 * 0.6, c1 * tint[:, None])
     # Poster: a rectangle of coloured blocks on a plain wall.
-    pu, pv = (u - prm[:, 0]) / jnp.maximum(prm[:, 2], 1e-3), (v - prm[:, 1]) / jnp.maximum(prm[:, 3], 1e-3)
+    pu, pv = (
+        (u - prm[:, 0]) / jnp.maximum(prm[:, 2], 1e-3),
+        (v - prm[:, 1]) / jnp.maximum(prm[:, 3], 1e-3),
+    )
     in_poster = (pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)
     cell_u, cell_v = jnp.floor(pu * 4), jnp.floor(pv * 3)
     block = jnp.stack([_hash(cell_u, cell_v, seed + k) for k in range(3)], axis=-1)
@@ -595,7 +609,10 @@ def _furniture(rng, style: _Style, lo, hi, n):
             ax = rng.integers(2)
             c[ax] = lo[ax] + d[ax] / 2 + 0.02 if rng.random() < 0.5 else hi[ax] - d[ax] / 2 - 0.02
         else:
-            c = rng.uniform(lo[:2] + d[:2] / 2 + 0.3, np.maximum(hi[:2] - d[:2] / 2 - 0.3, lo[:2] + d[:2] / 2 + 0.3))
+            c = rng.uniform(
+                lo[:2] + d[:2] / 2 + 0.3,
+                np.maximum(hi[:2] - d[:2] / 2 - 0.3, lo[:2] + d[:2] / 2 + 0.3),
+            )
         b_lo = np.array([c[0] - d[0] / 2, c[1] - d[1] / 2, lo[2]])
         b_hi = np.array([c[0] + d[0] / 2, c[1] + d[1] / 2, lo[2] + d[2]])
         boxes.append((np.maximum(b_lo, lo), np.minimum(b_hi, hi)))
@@ -619,14 +636,21 @@ def _openings(rng, lo, hi, large: bool):
         if span < width + 0.3:
             continue
         start = rng.uniform(lo[other] + 0.15, hi[other] - width - 0.15)
-        if any(u_ax == ax and u_side == side and start < e + 0.1 and start + width > s - 0.1 for u_ax, u_side, s, e in used):
+        if any(
+            u_ax == ax and u_side == side and start < e + 0.1 and start + width > s - 0.1
+            for u_ax, u_side, s, e in used
+        ):
             continue
         if kind == "window":
             z0, z1 = rng.uniform(0.8, 1.0), min(hi[2] - 0.25, rng.uniform(1.9, 2.3))
             depth = rng.uniform(0.12, 0.3)
         else:
             z0, z1 = lo[2], min(hi[2] - 0.1, rng.uniform(2.0, 2.2))
-            depth = rng.uniform(1.0, 3.0 if large else 2.0) if kind == "open_door" else rng.uniform(0.04, 0.08)
+            depth = (
+                rng.uniform(1.0, 3.0 if large else 2.0)
+                if kind == "open_door"
+                else rng.uniform(0.04, 0.08)
+            )
         o_lo, o_hi = np.array(lo, float), np.array(hi, float)
         o_lo[other], o_hi[other] = start, start + width
         o_lo[2], o_hi[2] = z0, z1
@@ -676,7 +700,9 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
     if len(cams) < n_cameras:  # crowded room: drop furniture and use the centre area
         boxes = boxes[: len(boxes) // 2]
         while len(cams) < n_cameras:
-            cams.append(np.array([*rng.uniform(lo[:2] * 0.3, hi[:2] * 0.3), np.mean(style.cam_height)]))
+            cams.append(
+                np.array([*rng.uniform(lo[:2] * 0.3, hi[:2] * 0.3), np.mean(style.cam_height)])
+            )
     if domain == "rotation":
         from jpanocal.poses import rotation_from_ypr
 
@@ -689,11 +715,15 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
     else:
         cam_rot = np.broadcast_to(np.eye(3, dtype=f32), (len(cams), 3, 3)).copy()
 
-    spec = box_room(lo, hi, cams, boxes=boxes, openings=[(a, b) for a, b, _ in openings], rotations=cam_rot)
+    spec = box_room(
+        lo, hi, cams, boxes=boxes, openings=[(a, b) for a, b, _ in openings], rotations=cam_rot
+    )
     # Textures.
     fam = np.empty(N_SURFACES, np.int32)
     wall_fam = rng.choice(style.wall_families)
-    fam[:4] = [wall_fam if rng.random() < 0.7 else rng.choice(style.wall_families) for _ in range(4)]
+    fam[:4] = [
+        wall_fam if rng.random() < 0.7 else rng.choice(style.wall_families) for _ in range(4)
+    ]
     fam[4] = rng.choice(style.floor_families)
     fam[5] = PLAIN
     fam[_ROOM_FACES : _ROOM_FACES + MAX_BOXES] = rng.choice(style.box_families, MAX_BOXES)
@@ -711,7 +741,11 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
         ax = s // 2
         other = 1 - ax
         u0 = rng.uniform(lo[other] + 0.2, max(hi[other] - 1.4, lo[other] + 0.3))
-        param[s] = param[s] if fam[s] != POSTER else [u0, rng.uniform(1.0, 1.4), rng.uniform(0.6, 1.2), rng.uniform(0.5, 0.9)]
+        param[s] = (
+            param[s]
+            if fam[s] != POSTER
+            else [u0, rng.uniform(1.0, 1.4), rng.uniform(0.6, 1.2), rng.uniform(0.5, 0.9)]
+        )
     base = _ROOM_FACES + MAX_BOXES
     for j, (_, _, kind) in enumerate(openings):
         if kind == "window":
@@ -729,7 +763,9 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
         fam[base + j] = PLAIN
     # Lights: one or two near the ceiling, the second weaker.
     n_lights = int(rng.integers(1, N_LIGHTS + 1))
-    lpos = np.stack([np.array([*rng.uniform(lo[:2] * 0.6, hi[:2] * 0.6), H - 0.15]) for _ in range(N_LIGHTS)])
+    lpos = np.stack(
+        [np.array([*rng.uniform(lo[:2] * 0.6, hi[:2] * 0.6), H - 0.15]) for _ in range(N_LIGHTS)]
+    )
     lint = np.array([rng.uniform(*style.light), rng.uniform(0.3, 0.7) * style.light[0]])
     lint[n_lights:] = 0.0
     return dataclasses.replace(
@@ -754,10 +790,14 @@ def _check_domain(domain: str) -> None:
 
 
 def _mean_depths(spec: RoomSpec, h: int = 16, w: int = 32) -> np.ndarray:
-    return np.array([float(jnp.mean(render_depth_jit(spec, i, h=h, w=w))) for i in range(spec.n_cameras)])
+    return np.array(
+        [float(jnp.mean(render_depth_jit(spec, i, h=h, w=w))) for i in range(spec.n_cameras)]
+    )
 
 
-def sample_room(key: jax.Array, domain: str = SOURCE, *, n_cameras: int = 4, max_tries: int = 50) -> RoomSpec:
+def sample_room(
+    key: jax.Array, domain: str = SOURCE, *, n_cameras: int = 4, max_tries: int = 50
+) -> RoomSpec:
     """Draw a room of ``domain`` with ``n_cameras`` cameras in free space, from ``key``.
 
     The geometry ranges of each domain are chosen so that the mean depth of its
@@ -821,7 +861,9 @@ def make_panoramas(
         room = f"{spec.room_type}_{i}"
         for c in range(spec.n_cameras):
             image, depth = render_jit(spec, c, h=h, w=w, samples=samples)
-            image = np.asarray(_apply_shift(jax.random.fold_in(k_shift, c), image, domain), np.float32)
+            image = np.asarray(
+                _apply_shift(jax.random.fold_in(k_shift, c), image, domain), np.float32
+            )
             meta = {
                 "domain": domain,
                 "room_type": spec.room_type,
@@ -834,3 +876,63 @@ def make_panoramas(
             cam_id = f"{domain}{seed}r{i:04d}c{c:02d}"
             out.append(Panorama(image, np.asarray(depth, np.float32), room, cam_id, meta))
     return out
+
+
+def make_dataset(
+    root: str | Path,
+    domain: str = SOURCE,
+    n_rooms: int = 10,
+    cameras_per_room: int = 4,
+    h: int = 256,
+    w: int = 512,
+    seed: int = 0,
+    *,
+    area: str = "area_1",
+    samples: int = 4,
+    progress: bool = False,
+) -> list[Path]:
+    """Write :func:`make_panoramas` to ``root`` in the Stanford2D3D layout; returns the RGB paths.
+
+    Files (readable by :class:`jpanocal.data.stanford.StanfordDataset`)::
+
+        root/<area>/pano/rgb/camera_<uuid>_<roomtype>_<k>_frame_equirectangular_domain_rgb.png
+        root/<area>/pano/depth/..._domain_depth.png    uint16, 1/512 m, 65535 = missing
+        root/<area>/pano/pose/..._domain_pose.json     camera_location, camera_rotation (R, camera→world)
+
+    ``<uuid>`` is a deterministic 32-hex-digit id of (domain, seed, room, camera); ``<k>``
+    is the room index, so rooms are ``<roomtype>_<k>``. RGB is rounded to 8 bits and
+    depth to 1/512 m, as in the real dataset.
+    """
+    import hashlib
+    import json
+
+    from jpanocal.data.stanford import file_stem
+
+    root = Path(root)
+    pano = root / area / "pano"
+    written = []
+    for p in make_panoramas(
+        domain,
+        n_rooms=n_rooms,
+        cameras_per_room=cameras_per_room,
+        h=h,
+        w=w,
+        seed=seed,
+        samples=samples,
+        progress=progress,
+    ):
+        uuid = hashlib.md5(f"{domain}/{seed}/{p.camera_id}".encode()).hexdigest()
+        stem = file_stem(uuid, p.meta["room_type"], p.meta["room_index"])
+        write_rgb(pano / "rgb" / f"{stem}_rgb.png", p.image)
+        write_depth_png(pano / "depth" / f"{stem}_depth.png", p.depth)
+        pose = {
+            "camera_location": np.asarray(p.meta["position"], float).tolist(),
+            "camera_rotation": np.asarray(p.meta["rotation"], float).tolist(),
+            "domain": domain,
+            "seed": seed,
+            "camera_id": p.camera_id,
+        }
+        (pano / "pose").mkdir(parents=True, exist_ok=True)
+        (pano / "pose" / f"{stem}_pose.json").write_text(json.dumps(pose, indent=1))
+        written.append(pano / "rgb" / f"{stem}_rgb.png")
+    return written

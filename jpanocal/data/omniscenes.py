@@ -1,0 +1,220 @@
+"""OmniScenes-style data: panoramas, a point cloud per room and a 3×4 pose per panorama.
+
+Layout (the original code's)::
+
+    root/<split>_pano/<video>/<frame>.jpg|png     video = <anything>_<roomtype>_<roomno>[_...]
+    root/<split>_pose/<video>/<frame>.txt         3×4 [R | t], original convention
+    root/pcd/<roomtype>_<roomno>.txt              whitespace x y z [r g b] per line
+
+Ground-truth depth is rendered from the room's cloud by :func:`depth_from_pointcloud`.
+The original's pose ``(R₀, t₀)`` maps a world point to the camera as ``(p − t₀) @ R₀ᵀ``;
+in our convention (``transform(p, R, t) = p @ Rᵀ + t``) that is ``R = R₀``, ``t = −R₀ t₀``.
+The camera centre in the world is ``t₀``.
+
+The original projects the cloud in depth order and lets ``index_put_`` pick among
+equal pixels, so its depth depends on write order; ours is a z-buffer with a stable
+rule (nearest range wins, ties go to the lower point index).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from jpanocal.data.io import BadFileError, Entry, FileDataset, read_rgb
+
+__all__ = [
+    "OmniScenesDataset",
+    "depth_from_pointcloud",
+    "out_of_room",
+    "read_pose",
+    "read_pointcloud",
+]
+
+
+def depth_from_pointcloud(points, R, t, h: int, w: int, *, min_range: float = 1e-6) -> np.ndarray:
+    """Z-buffer depth ``(h, w)`` float32 metres of world ``points (n, 3)`` seen from pose ``(R, t)``.
+
+    Camera-frame points are ``points @ Rᵀ + t`` (:func:`jpanocal.poses.transform`). Each
+    point goes to the pixel whose centre is nearest to its (row, col) in the frame of
+    :mod:`jpanocal.equirect` (rows clamp, columns wrap). Per pixel the smallest range
+    wins; equal ranges go to the lower point index. Pixels without points are 0.
+    NumPy float64 on the host; deterministic.
+    """
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"expected points of shape (n, 3), got {pts.shape}")
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t, np.float64).reshape(-1)
+    if R.shape != (3, 3):
+        raise ValueError(f"expected R of shape (3, 3), got {R.shape}")
+    if t.shape != (3,):
+        raise ValueError(f"expected t of shape (3,), got {np.shape(t)}")
+    for name, val in (("h", h), ("w", w)):
+        if not isinstance(val, int | np.integer) or val <= 0:
+            raise ValueError(f"expected {name} to be a positive int, got {val!r}")
+    cam = pts @ R.T + t
+    rng = np.linalg.norm(cam, axis=-1)
+    keep = np.isfinite(rng) & (rng > min_range)
+    cam, rng, order = cam[keep], rng[keep], np.nonzero(keep)[0]
+    elev = np.arctan2(cam[:, 2], np.linalg.norm(cam[:, :2], axis=-1))
+    azim = np.arctan2(cam[:, 1], cam[:, 0])
+    row = (np.pi / 2 - elev) * h / np.pi - 0.5
+    col = (np.pi - azim) * w / (2 * np.pi) - 0.5
+    r = np.clip(np.rint(row), 0, h - 1).astype(np.int64)
+    c = np.mod(np.rint(col), w).astype(np.int64)
+    pix = r * w + c
+    # Sort by pixel, then range, then point index: the first of each pixel wins.
+    srt = np.lexsort((order, rng, pix))
+    pix_s = pix[srt]
+    first = np.ones(len(pix_s), bool)
+    first[1:] = pix_s[1:] != pix_s[:-1]
+    depth = np.zeros(h * w, np.float64)
+    depth[pix_s[first]] = rng[srt][first]
+    return depth.reshape(h, w).astype(np.float32)
+
+
+def out_of_room(points, position, q: float = 0.05) -> bool:
+    """The original's filter: is ``position (3,)`` outside the q–(1−q) quantile box of ``points``?
+
+    Quantiles are taken as the original does (sorted values at ``int(n q)`` and
+    ``int(n (1 − q))``), with strict inequalities.
+    """
+    pts = np.asarray(points, np.float64)
+    pos = np.asarray(position, np.float64).reshape(-1)
+    n = len(pts)
+    if n == 0:
+        return True
+    srt = np.sort(pts, axis=0)
+    lo, hi = srt[int(n * q)], srt[min(int(n * (1 - q)), n - 1)]
+    return not bool(np.all((lo < pos) & (pos < hi)))
+
+
+def read_pose(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A 3×4 ``[R₀ | t₀]`` text file → our ``(R, t)`` (``R = R₀``, ``t = −R₀ t₀``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadFileError(f"{path}: pose file not found")
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise BadFileError(f"{path}: unreadable pose ({err})") from err
+    if m.shape != (3, 4):
+        raise BadFileError(f"{path}: expected a 3×4 pose matrix, got shape {m.shape}")
+    R0, t0 = m[:, :3], m[:, 3]
+    return R0, -R0 @ t0
+
+
+def read_pointcloud(path: str | Path) -> np.ndarray:
+    """Whitespace text ``x y z [r g b]`` → ``(n, 3)`` float64 points."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadFileError(f"{path}: point cloud not found")
+    try:
+        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise BadFileError(f"{path}: unreadable point cloud ({err})") from err
+    if data.ndim != 2 or data.shape[1] < 3 or len(data) == 0:
+        raise BadFileError(f"{path}: expected rows of x y z [r g b], got shape {data.shape}")
+    return data[:, :3]
+
+
+class OmniScenesDataset(FileDataset):
+    """OmniScenes-style panoramas; depth rendered from the room cloud per panorama.
+
+    Args:
+        root: the folder holding ``<split>_pano``, ``<split>_pose`` and ``pcd``.
+        h, w: output size; depth is rendered directly at ``(h, w)``.
+        split: e.g. ``"turtlebot"`` (the supplement's split).
+        rooms: keep only these ``<roomtype>_<roomno>`` rooms.
+        filter_out_of_room: drop panoramas whose camera centre lies outside the room
+            cloud's 5–95 % quantile box (the original's filter; off by default).
+    """
+
+    name = "omniscenes"
+
+    def __init__(
+        self,
+        root: str | Path,
+        h: int = 256,
+        w: int = 512,
+        *,
+        split: str = "turtlebot",
+        rooms: Sequence[str] | None = None,
+        filter_out_of_room: bool = False,
+        skip_bad: bool = False,
+        progress: bool = False,
+    ) -> None:
+        super().__init__(h, w, skip_bad=skip_bad, progress=progress)
+        root = Path(root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"{root}: dataset folder not found")
+        pano_dir = root / f"{split}_pano"
+        if not pano_dir.is_dir():
+            raise BadFileError(f"{pano_dir}: missing (expected {root}/{split}_pano/<video>/*.jpg)")
+        self.root, self.split, self.filter_out_of_room = root, split, filter_out_of_room
+        self._cloud_cache: tuple[Path, np.ndarray] | None = None
+        for video in sorted(p for p in pano_dir.iterdir() if p.is_dir()):
+            parts = video.name.split("_")
+            if len(parts) < 3 or not parts[2].isdigit():
+                err = BadFileError(
+                    f"{video}: video folder name should read <prefix>_<roomtype>_<roomno>[_...]"
+                )
+                if not skip_bad:
+                    raise err
+                self.skipped.record(err)
+                continue
+            room = f"{parts[1]}_{parts[2]}"
+            if rooms is not None and room not in rooms:
+                continue
+            for img in sorted(
+                p for p in video.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png")
+            ):
+                files = {
+                    "rgb": img,
+                    "pose": root / f"{split}_pose" / video.name / f"{img.stem}.txt",
+                    "pcd": root / "pcd" / f"{room}.txt",
+                }
+                meta = {
+                    "room_type": parts[1],
+                    "video": video.name,
+                    "dataset": self.name,
+                    "split": split,
+                }
+                self.entries.append(Entry(f"{video.name}/{img.stem}", room, files, meta))
+        if filter_out_of_room:
+            kept = []
+            for e in self.entries:
+                try:
+                    R, t = read_pose(e.files["pose"])
+                    inside = not out_of_room(self._cloud(e.files["pcd"]), -R.T @ t)
+                except BadFileError as err:
+                    if not skip_bad:
+                        raise
+                    self.skipped.record(err)
+                    continue
+                if inside:
+                    kept.append(e)
+            self.entries = kept
+        if not self.entries:
+            raise BadFileError(f"{pano_dir}: empty dataset, no panoramas")
+
+    def _cloud(self, path: Path) -> np.ndarray:
+        # Panoramas are sorted by room, so one cached cloud serves a whole video.
+        if self._cloud_cache is None or self._cloud_cache[0] != path:
+            self._cloud_cache = (path, read_pointcloud(path))
+        return self._cloud_cache[1]
+
+    def _read(self, entry: Entry):
+        image = read_rgb(entry.files["rgb"])
+        R, t = read_pose(entry.files["pose"])
+        cloud = self._cloud(entry.files["pcd"])
+        # Depth is rendered at the output size; resize the image to its own size first
+        # so that the size check of ``load`` compares like with like.
+        from jpanocal.data.io import resize_rgb
+
+        image = resize_rgb(image, self.h, self.w)
+        depth = depth_from_pointcloud(cloud, R, t, self.h, self.w)
+        return image, depth, {"R": R, "t": t, "position": -R.T @ t}
