@@ -35,6 +35,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         args.width,
         args.seed,
         area=args.area,
+        samples=args.samples,
         progress=True,
     )
     print(f"wrote {len(paths)} panoramas of domain {args.domain!r} to {args.out}")
@@ -62,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--area", default="area_1", help="area folder name")
+    p.add_argument(
+        "--samples", type=int, default=4, choices=(1, 4), help="rays per pixel (anti-aliasing)"
+    )
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_synth)
     return parser

@@ -33,3 +33,43 @@ def box_depth(dirs: np.ndarray, lo, hi, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
         t_hi = np.where(d > 0, (hi - o) / d, np.inf)
         t_lo = np.where(d < 0, (lo - o) / d, np.inf)
     return np.minimum(t_hi, t_lo).min(axis=-1)
+
+
+def box_entry_depth(dirs: np.ndarray, lo, hi, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Entry distance into the box ``[lo, hi]`` (origin outside) along ``dirs``; ``inf`` if missed.
+
+    Slab method: the ray is inside every slab for ``t`` in ``[max t_near, min t_far]``.
+    """
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    o = np.asarray(origin, np.float64)
+    d = np.asarray(dirs, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - o) / d
+        t2 = (hi - o) / d
+    t_near = np.nanmax(np.minimum(t1, t2), axis=-1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+    hit = (t_near <= t_far) & (t_near > 0)
+    return np.where(hit, t_near, np.inf)
+
+
+def zbuffer_depth(points: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Brute-force z-buffer of camera-frame ``points (n, 3)``: per pixel the nearest range.
+
+    A loop over points, nearest pixel centre (e = π/2 − π(r+.5)/h, a = π − 2π(c+.5)/w),
+    rows clamped, columns wrapped; 0 where no point lands.
+    """
+    depth = np.zeros((h, w))
+    best = np.full((h, w), np.inf)
+    for p in np.asarray(points, np.float64):
+        rng = float(np.linalg.norm(p))
+        if rng <= 0:
+            continue
+        e = np.arctan2(p[2], np.hypot(p[0], p[1]))
+        a = np.arctan2(p[1], p[0])
+        r = int(np.clip(np.rint((np.pi / 2 - e) * h / np.pi - 0.5), 0, h - 1))
+        c = int(np.mod(np.rint((np.pi - a) * w / (2 * np.pi) - 0.5), w))
+        if rng < best[r, c]:
+            best[r, c] = rng
+            depth[r, c] = rng
+    return depth

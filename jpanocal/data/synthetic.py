@@ -476,9 +476,33 @@ def render(
     return image.astype(jnp.float32), depth
 
 
-#: Caller-side jitted renderers used by :func:`make_panoramas` and :func:`sample_room`.
-render_jit = jax.jit(render, static_argnames=("h", "w", "samples"))
-render_depth_jit = jax.jit(render_depth, static_argnames=("h", "w"))
+_render_jit = jax.jit(render, static_argnames=("h", "w", "samples"))
+_render_depth_jit = jax.jit(render_depth, static_argnames=("h", "w"))
+
+
+def _one_camera(spec: RoomSpec, camera_index: int) -> RoomSpec:
+    # Keep only the camera being rendered and drop the static metadata, so that the
+    # caller-side jit compiles once per (h, w) whatever the domain or camera count.
+    c = int(camera_index)
+    if not 0 <= c < spec.n_cameras:
+        raise ValueError(f"expected camera_index in [0, {spec.n_cameras}), got {camera_index!r}")
+    return dataclasses.replace(
+        spec,
+        cam_pos=np.asarray(spec.cam_pos)[c : c + 1],
+        cam_rot=np.asarray(spec.cam_rot)[c : c + 1],
+        domain="",
+        room_type="",
+    )
+
+
+def render_jit(spec: RoomSpec, camera_index: int, *, h: int, w: int, samples: int = 4):
+    """The caller-side jit of :func:`render` used by :func:`make_panoramas` (host arrays in)."""
+    return _render_jit(_one_camera(spec, camera_index), 0, h=h, w=w, samples=samples)
+
+
+def render_depth_jit(spec: RoomSpec, camera_index: int, *, h: int, w: int):
+    """The caller-side jit of :func:`render_depth`, used by :func:`sample_room`'s band check."""
+    return _render_depth_jit(_one_camera(spec, camera_index), 0, h=h, w=w)
 
 
 # ----------------------------------------------------------------------------
