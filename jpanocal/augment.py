@@ -96,8 +96,11 @@ def _check_backend(backend: str) -> None:
 def _skimage_noise(key, image, **kwargs) -> _Array:
     from skimage.util import random_noise
 
+    seed = _seed(key)  # first: a traced key is the likelier mistake under jit
+    if not _v.is_concrete(image):
+        raise ValueError("the skimage noise backend needs a concrete image; use backend='jax' under jit")
     img = _np.asarray(_image(image), _np.float64)
-    out = random_noise(img, rng=_seed(key), clip=True, **kwargs)
+    out = random_noise(img, rng=seed, clip=True, **kwargs)
     return _jnp.asarray(out, _jnp.float32)
 
 
