@@ -76,9 +76,12 @@ class TorchUNet(nn.Module):
         self.dec = nn.ModuleDict()
         self.up = nn.ModuleDict()
         self.skip = nn.ModuleDict()
-        for f in reversed(features):
+        for j, f in enumerate(reversed(features)):
+            # The original hard-codes 2f inputs; the deepest level really sees the
+            # bottleneck's channels (equal when bottleneck == 2 * features[-1]).
+            cin = bottleneck if j == 0 else 2 * f
             self.up.add_module(
-                f"up{f}", nn.Sequential(Upsample2d(), nn.Conv2d(2 * f, f, 1, bias=False))
+                f"up{f}", nn.Sequential(Upsample2d(), nn.Conv2d(cin, f, 1, bias=False))
             )
             self.skip.add_module(f"skip{f}", nn.Identity())
             block = nn.Sequential()

@@ -11,7 +11,9 @@ al. 2021; the calibration repo's ``depth_estimation/omnidepth/unet/model.py``):
   stores it as the buffer ``down.down{f}.filter``, we compute it;
 * bottleneck: two blocks ``features[-1] → bottleneck → bottleneck``;
 * decoder, for each ``f`` in reversed ``features``: bilinear ×2 upsample
-  (``align_corners=False``) → 1×1 conv ``2f → f`` without bias → concatenate
+  (``align_corners=False``) → 1×1 conv ``2f → f`` without bias (the deepest level
+  maps ``bottleneck → f``; the original assumes ``bottleneck == 2 * features[-1]``,
+  true for ``pano3d`` and ``small``, not for ``tiny``) → concatenate
   ``[upsampled, skip]`` along channels (the original's order) → two blocks
   (``2f → f → f``);
 * head: 1×1 conv ``features[0] → 1`` with bias → ReLU. The output is metric depth
@@ -233,7 +235,8 @@ def model_config(model: UNet) -> dict[str, Any]:
 def init_variables(model: UNet, key: Array, h: int = 64, w: int = 128) -> dict[str, Any]:
     """Initial ``{"params", "batch_stats"}`` for ``model`` (shapes do not depend on ``h, w``)."""
     x = jnp.zeros((1, h, w, 3), jnp.float32)
-    return dict(model.init(key, x, train=False))
+    # Jitted: op-by-op initialisation of the 29M-parameter preset takes tens of seconds.
+    return dict(jax.jit(lambda k: model.init(k, x, train=False))(key))
 
 
 def count_params(params: Any) -> int:

@@ -1,0 +1,78 @@
+"""UNet module behaviour: shapes, presets, bad input, BatchNorm modes."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpanocal.models.unet import PRESETS, create_model, init_variables, model_config
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    model = create_model("tiny")
+    return model, init_variables(model, jax.random.key(0))
+
+
+def test_presets():
+    assert PRESETS["pano3d"] == ((32, 64, 128, 256, 512), 1024)
+    assert PRESETS["small"] == ((8, 16, 32, 64, 128), 256)
+    assert PRESETS["tiny"] == ((4, 8, 16, 32, 64), 64)
+    assert model_config(create_model("small"))["preset"] == "small"
+    with pytest.raises(ValueError, match="preset"):
+        create_model("huge")
+    with pytest.raises(ValueError, match="unknown UNet fields"):
+        create_model("tiny", widht=3)
+
+
+def test_output_is_nonnegative_depth(tiny, maybe_jit):
+    model, variables = tiny
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (2, 32, 64, 3)), jnp.float32)
+    y = maybe_jit(model.apply)(variables, x)
+    assert y.shape == (2, 32, 64) and y.dtype == jnp.float32
+    assert bool(jnp.all(y >= 0)) and bool(jnp.all(jnp.isfinite(y)))
+    # Samples are independent in inference mode: a batch equals a loop over samples.
+    apply = jax.jit(model.apply)
+    loop = jnp.concatenate([apply(variables, x[i : i + 1]) for i in range(2)])
+    np.testing.assert_allclose(y, loop, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "shape, dtype, match",
+    [
+        ((1, 64, 128, 4), jnp.float32, r"\(B, h, w, 3\)"),
+        ((64, 128, 3), jnp.float32, r"\(B, h, w, 3\)"),
+        ((1, 48, 128, 3), jnp.float32, "multiples of 32"),
+        ((1, 64, 100, 3), jnp.float32, "multiples of 32"),
+        ((1, 64, 128, 3), jnp.uint8, "floating dtype"),
+    ],
+)
+def test_bad_input_raises(tiny, shape, dtype, match):
+    model, variables = tiny
+    with pytest.raises(ValueError, match=match):
+        model.apply(variables, jnp.zeros(shape, dtype))
+
+
+def test_unknown_conv_kind_raises(tiny):
+    _, variables = tiny
+    with pytest.raises(ValueError, match="conv"):
+        create_model("tiny", conv="winograd").apply(variables, jnp.zeros((1, 32, 32, 3)))
+
+
+def test_batchnorm_modes(tiny):
+    model, variables = tiny
+    x = jnp.asarray(np.random.default_rng(1).uniform(0, 1, (2, 32, 64, 3)), jnp.float32)
+    # Inference mode: nothing is mutable, statistics stay as they are.
+    y_eval = jax.jit(model.apply)(variables, x)
+    train = jax.jit(lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"]))
+    y_train, updates = train(variables, x)
+    assert not np.allclose(y_eval, y_train)
+    old = variables["batch_stats"]["enc4_0"]["bn"]["mean"]
+    new = updates["batch_stats"]["enc4_0"]["bn"]["mean"]
+    assert not np.allclose(old, new)
+    # Gradients reach BN scale and bias in inference mode (they are trained there).
+    loss = lambda p: model.apply({**variables, "params": p}, x).sum()
+    g = jax.jit(jax.grad(loss))(variables["params"])
+    assert float(jnp.abs(g["enc4_0"]["bn"]["scale"]).sum()) > 0

@@ -1,0 +1,242 @@
+"""The Flax UNet equals the torch Pano3D UNet fed the same weights (issue 5 "Parity, proven")."""
+
+from __future__ import annotations
+
+import copy
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import torch_unet_reference as ref  # noqa: E402
+
+from jpanocal.models import torch_import as ti  # noqa: E402
+from jpanocal.models.unet import (  # noqa: E402
+    PRESETS,
+    antialiased_max_pool,
+    count_params,
+    create_model,
+    init_variables,
+    upsample_bilinear2x,
+)
+
+torch.set_num_threads(2)
+
+
+def _rel_l2(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+@pytest.fixture(scope="module", params=["small", "pano3d"])
+def pair(request):
+    preset = request.param
+    features, bottleneck = PRESETS[preset]
+    tm = ref.randomize(ref.TorchUNet(features, bottleneck), seed=3)
+    variables = ti.state_dict_to_variables(tm.state_dict(), preset)
+    return preset, tm, create_model(preset), variables
+
+
+def _image(h, w, seed=1, b=1):
+    return np.random.default_rng(seed).uniform(0, 1, (b, h, w, 3)).astype(np.float32)
+
+
+def _torch_forward(tm, x):
+    with torch.no_grad():
+        return tm(torch.from_numpy(x).permute(0, 3, 1, 2).contiguous())[:, 0].numpy()
+
+
+def test_parameter_count_is_pano3d():
+    tm = ref.TorchUNet(*PRESETS["pano3d"])
+    assert sum(p.numel() for p in tm.parameters()) == 29_010_433
+    v = init_variables(create_model("pano3d"), jax.random.key(0))
+    assert count_params(v["params"]) == 29_010_433
+    # BN running statistics are state, not parameters, in both frameworks.
+    n_stats = sum(b.numel() for n, b in tm.named_buffers() if "running" in n)
+    assert count_params(v["batch_stats"]) == n_stats
+
+
+@pytest.mark.parametrize("size", [(64, 128), (256, 512)], ids=["64x128", "256x512"])
+def test_forward_matches_torch(pair, size):
+    preset, tm, model, variables = pair
+    x = _image(*size)
+    y_torch = _torch_forward(tm, x)
+    y = np.asarray(jax.jit(model.apply)(variables, x))
+    assert y.shape == y_torch.shape == (1, *size)
+    # The randomised network gives depths of ~2 ± 0.7 m with few ReLU-clipped pixels,
+    # so these are the issue's bounds on a non-trivial output.
+    assert 1.0 < float(np.median(y_torch)) < 4.0 and (y_torch > 0).mean() > 0.9
+    assert _rel_l2(y, y_torch) < 1e-5
+    # Max abs: < 1e-4 m as the issue asks at 64×128. At 256×512 (4× the pixels,
+    # deeper activations) torch float32 itself differs from torch float64 by up to
+    # ~2e-4 m on this network (measured: 2.0e-4 for small), so two independent
+    # float32 implementations cannot agree to 1e-4 everywhere; 3e-4 m is the bound
+    # there, and test_float64_semantics_are_exact proves the architectures equal.
+    assert np.abs(y - y_torch).max() < (1e-4 if size == (64, 128) else 3e-4)
+
+
+def test_float64_semantics_are_exact(maybe_jit):
+    """In float64 both implementations agree to rounding: the architecture is the same."""
+    tm = ref.randomize(ref.TorchUNet(*PRESETS["small"]), seed=5)
+    variables = ti.state_dict_to_variables(tm.state_dict(), "small")  # exact float32 copy
+    tm64 = copy.deepcopy(tm).double()
+    x = _image(64, 128, seed=2).astype(np.float64)
+    with torch.no_grad():
+        y_torch = tm64(torch.from_numpy(x).permute(0, 3, 1, 2).contiguous())[:, 0].numpy()
+    with jax.enable_x64(True):
+        v64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), variables)
+        model = create_model("small", dtype=jnp.float64)
+        y = np.asarray(maybe_jit(model.apply)(v64, jnp.asarray(x)))
+    assert y.dtype == np.float64
+    assert np.abs(y - y_torch).max() < 1e-9
+
+
+def test_input_gradient_matches_torch(pair):
+    """d(sum depth)/d(image) agrees with torch float64 to < 1e-4 relative.
+
+    The reference is torch in float64 (same float32 weights): torch's own float32
+    CPU backward differs from its float64 result by ~3e-4 relative on this network
+    (measured), while the Flax float32 gradient is within ~1e-6 of it.
+    """
+    preset, tm, model, variables = pair
+    x = _image(64, 128, seed=4)
+    xt = torch.from_numpy(x.astype(np.float64)).permute(0, 3, 1, 2).contiguous()
+    xt.requires_grad_(True)
+    copy.deepcopy(tm).double()(xt).sum().backward()
+    g_torch = xt.grad.permute(0, 2, 3, 1).numpy()
+    g = np.asarray(jax.jit(jax.grad(lambda x: model.apply(variables, x).sum()))(x))
+    assert np.abs(g_torch).max() > 0
+    assert _rel_l2(g, g_torch) < 1e-4
+
+
+def test_exporter_round_trip(pair):
+    preset, tm, model, variables = pair
+    sd = ti.export_torch_state_dict(variables, preset)
+    fresh = ref.TorchUNet(*PRESETS[preset])
+    fresh.load_state_dict(sd, strict=True)  # the torch side accepts every key
+    for k, v in tm.state_dict().items():
+        if k.endswith("num_batches_tracked"):
+            continue
+        assert torch.equal(fresh.state_dict()[k], v), k
+    back = ti.state_dict_to_variables(sd, preset)
+    same = jax.tree_util.tree_map(np.array_equal, back, variables)
+    assert all(jax.tree_util.tree_leaves(same))
+
+
+def test_blocks_match_torch_ops():
+    x = np.random.default_rng(0).normal(size=(2, 8, 12, 5)).astype(np.float32)
+    xt = torch.from_numpy(x).permute(0, 3, 1, 2)
+    up_t = torch.nn.functional.interpolate(xt, scale_factor=2.0, mode="bilinear")
+    np.testing.assert_allclose(
+        upsample_bilinear2x(x), up_t.permute(0, 2, 3, 1).numpy(), rtol=0, atol=1e-6
+    )
+    pool_t = ref.AntialiasedMaxPool2d(5)(xt)
+    np.testing.assert_allclose(
+        antialiased_max_pool(x), pool_t.permute(0, 2, 3, 1).numpy(), rtol=0, atol=1e-6
+    )
+
+
+def _tiny_sd():
+    tm = ref.TorchUNet(*PRESETS["tiny"])
+    return tm.state_dict()
+
+
+def test_strict_mode_lists_every_problem():
+    sd = _tiny_sd()
+    del sd["pred.conv.bias"]
+    del sd["enc.enc_block4.enc4_0.activation.bn.running_var"]
+    sd["extra.weight"] = torch.zeros(2)
+    sd["up.up8.1.weight"] = torch.zeros(8, 8, 1, 1)
+    sd["down.down16.filter"] = torch.ones(16, 1, 3, 3)
+    with pytest.raises(ValueError) as err:
+        ti.state_dict_to_variables(sd, "tiny")
+    msg = str(err.value)
+    for name in (
+        "pred.conv.bias",
+        "enc.enc_block4.enc4_0.activation.bn.running_var",
+        "extra.weight",
+        "up.up8.1.weight: expected (8, 16, 1, 1), got (8, 8, 1, 1)",
+        "down.down16.filter",
+    ):
+        assert name in msg
+
+
+def test_non_strict_ignores_only_unexpected_keys():
+    sd = _tiny_sd()
+    sd["extra.weight"] = torch.zeros(2)
+    v = ti.state_dict_to_variables(sd, "tiny", strict=False)
+    assert "pred" in v["params"]
+    with pytest.raises(ValueError, match="extra.weight"):
+        ti.state_dict_to_variables(sd, "tiny")
+    del sd["pred.conv.weight"]
+    with pytest.raises(ValueError, match="missing.*pred.conv.weight"):
+        ti.state_dict_to_variables(sd, "tiny", strict=False)
+
+
+def test_wrong_preset_is_reported():
+    with pytest.raises(ValueError, match="mis-shaped"):
+        ti.state_dict_to_variables(_tiny_sd(), "small")
+
+
+def test_loads_raw_wrapped_and_whole_module_checkpoints(tmp_path, monkeypatch):
+    import types
+
+    # The whole module's classes live in a module that is gone at load time, as the
+    # original source tree is for users of unet_release.pth.
+    fake = types.ModuleType("moai_gone_unet")
+    monkeypatch.setitem(sys.modules, "moai_gone_unet", fake)
+    classes = [ref.TorchUNet, ref.Conv2dBlock, ref.ReLUBN, ref.AntialiasedMaxPool2d, ref.Upsample2d]
+    for cls in classes:
+        setattr(fake, cls.__name__, type(cls.__name__, (cls,), {"__module__": "moai_gone_unet"}))
+    tm = ref.randomize(ref.TorchUNet(*PRESETS["tiny"]), h=64, w=128, batch=2)
+    for mod in tm.modules():
+        if type(mod) in classes:
+            mod.__class__ = getattr(fake, type(mod).__name__)
+    torch.save(tm, tmp_path / "whole.pth")
+    torch.save(tm.state_dict(), tmp_path / "raw.pth")
+    torch.save({"state_dict": tm.state_dict(), "epoch": 3}, tmp_path / "wrapped.pth")
+    monkeypatch.delitem(sys.modules, "moai_gone_unet")
+    with pytest.raises(ModuleNotFoundError):  # what a plain torch.load does
+        torch.load(tmp_path / "whole.pth", weights_only=False)
+    names = ("raw", "wrapped", "whole")
+    loaded = [ti.load_torch_checkpoint(tmp_path / f"{n}.pth", "tiny") for n in names]
+    for v in loaded[1:]:
+        assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(np.array_equal, v, loaded[0])))
+    x = _image(64, 128)
+    np.testing.assert_allclose(
+        create_model("tiny").apply(loaded[2], x), _torch_forward(tm, x), rtol=1e-5, atol=1e-5
+    )
+
+
+def test_restricted_unpickler_never_runs_code(tmp_path):
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"x": Evil()}))
+    restricted = ti._restricted_pickle()
+    with open(tmp_path / "evil.pkl", "rb") as f:
+        obj = restricted.Unpickler(f).load()
+    assert isinstance(obj["x"], ti._StandIn) and obj["x"]._args == ("pwned",)
+
+
+def test_missing_and_corrupt_files(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        ti.load_torch_checkpoint(tmp_path / "nope.pth", "tiny")
+    (tmp_path / "bad.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read torch checkpoint"):
+        ti.load_torch_checkpoint(tmp_path / "bad.pth", "tiny")
+
+
+def test_without_torch_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)
+    with pytest.raises(ImportError, match=r"pip install jpanocal\[torch\]"):
+        ti.load_torch_checkpoint("whatever.pth")
+    with pytest.raises(ImportError, match=r"pip install jpanocal\[torch\]"):
+        ti.export_torch_state_dict({}, "tiny")
