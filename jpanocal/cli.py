@@ -3,6 +3,8 @@
 Subcommands:
 
 * ``demo``: the geometry demo on a built-in box room; writes ``geometry_demo.png``.
+* ``convert-weights IN.pth OUT/``: a torch Pano3D UNet checkpoint (state dict, dict with
+  ``state_dict``, or pickled module) to an orbax checkpoint (needs ``jpanocal[torch]``).
 
 Each subcommand reports bad input as one line on stderr and exits with status 2.
 """
@@ -22,10 +24,26 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_weights(args: argparse.Namespace) -> int:
+    from jpanocal.models import checkpoint, torch_import
+    from jpanocal.models.unet import create_model
+
+    variables = torch_import.load_torch_checkpoint(
+        args.input, args.preset, strict=not args.non_strict
+    )
+    model = create_model(args.preset)
+    extra = {"converted_from": str(Path(args.input).resolve())}
+    out = checkpoint.save_checkpoint(args.out, model=model, **variables, extra=extra)
+    print(f"wrote {out} (preset {args.preset})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
-    parser = argparse.ArgumentParser(prog="jpanocal", description="Test-time calibration of panoramic depth.")
+    parser = argparse.ArgumentParser(
+        prog="jpanocal", description="Test-time calibration of panoramic depth."
+    )
     parser.add_argument("--version", action="version", version=f"jpanocal {__version__}")
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("demo", help="geometry demo on a built-in box room")
@@ -33,6 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
     p.set_defaults(func=_cmd_demo)
+    p = sub.add_parser("convert-weights", help="torch Pano3D UNet weights -> orbax checkpoint")
+    p.add_argument("input", help="torch checkpoint (.pth)")
+    p.add_argument("out", help="output checkpoint folder")
+    p.add_argument("--preset", default="pano3d", help="pano3d, small or tiny")
+    p.add_argument("--non-strict", action="store_true", help="ignore unexpected keys")
+    p.set_defaults(func=_cmd_convert_weights)
     return parser
 
 
@@ -44,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"jpanocal {args.command}: error: {err}", file=sys.stderr)
         return 2
 
