@@ -21,6 +21,8 @@ MODULES = [
     "jpanocal.normals",
     "jpanocal.losses",
     "jpanocal.metrics",
+    "jpanocal.augment",
+    "jpanocal.data.synthetic",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -55,6 +57,37 @@ def smoke_poses():
     poses.invert(R, t)
     poses.rotation_from_ypr(0.3, 0.1, -0.2)
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
+
+
+def smoke_synthetic():
+    from jpanocal.data import synthetic as S
+
+    spec = S.box_room(
+        (-2.0, -1.0, 0.0),
+        (2.0, 1.0, 2.5),
+        [(0.0, 0.0, 1.2)],
+        boxes=[((0.5, -0.3, 0.0), (1.0, 0.3, 0.7))],
+    )
+    # render itself is checked under jit only: eagerly it compiles ~300 ops one by one.
+    S.render_depth(spec, jnp.asarray(0), H, W)
+    jax.jit(S.render, static_argnames=("h", "w", "samples"))(spec, 0, h=H, w=W, samples=1)
+    room = S.sample_room(jax.random.key(0), "rotation", n_cameras=2)
+    S.render_jit(room, 1, h=H, w=W, samples=1)
+    S.make_panoramas("speckle", n_rooms=1, cameras_per_room=1, h=H, w=W, samples=1)
+
+
+def smoke_augment():
+    from jpanocal import augment
+
+    key = jax.random.key(0)
+    augment.low_light(IMAGE)
+    augment.white_balance(np.asarray(IMAGE))
+    augment.gamma(IMAGE)
+    for fn in (augment.speckle, augment.gaussian, augment.salt_pepper):
+        fn(key, IMAGE)
+        fn(key, IMAGE, backend="jax")
+    for domain in ("source", "low_light", "salt_pepper", "rotation"):
+        augment.apply_shift(key, IMAGE, domain)
 
 
 def main() -> int:

@@ -33,6 +33,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -127,25 +128,27 @@ class RoomSpec:
         domain, room_type: metadata (static under ``jit``).
     """
 
-    room_lo: np.ndarray
-    room_hi: np.ndarray
-    box_lo: np.ndarray
-    box_hi: np.ndarray
-    box_valid: np.ndarray
-    open_lo: np.ndarray
-    open_hi: np.ndarray
-    open_valid: np.ndarray
-    tex_family: np.ndarray
-    tex_c1: np.ndarray
-    tex_c2: np.ndarray
-    tex_scale: np.ndarray
-    tex_param: np.ndarray
-    tex_seed: np.ndarray
-    light_pos: np.ndarray
-    light_intensity: np.ndarray
-    ambient: np.ndarray
-    cam_pos: np.ndarray
-    cam_rot: np.ndarray
+    # Fields are NumPy arrays when built and jax arrays or tracers inside jit; JAX's
+    # pytree machinery also rebuilds the class with arbitrary leaves, hence ``Any``.
+    room_lo: Any
+    room_hi: Any
+    box_lo: Any
+    box_hi: Any
+    box_valid: Any
+    open_lo: Any
+    open_hi: Any
+    open_valid: Any
+    tex_family: Any
+    tex_c1: Any
+    tex_c2: Any
+    tex_scale: Any
+    tex_param: Any
+    tex_seed: Any
+    light_pos: Any
+    light_intensity: Any
+    ambient: Any
+    cam_pos: Any
+    cam_rot: Any
     domain: str = SOURCE
     room_type: str = "office"
 
@@ -166,13 +169,16 @@ jax.tree_util.register_dataclass(
 )
 
 
+_Vec3 = Sequence[float] | np.ndarray  # a 3-vector in metres
+
+
 def box_room(
-    lo: Sequence[float],
-    hi: Sequence[float],
-    cameras: Sequence[Sequence[float]],
+    lo: _Vec3,
+    hi: _Vec3,
+    cameras: Sequence[_Vec3] | np.ndarray,
     *,
-    boxes: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
-    openings: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
+    boxes: Sequence[tuple[_Vec3, _Vec3]] = (),
+    openings: Sequence[tuple[_Vec3, _Vec3]] = (),
     rotations: np.ndarray | None = None,
 ) -> RoomSpec:
     """A plain room ``[lo, hi]`` with optional boxes/openings and grey textures (for tests)."""
