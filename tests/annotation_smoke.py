@@ -22,6 +22,7 @@ MODULES = [
     "jpanocal.losses",
     "jpanocal.metrics",
     "jpanocal.augment",
+    "jpanocal.data.synthetic",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -81,15 +82,38 @@ def smoke_metrics():
     metrics.aggregate([m, m], pooling="pixel")
 
 
+def smoke_synthetic():
+    from jpanocal.data import synthetic as S
+
+    spec = S.box_room(
+        (-2.0, -1.0, 0.0),
+        (2.0, 1.0, 2.5),
+        [(0.0, 0.0, 1.2)],
+        boxes=[((0.5, -0.3, 0.0), (1.0, 0.3, 0.7))],
+    )
+    # render itself is checked under jit only: eagerly it compiles ~300 ops one by one.
+    S.render_depth(spec, jnp.asarray(0), H, W)
+    jax.jit(S.render, static_argnames=("h", "w", "samples"))(spec, 0, h=H, w=W, samples=1)
+    room = S.sample_room(jax.random.key(0), "rotation", n_cameras=2)
+    S.render_jit(room, 1, h=H, w=W, samples=1)
+    S.make_panoramas("speckle", n_rooms=1, cameras_per_room=1, h=H, w=W, samples=1)
+
+
 def smoke_augment():
     from jpanocal import augment
 
-    if not hasattr(augment, "synthesize"):
-        return
     key = jax.random.key(0)
     augment.scene_scale(np.asarray(DEPTH), trigger="mean")
     augment.synthesis_params(key, DEPTH)
     jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
+    augment.low_light(IMAGE)
+    augment.white_balance(np.asarray(IMAGE))
+    augment.gamma(IMAGE)
+    for fn in (augment.speckle, augment.gaussian, augment.salt_pepper):
+        fn(key, IMAGE)
+        fn(key, IMAGE, backend="jax")
+    for domain in ("source", "low_light", "salt_pepper", "rotation"):
+        augment.apply_shift(key, IMAGE, domain)
 
 
 def main() -> int:
