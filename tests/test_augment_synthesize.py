@@ -10,6 +10,8 @@ import pytest
 from jpanocal import augment, stretch, warp
 
 H, W = 32, 64
+# compiled once per static configuration and shared by the tests below
+jsynth = jax.jit(augment.synthesize, static_argnames=("direction", "mode"))
 
 
 def scene(depth_value, seed=0):
@@ -56,14 +58,14 @@ def test_scene_scale_ignores_invalid_and_empty():
 )
 def test_stretch_branches(value, direction, lo, hi):
     img, d = scene(value)
-    f = jax.jit(lambda key, i, d: augment.synthesize(key, i, d, direction=direction))
     for seed in range(3):
         key = jax.random.key(seed)
         p = augment.synthesis_params(key, d, direction=direction)
         assert bool(p.stretched)
         assert lo - 1e-6 <= float(p.k) <= hi + 1e-6
         # jit vs eager: float32 reassociation, ~2e-6
-        np.testing.assert_allclose(f(key, img, d), stretch.stretch_image(img, p.k), atol=1e-5)
+        out = jsynth(key, img, d, direction=direction)
+        np.testing.assert_allclose(out, stretch.stretch_image(img, p.k), atol=1e-5)
 
 
 def test_medium_scene_is_warped(maybe_jit):
@@ -86,12 +88,11 @@ def test_vmapped_mixed_batch_equals_per_sample_calls():
     imgs = jnp.stack([p[0] for p in pairs])
     ds = jnp.stack([p[1] for p in pairs])
     keys = jax.random.split(jax.random.key(1), 3)
-    f = jax.jit(augment.synthesize)
     batched = jax.jit(jax.vmap(augment.synthesize))(keys, imgs, ds)
     branches = jax.vmap(augment.synthesis_params)(keys, ds).stretched
     assert list(map(bool, branches)) == [True, False, True]
     for b in range(3):
-        np.testing.assert_allclose(batched[b], f(keys[b], imgs[b], ds[b]), atol=1e-6)
+        np.testing.assert_allclose(batched[b], jsynth(keys[b], imgs[b], ds[b]), atol=1e-6)
 
 
 def test_pose_ranges_are_forwarded():
