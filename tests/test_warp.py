@@ -75,12 +75,14 @@ def test_soft_matches_numpy_splat_oracle(wrap):
     res = jwarp(img, d, R, t, mode="soft", wrap=wrap)
     ref_img, ref_depth, ref_mask = oracles.soft_splat(img, d, R, t, wrap=wrap)
     m = np.asarray(res.mask)
-    # float32 vs float64 may flip a corner weight across the 1e-3 thresholds at a few pixels
-    assert (m == ref_mask).mean() > 0.995
+    # float32 vs float64 could flip a corner weight across the 1e-3 thresholds at a
+    # few pixels (changing those by < 1e-3); on this pose they agree everywhere.
+    assert (m == ref_mask).mean() > 0.999
     both = m & ref_mask
-    close_img = np.abs(np.asarray(res.image) - ref_img).max(-1)[both] < 1e-4
-    close_d = (np.abs(np.asarray(res.depth) - ref_depth) / np.maximum(ref_depth, 1e-6))[both] < 1e-4
-    assert close_img.mean() > 0.995 and close_d.mean() > 0.995
+    err_img = np.abs(np.asarray(res.image) - ref_img).max(-1)[both]
+    err_d = (np.abs(np.asarray(res.depth) - ref_depth) / np.maximum(ref_depth, 1e-6))[both]
+    assert err_img.max() < 2e-3 and err_d.max() < 2e-3
+    assert (err_img < 2e-5).mean() > 0.999 and (err_d < 1e-5).mean() > 0.999
 
 
 def test_soft_without_wrap_loses_the_seam():
