@@ -42,8 +42,10 @@ def scene_scale(
     ``trigger="mean"`` (the paper's text): ``m = avg(D̂)``; large if ``m > delta[1]``,
     small if ``m < delta[0]``.
 
-    Valid pixels have depth > 0 and finite. A map without valid pixels is neither
-    large nor small (a medium scene). Returns two bool scalars.
+    Valid pixels have depth > 0 and finite (the original averages over the pixels
+    whose *image* is not black; for a network prediction, which is positive, the two
+    differ only at black pixels). A map without valid pixels is neither large nor
+    small (a medium scene). Returns two bool scalars.
     """
     v.check_depth("depth", depth)
     d, mask = equirect.valid_depth(jnp.asarray(depth, jnp.float32))
