@@ -1,0 +1,231 @@
+"""Exact k-nearest neighbours between two point clouds (DESIGN.md §5).
+
+:func:`knn` is the hot path of the geometric losses (paper §3.1, Eq. 3–4): three
+131,072 × 131,072 searches per image per step. Two exact back ends share one
+contract:
+
+* ``method="blockwise"``: pure JAX, O(block · m) memory, the choice on GPU/TPU.
+  Points are centred on the reference mean and augmented to 5-vectors
+  ``q̃ = (−2q, ‖q‖², 1)``, ``r̃ = (r, 1, ‖r‖²)`` so that one matmul gives
+  ``‖q‖² − 2 q·r + ‖r‖²``. ``lax.map`` runs over query blocks and, inside, over
+  reference tiles of 256 points keeping only each tile's *minimum*: this layout
+  stays on XLA's fused matmul+reduce path (a plain ``argmin``/``top_k`` over a
+  distance block does not). The winning tiles are then resolved exactly with
+  explicit differences ``‖q − r‖²``:
+
+  - k = 1: the argmin over tile minima picks one tile; its 256 points are
+    gathered and the exact argmin taken.
+  - k > 1: the true k nearest neighbours lie in the k tiles with the smallest
+    tile minima (if a neighbour p sat in another tile, those k tiles would each
+    hold a point at least as close as p, so p would not be among the k
+    nearest, up to ties). Those k tiles (k · 256 candidates) are gathered and an
+    exact ``top_k`` taken.
+
+* ``method="kdtree"``: SciPy's ``cKDTree`` through :func:`jax.pure_callback`
+  (``vmap_method="sequential"``), so it works under ``jit``, ``vmap`` and
+  ``grad``. About 30× faster than blockwise on CPU at 131k points.
+
+* ``method="auto"``: kdtree on the CPU backend, blockwise on accelerators.
+
+Gradients: the search runs on ``stop_gradient`` inputs and the indices carry no
+gradient. The returned squared distances are recomputed in JAX from the gathered
+points, so gradients flow to both clouds.
+
+Validity and padding: a reference point is a candidate only where ``ref_mask`` is
+True *and* all its coordinates are finite (NaN/Inf points are treated as masked).
+A query with a non-finite coordinate has no neighbours. Where fewer than ``k``
+candidates exist, the missing slots are padding: ``idx = −1`` and
+``sq_dist = +inf`` (with a zero gradient). Results are sorted nearest first; the
+order among exactly tied distances is unspecified.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from jpanocal import _validate as v
+
+__all__ = ["knn", "METHODS", "TILE"]
+
+METHODS = ("auto", "blockwise", "kdtree")
+TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
+_DEFAULT_BLOCK = 8192  # query block of the tile-minimum pass (measured best of 4k–32k)
+_RESOLVE_BLOCK = 1024  # queries per exact resolve for k > 1: memory 1024·k·256·3 floats
+_FAR = 1e30  # ‖r‖² of masked references: never the minimum, finite so 0·_FAR stays 0
+
+
+def _check_points(name: str, x, layout: str) -> int:
+    v.check_rank(name, x, 2, layout)
+    v.check_last_dim(name, x, 3, layout)
+    v.check_float(name, x)
+    return int(np.shape(x)[0])
+
+
+def _check_mask(name: str, mask, n: int, layout: str) -> None:
+    if np.shape(mask) != (n,):
+        raise ValueError(f"expected {name} of shape {layout} = ({n},), got {np.shape(mask)}")
+    if jnp.result_type(mask) != jnp.bool_:
+        raise ValueError(f"expected {name} to have dtype bool, got {jnp.result_type(mask)}")
+
+
+def _round_up(x: int, m: int) -> int:
+    return -(-x // m) * m
+
+
+def _blockwise(query, ref, ref_ok, k: int, block: int):
+    """Indices ``(n, k)`` int32 of the nearest valid refs (−1 where none); no gradient."""
+    n, m = query.shape[0], ref.shape[0]
+    # Centre on the valid reference mean: the expanded form loses ~‖x‖²·eps of
+    # precision, so smaller coordinates keep the tile minima honest.
+    w = ref_ok.astype(jnp.float32)[:, None]
+    centre = jnp.sum(ref * w, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
+    q = query - centre[None, :]
+    r = jnp.where(ref_ok[:, None], ref - centre[None, :], 0.0)
+
+    m_pad = max(_round_up(m, TILE), _round_up(k, TILE))
+    n_tiles = m_pad // TILE
+    r = jnp.pad(r, ((0, m_pad - m), (0, 0)))
+    ok = jnp.pad(ref_ok, (0, m_pad - m))
+    r_sq = jnp.where(ok, jnp.sum(r * r, axis=-1), _FAR)
+    r_aug = jnp.concatenate([r, jnp.ones((m_pad, 1), r.dtype), r_sq[:, None]], axis=-1)
+    r_tiles = r_aug.reshape(n_tiles, TILE, 5)
+    r_pts = r.reshape(n_tiles, TILE, 3)
+    r_far = jnp.where(ok, 0.0, jnp.inf).reshape(n_tiles, TILE)
+
+    block = min(block, _round_up(n, 8))
+    n_pad = _round_up(n, block)
+    q = jnp.pad(q, ((0, n_pad - n), (0, 0)))
+    q_aug = jnp.concatenate([-2.0 * q, jnp.sum(q * q, -1, keepdims=True), jnp.ones((n_pad, 1))], -1)
+    kt = min(k, n_tiles)
+
+    def exact(qs, tiles):
+        # Exact squared distances to every point of the chosen tiles (qs: (b,3), tiles: (b,kt)).
+        cand = r_pts[tiles].reshape(qs.shape[0], kt * TILE, 3)
+        d = jnp.sum(jnp.square(cand - qs[:, None, :]), axis=-1)
+        d = d + r_far[tiles].reshape(qs.shape[0], kt * TILE)
+        local = jnp.arange(TILE, dtype=jnp.int32)[None, None, :]
+        gidx = (tiles[:, :, None] * TILE + local).reshape(qs.shape[0], kt * TILE)
+        return d, gidx
+
+    def one_block(args):
+        qa, qs = args
+        tile_min = lax.map(lambda rt: (qa @ rt.T).min(-1), r_tiles).T  # (block, n_tiles)
+        if k == 1:
+            tiles = jnp.argmin(tile_min, axis=-1).astype(jnp.int32)[:, None]
+            d, gidx = exact(qs, tiles)
+            j = jnp.argmin(d, axis=-1)
+            return jnp.take_along_axis(gidx, j[:, None], axis=-1)
+        _, tiles = lax.top_k(-tile_min, kt)
+
+        def resolve(a):
+            d, gidx = exact(*a)
+            _, j = lax.top_k(-d, k)
+            return jnp.take_along_axis(gidx, j, axis=-1)
+
+        rb = min(_RESOLVE_BLOCK, block)
+        while block % rb:
+            rb //= 2
+        out = lax.map(resolve, (qs.reshape(-1, rb, 3), tiles.astype(jnp.int32).reshape(-1, rb, kt)))
+        return out.reshape(block, k)
+
+    idx = lax.map(one_block, (q_aug.reshape(-1, block, 5), q.reshape(-1, block, 3)))
+    idx = idx.reshape(n_pad, k)[:n]
+    return jnp.where(ok[idx], idx, -1).astype(jnp.int32)
+
+
+def _kdtree_host(query, ref, ref_ok, k: int):
+    from scipy.spatial import cKDTree
+
+    query = np.asarray(query, np.float64)
+    ref_ok = np.asarray(ref_ok, bool)
+    valid = np.flatnonzero(ref_ok)
+    out = np.full((query.shape[0], k), -1, np.int32)
+    if valid.size == 0 or query.shape[0] == 0:
+        return out
+    tree = cKDTree(np.asarray(ref, np.float64)[valid])
+    q_ok = np.all(np.isfinite(query), axis=-1)
+    _, j = tree.query(np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
+    j = np.asarray(j).reshape(query.shape[0], k)
+    found = j < valid.size  # cKDTree pads missing neighbours with index n_valid
+    out[found] = valid[j[found]]
+    out[~q_ok] = -1
+    return out
+
+
+def _kdtree(query, ref, ref_ok, k: int):
+    shape = jax.ShapeDtypeStruct((query.shape[0], k), jnp.int32)
+    return jax.pure_callback(
+        lambda q, r, ok: _kdtree_host(q, r, ok, k), shape, query, ref, ref_ok,
+        vmap_method="sequential",
+    )
+
+
+def knn(
+    query: Float[ArrayLike, "n 3"],
+    ref: Float[ArrayLike, "m 3"],
+    k: int,
+    *,
+    ref_mask: Bool[ArrayLike, " m"] | None = None,
+    method: str = "auto",
+    block_size: int | None = None,
+) -> tuple[Float[Array, "n k"], Int[Array, "n k"]]:
+    """The ``k`` nearest valid reference points of every query point, exactly.
+
+    Args:
+      query: ``(n, 3)`` points (any frame, metres); rows with NaN/Inf get no neighbours.
+      ref: ``(m, 3)`` points in the same frame.
+      k: number of neighbours, ``1 ≤ k ≤ m`` (static). Fewer than ``k`` *valid*
+        references is allowed: the missing slots are padding.
+      ref_mask: ``(m,)`` bool; False rows are never returned. Default: all True.
+      method: ``"auto"`` (kdtree on CPU, blockwise elsewhere), ``"blockwise"`` or ``"kdtree"``.
+      block_size: query block of the blockwise pass (default 8192); ignored by kdtree.
+
+    Returns:
+      ``sq_dists (n, k)`` float32 squared Euclidean distances (m²), ascending, with
+      gradients to both clouds; ``idx (n, k)`` int32 indices into ``ref``. Padding:
+      ``idx = −1``, ``sq_dist = inf``.
+    """
+    n = _check_points("query", query, "(n, 3)")
+    m = _check_points("ref", ref, "(m, 3)")
+    if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
+        raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
+    if k > m:
+        raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
+    if method not in METHODS:
+        raise ValueError(f"expected method in {METHODS}, got {method!r}")
+    if block_size is not None and (not isinstance(block_size, int) or block_size < 8):
+        raise ValueError(f"expected block_size to be an int ≥ 8, got {block_size!r}")
+    query = jnp.asarray(query, jnp.float32)
+    ref = jnp.asarray(ref, jnp.float32)
+    if ref_mask is None:
+        ref_mask = jnp.ones((m,), bool)
+    _check_mask("ref_mask", ref_mask, m, "(m,)")
+    ref_ok = jnp.asarray(ref_mask) & jnp.all(jnp.isfinite(ref), axis=-1)
+    q_ok = jnp.all(jnp.isfinite(query), axis=-1)
+    if method == "auto":
+        method = "kdtree" if jax.default_backend() == "cpu" else "blockwise"
+    if n == 0:
+        return jnp.zeros((0, k), jnp.float32), jnp.zeros((0, k), jnp.int32)
+
+    # NaN rows are zeroed before the search (they are already excluded by the masks),
+    # and the search sees no gradient: only the recomputed distances below do.
+    q_s = lax.stop_gradient(jnp.where(q_ok[:, None], query, 0.0))
+    r_s = lax.stop_gradient(jnp.where(ref_ok[:, None], ref, 0.0))
+    if method == "kdtree":
+        idx = _kdtree(q_s, r_s, ref_ok, k)
+    else:
+        idx = _blockwise(q_s, r_s, ref_ok, k, block_size or _DEFAULT_BLOCK)
+    valid = (idx >= 0) & q_ok[:, None]
+    idx = jnp.where(valid, idx, -1)
+    # Gather at a safe index so that padding has finite values and a zero gradient.
+    # NaN points are replaced by 0 first: where() routes their gradient to 0, and
+    # 0·NaN in the backward pass of the unselected branch would otherwise leak NaN.
+    ref_clean = jnp.where(ref_ok[:, None], ref, 0.0)
+    query_clean = jnp.where(q_ok[:, None], query, 0.0)
+    nearest = ref_clean[jnp.where(valid, idx, 0)]
+    d = jnp.sum(jnp.square(nearest - query_clean[:, None, :]), axis=-1)
+    return jnp.where(valid, d, jnp.inf), idx
