@@ -63,7 +63,7 @@ def _eig_min_forward(C):
     off = A[..., 0, 1] ** 2 + A[..., 0, 2] ** 2 + A[..., 1, 2] ** 2
     p2 = (A[..., 0, 0] - q) ** 2 + (A[..., 1, 1] - q) ** 2 + (A[..., 2, 2] - q) ** 2 + 2 * off
     p = jnp.sqrt(jnp.maximum(p2 / 6, 0.0))
-    eye = jnp.eye(3, dtype=C.dtype)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=C.dtype), C.shape)
     B = (A - q[..., None, None] * eye) / jnp.maximum(p, _TINY)[..., None, None]
     r = jnp.clip(jnp.linalg.det(B) / 2, -1.0, 1.0)
     phi = jnp.arccos(r) / 3
@@ -80,7 +80,7 @@ def _eig_min_forward(C):
     ]
     vec = _safe_normalize(best)
     # A fully isotropic (or zero) covariance has no preferred direction: report +z.
-    vec = jnp.where(jnp.max(norms, axis=-1, keepdims=True) > 1e-20, vec, eye[2])
+    vec = jnp.where(jnp.max(norms, axis=-1, keepdims=True) > 1e-20, vec, eye[..., 2, :])
     return lam * s[..., 0, 0], vec
 
 
@@ -95,7 +95,7 @@ def _smallest_eigenvector_jvp(primals, tangents):
     (C,), (dC,) = primals, tangents
     lam, vec = _eig_min_forward(C)
     tr = jnp.maximum(jnp.abs(jnp.trace(C, axis1=-2, axis2=-1)), _TINY)[..., None, None]
-    eye = jnp.eye(3, dtype=C.dtype)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=C.dtype), C.shape)
     vvT = vec[..., :, None] * vec[..., None, :]
     # (C − λI + tr·vvᵀ)⁻¹ = Σ_{j≠0} v_j v_jᵀ/(λ_j − λ) + vvᵀ/tr; the ε·tr·I term bounds
     # the 1/(λ_j − λ) factors for degenerate neighbourhoods (a relative 1e-6 bias).

@@ -193,3 +193,30 @@ def zbuffer_depth(points: np.ndarray, h: int, w: int) -> np.ndarray:
             best[r, c] = rng
             depth[r, c] = rng
     return depth
+
+
+def knn_brute(query: np.ndarray, ref: np.ndarray, k: int, ref_mask=None):
+    """Float64 brute-force k-NN: ``(sq_dists (n, k), idx (n, k))``, padding ``inf / -1``.
+
+    NaN rows of either cloud are never neighbours; NaN queries get only padding.
+    """
+    q = np.asarray(query, np.float64)
+    r = np.asarray(ref, np.float64)
+    ok = np.all(np.isfinite(r), -1)
+    if ref_mask is not None:
+        ok &= np.asarray(ref_mask, bool)
+    d = ((q[:, None, :] - r[None, :, :]) ** 2).sum(-1)
+    d = np.where(ok[None, :] & np.all(np.isfinite(q), -1)[:, None], d, np.inf)
+    idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+    dist = np.take_along_axis(d, idx, 1)
+    return dist, np.where(np.isfinite(dist), idx, -1)
+
+
+def pca_normals(points: np.ndarray, k: int) -> np.ndarray:
+    """Float64 PCA normals (smallest-eigenvalue eigenvector), sign unnormalised."""
+    p = np.asarray(points, np.float64)
+    _, idx = knn_brute(p, p, k)
+    nb = p[idx]
+    c = nb - nb.mean(1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", c, c) / k
+    return np.linalg.eigh(cov)[1][..., 0]
