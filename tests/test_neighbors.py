@@ -1,0 +1,132 @@
+"""knn: exactness against a float64 brute force, masks, padding, NaN, gradients, errors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import oracles
+import pytest
+
+from jpanocal.neighbors import knn
+
+METHODS = ["blockwise", "kdtree"]
+
+
+def _cloud(n, seed):
+    return np.random.default_rng(seed).uniform(-3, 3, (n, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize(("n", "m", "k"), [(300, 700, 1), (300, 1100, 15), (5, 40, 3)])
+def test_knn_matches_brute_force(maybe_jit, method, n, m, k):
+    q, r = _cloud(n, 0), _cloud(m, 1)
+    mask = np.random.default_rng(2).uniform(size=m) > 0.3
+    # block_size 64 exercises the query padding and several blocks
+    f = maybe_jit(lambda q, r, mk: knn(q, r, k, ref_mask=mk, method=method, block_size=64))
+    d, idx = f(q, r, mask)
+    od, oidx = oracles.knn_brute(q, r, k, mask)
+    np.testing.assert_array_equal(np.asarray(idx), oidx)
+    np.testing.assert_allclose(np.asarray(d), od, rtol=1e-5, atol=1e-6)
+    assert mask[np.asarray(idx)].all()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_padding_when_fewer_valid_refs_than_k(method):
+    q, r = _cloud(10, 0), _cloud(20, 1)
+    mask = np.zeros(20, bool)
+    mask[[3, 7]] = True
+    d, idx = knn(q, r, 5, ref_mask=mask, method=method)
+    idx, d = np.asarray(idx), np.asarray(d)
+    assert set(np.unique(idx[:, :2])) <= {3, 7}
+    assert (idx[:, 2:] == -1).all() and np.isinf(d[:, 2:]).all()
+    assert np.isfinite(d[:, :2]).all()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_nan_points_never_neighbours(method):
+    q, r = _cloud(50, 0), _cloud(80, 1)
+    r[::3] = np.nan
+    q[5] = np.nan
+    d, idx = knn(q, r, 4, method=method)
+    idx = np.asarray(idx)
+    assert not np.isin(idx, np.arange(0, 80, 3)).any()
+    assert (idx[5] == -1).all() and np.isinf(np.asarray(d)[5]).all()
+    od, oidx = oracles.knn_brute(q, r, 4)
+    np.testing.assert_array_equal(idx, oidx)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_gradient_matches_finite_differences(method):
+    # Queries on a 1.5 m lattice, each with its own 3 refs at 0.1, 0.2, 0.3 m: the
+    # neighbour sets and their order cannot change under the 1e-3 FD step, so the
+    # loss is smooth there and FD is a fair reference.
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(*[np.arange(3.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    q = (1.5 * g + rng.uniform(-0.05, 0.05, g.shape)).astype(np.float32)
+    u = rng.normal(size=(3,) + q.shape)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    r = np.concatenate([q + s * u[i] for i, s in enumerate((0.1, 0.2, 0.3))]).astype(np.float32)
+
+    def f(q, r):
+        d, _ = knn(q, r, 3, method=method)
+        return jnp.sum(d * jnp.arange(1.0, 4.0)[None, :])
+
+    gq, gr = jax.grad(f, argnums=(0, 1))(q, r)
+    for g, x, which in ((gq, q, 0), (gr, r, 1)):
+        dirn = rng.normal(size=x.shape).astype(np.float32)
+        eps = 1e-3
+        xp, xm = x + eps * dirn, x - eps * dirn
+        args_p = (xp, r) if which == 0 else (q, xp)
+        args_m = (xm, r) if which == 0 else (q, xm)
+        fd = (f(*args_p) - f(*args_m)) / (2 * eps)
+        # float32 FD: the loss (~3) is resolved to ~1e-6, so the quotient to ~1e-3.
+        np.testing.assert_allclose(float(jnp.sum(g * dirn)), float(fd), rtol=5e-3)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_padding_and_nan_give_zero_gradient(method):
+    q, r = _cloud(6, 0), _cloud(8, 1)
+    r[2] = np.nan
+    mask = np.zeros(8, bool)
+    mask[:3] = True  # two valid (0, 1), one NaN (2)
+    f = lambda q, r: jnp.sum(jnp.where(jnp.isfinite(d := knn(q, r, 4, ref_mask=mask, method=method)[0]), d, 0.0))
+    gq, gr = jax.grad(f, argnums=(0, 1))(q, r)
+    assert np.all(np.isfinite(np.asarray(gq))) and np.all(np.isfinite(np.asarray(gr)))
+    assert np.all(np.asarray(gr)[2:] == 0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_vmap_equals_loop(method):
+    qs = np.stack([_cloud(30, i) for i in range(3)])
+    rs = np.stack([_cloud(50, 10 + i) for i in range(3)])
+    d, idx = jax.vmap(lambda q, r: knn(q, r, 2, method=method))(qs, rs)
+    for i in range(3):
+        di, ii = knn(qs[i], rs[i], 2, method=method)
+        np.testing.assert_array_equal(np.asarray(idx[i]), np.asarray(ii))
+        np.testing.assert_allclose(np.asarray(d[i]), np.asarray(di), rtol=1e-6)
+
+
+def test_auto_is_kdtree_on_cpu():
+    q, r = _cloud(20, 0), _cloud(30, 1)
+    a = knn(q, r, 2, method="auto")[1]
+    b = knn(q, r, 2, method="kdtree")[1]
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "match"),
+    [
+        ((np.zeros((4, 2), np.float32), np.zeros((5, 3), np.float32), 1), {}, r"query of shape \(n, 3\), got \(4, 2\)"),
+        ((np.zeros((4, 3), np.float32), np.zeros((1, 5, 3), np.float32), 1), {}, r"ref of shape \(m, 3\), got \(1, 5, 3\)"),
+        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 0), {}, "k to be an int ≥ 1"),
+        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 6), {}, "k ≤ m = 5"),
+        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1), {"ref_mask": np.ones(5)}, "dtype bool"),
+        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1), {"ref_mask": np.ones(4, bool)}, r"ref_mask of shape"),
+        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1), {"method": "faiss"}, "method in"),
+        ((np.zeros((4, 3), np.int32), np.zeros((5, 3), np.float32), 1), {}, "floating dtype"),
+    ],
+)
+def test_bad_input_raises(args, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        knn(*args, **kwargs)
