@@ -1,0 +1,118 @@
+"""Normals: float64 PCA oracle, planes, the sign rule, degenerate gradients, grid normals."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import oracles
+import pytest
+
+from jpanocal import demo, equirect, normals
+
+
+def test_smallest_eigenvector_matches_eigh():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(500, 3, 3))
+    c = (a @ a.transpose(0, 2, 1)).astype(np.float32)
+    ref = np.linalg.eigh(c.astype(np.float64))[1][..., 0]
+    got = np.asarray(normals.smallest_eigenvector(jnp.asarray(c)))
+    assert np.abs(np.sum(got * ref, -1)).min() > 0.9999
+
+
+@pytest.mark.parametrize("c", [np.diag([1.0, 1.0, 0.0]), np.diag([1.0, 0.0, 0.0]), np.zeros((3, 3)), np.eye(3)])
+def test_degenerate_covariances_are_finite(c):
+    c = jnp.asarray(c, jnp.float32)
+    v = normals.smallest_eigenvector(c)
+    jac = jax.jacfwd(normals.smallest_eigenvector)(c)
+    assert np.isfinite(np.asarray(v)).all() and np.isfinite(np.asarray(jac)).all()
+    assert abs(float(jnp.linalg.norm(v)) - 1) < 1e-5
+
+
+def test_estimate_normals_matches_pca_oracle(maybe_jit):
+    rng = np.random.default_rng(1)
+    p = rng.uniform(-1, 1, (400, 3)).astype(np.float32)
+    p[:, 2] = 0.3 * np.sin(2 * p[:, 0]) + 0.01 * p[:, 2]
+    got = np.asarray(maybe_jit(lambda x: normals.estimate_normals(x, k=15))(p))
+    ref = oracles.pca_normals(p, 15)
+    assert np.abs(np.sum(got * ref, -1)).min() > 0.9999
+
+
+def test_sign_rule_points_to_the_neighbour_majority():
+    rng = np.random.default_rng(2)
+    p = rng.uniform(-1, 1, (300, 3)).astype(np.float32)
+    p[:, 2] = 0.2 * p[:, 0] ** 2  # convex upwards: most neighbours lie above the tangent plane
+    n = np.asarray(normals.estimate_normals(p, k=15))
+    _, idx = oracles.knn_brute(p, p, 15)
+    s = oracles.pca_normals(p, 15)
+    n_pos = (np.einsum("nd,nkd->nk", s, p[idx] - p[:, None]) > 0).sum(1)
+    expected = np.where((n_pos < 7.5)[:, None], -s, s)  # PyTorch3D: flip if n_pos < K/2
+    assert (np.sum(n * expected, -1) > 0.9999).all()
+    assert (expected[:, 2] > 0).mean() > 0.85  # on this bowl: mostly upwards
+
+
+def test_masked_points_are_excluded_and_get_zero():
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-1, 1, (200, 3)).astype(np.float32)
+    p[:, 2] = 0.0
+    p[:20] = [0.0, 0.0, 5.0]  # masked outliers would tilt the plane
+    mask = np.ones(200, bool)
+    mask[:20] = False
+    n = np.asarray(normals.estimate_normals(p, mask=mask))
+    assert (n[:20] == 0).all()
+    assert np.abs(n[20:, 2]).min() > 0.9999
+    g = jax.grad(lambda x: jnp.sum(normals.estimate_normals(x, mask=jnp.asarray(mask)) ** 3))(p)
+    assert np.isfinite(np.asarray(g)).all()
+
+
+def test_vmap_equals_loop():
+    rng = np.random.default_rng(4)
+    ps = rng.uniform(-1, 1, (3, 100, 3)).astype(np.float32)
+    batched = jax.vmap(lambda x: normals.estimate_normals(x, k=8))(ps)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(normals.estimate_normals(ps[i], k=8)), atol=1e-5)  # float32 reassociation in the batched kernels
+
+
+def test_grid_normals_agree_on_walls_and_differ_at_edges():
+    depth = demo.box_room_depth(64, 128)
+    pts = equirect.backproject(depth)
+    g = np.asarray(normals.grid_normals(pts))
+    kn = np.asarray(normals.estimate_normals(pts.reshape(-1, 3), k=15)).reshape(64, 128, 3)
+    # Which wall each pixel sees: the axis whose exit distance is the minimum.
+    p = np.asarray(pts)
+    lo, hi = np.array([-2.0, -1.5, -1.2]), np.array([3.0, 2.5, 1.4])
+    gap = np.minimum(np.abs(p - lo), np.abs(p - hi))
+    axis = gap.argmin(-1)
+    wall = axis * 2 + (np.abs(p - hi) < np.abs(p - lo))[np.arange(64)[:, None], np.arange(128), axis]
+    # A pixel is inside a wall when its 8 grid neighbours (wrapped columns, clamped
+    # rows) see the same wall; otherwise the central differences straddle an edge.
+    pad = np.concatenate([wall[:1], wall, wall[-1:]], 0)
+    same = np.ones_like(wall, bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            same &= np.roll(pad, -dc, axis=1)[1 + dr : 65 + dr] == wall
+    inner = same.copy()
+    inner[:1] = inner[-1:] = False  # pole rows: one-sided row differences
+    truth = np.eye(3)[axis]
+    assert np.abs(np.sum(g * truth, -1))[inner].min() > 0.999
+    cos = np.abs(np.sum(g * kn, -1))
+    # kNN neighbourhoods are 3-D balls: they also straddle an edge within ~0.3 m of it.
+    far = inner & (np.sort(gap, -1)[..., 1] > 0.3)
+    # Near the poles the 64×128 grid is sparse, so a 15-NN ball can be wider than 0.3 m:
+    # require agreement on 99% of those pixels.
+    assert np.quantile(cos[far], 0.01) > 0.999
+    # Grid normals face the viewer.
+    assert (np.sum(g * p, -1) <= 1e-6).all()
+    # At the box's edges (grid neighbours on two walls) the grid normal is a blend of two
+    # walls, unlike the truth of either.
+    edge = ~same
+    assert np.abs(np.sum(g * truth, -1))[edge].min() < 0.95
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match=r"points of shape \(n, 3\)"):
+        normals.estimate_normals(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="dtype bool"):
+        normals.estimate_normals(np.zeros((20, 3), np.float32), mask=np.ones(20))
+    with pytest.raises(ValueError, match=r"points of shape \(h, w, 3\)"):
+        normals.grid_normals(np.zeros((20, 3), np.float32))
