@@ -98,7 +98,9 @@ def _ok(points, mask):
 
 def _same_shape(name, x, ref_name, ref):
     if np.shape(x) != np.shape(ref):
-        raise ValueError(f"expected {name} of the shape of {ref_name} {np.shape(ref)}, got {np.shape(x)}")
+        raise ValueError(
+            f"expected {name} of the shape of {ref_name} {np.shape(ref)}, got {np.shape(x)}"
+        )
 
 
 def _bool(name, x):
@@ -234,8 +236,16 @@ def normal_loss(
     """The point-to-plane loss (Eq. 4): mean of :func:`normal_terms` over all kept ``(p, j)``."""
     return masked_mean(
         *normal_terms(
-            src_points, R, t, tgt_points, tgt_mask, src_mask=src_mask, k=k, gate=gate,
-            knn_method=knn_method, block_size=block_size,
+            src_points,
+            R,
+            t,
+            tgt_points,
+            tgt_mask,
+            src_mask=src_mask,
+            k=k,
+            gate=gate,
+            knn_method=knn_method,
+            block_size=block_size,
         )
     )
 
@@ -311,7 +321,9 @@ def stretch_terms(
     h, w = v.check_depth("depth", depth)
     preds = jnp.asarray(stretched_predictions, jnp.float32)
     if preds.ndim != 3 or preds.shape[1:] != (h, w):
-        raise ValueError(f"expected stretched_predictions of shape (K, {h}, {w}), got {preds.shape}")
+        raise ValueError(
+            f"expected stretched_predictions of shape (K, {h}, {w}), got {preds.shape}"
+        )
     ks = jnp.asarray(ks, jnp.float32)
     if ks.shape != (preds.shape[0],):
         raise ValueError(f"expected ks of shape ({preds.shape[0]},), got {ks.shape}")
@@ -441,7 +453,9 @@ def pseudo_label_loss(
         raise ValueError(f"expected preds_of_rolled of shape (K, {h}, {w}), got {preds.shape}")
     shifts = jnp.asarray(shifts)
     if shifts.shape != (preds.shape[0],) or not jnp.issubdtype(shifts.dtype, jnp.integer):
-        raise ValueError(f"expected integer shifts of shape ({preds.shape[0]},), got {shifts.shape} {shifts.dtype}")
+        raise ValueError(
+            f"expected integer shifts of shape ({preds.shape[0]},), got {shifts.shape} {shifts.dtype}"
+        )
     if mask is None:
         mask = jnp.ones((h, w), bool)
     _same_shape("mask", mask, "pred", pred)

@@ -159,7 +159,11 @@ def _kdtree_host(query, ref, ref_ok, k: int):
 def _kdtree(query, ref, ref_ok, k: int):
     shape = jax.ShapeDtypeStruct((query.shape[0], k), jnp.int32)
     return jax.pure_callback(
-        lambda q, r, ok: _kdtree_host(q, r, ok, k), shape, query, ref, ref_ok,
+        lambda q, r, ok: _kdtree_host(q, r, ok, k),
+        shape,
+        query,
+        ref,
+        ref_ok,
         vmap_method="sequential",
     )
 

@@ -70,8 +70,11 @@ def _eig_min_forward(C):
     lam = q + 2 * p * jnp.cos(phi + 2 * np.pi / 3)
     M = A - lam[..., None, None] * eye
     crosses = jnp.stack(
-        [_cross(M[..., 0, :], M[..., 1, :]), _cross(M[..., 0, :], M[..., 2, :]),
-         _cross(M[..., 1, :], M[..., 2, :])],
+        [
+            _cross(M[..., 0, :], M[..., 1, :]),
+            _cross(M[..., 0, :], M[..., 2, :]),
+            _cross(M[..., 1, :], M[..., 2, :]),
+        ],
         axis=-2,
     )
     norms = jnp.sum(crosses * crosses, axis=-1)

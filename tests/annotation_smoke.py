@@ -92,6 +92,44 @@ def smoke_augment():
     jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
 
 
+
+def smoke_neighbors():
+    from jpanocal import neighbors
+
+    pts = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (40, 3)), jnp.float32)
+    for method in ("blockwise", "kdtree"):
+        neighbors.knn(pts, pts[:30], 3, ref_mask=jnp.ones(30, bool), method=method)
+    neighbors.knn(np.asarray(pts), np.asarray(pts), 1)
+
+
+def smoke_normals():
+    from jpanocal import equirect, normals
+
+    pts = equirect.backproject(DEPTH)
+    normals.estimate_normals(pts.reshape(-1, 3), k=5, mask=jnp.ones(H * W, bool))
+    normals.grid_normals(pts)
+    normals.smallest_eigenvector(jnp.eye(3))
+
+
+def smoke_losses():
+    from jpanocal import equirect, losses
+
+    pts = equirect.backproject(DEPTH).reshape(-1, 3)
+    R, t = jnp.eye(3), jnp.zeros(3)
+    m = jnp.ones(H * W, bool)
+    losses.chamfer_loss(pts, R, t, pts, m, direction="symmetric")
+    losses.chamfer_terms(pts, R, t, pts, m, src_mask=m)
+    losses.normal_loss(pts, R, t, pts, m, k=5)
+    losses.normal_terms(pts, R, t, pts, m, k=5)
+    ks, active = losses.stretch_factors(DEPTH)
+    losses.stretch_loss(DEPTH, jnp.stack([DEPTH, DEPTH]), ks, active=active)
+    losses.flip_loss(DEPTH, DEPTH)
+    pm = losses.random_patch_mask(jax.random.key(0), H, W)
+    losses.mask_loss(DEPTH, DEPTH, pm)
+    losses.pseudo_label_loss(DEPTH, jnp.stack([DEPTH] * 4), jnp.arange(4))
+    losses.photometric_loss(IMAGE, IMAGE, pm)
+
+
 def main() -> int:
     for module in PRESENT:
         fn = globals().get("smoke_" + module.rsplit(".", 1)[1])

@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import oracles
 import pytest
 
+import oracles
 from jpanocal import losses, poses
 
 RNG = np.random.default_rng(0)
@@ -28,13 +28,22 @@ def _chamfer_oracle(src, tgt, tmask, gate):
 @pytest.mark.parametrize("gate", [0.5, 0.01])
 def test_chamfer_matches_oracle(maybe_jit, gate):
     f = maybe_jit(lambda s, q, m: losses.chamfer_loss(s, R, T, q, m, gate=gate))
-    np.testing.assert_allclose(float(f(SRC, TGT, TMASK)), _chamfer_oracle(SRC, TGT, TMASK, gate), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(f(SRC, TGT, TMASK)), _chamfer_oracle(SRC, TGT, TMASK, gate), rtol=1e-5
+    )
 
 
 def test_chamfer_symmetric_is_sum_of_directions():
     one = losses.chamfer_loss(SRC, R, T, TGT, TMASK)
     moved = SRC @ R.T + T
-    back = losses.chamfer_loss(TGT, np.eye(3, dtype=np.float32), np.zeros(3, np.float32), moved, np.ones(300, bool), src_mask=TMASK)
+    back = losses.chamfer_loss(
+        TGT,
+        np.eye(3, dtype=np.float32),
+        np.zeros(3, np.float32),
+        moved,
+        np.ones(300, bool),
+        src_mask=TMASK,
+    )
     sym = losses.chamfer_loss(SRC, R, T, TGT, TMASK, direction="symmetric")
     np.testing.assert_allclose(float(sym), float(one + back), rtol=1e-6)
 
@@ -83,7 +92,11 @@ def test_point_loss_gradients_finite_with_nan_points():
     tgt[::7] = np.nan
     f = lambda s, q: losses.chamfer_loss(s, R, T, q, TMASK) + losses.normal_loss(s, R, T, q, TMASK)
     val, (gs, gq) = jax.value_and_grad(f, argnums=(0, 1))(src, tgt)
-    assert np.isfinite(float(val)) and np.isfinite(np.asarray(gs)).all() and np.isfinite(np.asarray(gq)).all()
+    assert (
+        np.isfinite(float(val))
+        and np.isfinite(np.asarray(gs)).all()
+        and np.isfinite(np.asarray(gq)).all()
+    )
     assert (np.asarray(gs)[:10] == 0).all()
 
 
@@ -117,7 +130,11 @@ def test_stretch_factors_triggers():
 def test_stretch_loss_rmse_and_vmap_mixed_activity(maybe_jit):
     d = jnp.asarray(RNG.uniform(1, 3, (8, 16)), jnp.float32)
     preds = jnp.stack([d + 0.1, d - 0.3])
-    f = maybe_jit(lambda d, p, a: losses.stretch_loss(d, p, jnp.asarray([0.8, 0.64]), active=a, unstretch=_identity_unstretch))
+    f = maybe_jit(
+        lambda d, p, a: losses.stretch_loss(
+            d, p, jnp.asarray([0.8, 0.64]), active=a, unstretch=_identity_unstretch
+        )
+    )
     np.testing.assert_allclose(float(f(d, preds, True)), 0.2, rtol=1e-5)  # mean(0.1, 0.3)
     out = jax.vmap(f)(jnp.stack([d, d]), jnp.stack([preds, preds]), jnp.asarray([True, False]))
     np.testing.assert_allclose(np.asarray(out), [0.2, 0.0], rtol=1e-5)
@@ -139,7 +156,13 @@ def test_stretch_loss_default_unstretch_is_exact_for_a_consistent_prediction():
 def test_stretch_loss_empty_mask():
     d = jnp.ones((8, 16))
     val, g = jax.value_and_grad(
-        lambda d: losses.stretch_loss(d, jnp.stack([d * 2]), jnp.asarray([0.8]), mask=jnp.zeros((8, 16), bool), unstretch=_identity_unstretch)
+        lambda d: losses.stretch_loss(
+            d,
+            jnp.stack([d * 2]),
+            jnp.asarray([0.8]),
+            mask=jnp.zeros((8, 16), bool),
+            unstretch=_identity_unstretch,
+        )
     )(d)
     assert float(val) == 0 and np.all(np.asarray(g) == 0)
 
@@ -152,7 +175,9 @@ D = jnp.asarray(RNG.uniform(1, 3, (8, 16)), jnp.float32)
 
 def test_flip_loss():
     assert float(losses.flip_loss(D, jnp.flip(D, axis=1))) == 0.0
-    np.testing.assert_allclose(float(losses.flip_loss(D, jnp.flip(D, axis=1) + 0.5)), 0.5, rtol=1e-5)
+    np.testing.assert_allclose(
+        float(losses.flip_loss(D, jnp.flip(D, axis=1) + 0.5)), 0.5, rtol=1e-5
+    )
 
 
 def test_random_patch_mask():
@@ -174,12 +199,16 @@ def test_pseudo_label_loss():
     assert float(losses.pseudo_label_loss(D, rolled, shifts)) < 1e-6
     g = jax.grad(lambda p: losses.pseudo_label_loss(D, p, shifts))(rolled + 1.0)
     assert np.all(np.asarray(g) == 0)  # the pseudo label is a constant
-    np.testing.assert_allclose(float(losses.pseudo_label_loss(D, rolled + 0.3, shifts)), 0.3, rtol=1e-4)
+    np.testing.assert_allclose(
+        float(losses.pseudo_label_loss(D, rolled + 0.3, shifts)), 0.3, rtol=1e-4
+    )
 
 
 def test_photometric_loss():
     img = jnp.asarray(RNG.uniform(0, 1, (8, 16, 3)), jnp.float32)
-    np.testing.assert_allclose(float(losses.photometric_loss(img, img + 0.1, jnp.ones((8, 16), bool))), 0.1, rtol=1e-4)
+    np.testing.assert_allclose(
+        float(losses.photometric_loss(img, img + 0.1, jnp.ones((8, 16), bool))), 0.1, rtol=1e-4
+    )
 
 
 @pytest.mark.parametrize(
@@ -187,8 +216,12 @@ def test_photometric_loss():
     [
         lambda d: losses.flip_loss(d, d * 2, mask=jnp.zeros((8, 16), bool)),
         lambda d: losses.mask_loss(d, d * 2, jnp.zeros((8, 16), bool)),
-        lambda d: losses.pseudo_label_loss(d, jnp.stack([d * 2] * 4), jnp.arange(4), mask=jnp.zeros((8, 16), bool)),
-        lambda d: losses.photometric_loss(jnp.stack([d] * 3, -1), jnp.stack([d * 2] * 3, -1), jnp.zeros((8, 16), bool)),
+        lambda d: losses.pseudo_label_loss(
+            d, jnp.stack([d * 2] * 4), jnp.arange(4), mask=jnp.zeros((8, 16), bool)
+        ),
+        lambda d: losses.photometric_loss(
+            jnp.stack([d] * 3, -1), jnp.stack([d * 2] * 3, -1), jnp.zeros((8, 16), bool)
+        ),
         lambda d: losses.flip_loss(d, jnp.flip(d, axis=1)),  # exact match: sqrt(0)
     ],
     ids=["flip", "mask", "pseudo", "photo", "flip-exact"],

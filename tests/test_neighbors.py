@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import oracles
 import pytest
 
+import oracles
 from jpanocal.neighbors import knn
 
 METHODS = ["blockwise", "kdtree"]
@@ -90,7 +90,9 @@ def test_padding_and_nan_give_zero_gradient(method):
     r[2] = np.nan
     mask = np.zeros(8, bool)
     mask[:3] = True  # two valid (0, 1), one NaN (2)
-    f = lambda q, r: jnp.sum(jnp.where(jnp.isfinite(d := knn(q, r, 4, ref_mask=mask, method=method)[0]), d, 0.0))
+    f = lambda q, r: jnp.sum(
+        jnp.where(jnp.isfinite(d := knn(q, r, 4, ref_mask=mask, method=method)[0]), d, 0.0)
+    )
     gq, gr = jax.grad(f, argnums=(0, 1))(q, r)
     assert np.all(np.isfinite(np.asarray(gq))) and np.all(np.isfinite(np.asarray(gr)))
     assert np.all(np.asarray(gr)[2:] == 0)
@@ -117,13 +119,33 @@ def test_auto_is_kdtree_on_cpu():
 @pytest.mark.parametrize(
     ("args", "kwargs", "match"),
     [
-        ((np.zeros((4, 2), np.float32), np.zeros((5, 3), np.float32), 1), {}, r"query of shape \(n, 3\), got \(4, 2\)"),
-        ((np.zeros((4, 3), np.float32), np.zeros((1, 5, 3), np.float32), 1), {}, r"ref of shape \(m, 3\), got \(1, 5, 3\)"),
+        (
+            (np.zeros((4, 2), np.float32), np.zeros((5, 3), np.float32), 1),
+            {},
+            r"query of shape \(n, 3\), got \(4, 2\)",
+        ),
+        (
+            (np.zeros((4, 3), np.float32), np.zeros((1, 5, 3), np.float32), 1),
+            {},
+            r"ref of shape \(m, 3\), got \(1, 5, 3\)",
+        ),
         ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 0), {}, "k to be an int ≥ 1"),
         ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 6), {}, "k ≤ m = 5"),
-        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1), {"ref_mask": np.ones(5)}, "dtype bool"),
-        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1), {"ref_mask": np.ones(4, bool)}, r"ref_mask of shape"),
-        ((np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1), {"method": "faiss"}, "method in"),
+        (
+            (np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1),
+            {"ref_mask": np.ones(5)},
+            "dtype bool",
+        ),
+        (
+            (np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1),
+            {"ref_mask": np.ones(4, bool)},
+            r"ref_mask of shape",
+        ),
+        (
+            (np.zeros((4, 3), np.float32), np.zeros((5, 3), np.float32), 1),
+            {"method": "faiss"},
+            "method in",
+        ),
         ((np.zeros((4, 3), np.int32), np.zeros((5, 3), np.float32), 1), {}, "floating dtype"),
     ],
 )

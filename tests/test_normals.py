@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import oracles
 import pytest
 
+import oracles
 from jpanocal import demo, equirect, normals
 
 
@@ -20,7 +20,9 @@ def test_smallest_eigenvector_matches_eigh():
     assert np.abs(np.sum(got * ref, -1)).min() > 0.9999
 
 
-@pytest.mark.parametrize("c", [np.diag([1.0, 1.0, 0.0]), np.diag([1.0, 0.0, 0.0]), np.zeros((3, 3)), np.eye(3)])
+@pytest.mark.parametrize(
+    "c", [np.diag([1.0, 1.0, 0.0]), np.diag([1.0, 0.0, 0.0]), np.zeros((3, 3)), np.eye(3)]
+)
 def test_degenerate_covariances_are_finite(c):
     c = jnp.asarray(c, jnp.float32)
     v = normals.smallest_eigenvector(c)
@@ -70,7 +72,9 @@ def test_vmap_equals_loop():
     ps = rng.uniform(-1, 1, (3, 100, 3)).astype(np.float32)
     batched = jax.vmap(lambda x: normals.estimate_normals(x, k=8))(ps)
     for i in range(3):
-        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(normals.estimate_normals(ps[i], k=8)), atol=1e-5)  # float32 reassociation in the batched kernels
+        np.testing.assert_allclose(
+            np.asarray(batched[i]), np.asarray(normals.estimate_normals(ps[i], k=8)), atol=1e-5
+        )  # float32 reassociation in the batched kernels
 
 
 def test_grid_normals_agree_on_walls_and_differ_at_edges():
@@ -83,7 +87,9 @@ def test_grid_normals_agree_on_walls_and_differ_at_edges():
     lo, hi = np.array([-2.0, -1.5, -1.2]), np.array([3.0, 2.5, 1.4])
     gap = np.minimum(np.abs(p - lo), np.abs(p - hi))
     axis = gap.argmin(-1)
-    wall = axis * 2 + (np.abs(p - hi) < np.abs(p - lo))[np.arange(64)[:, None], np.arange(128), axis]
+    wall = (
+        axis * 2 + (np.abs(p - hi) < np.abs(p - lo))[np.arange(64)[:, None], np.arange(128), axis]
+    )
     # A pixel is inside a wall when its 8 grid neighbours (wrapped columns, clamped
     # rows) see the same wall; otherwise the central differences straddle an edge.
     pad = np.concatenate([wall[:1], wall, wall[-1:]], 0)

@@ -1,0 +1,127 @@
+# ruff: noqa: B023  (the timing closures are called before the loop variables change)
+"""Benchmark exact kNN and the geometric losses' value_and_grad (issue 3, Performance).
+
+    python experiments/bench_neighbors.py [--quick]
+
+Compares, in one process, jpanocal blockwise / kdtree, torch blockwise (addmm + min,
+2 threads) and SciPy cKDTree at n = m ∈ {16k, 65k, 131k}, k ∈ {1, 15}; reports medians,
+G pairs/s and the ratio to this CPU's float32 matmul ceiling (pairs/s of a 5-wide
+distance matmul if it ran at the measured GEMM FLOP rate: 10 flops per pair).
+Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _cpu():
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _median(fn, reps):
+    fn()  # warm-up (compile)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    import torch
+    from scipy.spatial import cKDTree
+
+    from jpanocal import demo, equirect, losses, neighbors, poses
+
+    torch.set_num_threads(2)
+    sizes = [4096] if args.quick else [16384, 65536, 131072]
+    ks = [1, 15]
+    reps = 1 if args.quick else 3
+    rng = np.random.default_rng(0)
+
+    a = jnp.asarray(rng.normal(size=(2048, 2048)), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    t = _median(lambda: mm(a).block_until_ready(), 5)
+    gflops = 2 * 2048**3 / t / 1e9
+    ceiling = gflops * 1e9 / 10  # pairs/s
+
+    print(
+        f"device: {jax.devices()[0].device_kind} / {_cpu()}; jax {jax.__version__}; torch {torch.__version__}"
+    )
+    print(
+        f"float32 GEMM 2048²: {gflops:.1f} GFLOP/s → distance-matmul ceiling {ceiling / 1e9:.1f} G pairs/s\n"
+    )
+    print("| n = m | k | method | median s | G pairs/s | / ceiling | vs torch blockwise |")
+    print("| ---: | ---: | --- | ---: | ---: | ---: | ---: |")
+    for n in sizes:
+        q = rng.uniform(-5, 5, (n, 3)).astype(np.float32)
+        r = rng.uniform(-5, 5, (n, 3)).astype(np.float32)
+        qj, rj = jnp.asarray(q), jnp.asarray(r)
+        for k in ks:
+            res = {}
+            for meth in ("blockwise", "kdtree"):
+                f = jax.jit(lambda q, r, meth=meth, k=k: neighbors.knn(q, r, k, method=meth))
+                res[f"jpanocal {meth}"] = _median(
+                    lambda f=f: jax.block_until_ready(f(qj, rj)), reps
+                )
+            tq, trr = torch.from_numpy(q), torch.from_numpy(r)
+
+            def torch_bw(k=k):
+                r_sq = (trr * trr).sum(1)
+                out = []
+                for i in range(0, n, 4096):
+                    qb = tq[i : i + 4096]
+                    d = torch.addmm(r_sq[None, :], qb, trr.T, alpha=-2.0)
+                    out.append(d.min(1).indices if k == 1 else d.topk(k, 1, largest=False).indices)
+                return torch.cat(out)
+
+            if n <= 65536 or args.quick:
+                res["torch blockwise"] = _median(torch_bw, 1 if n > 16384 else reps)
+            res["scipy cKDTree"] = _median(lambda k=k: cKDTree(r).query(q, k=k, workers=-1), reps)
+            base = res.get("torch blockwise")
+            for name, s in res.items():
+                pairs = n * n / s
+                ratio = f"{base / s:.1f}×" if base else "—"
+                print(
+                    f"| {n} | {k} | {name} | {s:.3f} | {pairs / 1e9:.2f} | {pairs / ceiling:.2f} | {ratio} |",
+                    flush=True,
+                )
+
+    h, w = (64, 128) if args.quick else (256, 512)
+    depth = demo.box_room_depth(h, w)
+    src = equirect.backproject(depth).reshape(-1, 3)
+    R = poses.rotation_from_ypr(0.3)
+    t0 = jnp.asarray([0.2, -0.1, 0.05])
+    tgt = src @ R.T + t0 + 0.01 * jnp.asarray(rng.normal(size=src.shape), jnp.float32)
+    mask = jnp.ones(src.shape[0], bool)
+
+    def total(s):
+        return losses.chamfer_loss(s, R, t0, tgt, mask) + losses.normal_loss(s, R, t0, tgt, mask)
+
+    vg = jax.jit(jax.value_and_grad(total))
+    s = _median(lambda: jax.block_until_ready(vg(src)), reps)
+    print(
+        f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto: {s:.3f} s (median)"
+    )
+
+
+if __name__ == "__main__":
+    main()
