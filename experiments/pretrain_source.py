@@ -1,0 +1,230 @@
+"""Pretrain the bundled `synthetic-small` UNet on the synthetic source domain.
+
+The source domain (DESIGN.md §6) is medium rooms with an upright camera and normal
+light. The model is trained with a depth loss (L1 + image-gradient L1) under
+augmentations that keep a panorama a panorama: horizontal flips, yaw rolls and
+colour jitter. Evaluation runs periodically on held-out source rooms.
+
+    python experiments/pretrain_source.py --out jpanocal/assets/synthetic-small
+
+writes the weights with :func:`jpanocal.models.save_pretrained` plus ``train_log.json``
+(command, seed, duration, curve, held-out metrics). Rooms are rendered once up front
+and kept in memory; every other step is a jitted optax update on a random batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from jpanocal import metrics
+from jpanocal.data import synthetic
+from jpanocal.models import save_pretrained
+from jpanocal.models.unet import create_model
+
+
+def render_split(domain: str, n_rooms: int, cameras: int, h: int, w: int, seed: int, desc: str):
+    pans = synthetic.make_panoramas(
+        domain, n_rooms=n_rooms, cameras_per_room=cameras, h=h, w=w, seed=seed
+    )
+    images = np.stack([np.asarray(p.image, np.float32) for p in tqdm(pans, desc=desc)])
+    depths = np.stack([np.asarray(p.depth, np.float32) for p in pans])
+    return images, depths
+
+
+def augment(key, image, depth):
+    """Flip, yaw roll and colour jitter of one panorama; geometry stays consistent."""
+    kf, kr, kb, kc, ks = jax.random.split(key, 5)
+    w = image.shape[1]
+    flip = jax.random.bernoulli(kf)
+    image = jnp.where(flip, image[:, ::-1], image)
+    depth = jnp.where(flip, depth[:, ::-1], depth)
+    shift = jax.random.randint(kr, (), 0, w)
+    image = jnp.roll(image, shift, axis=1)
+    depth = jnp.roll(depth, shift, axis=1)
+    brightness = jax.random.uniform(kb, (), minval=0.8, maxval=1.2)
+    contrast = jax.random.uniform(kc, (), minval=0.8, maxval=1.2)
+    sat = jax.random.uniform(ks, (), minval=0.8, maxval=1.2)
+    grey = image.mean(axis=-1, keepdims=True)
+    image = grey + (image - grey) * sat
+    mean = image.mean()
+    image = (image - mean) * contrast + mean
+    image = jnp.clip(image * brightness, 0.0, 1.0)
+    return image, depth
+
+
+def depth_loss(pred, gt):
+    """L1 plus L1 of horizontal and vertical differences, over valid pixels."""
+    valid = gt > 0
+    n = jnp.maximum(valid.sum(), 1)
+    l1 = jnp.sum(jnp.where(valid, jnp.abs(pred - gt), 0.0)) / n
+
+    def grad_term(axis):
+        dp = jnp.diff(pred, axis=axis)
+        dg = jnp.diff(gt, axis=axis)
+        vm = jnp.logical_and(
+            jax.lax.slice_in_dim(valid, 1, None, axis=axis),
+            jax.lax.slice_in_dim(valid, 0, -1, axis=axis),
+        )
+        return jnp.sum(jnp.where(vm, jnp.abs(dp - dg), 0.0)) / jnp.maximum(vm.sum(), 1)
+
+    return l1 + 0.5 * (grad_term(-1) + grad_term(-2))
+
+
+def make_train_step(model, tx):
+    def loss_fn(params, batch_stats, images, depths):
+        pred, updates = model.apply(
+            {"params": params, "batch_stats": batch_stats},
+            images,
+            train=True,
+            mutable=["batch_stats"],
+        )
+        return depth_loss(pred, depths), updates["batch_stats"]
+
+    def step(state, images, depths, key):
+        params, batch_stats, opt_state = state
+        keys = jax.random.split(key, images.shape[0])
+        images, depths = jax.vmap(augment)(keys, images, depths)
+        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            params, batch_stats, images, depths
+        )
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        return (params, batch_stats, opt_state), loss
+
+    return jax.jit(step, donate_argnums=0)
+
+
+def evaluate(model, variables, images, depths, batch=16):
+    predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
+    per_image = []
+    for i in range(0, len(images), batch):
+        pred = np.asarray(predict(variables, jnp.asarray(images[i : i + batch])))
+        for p, g in zip(pred, depths[i : i + batch], strict=True):
+            per_image.append(metrics.depth_metrics(p, g))
+    return {k: float(v) for k, v in metrics.aggregate(per_image).items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="jpanocal/assets/synthetic-small")
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--height", type=int, default=64)
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--rooms", type=int, default=300)
+    ap.add_argument("--cameras", type=int, default=4)
+    ap.add_argument("--val-rooms", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--eval-every", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--target-domains", action="store_true", help="also evaluate the ten target domains")
+    ap.add_argument(
+        "--from-variables",
+        help="skip training: package and evaluate the variables.msgpack of an earlier run",
+    )
+    args = ap.parse_args(argv)
+
+    t0 = time.time()
+    h, w = args.height, args.width
+    if args.from_variables:
+        args.rooms = 0
+    train_x, train_y = (
+        render_split("source", args.rooms, args.cameras, h, w, args.seed, "render train")
+        if args.rooms
+        else (np.zeros((0, h, w, 3), np.float32), np.zeros((0, h, w), np.float32))
+    )
+    val_x, val_y = render_split("source", args.val_rooms, 2, h, w, args.seed + 10_000, "render val")
+    t_render = time.time() - t0
+
+    model = create_model(args.preset)
+    key = jax.random.key(args.seed)
+    key, init_key = jax.random.split(key)
+    variables = model.init(init_key, jnp.zeros((1, h, w, 3), jnp.float32), train=False)
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, args.lr, min(100, args.steps // 10), args.steps, args.lr * 0.02
+    )
+    tx = optax.adamw(schedule, weight_decay=1e-4)
+    state = (variables["params"], variables["batch_stats"], tx.init(variables["params"]))
+    step = make_train_step(model, tx)
+
+    rng = np.random.default_rng(args.seed)
+    curve, evals = [], []
+    t_train = time.time()
+    if args.from_variables:
+        state = flax.serialization.from_bytes(
+            {"params": state[0], "batch_stats": state[1]},
+            Path(args.from_variables).read_bytes(),
+        )
+        state = (state["params"], state["batch_stats"], None)
+        args.steps = 0
+        m = evaluate(model, {"params": state[0], "batch_stats": state[1]}, val_x, val_y)
+        evals.append({"step": "restored", **m})
+    bar = tqdm(range(1, args.steps + 1), desc="pretrain")
+    for i in bar:
+        idx = rng.integers(0, len(train_x), args.batch)
+        key, sub = jax.random.split(key)
+        state, loss = step(state, jnp.asarray(train_x[idx]), jnp.asarray(train_y[idx]), sub)
+        if i % 50 == 0:
+            curve.append((i, float(loss)))
+            bar.set_postfix(loss=f"{float(loss):.3f}")
+        if i % args.eval_every == 0 or i == args.steps:
+            m = evaluate(model, {"params": state[0], "batch_stats": state[1]}, val_x, val_y)
+            evals.append({"step": i, **m})
+            tqdm.write(f"step {i}: val mae {m['mae']:.3f} m, delta1 {m['delta1']:.3f}")
+    t_train = time.time() - t_train
+
+    variables = {"params": state[0], "batch_stats": state[1]}
+    final = evals[-1]
+    targets = {}
+    if args.target_domains:
+        for domain in [d for d in synthetic.DOMAINS if d != synthetic.SOURCE]:
+            x, y = render_split(domain, 20, 2, h, w, args.seed + 20_000, f"render {domain}")
+            targets[domain] = evaluate(model, variables, x, y)
+            tqdm.write(f"{domain}: mae {targets[domain]['mae']:.3f}")
+    meta = {
+        "name": "synthetic-small",
+        "preset": args.preset,
+        "h": h,
+        "w": w,
+        "seed": args.seed,
+        "command": "python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])]),
+        "restored_from": args.from_variables,
+        "train_seconds": round(t_train, 1),
+        "render_seconds": round(t_render, 1),
+        "steps": args.steps,
+        "batch": args.batch,
+        "train_panoramas": int(len(train_x)),
+        "val_panoramas": int(len(val_x)),
+        "jax": jax.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "source_val_metrics": final,
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # A raw copy first, so that a failure in the packaging step loses no training.
+    raw = out / "variables.msgpack"
+    raw.write_bytes(flax.serialization.to_bytes(variables))
+    save_pretrained(out, model, variables, meta)
+    if not args.from_variables:
+        raw.unlink()
+    log = {**meta, "curve": curve, "evals": evals, "target_domains": targets}
+    (out / "train_log.json").write_text(json.dumps(log, indent=2))
+    print(json.dumps({"source_val": final, "targets": targets}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
