@@ -397,3 +397,13 @@ def test_omniscenes_bad_pose_and_video_name(tmp_path):
         OmniScenesDataset(tmp_path, 16, 32)
     ds = OmniScenesDataset(tmp_path, 16, 32, skip_bad=True)
     assert len(list(ds)) == 1 and ds.skipped.count == 2
+
+
+def test_open_dataset_by_name(stanford):
+    from jpanocal.data import open_dataset
+
+    root, _ = stanford
+    ds = open_dataset("stanford", root, H, W, scene="small")
+    assert len(ds) == 1 and isinstance(ds, StanfordDataset)
+    with pytest.raises(ValueError, match="expected kind"):
+        open_dataset("matterport", root)

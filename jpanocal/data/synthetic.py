@@ -29,6 +29,7 @@ to disk in the Stanford2D3D layout. Everything is deterministic given a seed.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -419,28 +420,45 @@ def _ambient_occlusion(spec: RoomSpec, p, axis):
     return jnp.prod(jnp.where(own > 0, 1.0, occ), axis=-1)
 
 
-def _shade(spec: RoomSpec, o, d):
+def _hit_frame(spec: RoomSpec, o, d):
     t, surface, axis = _cast(spec, o, d)
     p = o.reshape(1, 3) + t[:, None] * d
     sign = -jnp.sign(jnp.take_along_axis(d, axis[:, None], axis=1))
     normal = jax.nn.one_hot(axis, 3, dtype=jnp.float32) * sign
-    albedo, emissive = _albedo(spec, surface, p, axis)
     # Lift the shadow-ray origin off the surface so that it does not hit its own box.
-    p_off = p + 1e-3 * normal
-    light = jnp.broadcast_to(spec.ambient, t.shape).astype(jnp.float32)
+    return t, surface, axis, p, normal, p + 1e-3 * normal
+
+
+def _light_vectors(spec: RoomSpec, p_off, k):
+    vec = jnp.asarray(spec.light_pos)[k].reshape(1, 3) - p_off
+    dist = jnp.sqrt(jnp.sum(vec * vec, axis=-1))
+    return vec / jnp.maximum(dist, 1e-6)[:, None], dist
+
+
+def _shadows(spec: RoomSpec, o, d):
+    """Shadow factors ``(N_LIGHTS, n)`` of the first hits along ``d``: 1 lit, 0 blocked."""
+    *_, p_off = _hit_frame(spec, o, d)
+    out = []
     for k in range(N_LIGHTS):
-        vec = spec.light_pos[k].reshape(1, 3) - p_off
-        dist = jnp.sqrt(jnp.sum(vec * vec, axis=-1))
-        to_light = vec / jnp.maximum(dist, 1e-6)[:, None]
+        to_light, dist = _light_vectors(spec, p_off, k)
+        out.append(_shadow(spec, p_off, to_light, dist))
+    return jnp.stack(out)
+
+
+def _shade(spec: RoomSpec, o, d, shadows):
+    """Colour ``(n, 3)`` of the first hits along ``d``, given their shadow factors."""
+    _, surface, axis, p, normal, p_off = _hit_frame(spec, o, d)
+    albedo, emissive = _albedo(spec, surface, p, axis)
+    light = jnp.broadcast_to(spec.ambient, surface.shape).astype(jnp.float32)
+    for k in range(N_LIGHTS):
+        to_light, dist = _light_vectors(spec, p_off, k)
         ndotl = jnp.maximum(jnp.sum(normal * to_light, axis=-1), 0.0)
         # Soft inverse-square falloff: finite at the light, ~1/d² far away.
         falloff = 1.0 / (1.0 + (dist / 2.5) ** 2)
-        lit = _shadow(spec, p_off, to_light, dist)
-        light = light + spec.light_intensity[k] * ndotl * falloff * (0.25 + 0.75 * lit)
+        light = light + spec.light_intensity[k] * ndotl * falloff * (0.25 + 0.75 * shadows[k])
     ao = _ambient_occlusion(spec, p, axis)
     color = albedo * (light * ao)[:, None]
-    color = jnp.where(emissive[:, None], albedo, color)
-    return color
+    return jnp.where(emissive[:, None], albedo, color)
 
 
 _JITTER = {
@@ -477,7 +495,10 @@ def render(
     ray = jnp.stack(
         jnp.broadcast_arrays(ce * jnp.cos(a), ce * jnp.sin(a), jnp.sin(e)), axis=-1
     )  # (S, h, w, 3)
-    color = _shade(spec, o, ray.reshape(-1, 3) @ R.T).reshape(samples, h, w, 3)
+    # Shadows come from the central ray only and are shared by its sub-rays: the
+    # shadow test is the costliest part of shading, and its edges need no anti-aliasing.
+    shadows = jnp.tile(_shadows(spec, o, d), (1, samples))
+    color = _shade(spec, o, ray.reshape(-1, 3) @ R.T, shadows).reshape(samples, h, w, 3)
     image = jnp.clip(jnp.mean(color, axis=0), 0.0, 1.0)
     return image.astype(jnp.float32), depth
 
@@ -847,6 +868,9 @@ def sample_room(
         m = _mean_depths(spec)
         if np.all((m > lo) & (m < hi)):
             return spec
+    logging.getLogger("jpanocal.data").warning(
+        "sample_room(%s): no room in the mean-depth band %s after %d tries", domain, (lo, hi), max_tries
+    )
     return spec
 
 
