@@ -475,7 +475,8 @@ def render(
     Depth is the exact Euclidean distance (metres) from the camera centre to the first
     surface along each pixel's central ray, in the panorama frame of
     :mod:`jpanocal.equirect` rotated into the world by the camera's ``R``. The image
-    averages ``samples`` (1 or 4) stratified sub-pixel rays (anti-aliasing). Pure JAX:
+    averages ``samples`` (1, or 4 on a stratified 2×2 sub-pixel pattern) rays per pixel
+    for anti-aliasing; the furniture shadows of a pixel come from its central ray. Pure JAX:
     jit it at the call site with ``static_argnames=("h", "w", "samples")``.
     """
     v.check_size(h, w)
@@ -786,8 +787,9 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
     scale = rng.uniform(0.25, 0.6, N_SURFACES).astype(f32)
     scale[4] = rng.uniform(0.3, 0.6)
     param = np.zeros((N_SURFACES, 4), f32)
-    param[:, 0] = np.where(rng.random(N_SURFACES) < 0.8, math.pi / 2 * 0, math.pi / 2)  # stripes
-    # Stripes on walls run vertically (phase along u) — the usual wallpaper.
+    # Stripe angle: mostly 0 (phase along u: vertical stripes on walls, the usual
+    # wallpaper), sometimes horizontal.
+    param[:, 0] = np.where(rng.random(N_SURFACES) < 0.8, 0.0, math.pi / 2)
     for s in range(4):
         ax = s // 2
         other = 1 - ax
