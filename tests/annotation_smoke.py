@@ -59,6 +59,29 @@ def smoke_poses():
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
 
 
+def smoke_stretch():
+    from jpanocal import stretch
+
+    stretch.stretch_image(np.asarray(IMAGE), 1.25)
+    stretch.stretch_depth(DEPTH, jnp.float32(0.64), parity=True)
+    jax.jit(stretch.stretch_depth)(np.asarray(DEPTH), jnp.float32(1.3))
+
+
+def smoke_warp():
+    from jpanocal import warp
+
+    R, t = np.eye(3, dtype=np.float32), np.asarray([0.1, 0.0, 0.0], np.float32)
+    warp.warp(np.asarray(IMAGE), np.asarray(DEPTH), R, t)
+    jax.jit(warp.warp, static_argnames=("mode",))(IMAGE, DEPTH, jnp.asarray(R), t, mode="zbuffer")
+
+
+def smoke_metrics():
+    from jpanocal import metrics
+
+    m = metrics.depth_metrics(DEPTH, np.asarray(DEPTH) * 1.1, mask=np.ones((H, W), bool))
+    metrics.aggregate([m, m], pooling="pixel")
+
+
 def smoke_synthetic():
     from jpanocal.data import synthetic as S
 
@@ -80,6 +103,9 @@ def smoke_augment():
     from jpanocal import augment
 
     key = jax.random.key(0)
+    augment.scene_scale(np.asarray(DEPTH), trigger="mean")
+    augment.synthesis_params(key, DEPTH)
+    jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
     augment.low_light(IMAGE)
     augment.white_balance(np.asarray(IMAGE))
     augment.gamma(IMAGE)
@@ -88,6 +114,44 @@ def smoke_augment():
         fn(key, IMAGE, backend="jax")
     for domain in ("source", "low_light", "salt_pepper", "rotation"):
         augment.apply_shift(key, IMAGE, domain)
+
+
+
+def smoke_neighbors():
+    from jpanocal import neighbors
+
+    pts = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (40, 3)), jnp.float32)
+    for method in ("blockwise", "kdtree"):
+        neighbors.knn(pts, pts[:30], 3, ref_mask=jnp.ones(30, bool), method=method)
+    neighbors.knn(np.asarray(pts), np.asarray(pts), 1)
+
+
+def smoke_normals():
+    from jpanocal import equirect, normals
+
+    pts = equirect.backproject(DEPTH)
+    normals.estimate_normals(pts.reshape(-1, 3), k=5, mask=jnp.ones(H * W, bool))
+    normals.grid_normals(pts)
+    normals.smallest_eigenvector(jnp.eye(3))
+
+
+def smoke_losses():
+    from jpanocal import equirect, losses
+
+    pts = equirect.backproject(DEPTH).reshape(-1, 3)
+    R, t = jnp.eye(3), jnp.zeros(3)
+    m = jnp.ones(H * W, bool)
+    losses.chamfer_loss(pts, R, t, pts, m, direction="symmetric")
+    losses.chamfer_terms(pts, R, t, pts, m, src_mask=m)
+    losses.normal_loss(pts, R, t, pts, m, k=5)
+    losses.normal_terms(pts, R, t, pts, m, k=5)
+    ks, active = losses.stretch_factors(DEPTH)
+    losses.stretch_loss(DEPTH, jnp.stack([DEPTH, DEPTH]), ks, active=active)
+    losses.flip_loss(DEPTH, DEPTH)
+    pm = losses.random_patch_mask(jax.random.key(0), H, W)
+    losses.mask_loss(DEPTH, DEPTH, pm)
+    losses.pseudo_label_loss(DEPTH, jnp.stack([DEPTH] * 4), jnp.arange(4))
+    losses.photometric_loss(IMAGE, IMAGE, pm)
 
 
 def main() -> int:
