@@ -21,6 +21,7 @@ MODULES = [
     "jpanocal.normals",
     "jpanocal.losses",
     "jpanocal.metrics",
+    "jpanocal.models.unet",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -55,6 +56,17 @@ def smoke_poses():
     poses.invert(R, t)
     poses.rotation_from_ypr(0.3, 0.1, -0.2)
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
+
+
+def smoke_unet():
+    from jpanocal.models import unet
+
+    x = jnp.zeros((2, 32, 64, 5))
+    unet.antialiased_max_pool(x)
+    unet.upsample_bilinear2x(x)
+    model = unet.create_model("tiny")
+    variables = unet.init_variables(model, jax.random.key(0), 32, 32)
+    model.apply(variables, jnp.zeros((1, 32, 32, 3)))
 
 
 def main() -> int:

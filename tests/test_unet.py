@@ -76,3 +76,22 @@ def test_batchnorm_modes(tiny):
     loss = lambda p: model.apply({**variables, "params": p}, x).sum()
     g = jax.jit(jax.grad(loss))(variables["params"])
     assert float(jnp.abs(g["enc4_0"]["bn"]["scale"]).sum()) > 0
+
+
+def test_fast_conv_is_a_drop_in_or_reports_its_absence(tiny):
+    import importlib.util
+
+    model, variables = tiny
+    fast = create_model("tiny", conv="fast")
+    x = jnp.asarray(np.random.default_rng(2).uniform(0, 1, (1, 32, 64, 3)), jnp.float32)
+    if importlib.util.find_spec("jpanocal.models.fastconv") is None:
+        with pytest.raises(ValueError, match="fastconv"):
+            fast.apply(variables, x)
+        return
+    # Same parameter tree, same numbers.
+    v_fast = init_variables(fast, jax.random.key(0))
+    same = jax.tree_util.tree_map(lambda a, b: a.shape == b.shape, v_fast, variables)
+    assert all(jax.tree_util.tree_leaves(same))
+    np.testing.assert_allclose(
+        jax.jit(fast.apply)(variables, x), jax.jit(model.apply)(variables, x), rtol=1e-5, atol=1e-5
+    )

@@ -11,14 +11,22 @@ buffer ``down.down{f}.filter`` of shape ``(f, 1, 3, 3)``. The decoder concatenat
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 
 class Upsample2d(nn.Module):
+    def __init__(self):
+        super().__init__()
+        # Held as a partial, as in the original: a whole-module pickle then holds
+        # functools.partial and torch.nn.functional.interpolate globals.
+        self.upsample = functools.partial(F.interpolate, scale_factor=2.0, mode="bilinear")
+
     def forward(self, x):
-        return F.interpolate(x, scale_factor=2.0, mode="bilinear")  # align_corners=False
+        return self.upsample(x)  # align_corners=False
 
 
 class AntialiasedMaxPool2d(nn.MaxPool2d):

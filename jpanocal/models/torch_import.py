@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import os
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -249,9 +250,12 @@ def load_torch_checkpoint(
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # noqa: BLE001 - anything beyond plain tensors: use the stand-ins
         try:
-            obj = torch.load(
-                path, map_location="cpu", weights_only=False, pickle_module=_restricted_pickle()
-            )
+            with warnings.catch_warnings():
+                # Legacy files compare module source code; stand-ins have none.
+                warnings.filterwarnings("ignore", message="Couldn't retrieve source code")
+                obj = torch.load(
+                    path, map_location="cpu", weights_only=False, pickle_module=_restricted_pickle()
+                )
         except Exception as err:
             raise ValueError(f"cannot read torch checkpoint {path}: {err}") from err
     return state_dict_to_variables(_extract_state_dict(obj, path), preset, strict=strict)

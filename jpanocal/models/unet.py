@@ -35,6 +35,7 @@ the unbiased one (a (n−1)/n factor, irrelevant at inference).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -241,7 +242,7 @@ def init_variables(model: UNet, key: Array, h: int = 64, w: int = 128) -> dict[s
 
 def count_params(params: Any) -> int:
     """Number of trainable scalars (torch's ``sum(p.numel() for p in model.parameters())``)."""
-    return int(sum(p.size for p in jax.tree_util.tree_leaves(params)))
+    return int(sum(math.prod(p.shape) for p in jax.tree_util.tree_leaves(params)))
 
 
 __all__ = [
