@@ -3,6 +3,7 @@
 Subcommands:
 
 * ``demo``: the geometry demo on a built-in box room; writes ``geometry_demo.png``.
+* ``synth``: render synthetic rooms of a domain to disk in the Stanford2D3D layout.
 * ``convert-weights IN.pth OUT/``: a torch Pano3D UNet checkpoint (state dict, dict with
   ``state_dict``, or pickled module) to an orbax checkpoint (needs ``jpanocal[torch]``).
 
@@ -21,6 +22,25 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     path = demo.geometry_demo(Path(args.out), h=args.height, w=args.width)
     print(f"wrote {path}")
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from jpanocal.data import synthetic
+
+    paths = synthetic.make_dataset(
+        Path(args.out),
+        args.domain,
+        args.rooms,
+        args.cameras,
+        args.height,
+        args.width,
+        args.seed,
+        area=args.area,
+        samples=args.samples,
+        progress=True,
+    )
+    print(f"wrote {len(paths)} panoramas of domain {args.domain!r} to {args.out}")
     return 0
 
 
@@ -51,6 +71,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
     p.set_defaults(func=_cmd_demo)
+    p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")
+    p.add_argument("--domain", default="source", help="source or one of the ten target domains")
+    p.add_argument("--rooms", type=int, default=10)
+    p.add_argument("--cameras", type=int, default=4, help="cameras per room")
+    p.add_argument("--height", type=int, default=256)
+    p.add_argument("--width", type=int, default=512)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--area", default="area_1", help="area folder name")
+    p.add_argument(
+        "--samples", type=int, default=4, choices=(1, 4), help="rays per pixel (anti-aliasing)"
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_synth)
     p = sub.add_parser("convert-weights", help="torch Pano3D UNet weights -> orbax checkpoint")
     p.add_argument("input", help="torch checkpoint (.pth)")
     p.add_argument("out", help="output checkpoint folder")
