@@ -128,7 +128,6 @@ def smoke_augment():
         augment.apply_shift(key, IMAGE, domain)
 
 
-
 def smoke_neighbors():
     from jpanocal import neighbors
 
