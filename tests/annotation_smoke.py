@@ -23,6 +23,7 @@ MODULES = [
     "jpanocal.metrics",
     "jpanocal.augment",
     "jpanocal.data.synthetic",
+    "jpanocal.models.unet",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -57,6 +58,17 @@ def smoke_poses():
     poses.invert(R, t)
     poses.rotation_from_ypr(0.3, 0.1, -0.2)
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
+
+
+def smoke_unet():
+    from jpanocal.models import unet
+
+    x = jnp.zeros((2, 32, 64, 5))
+    unet.antialiased_max_pool(x)
+    unet.upsample_bilinear2x(x)
+    model = unet.create_model("tiny")
+    variables = unet.init_variables(model, jax.random.key(0), 32, 32)
+    model.apply(variables, jnp.zeros((1, 32, 32, 3)))
 
 
 def smoke_stretch():
@@ -114,7 +126,6 @@ def smoke_augment():
         fn(key, IMAGE, backend="jax")
     for domain in ("source", "low_light", "salt_pepper", "rotation"):
         augment.apply_shift(key, IMAGE, domain)
-
 
 
 def smoke_neighbors():
