@@ -113,11 +113,11 @@ def main():
     tgt = src @ R.T + t0 + 0.01 * jnp.asarray(rng.normal(size=src.shape), jnp.float32)
     mask = jnp.ones(src.shape[0], bool)
 
-    def total(s):
-        return losses.chamfer_loss(s, R, t0, tgt, mask) + losses.normal_loss(s, R, t0, tgt, mask)
+    def total(s, q, m):
+        return losses.chamfer_loss(s, R, t0, q, m) + losses.normal_loss(s, R, t0, q, m)
 
     vg = jax.jit(jax.value_and_grad(total))
-    s = _median(lambda: jax.block_until_ready(vg(src)), reps)
+    s = _median(lambda: jax.block_until_ready(vg(src, tgt, mask)), reps)
     print(
         f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto: {s:.3f} s (median)"
     )

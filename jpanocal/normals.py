@@ -54,6 +54,27 @@ def _safe_normalize(x):
     return jnp.where(ok, x * lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def _det3(M):
+    # Explicit cofactor expansion: jnp.linalg.det is a batched LU on CPU, ~50× slower here.
+    return (
+        M[..., 0, 0] * (M[..., 1, 1] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 1])
+        - M[..., 0, 1] * (M[..., 1, 0] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 0])
+        + M[..., 0, 2] * (M[..., 1, 0] * M[..., 2, 1] - M[..., 1, 1] * M[..., 2, 0])
+    )
+
+
+def _solve3(G, b):
+    # Cramer's rule via the adjugate (G is symmetric positive definite here), instead
+    # of a batched LU solve.
+    r0, r1, r2 = G[..., 0, :], G[..., 1, :], G[..., 2, :]
+    adj = jnp.stack([_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)], axis=-1)
+    det = jnp.sum(r0 * _cross(r1, r2), axis=-1, keepdims=True)
+    # A zero covariance (all neighbours coincide) has no normal to differentiate: 0.
+    ok = jnp.abs(det) > 1e-30
+    x = jnp.einsum("...ij,...j->...i", adj, b) / jnp.where(ok, det, 1.0)
+    return jnp.where(ok, x, 0.0)  # ok depends on primals only: the JVP stays linear
+
+
 def _eig_min_forward(C):
     """Smallest eigenvalue and a unit eigenvector of symmetric ``(..., 3, 3)`` matrices."""
     tr = C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2]
@@ -65,7 +86,7 @@ def _eig_min_forward(C):
     p = jnp.sqrt(jnp.maximum(p2 / 6, 0.0))
     eye = jnp.broadcast_to(jnp.eye(3, dtype=C.dtype), C.shape)
     B = (A - q[..., None, None] * eye) / jnp.maximum(p, _TINY)[..., None, None]
-    r = jnp.clip(jnp.linalg.det(B) / 2, -1.0, 1.0)
+    r = jnp.clip(_det3(B) / 2, -1.0, 1.0)
     phi = jnp.arccos(r) / 3
     lam = q + 2 * p * jnp.cos(phi + 2 * np.pi / 3)
     M = A - lam[..., None, None] * eye
@@ -105,7 +126,7 @@ def _smallest_eigenvector_jvp(primals, tangents):
     G = C - lam[..., None, None] * eye + tr * vvT + 1e-6 * tr * eye
     rhs = jnp.einsum("...ij,...j->...i", dC, vec)
     rhs = rhs - jnp.sum(rhs * vec, -1, keepdims=True) * vec
-    dv = -jnp.linalg.solve(G, rhs[..., None])[..., 0]
+    dv = -_solve3(G / tr, rhs / tr[..., 0])  # scaled to O(1) entries before the 3×3 solve
     dv = dv - jnp.sum(dv * vec, -1, keepdims=True) * vec
     return vec, dv
 

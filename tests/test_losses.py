@@ -54,13 +54,14 @@ def test_normal_loss_matches_oracle():
     d, idx = oracles.knn_brute(moved, TGT, 15, TMASK)
     res = np.abs(np.einsum("nd,nkd->nk", n, TGT[idx] - moved[:, None]))
     want = res[d[:, 0] < 0.5].mean()  # mean over kept (p, j); sign of n irrelevant under |.|
-    np.testing.assert_allclose(float(losses.normal_loss(SRC, R, T, TGT, TMASK)), want, rtol=1e-4)
+    got = jax.jit(lambda s: losses.normal_loss(s, R, T, TGT, TMASK))(SRC)
+    np.testing.assert_allclose(float(got), want, rtol=1e-4)
 
 
 def test_terms_and_masks():
     v, m = losses.chamfer_terms(SRC, R, T, TGT, TMASK, src_mask=np.arange(300) < 100)
     assert v.shape == (300,) and m.dtype == jnp.bool_ and not np.asarray(m)[100:].any()
-    v, m = losses.normal_terms(SRC, R, T, TGT, TMASK, k=5)
+    v, m = jax.jit(lambda s: losses.normal_terms(s, R, T, TGT, TMASK, k=5))(SRC)
     assert v.shape == (300, 5) and m.shape == (300, 5)
 
 
@@ -80,7 +81,7 @@ EMPTY = np.zeros(300, bool)
     ids=["chamfer-tgt", "chamfer-src", "chamfer-gate", "normal-tgt", "normal-src", "chamfer-sym"],
 )
 def test_point_losses_empty_mask_zero_with_zero_grad(fn):
-    val, g = jax.value_and_grad(fn)(SRC)
+    val, g = jax.jit(jax.value_and_grad(fn))(SRC)
     assert float(val) == 0.0
     assert np.all(np.asarray(g) == 0)
 
@@ -103,7 +104,8 @@ def test_point_loss_gradients_finite_with_nan_points():
 def test_vmap_equals_loop():
     srcs = np.stack([SRC, SRC[::-1], SRC * 0.9])
     f = lambda s: losses.chamfer_loss(s, R, T, TGT, TMASK) + losses.normal_loss(s, R, T, TGT, TMASK)
-    batched = np.asarray(jax.vmap(f)(srcs))
+    f = jax.jit(f)
+    batched = np.asarray(jax.jit(jax.vmap(f))(srcs))
     np.testing.assert_allclose(batched, [float(f(s)) for s in srcs], rtol=1e-5)
 
 

@@ -36,7 +36,7 @@ def test_padding_when_fewer_valid_refs_than_k(method):
     q, r = _cloud(10, 0), _cloud(20, 1)
     mask = np.zeros(20, bool)
     mask[[3, 7]] = True
-    d, idx = knn(q, r, 5, ref_mask=mask, method=method)
+    d, idx = jax.jit(lambda q, r, mk: knn(q, r, 5, ref_mask=mk, method=method))(q, r, mask)
     idx, d = np.asarray(idx), np.asarray(d)
     assert set(np.unique(idx[:, :2])) <= {3, 7}
     assert (idx[:, 2:] == -1).all() and np.isinf(d[:, 2:]).all()
@@ -48,7 +48,7 @@ def test_nan_points_never_neighbours(method):
     q, r = _cloud(50, 0), _cloud(80, 1)
     r[::3] = np.nan
     q[5] = np.nan
-    d, idx = knn(q, r, 4, method=method)
+    d, idx = jax.jit(lambda q, r: knn(q, r, 4, method=method))(q, r)
     idx = np.asarray(idx)
     assert not np.isin(idx, np.arange(0, 80, 3)).any()
     assert (idx[5] == -1).all() and np.isinf(np.asarray(d)[5]).all()
@@ -68,11 +68,12 @@ def test_gradient_matches_finite_differences(method):
     u /= np.linalg.norm(u, axis=-1, keepdims=True)
     r = np.concatenate([q + s * u[i] for i, s in enumerate((0.1, 0.2, 0.3))]).astype(np.float32)
 
+    @jax.jit
     def f(q, r):
         d, _ = knn(q, r, 3, method=method)
         return jnp.sum(d * jnp.arange(1.0, 4.0)[None, :])
 
-    gq, gr = jax.grad(f, argnums=(0, 1))(q, r)
+    gq, gr = jax.jit(jax.grad(f, argnums=(0, 1)))(q, r)
     for g, x, which in ((gq, q, 0), (gr, r, 1)):
         dirn = rng.normal(size=x.shape).astype(np.float32)
         eps = 1e-3
@@ -93,7 +94,7 @@ def test_padding_and_nan_give_zero_gradient(method):
     f = lambda q, r: jnp.sum(
         jnp.where(jnp.isfinite(d := knn(q, r, 4, ref_mask=mask, method=method)[0]), d, 0.0)
     )
-    gq, gr = jax.grad(f, argnums=(0, 1))(q, r)
+    gq, gr = jax.jit(jax.grad(f, argnums=(0, 1)))(q, r)
     assert np.all(np.isfinite(np.asarray(gq))) and np.all(np.isfinite(np.asarray(gr)))
     assert np.all(np.asarray(gr)[2:] == 0)
 
@@ -102,9 +103,10 @@ def test_padding_and_nan_give_zero_gradient(method):
 def test_vmap_equals_loop(method):
     qs = np.stack([_cloud(30, i) for i in range(3)])
     rs = np.stack([_cloud(50, 10 + i) for i in range(3)])
-    d, idx = jax.vmap(lambda q, r: knn(q, r, 2, method=method))(qs, rs)
+    f = jax.jit(lambda q, r: knn(q, r, 2, method=method))
+    d, idx = jax.jit(jax.vmap(f))(qs, rs)
     for i in range(3):
-        di, ii = knn(qs[i], rs[i], 2, method=method)
+        di, ii = f(qs[i], rs[i])
         np.testing.assert_array_equal(np.asarray(idx[i]), np.asarray(ii))
         np.testing.assert_allclose(np.asarray(d[i]), np.asarray(di), rtol=1e-6)
 

@@ -16,7 +16,7 @@ def test_smallest_eigenvector_matches_eigh():
     a = rng.normal(size=(500, 3, 3))
     c = (a @ a.transpose(0, 2, 1)).astype(np.float32)
     ref = np.linalg.eigh(c.astype(np.float64))[1][..., 0]
-    got = np.asarray(normals.smallest_eigenvector(jnp.asarray(c)))
+    got = np.asarray(jax.jit(normals.smallest_eigenvector)(jnp.asarray(c)))
     assert np.abs(np.sum(got * ref, -1)).min() > 0.9999
 
 
@@ -25,8 +25,8 @@ def test_smallest_eigenvector_matches_eigh():
 )
 def test_degenerate_covariances_are_finite(c):
     c = jnp.asarray(c, jnp.float32)
-    v = normals.smallest_eigenvector(c)
-    jac = jax.jacfwd(normals.smallest_eigenvector)(c)
+    v = jax.jit(normals.smallest_eigenvector)(c)
+    jac = jax.jit(jax.jacfwd(normals.smallest_eigenvector))(c)
     assert np.isfinite(np.asarray(v)).all() and np.isfinite(np.asarray(jac)).all()
     assert abs(float(jnp.linalg.norm(v)) - 1) < 1e-5
 
@@ -44,7 +44,7 @@ def test_sign_rule_points_to_the_neighbour_majority():
     rng = np.random.default_rng(2)
     p = rng.uniform(-1, 1, (300, 3)).astype(np.float32)
     p[:, 2] = 0.2 * p[:, 0] ** 2  # convex upwards: most neighbours lie above the tangent plane
-    n = np.asarray(normals.estimate_normals(p, k=15))
+    n = np.asarray(jax.jit(normals.estimate_normals)(p))
     _, idx = oracles.knn_brute(p, p, 15)
     s = oracles.pca_normals(p, 15)
     n_pos = (np.einsum("nd,nkd->nk", s, p[idx] - p[:, None]) > 0).sum(1)
@@ -60,10 +60,10 @@ def test_masked_points_are_excluded_and_get_zero():
     p[:20] = [0.0, 0.0, 5.0]  # masked outliers would tilt the plane
     mask = np.ones(200, bool)
     mask[:20] = False
-    n = np.asarray(normals.estimate_normals(p, mask=mask))
+    n = np.asarray(jax.jit(lambda x, m: normals.estimate_normals(x, mask=m))(p, mask))
     assert (n[:20] == 0).all()
     assert np.abs(n[20:, 2]).min() > 0.9999
-    g = jax.grad(lambda x: jnp.sum(normals.estimate_normals(x, mask=jnp.asarray(mask)) ** 3))(p)
+    g = jax.jit(jax.grad(lambda x: jnp.sum(normals.estimate_normals(x, mask=jnp.asarray(mask)) ** 3)))(p)
     assert np.isfinite(np.asarray(g)).all()
 
 
@@ -80,8 +80,8 @@ def test_vmap_equals_loop():
 def test_grid_normals_agree_on_walls_and_differ_at_edges():
     depth = demo.box_room_depth(64, 128)
     pts = equirect.backproject(depth)
-    g = np.asarray(normals.grid_normals(pts))
-    kn = np.asarray(normals.estimate_normals(pts.reshape(-1, 3), k=15)).reshape(64, 128, 3)
+    g = np.asarray(jax.jit(normals.grid_normals)(pts))
+    kn = np.asarray(jax.jit(normals.estimate_normals)(pts.reshape(-1, 3))).reshape(64, 128, 3)
     # Which wall each pixel sees: the axis whose exit distance is the minimum.
     p = np.asarray(pts)
     lo, hi = np.array([-2.0, -1.5, -1.2]), np.array([3.0, 2.5, 1.4])
