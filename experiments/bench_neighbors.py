@@ -45,6 +45,7 @@ def _median(fn, reps):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--loss-only", action="store_true", help="only the value_and_grad timing")
     args = ap.parse_args()
     import torch
     from scipy.spatial import cKDTree
@@ -52,7 +53,7 @@ def main():
     from jpanocal import demo, equirect, losses, neighbors, poses
 
     torch.set_num_threads(2)
-    sizes = [4096] if args.quick else [16384, 65536, 131072]
+    sizes = [] if args.loss_only else [4096] if args.quick else [16384, 65536, 131072]
     ks = [1, 15]
     reps = 1 if args.quick else 3
     rng = np.random.default_rng(0)
