@@ -146,7 +146,8 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     out = np.full((query.shape[0], k), -1, np.int32)
     if valid.size == 0 or query.shape[0] == 0:
         return out
-    tree = cKDTree(np.asarray(ref, np.float64)[valid])
+    # Unbalanced, non-compact build: 2× faster to build here, same exact queries.
+    tree = cKDTree(np.asarray(ref, np.float64)[valid], balanced_tree=False, compact_nodes=False)
     q_ok = np.all(np.isfinite(query), axis=-1)
     _, j = tree.query(np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
     j = np.asarray(j).reshape(query.shape[0], k)
