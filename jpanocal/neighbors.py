@@ -23,7 +23,8 @@ contract:
 
 * ``method="kdtree"``: SciPy's ``cKDTree`` through :func:`jax.pure_callback`
   (``vmap_method="sequential"``), so it works under ``jit``, ``vmap`` and
-  ``grad``. About 30× faster than blockwise on CPU at 131k points.
+  ``grad``. About 16× faster than blockwise on this 2-core CPU at 131k points
+  (BENCHMARKS.md, contended run).
 
 * ``method="auto"``: kdtree on the CPU backend, blockwise on accelerators.
 

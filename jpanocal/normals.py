@@ -14,7 +14,8 @@ so that it points towards the majority of its neighbours.
 
 The smallest eigenpair is computed in closed form (trigonometric eigenvalues of a
 symmetric 3×3 matrix, eigenvector from the largest cross product of the rows of
-``C − λ I``), about 20× faster than a batched ``eigh`` on CPU. Its derivative is a
+``C − λ I``) instead of a batched LAPACK ``eigh`` (0.10 s for 131k matrices on this
+CPU; the closed form is a handful of fused elementwise ops). Its derivative is a
 custom JVP, ``dv = −(C − λI)⁺ dC v``, with the pseudo-inverse regularised so that
 degenerate (colinear or isotropic) neighbourhoods give finite gradients rather than
 the ``1/(λ₀ − λ₁)`` blow-up of ``eigh``'s.
