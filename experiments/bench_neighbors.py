@@ -45,6 +45,7 @@ def _median(fn, reps):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--loss-only", action="store_true", help="only the value_and_grad timing")
     args = ap.parse_args()
     import torch
     from scipy.spatial import cKDTree
@@ -52,7 +53,7 @@ def main():
     from jpanocal import demo, equirect, losses, neighbors, poses
 
     torch.set_num_threads(2)
-    sizes = [4096] if args.quick else [16384, 65536, 131072]
+    sizes = [] if args.loss_only else [4096] if args.quick else [16384, 65536, 131072]
     ks = [1, 15]
     reps = 1 if args.quick else 3
     rng = np.random.default_rng(0)
@@ -113,11 +114,11 @@ def main():
     tgt = src @ R.T + t0 + 0.01 * jnp.asarray(rng.normal(size=src.shape), jnp.float32)
     mask = jnp.ones(src.shape[0], bool)
 
-    def total(s):
-        return losses.chamfer_loss(s, R, t0, tgt, mask) + losses.normal_loss(s, R, t0, tgt, mask)
+    def total(s, q, m):
+        return losses.chamfer_loss(s, R, t0, q, m) + losses.normal_loss(s, R, t0, q, m)
 
     vg = jax.jit(jax.value_and_grad(total))
-    s = _median(lambda: jax.block_until_ready(vg(src)), reps)
+    s = _median(lambda: jax.block_until_ready(vg(src, tgt, mask)), reps)
     print(
         f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto: {s:.3f} s (median)"
     )
