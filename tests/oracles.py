@@ -155,6 +155,7 @@ def depth_metrics(pred, gt, mask=None, min_depth=0.1, max_depth=10.0, quirk=Fals
         "count": int(valid.sum()),
     }
 
+
 def box_entry_depth(dirs: np.ndarray, lo, hi, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Entry distance into the box ``[lo, hi]`` (origin outside) along ``dirs``; ``inf`` if missed.
 
@@ -193,3 +194,19 @@ def zbuffer_depth(points: np.ndarray, h: int, w: int) -> np.ndarray:
             best[r, c] = rng
             depth[r, c] = rng
     return depth
+
+
+def conv2d_weight_grad(x: np.ndarray, g: np.ndarray, kh: int, kw: int, pads) -> np.ndarray:
+    """float64 weight gradient of a stride-1 NHWC/HWIO conv, by the definition.
+
+    ``dW[i, j, c, o] = Σ_{n,y,x} x_pad[n, y+i, x+j, c] · g[n, y, x, o]``.
+    """
+    x = np.asarray(x, np.float64)
+    g = np.asarray(g, np.float64)
+    xp = np.pad(x, ((0, 0), tuple(pads[0]), tuple(pads[1]), (0, 0)))
+    _, ho, wo, _ = g.shape
+    dw = np.zeros((kh, kw, x.shape[-1], g.shape[-1]))
+    for i in range(kh):
+        for j in range(kw):
+            dw[i, j] = np.einsum("nyxc,nyxo->co", xp[:, i : i + ho, j : j + wo], g)
+    return dw

@@ -1,0 +1,227 @@
+"""A drop-in for ``flax.linen.Conv`` (stride 1) with a faster weight gradient on XLA:CPU.
+
+Why: on XLA:CPU the forward convolution and the input gradient run at GEMM speed, but the
+weight gradient of a 3×3 convolution at high resolution is lowered to a "huge-kernel"
+convolution (the kernel is the ``H×W`` output cotangent) that runs several times slower
+(DESIGN.md §5; issue 5 measured ~24 GFLOP/s against ~180 GFLOP/s forward). For the Pano3D
+UNet at 256×512 this makes a training step 2.5–5× slower than torch.
+
+What: ``conv2d`` is a ``jax.custom_vjp`` convolution (NHWC input, HWIO kernel, stride 1,
+explicit zero padding). Its backward pass computes
+
+* the input gradient with XLA's own transposed convolution (already fast), and
+* the weight gradient as an im2col contraction: the ``kh·kw`` shifted views of the padded
+  input are concatenated along channels into ``cols (N·H·W, kh·kw·C_in)`` and contracted
+  with the cotangent ``g (N·H·W, C_out)`` over the pixels, ``dW = colsᵀ g``. The pixel
+  axis is split into ``P`` chunks and contracted as a batched ``dot_general`` followed by a
+  sum over chunks: one GEMM with a 10⁵–10⁶-long contraction and only 32–64 output rows
+  is memory-bound and poorly parallelised on XLA:CPU, while ``P`` chunks of a few thousand
+  rows run near GEMM speed.
+
+The numbers are those of ``jax.grad`` through ``lax.conv_general_dilated`` up to float32
+summation order (``tests/test_fastconv.py`` checks 1e-5 relative). The transient memory of
+the weight gradient is ``kh·kw`` times the layer input (about 600 MB for the first Pano3D
+level at B=4, 256×512).
+
+``FastConv`` has the same parameters as ``nn.Conv`` (``kernel`` HWIO, ``bias``), the same
+initialisers and the same call convention, so checkpoints and the torch weight bridge are
+unaffected by the choice.
+
+``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Float
+
+__all__ = ["CPU_XLA_FLAGS", "FastConv", "configure_cpu", "conv2d", "weight_grad"]
+
+_DIMS = ("NHWC", "HWIO", "NHWC")
+# Rows per chunk of the weight-gradient contraction: long enough for GEMM efficiency, short
+# enough that the chunked GEMMs parallelise over both cores (measured on the 2-core Xeon).
+_CHUNK_ROWS = 4096
+_MAX_CHUNKS = 64
+
+Pads = tuple[tuple[int, int], tuple[int, int]]
+
+
+def _conv(x: Array, kernel: Array, pads: Pads) -> Array:
+    return lax.conv_general_dilated(x, kernel, (1, 1), pads, dimension_numbers=_DIMS)
+
+
+def _num_chunks(rows: int) -> int:
+    """Largest power of two ``P ≤ _MAX_CHUNKS`` dividing ``rows`` with ``rows/P ≥ _CHUNK_ROWS``."""
+    p = 1
+    while p * 2 <= _MAX_CHUNKS and rows % (p * 2) == 0 and rows // (p * 2) >= _CHUNK_ROWS:
+        p *= 2
+    return p
+
+
+def weight_grad(
+    x: Float[Array, "n h w ci"],
+    g: Float[Array, "n ho wo co"],
+    kernel_size: tuple[int, int],
+    pads: Pads,
+) -> Float[Array, "kh kw ci co"]:
+    """Weight gradient of a stride-1 NHWC/HWIO convolution as a chunked im2col GEMM.
+
+    ``dW[i, j, c, o] = Σ_{n,y,x} x_pad[n, y+i, x+j, c] · g[n, y, x, o]``.
+    """
+    kh, kw = kernel_size
+    n, ho, wo, co = g.shape
+    ci = x.shape[-1]
+    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    if (kh, kw) == (1, 1):
+        cols = xp
+    else:
+        # Channel order (i, j, c) matches the HWIO kernel flattened over (kh, kw, ci).
+        cols = jnp.concatenate(
+            [xp[:, i : i + ho, j : j + wo, :] for i in range(kh) for j in range(kw)], axis=-1
+        )
+    rows = n * ho * wo
+    p = _num_chunks(rows)
+    cols = cols.reshape(p, rows // p, kh * kw * ci)
+    gm = g.reshape(p, rows // p, co)
+    partial = lax.dot_general(cols, gm, (((1,), (1,)), ((0,), (0,))))  # (p, kh·kw·ci, co)
+    return partial.sum(axis=0).reshape(kh, kw, ci, co)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv2d(x: Array, kernel: Array, pads: Pads) -> Array:
+    return _conv(x, kernel, pads)
+
+
+def _conv2d_fwd(x, kernel, pads):
+    return _conv(x, kernel, pads), (x, kernel)
+
+
+def _conv2d_bwd(pads, res, g):
+    x, kernel = res
+    # Input gradient: XLA's transposed convolution (fast on CPU); the forward that jax.vjp
+    # traces here is dead code and is removed by XLA.
+    _, vjp_x = jax.vjp(lambda x_: _conv(x_, kernel, pads), x)
+    (dx,) = vjp_x(g)
+    dw = weight_grad(x, g, kernel.shape[:2], pads).astype(kernel.dtype)
+    return dx, dw
+
+
+_conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+def _normalise_padding(padding: Any, kernel_size: tuple[int, int]) -> Pads:
+    if isinstance(padding, str):
+        if padding.upper() == "VALID":
+            return ((0, 0), (0, 0))
+        if padding.upper() == "SAME":
+            return tuple(((k - 1) // 2, k - 1 - (k - 1) // 2) for k in kernel_size)  # type: ignore[return-value]
+        raise ValueError(f"expected padding 'SAME', 'VALID', an int or pairs, got {padding!r}")
+    if isinstance(padding, int):
+        padding = ((padding, padding), (padding, padding))
+    pairs = tuple(
+        tuple(int(v) for v in p) if isinstance(p, Sequence) else (int(p), int(p)) for p in padding
+    )
+    if len(pairs) != 2 or any(len(p) != 2 for p in pairs):
+        raise ValueError(f"expected padding as two (low, high) pairs, got {padding!r}")
+    if any(v < 0 for p in pairs for v in p):
+        raise ValueError(f"expected non-negative padding, got {padding!r}")
+    return pairs  # type: ignore[return-value]
+
+
+def conv2d(
+    x: Float[Array, "n h w ci"],
+    kernel: Float[Array, "kh kw ci co"],
+    *,
+    padding: Any = "SAME",
+) -> Float[Array, "n ho wo co"]:
+    """Stride-1 convolution, NHWC input and HWIO kernel, with the fast weight gradient.
+
+    Args:
+      x: (n, h, w, ci) input.
+      kernel: (kh, kw, ci, co) kernel (flax/HWIO layout).
+      padding: ``"SAME"``, ``"VALID"``, an int, or ``((top, bottom), (left, right))``
+        zero padding, as in ``flax.linen.Conv``.
+
+    Returns:
+      (n, ho, wo, co); forward values are exactly those of ``lax.conv_general_dilated``.
+    """
+    if x.ndim != 4:
+        raise ValueError(f"expected x of shape (n, h, w, ci), got {tuple(x.shape)}")
+    if kernel.ndim != 4 or kernel.shape[2] != x.shape[-1]:
+        raise ValueError(
+            f"expected kernel of shape (kh, kw, {x.shape[-1]}, co), got {tuple(kernel.shape)}"
+        )
+    pads = _normalise_padding(padding, tuple(kernel.shape[:2]))
+    return _conv2d(x, kernel, pads)
+
+
+class FastConv(nn.Module):
+    """``nn.Conv`` (stride 1, no dilation, no groups) with the im2col weight gradient.
+
+    Same parameters (``kernel`` (kh, kw, ci, features) HWIO, ``bias`` (features,)), same
+    default initialisers, same call: ``x (..., h, w, ci) -> (..., ho, wo, features)``.
+    """
+
+    features: int
+    kernel_size: Sequence[int] = (3, 3)
+    padding: Any = "SAME"
+    use_bias: bool = True
+    dtype: Any = None
+    param_dtype: Any = jnp.float32
+    kernel_init: Any = nn.initializers.lecun_normal()
+    bias_init: Any = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "... h w ci"]) -> Float[Array, "... ho wo co"]:
+        if x.ndim < 3:
+            raise ValueError(f"expected x of shape (..., h, w, ci), got {tuple(x.shape)}")
+        ks = tuple(int(k) for k in self.kernel_size)
+        if len(ks) != 2:
+            raise ValueError(f"expected a 2-d kernel_size, got {self.kernel_size!r}")
+        kernel = self.param(
+            "kernel", self.kernel_init, (*ks, x.shape[-1], self.features), self.param_dtype
+        )
+        bias = (
+            self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+            if self.use_bias
+            else None
+        )
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        lead = x.shape[:-3]
+        y = conv2d(x.reshape((-1, *x.shape[-3:])), kernel, padding=self.padding)
+        y = y.reshape((*lead, *y.shape[1:]))
+        if bias is not None:
+            y = y + bias.reshape((1,) * (y.ndim - 1) + (-1,))
+        return y
+
+
+# XLA:CPU flags that configure_cpu() adds; see BENCHMARKS.md "UNet training on CPU".
+CPU_XLA_FLAGS: tuple[str, ...] = ()
+
+
+def configure_cpu(flags: Sequence[str] | None = None) -> str:
+    """Opt-in: append XLA:CPU flags to ``XLA_FLAGS`` before JAX initialises its backend.
+
+    Must be called before the first JAX computation (XLA reads ``XLA_FLAGS`` once); raises
+    ``RuntimeError`` otherwise. Returns the resulting ``XLA_FLAGS``. Never called at import.
+    """
+    flags = CPU_XLA_FLAGS if flags is None else tuple(flags)
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "configure_cpu() must run before the first JAX computation (XLA_FLAGS is read once)"
+        )
+    current = os.environ.get("XLA_FLAGS", "").split()
+    names = {f.split("=")[0] for f in current}
+    current += [f for f in flags if f.split("=")[0] not in names]
+    os.environ["XLA_FLAGS"] = " ".join(current)
+    return os.environ["XLA_FLAGS"]
