@@ -22,6 +22,7 @@ MODULES = [
     "jpanocal.losses",
     "jpanocal.metrics",
     "jpanocal.augment",
+    "jpanocal.models.fastconv",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -90,6 +91,18 @@ def smoke_augment():
     augment.scene_scale(np.asarray(DEPTH), trigger="mean")
     augment.synthesis_params(key, DEPTH)
     jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
+
+
+def smoke_fastconv():
+    from jpanocal.models import fastconv
+
+    x = jnp.ones((2, H, W, 3), jnp.float32)
+    k = jnp.ones((3, 3, 3, 4), jnp.float32)
+    y = fastconv.conv2d(x, k, padding="SAME")
+    fastconv.weight_grad(x, y, (3, 3), ((1, 1), (1, 1)))
+    jax.grad(lambda k_: fastconv.conv2d(x, k_).sum())(k)
+    m = fastconv.FastConv(4)
+    m.apply(m.init(jax.random.key(0), x), x)
 
 
 def main() -> int:
