@@ -104,7 +104,7 @@ def test_chunked_contraction_is_used_and_exact():
 
 def test_vmap_over_samples_equals_loop(maybe_jit):
     fast = FastConv(6, (3, 3), padding=((1, 1), (1, 1)))
-    xs = _data((3, 1, 16, 32, 4), seed=6)
+    xs = _data((3, 1, 8, 16, 4), seed=6)
     v = fast.init(jax.random.key(7), xs[0])
     grad = jax.grad(_loss(fast), argnums=(0, 1))
     batched = maybe_jit(jax.vmap(grad, in_axes=(None, 0)))(v, xs)
@@ -135,23 +135,26 @@ def test_grad_of_vmapped_loss_equals_default_path(maybe_jit):
 
 def test_unbatched_and_extra_leading_dims():
     fast = FastConv(3, (3, 3))
-    x = _data((2, 2, 8, 16, 4), seed=10)
+    x = _data((2, 2, 4, 8, 4), seed=10)
     v = fast.init(jax.random.key(0), x)
     y = fast.apply(v, x)
-    assert y.shape == (2, 2, 8, 16, 3)
+    assert y.shape == (2, 2, 4, 8, 3)
     np.testing.assert_allclose(fast.apply(v, x[1, 0]), y[1, 0], rtol=1e-6, atol=1e-6)
 
 
 def test_unet_fast_conv_matches_default():
     from jpanocal.models.unet import create_model, init_variables
 
-    default = create_model("tiny")
-    fast = create_model("tiny", conv="fast")
+    # Two levels of the tiny preset keep the two UNet-gradient compilations short.
+    default = create_model("tiny", features=(4, 8), bottleneck=8)
+    fast = create_model("tiny", features=(4, 8), bottleneck=8, conv="fast")
     v = init_variables(default, jax.random.key(0), 32, 64)
     v_fast = init_variables(fast, jax.random.key(0), 32, 64)
     assert jax.tree.structure(v) == jax.tree.structure(v_fast)
     x = jax.random.uniform(jax.random.key(1), (2, 32, 64, 3))
-    np.testing.assert_allclose(fast.apply(v, x), default.apply(v, x), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        jax.jit(fast.apply)(v, x), jax.jit(default.apply)(v, x), rtol=1e-5, atol=1e-6
+    )
 
     def loss(model):
         return lambda p: jnp.mean(
