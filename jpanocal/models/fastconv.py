@@ -47,7 +47,8 @@ __all__ = ["CPU_XLA_FLAGS", "FastConv", "configure_cpu", "conv2d", "weight_grad"
 
 _DIMS = ("NHWC", "HWIO", "NHWC")
 # Rows per chunk of the weight-gradient contraction: long enough for GEMM efficiency, short
-# enough that the chunked GEMMs parallelise over both cores (measured on the 2-core Xeon).
+# enough that the chunked GEMMs parallelise over both cores (GEMM shape sweeps on the
+# shared 2-core Xeon, noisy: 4096-row chunks were the fastest of 2..32 chunks at 64 channels).
 _CHUNK_ROWS = 4096
 _MAX_CHUNKS = 64
 
@@ -91,8 +92,8 @@ def weight_grad(
     p = _num_chunks(rows)
     cols = cols.reshape(p, rows // p, kh * kw * ci)
     gm = g.reshape(p, rows // p, co)
-    partial = lax.dot_general(cols, gm, (((1,), (1,)), ((0,), (0,))))  # (p, kh·kw·ci, co)
-    return partial.sum(axis=0).reshape(kh, kw, ci, co)
+    per_chunk = lax.dot_general(cols, gm, (((1,), (1,)), ((0,), (0,))))  # (p, kh·kw·ci, co)
+    return per_chunk.sum(axis=0).reshape(kh, kw, ci, co)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
