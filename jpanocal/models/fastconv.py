@@ -27,6 +27,12 @@ level at B=4, 256×512).
 initialisers and the same call convention, so checkpoints and the torch weight bridge are
 unaffected by the choice.
 
+**Status (measured, BENCHMARKS.md "UNet training on CPU").** At the layer level the
+im2col weight gradient beats XLA's (one 3×3 conv, B=4, 256×512, 32→32: ~340–390 ms vs
+640 ms), but in the whole Pano3D UNet at B=4, 256×512 the Adam step was *slower* with
+``FastConv`` (15.2 s) than with ``nn.Conv`` (12.0 s); torch channels_last took 5.2 s.
+Keep ``conv="default"`` until this is resolved.
+
 ``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import.
 """
 
@@ -204,7 +210,10 @@ class FastConv(nn.Module):
         return y
 
 
-# XLA:CPU flags that configure_cpu() adds; see BENCHMARKS.md "UNet training on CPU".
+# XLA:CPU flags that configure_cpu() adds. Empty: no flag was shown to help. Candidates seen
+# in this jaxlib (--xla_cpu_use_xnnpack, --xla_cpu_use_onednn,
+# --xla_cpu_experimental_onednn_custom_call) were tried on one conv layer under heavy load
+# and gave no reliable gain.
 CPU_XLA_FLAGS: tuple[str, ...] = ()
 
 
