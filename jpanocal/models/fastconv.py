@@ -210,10 +210,10 @@ class FastConv(nn.Module):
         return y
 
 
-# XLA:CPU flags that configure_cpu() adds. Empty: no flag was shown to help. Candidates seen
-# in this jaxlib (--xla_cpu_use_xnnpack, --xla_cpu_use_onednn,
-# --xla_cpu_experimental_onednn_custom_call) were tried on one conv layer under heavy load
-# and gave no reliable gain.
+# XLA:CPU flags that configure_cpu() adds. Empty: no flag has been measured in the full UNet.
+# On one 3×3 conv layer under heavy load, --xla_cpu_use_xnnpack=true looked promising (XLA dW
+# 455 ms vs 382 ms for torch's whole fwd+dX+dW in the same process, against 1824 vs 943 ms
+# without it); --xla_cpu_use_onednn and --xla_cpu_experimental_onednn_custom_call did not.
 CPU_XLA_FLAGS: tuple[str, ...] = ()
 
 
