@@ -86,8 +86,12 @@ def test_forward_matches_torch(pair, size):
     assert np.abs(y - y_torch).max() < (1e-4 if size == (64, 128) else 2.5e-4)
 
 
-def test_float64_semantics_are_exact(maybe_jit):
-    """In float64 both implementations agree to rounding: the architecture is the same."""
+def test_float64_semantics_are_exact():
+    """In float64 both implementations agree to rounding: the architecture is the same.
+
+    Jitted only: op-by-op float64 execution of the small preset costs ~50 s here;
+    eager execution of the model is covered by test_unet.py on the tiny preset.
+    """
     tm = ref.randomize(ref.TorchUNet(*PRESETS["small"]), seed=5)
     variables = ti.state_dict_to_variables(tm.state_dict(), "small")  # exact float32 copy
     tm64 = copy.deepcopy(tm).double()
@@ -99,8 +103,8 @@ def test_float64_semantics_are_exact(maybe_jit):
     with jax.enable_x64(True):
         v64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), variables)
         model = create_model("small", dtype=jnp.float64)
-        y = np.asarray(maybe_jit(model.apply)(v64, jnp.asarray(x)))
-        g = np.asarray(maybe_jit(jax.grad(lambda x: model.apply(v64, x).sum()))(jnp.asarray(x)))
+        y = np.asarray(jax.jit(model.apply)(v64, jnp.asarray(x)))
+        g = np.asarray(jax.jit(jax.grad(lambda x: model.apply(v64, x).sum()))(jnp.asarray(x)))
     assert y.dtype == np.float64
     assert np.abs(y - y_torch.detach().numpy()).max() < 1e-9
     assert _rel_l2(g, g_torch) < 1e-10
