@@ -56,6 +56,7 @@ def main():
     sizes = [] if args.loss_only else [4096] if args.quick else [16384, 65536, 131072]
     ks = [1, 15]
     reps = 1 if args.quick else 3
+    reps_loss = 1 if args.quick else 7
     rng = np.random.default_rng(0)
 
     a = jnp.asarray(rng.normal(size=(2048, 2048)), jnp.float32)
@@ -117,11 +118,20 @@ def main():
     def total(s, q, m):
         return losses.chamfer_loss(s, R, t0, q, m) + losses.normal_loss(s, R, t0, q, m)
 
-    vg = jax.jit(jax.value_and_grad(total))
-    s = _median(lambda: jax.block_until_ready(vg(src, tgt, mask)), reps)
-    print(
-        f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto: {s:.3f} s (median)"
-    )
+    def combined(s, q, m):
+        c, nl = losses.chamfer_and_normal_loss(s, R, t0, q, m)
+        return c + nl
+
+    print(f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto:")
+    base = None
+    for name, fn in (
+        ("chamfer_loss + normal_loss (3 searches)", total),
+        ("chamfer_and_normal_loss (2 searches)", combined),
+    ):
+        vg = jax.jit(jax.value_and_grad(fn))
+        s = _median(lambda: jax.block_until_ready(vg(src, tgt, mask)), reps_loss)
+        base = base or s
+        print(f"- {name}: {s:.3f} s (median of {reps_loss}), {base / s:.2f}× the separate losses")
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ from jpanocal import _validate as v
 from jpanocal import neighbors, normals, poses
 
 __all__ = [
+    "chamfer_and_normal_loss",
     "chamfer_loss",
     "chamfer_terms",
     "flip_loss",
@@ -211,8 +212,13 @@ def normal_terms(
     if not isinstance(k, int | np.integer) or k < 1:
         raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
     moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
-    nrm = normals.estimate_normals(moved, k=k, mask=src_ok, knn_method=knn_method)
     d, idx = neighbors.knn(moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
+    return _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method)
+
+
+def _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method):
+    """Point-to-plane residuals from the ``k``-NN ``(d, idx)`` of ``moved`` in ``tgt``."""
+    nrm = normals.estimate_normals(moved, k=idx.shape[1], mask=src_ok, knn_method=knn_method)
     valid = idx >= 0
     q = jnp.where(tgt_ok[:, None], tgt, 0.0)[jnp.where(valid, idx, 0)]  # (n, k, 3)
     res = jnp.abs(jnp.sum(nrm[:, None, :] * (q - moved[:, None, :]), axis=-1))
@@ -248,6 +254,43 @@ def normal_loss(
             block_size=block_size,
         )
     )
+
+
+def chamfer_and_normal_loss(
+    src_points: Float[ArrayLike, "n 3"],
+    R: Float[ArrayLike, "3 3"],
+    t: Float[ArrayLike, "3"],
+    tgt_points: Float[ArrayLike, "m 3"],
+    tgt_mask: Bool[ArrayLike, " m"],
+    *,
+    src_mask: Bool[ArrayLike, " n"] | None = None,
+    k: int = 15,
+    gate: float = 0.5,
+    knn_method: str = "auto",
+    block_size: int | None = None,
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """``(chamfer_loss, normal_loss)`` (Eq. 3 and 4, one-way) from one shared search.
+
+    Equal to ``(chamfer_loss(...), normal_loss(...))`` with the same arguments (up to
+    the order of exactly tied neighbours), but cheaper: both losses match the same
+    transformed source cloud against the same target cloud, so one ``k``-NN search
+    serves both, its first column being the Chamfer 1-NN. Two searches remain (that
+    one and the source cloud's own ``k``-NN for its normals) instead of three.
+    """
+    src, n = _points("src_points", src_points, "(n, 3)")
+    tgt, m = _points("tgt_points", tgt_points, "(m, 3)")
+    tgt_ok = _ok(tgt, _mask("tgt_mask", tgt_mask, m, "(m,)"))
+    src_ok = _ok(src, _mask("src_mask", src_mask, n, "(n,)"))
+    _check_gate(gate)
+    if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
+        raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
+    moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
+    d, idx = neighbors.knn(moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
+    d1 = d[:, 0]
+    keep1 = src_ok & (d1 < gate)
+    chamfer = masked_mean(jnp.where(keep1, d1, 0.0), keep1)
+    normal = masked_mean(*_normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method))
+    return chamfer, normal
 
 
 # ---------------------------------------------------------------- stretch (Eq. 2)

@@ -152,9 +152,11 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     q_ok = np.all(np.isfinite(query), axis=-1)
     _, j = tree.query(np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
     j = np.asarray(j).reshape(query.shape[0], k)
-    found = j < valid.size  # cKDTree pads missing neighbours with index n_valid
-    out[found] = valid[j[found]]
-    out[~q_ok] = -1
+    # cKDTree pads missing neighbours with index n_valid: a sentinel −1 appended to
+    # ``valid`` maps them in one take (a boolean-mask scatter costs ~10 ms at 2M entries).
+    out = np.append(valid, -1).astype(np.int32)[j]
+    if not q_ok.all():
+        out[~q_ok] = -1
     return out
 
 
