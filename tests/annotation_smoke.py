@@ -156,6 +156,7 @@ def smoke_losses():
     losses.chamfer_terms(pts, R, t, pts, m, src_mask=m)
     losses.normal_loss(pts, R, t, pts, m, k=5)
     losses.normal_terms(pts, R, t, pts, m, k=5)
+    losses.chamfer_and_normal_loss(pts, R, t, pts, m, src_mask=m, k=5)
     ks, active = losses.stretch_factors(DEPTH)
     losses.stretch_loss(DEPTH, jnp.stack([DEPTH, DEPTH]), ks, active=active)
     losses.flip_loss(DEPTH, DEPTH)
