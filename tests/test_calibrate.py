@@ -1,0 +1,270 @@
+"""Calibration: one step of every method, vmap == loop, online/offline, NaN skip, resume."""
+
+from __future__ import annotations
+
+import _standins
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+_standins.install()
+
+from jpanocal import calibrate as C  # noqa: E402
+from jpanocal.data import synthetic  # noqa: E402
+
+H, W = 32, 64
+
+
+@pytest.fixture(scope="module")
+def net():
+    return _standins.model_and_variables(H, W)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return synthetic.make_panoramas("large", n_rooms=1, cameras_per_room=4, h=H, w=W, seed=0)
+
+
+@pytest.fixture(scope="module")
+def source():
+    return synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=2, h=H, w=W, seed=1)
+
+
+def _copy(tree):
+    return jax.tree_util.tree_map(lambda x: np.array(x, copy=True), tree)
+
+
+def _flat(tree):
+    return {
+        jax.tree_util.keystr(p): np.asarray(x)
+        for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]
+    }
+
+
+def _is_bn_affine(path: str, variables) -> bool:
+    # A parameter is BN affine iff its module also owns running statistics.
+    module = path.rsplit("[", 1)[0]
+    stats = _flat(variables.get("batch_stats", {}))
+    return path.endswith(("['scale']", "['bias']")) and any(k.startswith(module + "[") for k in stats)
+
+
+def _batch(method, room, source):
+    m = C.get_method(method)
+    return C.make_batch(
+        room, [0, 1, 2], 4, aug=[False, True, False] if m.augment else None,
+        source=source if m.source else None, source_indices=[0, 1, 0],
+    )  # fmt: skip
+
+
+CORE = [m for m in C.METHODS if not m.endswith("-only")]
+
+
+@pytest.mark.parametrize("method", CORE)
+def test_one_step_changes_only_intended_parameters(method, net, room, source):
+    model, variables = net
+    config = C.CalibConfig(method=method, optim=C.OptimConfig(lr=1e-3))
+    state = C.init_state(variables, config)
+    before = _copy({"params": state.params, "batch_stats": state.batch_stats})
+    step = C.make_step(model, config)
+    state, metrics = step(state, _batch(method, room, source), jax.random.key(0))
+    assert np.isfinite(float(metrics["loss"]))
+    assert bool(metrics["finite"]) and int(state.skipped) == 0 and int(state.step) == 1
+    p0, p1 = _flat(before["params"]), _flat(state.params)
+    s0, s1 = _flat(before["batch_stats"]), _flat(state.batch_stats)
+    changed = {k for k in p0 if not np.array_equal(p0[k], p1[k])}
+    stats_changed = {k for k in s0 if not np.array_equal(s0[k], s1[k])}
+    trains = C.get_method(method).trains
+    if trains == "bn-stats":
+        assert not changed and stats_changed == set(s0)
+    else:
+        assert not stats_changed, "running statistics must stay frozen (BN in inference mode)"
+        assert changed, "a step with a finite loss must move some parameter"
+        if trains == "bn-affine":
+            assert all(_is_bn_affine(k, variables) for k in changed), changed
+        else:
+            assert any(not _is_bn_affine(k, variables) for k in changed)
+
+
+def test_trainable_labels_select_bn_affine():
+    params = {"conv": {"kernel": 1, "bias": 2}, "bn": {"scale": 3, "bias": 4}, "up": {"kernel": 5}}
+    labels = C.trainable_labels(params, "bn-affine")
+    assert labels == {
+        "conv": {"kernel": "freeze", "bias": "freeze"},
+        "bn": {"scale": "train", "bias": "train"},
+        "up": {"kernel": "freeze"},
+    }
+    assert set(jax.tree_util.tree_leaves(C.trainable_labels(params, "all"))) == {"train"}
+    assert set(jax.tree_util.tree_leaves(C.trainable_labels(params, "bn-stats"))) == {"freeze"}
+    with pytest.raises(ValueError, match="expected trains"):
+        C.trainable_labels(params, "some")
+
+
+def test_optimizer_is_coupled_l2_adam():
+    # torch Adam(weight_decay=wd): g ← g + wd·θ, then Adam. First Adam step is −lr·sign(g).
+    config = C.CalibConfig(optim=C.OptimConfig(lr=0.1, weight_decay=0.5))
+    tx = C.make_optimizer(config)
+    params = {"conv": {"kernel": jnp.asarray([1.0, -2.0])}}
+    grads = {"conv": {"kernel": jnp.asarray([-0.4, 0.3])}}
+    upd, _ = tx.update(grads, tx.init(params), params)
+    g = np.asarray([-0.4 + 0.5, 0.3 - 1.0])
+    np.testing.assert_allclose(np.asarray(upd["conv"]["kernel"]), -0.1 * np.sign(g), rtol=1e-5)
+    assert C.OptimConfig().learning_rate == 1e-5 and C.OptimConfig(lr_preset="paper").learning_rate == 1e-4
+
+
+def test_weight_presets():
+    assert [C.LossConfig().weight(t) for t in ("stretch", "chamfer", "normal")] == [1, 2, 2]
+    assert [C.LossConfig(weights="paper").weight(t) for t in ("stretch", "chamfer", "normal")] == [1, 1, 1]
+    with pytest.raises(ValueError, match="expected weights"):
+        C.LossConfig(weights="x").weight("stretch")
+    with pytest.raises(ValueError, match="unknown method"):
+        C.get_method("nope")
+
+
+def test_vmapped_panorama_loss_equals_python_loop(net, room, source, maybe_jit):
+    model, variables = net
+    config = C.CalibConfig(method="ours")
+    state = C.init_state(variables, config)
+    batch = jax.tree_util.tree_map(jnp.asarray, _batch("ours", room, source))
+    terms = C._batch_terms(model, config, state.params, state, batch, jax.random.key(3))
+    one = maybe_jit(lambda t: C.panorama_loss(t, config.loss))
+    per, values = jax.vmap(one)(terms)
+    for i in range(batch["image"].shape[0]):
+        ti = jax.tree_util.tree_map(lambda x, i=i: x[i], terms)
+        li, vi = one(ti)
+        np.testing.assert_allclose(float(per[i]), float(li), rtol=1e-5, atol=1e-6)
+        for k in values:
+            np.testing.assert_allclose(float(values[k][i]), float(vi[k]), rtol=1e-5, atol=1e-6)
+    # The weighted sum uses the code's (1, 2, 2).
+    expect = values["stretch"] + 2 * values["chamfer"] + 2 * values["normal"]
+    np.testing.assert_allclose(np.asarray(per), np.asarray(expect), rtol=1e-5)
+
+
+def test_masked_rmse_guards_empty_mask(maybe_jit):
+    a = jnp.ones((4, 8))
+    f = maybe_jit(lambda a: C._masked_rmse(a, jnp.zeros((4, 8)), jnp.zeros((4, 8), bool)))
+    assert float(f(a)) == 0.0
+    g = jax.grad(f)(a)
+    assert np.all(np.asarray(g) == 0)
+    # Zero error everywhere: finite (zero) gradient instead of sqrt'(0) = inf.
+    g = jax.grad(lambda a: C._masked_rmse(a, a * 0 + 1.0, jnp.ones((4, 8), bool)))(a)
+    assert np.all(np.isfinite(np.asarray(g)))
+    np.testing.assert_allclose(
+        float(C._masked_rmse(a, jnp.zeros((4, 8)), jnp.ones((4, 8), bool))), 1.0, rtol=1e-6
+    )
+
+
+def test_adain_matches_style_statistics(maybe_jit):
+    rng = np.random.default_rng(0)
+    content = jnp.asarray(rng.uniform(0.2, 0.8, (H, W, 3)), jnp.float32)
+    style = jnp.asarray(0.5 + 0.05 * rng.standard_normal((H, W, 3)), jnp.float32)
+    out = np.asarray(maybe_jit(C.adain)(content, style), np.float64)
+    np.testing.assert_allclose(out.mean((0, 1)), np.asarray(style, np.float64).mean((0, 1)), atol=1e-4)
+    np.testing.assert_allclose(out.std((0, 1)), np.asarray(style, np.float64).std((0, 1)), rtol=1e-3)
+
+
+def test_nan_batch_is_skipped(net, room, source):
+    model, variables = net
+    config = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=1e-3))
+    state = C.init_state(variables, config)
+    before = _copy(state.params)
+    batch = _batch("ours-no-aug", room, source)
+    batch["image"][1, 3, 5, 0] = np.nan
+    step = C.make_step(model, config)
+    state, metrics = step(state, batch, jax.random.key(0))
+    assert not bool(metrics["finite"]) and int(state.skipped) == 1 and int(state.step) == 1
+    for k, v in _flat(before).items():
+        np.testing.assert_array_equal(v, _flat(state.params)[k])
+    # The next, clean batch is applied again.
+    state, metrics = step(state, _batch("ours-no-aug", room, source), jax.random.key(1))
+    assert bool(metrics["finite"]) and int(state.skipped) == 1
+
+
+def test_split_rooms_per_room():
+    P = _standins.Panorama
+    pans = [P(None, None, f"r{i % 3}", i, {}) for i in range(30)]
+    train, test = C.split_rooms(pans, 0.2, seed=0)
+    assert sorted(train + test) == list(range(30))
+    assert [sum(pans[i].room == f"r{r}" for i in train) for r in range(3)] == [2, 2, 2]
+    assert C.split_rooms(pans, 0.2, seed=0) == (train, test)
+    with pytest.raises(ValueError, match="split fraction"):
+        C.split_rooms(pans, 1.5)
+
+
+def test_offline_schedule_is_a_pure_function_of_the_seed():
+    key = jax.random.key(5)
+    a = C.offline_schedule([0, 3], 2, 4, 2, key=key)
+    assert a == C.offline_schedule([0, 3], 2, 4, 2, key=key)
+    assert a != C.offline_schedule([0, 3], 2, 4, 2, key=jax.random.key(6))
+    per_epoch = [sorted(zip(i, g, strict=True)) for i, g, e in a if e == 0]
+    flat = sorted(x for chunk in per_epoch for x in chunk)
+    assert flat == sorted([(0, False), (0, True), (0, True), (3, False), (3, True), (3, True)])
+    assert {e for _, _, e in a} == {0, 1}
+
+
+def test_skip_bad_filters_and_reports(room, caplog):
+    bad = room[1]._replace(image=np.full((H, W, 3), np.nan, np.float32))
+    odd = room[2]._replace(image=np.zeros((H, W + 8, 3), np.float32))
+    with pytest.raises(ValueError, match="panorama 1: image holds NaN"):
+        C.filter_panoramas([room[0], bad], skip_bad=False)
+    kept = C.filter_panoramas([room[0], bad, odd, room[3]], skip_bad=True)
+    assert len(kept) == 2 and "skipping panorama 1" in caplog.text and "skipping panorama 2" in caplog.text
+
+
+def _fixed_loss(model, config, variables, batch, key):
+    state = C.init_state(variables, config)
+    return float(C.batch_loss(model, config, state.params, state, batch, key)[0])
+
+
+def test_online_lowers_the_loss(net, room):
+    model, variables = net
+    config = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=3e-3, batch_size=2, epochs=3))
+    res = C.calibrate_online(model, variables, room, config, key=jax.random.key(0), progress=False)
+    assert res.steps == 6 and res.skipped == 0 and len(res.online) == len(room)
+    assert all("mae" in r for r in res.online) and all("mae" in r for r in res.after)
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
+    key = jax.random.key(11)
+    before = _fixed_loss(model, config, variables, batch, key)
+    after = _fixed_loss(model, config, res.variables, batch, key)
+    assert after < before, (before, after)
+
+
+def test_offline_lowers_the_loss_and_resume_matches(net, room, tmp_path):
+    model, variables = net
+    config = C.CalibConfig(
+        method="ours", split=0.5, aug=C.AugConfig(n_aug=2), checkpoint_every=1,
+        optim=C.OptimConfig(lr=3e-3, batch_size=2),
+    )  # fmt: skip
+    key = jax.random.key(0)
+    full = C.calibrate_offline(model, variables, room, config, key=key, progress=False)
+    assert full.steps == 3 and len(full.train_indices) == 2 and len(full.eval_indices) == 2
+    assert len(full.after) == 2 and full.skipped == 0
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, full.train_indices, 2))
+    k = jax.random.key(11)
+    assert _fixed_loss(model, config, full.variables, batch, k) < _fixed_loss(
+        model, config, variables, batch, k
+    )
+    # Interrupted after 2 of 3 steps, then resumed from the orbax checkpoint.
+    ck = tmp_path / "ck"
+    part = C.calibrate_offline(
+        model, variables, room, config, key=key, progress=False, checkpoint_dir=ck, stop_after=2
+    )
+    assert part.steps == 2 and (ck / "step_2").exists()
+    resumed = C.calibrate_offline(
+        model, variables, room, config, key=key, progress=False, checkpoint_dir=ck, resume=True
+    )
+    assert resumed.steps == 3 and len(resumed.history) == 1
+    for k_, v in _flat(full.variables).items():
+        np.testing.assert_array_equal(v, _flat(resumed.variables)[k_])
+
+
+def test_sharded_prediction_equals_unsharded(net, room):
+    model, variables = net
+    assert len(jax.devices()) == 2, "tests/conftest.py forces two host devices"
+    images = np.stack([p.image for p in room[:3]])  # 3 images: padding is exercised
+    sharded = C.predict_sharded(model, variables, images, batch_size=2)
+    single = C.predict_sharded(model, variables, images, batch_size=2, devices=jax.devices()[:1])
+    assert sharded.shape == (3, H, W)
+    np.testing.assert_allclose(sharded, single, rtol=1e-5, atol=1e-5)
+    direct = np.asarray(model.apply(variables, jnp.asarray(images), train=False))
+    np.testing.assert_allclose(sharded, direct, rtol=1e-5, atol=1e-5)
