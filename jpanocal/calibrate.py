@@ -461,14 +461,27 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
             tgt_mask = tgt_valid & x["warp_mask"].reshape(-1)
             if name == "chamfer":
                 values[name] = losses.chamfer_loss(
-                    src, x["R"], x["t"], tgt, tgt_mask, src_mask=src_mask,
-                    gate=config.gate, knn_method=config.knn_method,
-                )  # fmt: skip
+                    src,
+                    x["R"],
+                    x["t"],
+                    tgt,
+                    tgt_mask,
+                    src_mask=src_mask,
+                    gate=config.gate,
+                    knn_method=config.knn_method,
+                )
             else:
                 values[name] = losses.normal_loss(
-                    src, x["R"], x["t"], tgt, tgt_mask, src_mask=src_mask,
-                    k=config.normal_k, gate=config.gate, knn_method=config.knn_method,
-                )  # fmt: skip
+                    src,
+                    x["R"],
+                    x["t"],
+                    tgt,
+                    tgt_mask,
+                    src_mask=src_mask,
+                    k=config.normal_k,
+                    gate=config.gate,
+                    knn_method=config.knn_method,
+                )
         else:
             values[name] = _masked_rmse(x["a"], x["b"], x["mask"])
     total = sum(config.weight(n) * v for n, v in values.items())
@@ -515,9 +528,15 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
         d0 = sg(_apply(model, params, bs, images))
         synth = jax.vmap(
             lambda k, im, d: augment.synthesize(
-                k, im, d, sigma=ac.sigma, delta=ac.delta, trigger=ac.trigger,
-                direction=ac.direction, mode=ac.warp_mode,
-            )  # fmt: skip
+                k,
+                im,
+                d,
+                sigma=ac.sigma,
+                delta=ac.delta,
+                trigger=ac.trigger,
+                direction=ac.direction,
+                mode=ac.warp_mode,
+            )
         )(sub(0), images, d0)
         images = jnp.where(batch["aug"][:, None, None, None], synth, images)
 
@@ -528,14 +547,18 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
         pred = net(images)
     pred_sg = sg(pred)
     terms: dict[str, dict] = {}
-    pose = lambda k: poses.sample_pose(k, max_translation=ac.max_translation, yaw_range=ac.yaw_range)
+    pose = lambda k: poses.sample_pose(
+        k, max_translation=ac.max_translation, yaw_range=ac.yaw_range
+    )
 
     if "stretch" in method.terms:
         ks, active = jax.vmap(
             lambda d: losses.stretch_factors(
-                d, trigger=lc.stretch_trigger, thresholds=lc.stretch_thresholds,
+                d,
+                trigger=lc.stretch_trigger,
+                thresholds=lc.stretch_thresholds,
                 sigma=lc.stretch_sigma,
-            )  # fmt: skip
+            )
         )(pred_sg)
         n_k = ks.shape[1]
         st = jax.vmap(lambda im, kk: jax.vmap(lambda k: stretch.stretch_image(im, k))(kk))(
@@ -615,7 +638,11 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
             }
     if "gt" in method.terms:
         gt = batch["depth"]
-        terms["gt"] = {"a": pred, "b": gt, "mask": jax.vmap(lambda d: equirect.valid_depth(d)[1])(gt)}
+        terms["gt"] = {
+            "a": pred,
+            "b": gt,
+            "mask": jax.vmap(lambda d: equirect.valid_depth(d)[1])(gt),
+        }
     return terms
 
 
@@ -660,15 +687,23 @@ def make_step(model, config: CalibConfig) -> Callable:
             valid = batch["valid"]
             _, upd = model.apply(variables, batch["image"], train=True, mutable=["batch_stats"])
             new_bs = upd["batch_stats"]
-            finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(new_bs)]))
+            finite = jnp.all(
+                jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(new_bs)])
+            )
             finite = finite & jnp.any(valid)
-            bs = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new_bs, state.batch_stats)
+            bs = jax.tree_util.tree_map(
+                lambda n, o: jnp.where(finite, n, o), new_bs, state.batch_stats
+            )
             new = state._replace(
                 batch_stats=bs,
                 step=state.step + 1,
                 skipped=state.skipped + (~finite).astype(jnp.int32),
             )
-            return new, {"loss": jnp.zeros((), jnp.float32), "finite": finite, "skipped": new.skipped}
+            return new, {
+                "loss": jnp.zeros((), jnp.float32),
+                "finite": finite,
+                "skipped": new.skipped,
+            }
 
         def loss_fn(params):
             return batch_loss(model, config, params, state, batch, key)
@@ -734,9 +769,16 @@ def filter_panoramas(panoramas: Sequence, *, skip_bad: bool) -> list:
     return out
 
 
-def make_batch(panoramas: Sequence, indices: Sequence[int], batch_size: int, *,
-               aug: Sequence[bool] | None = None, with_depth: bool = True,
-               source: Sequence | None = None, source_indices: Sequence[int] | None = None) -> dict:  # fmt: skip
+def make_batch(
+    panoramas: Sequence,
+    indices: Sequence[int],
+    batch_size: int,
+    *,
+    aug: Sequence[bool] | None = None,
+    with_depth: bool = True,
+    source: Sequence | None = None,
+    source_indices: Sequence[int] | None = None,
+) -> dict:
     """Stack ``panoramas[indices]`` into a batch dict, padded to ``batch_size``.
 
     Padding repeats the last panorama with ``valid=False`` so that every step has the
@@ -769,7 +811,9 @@ def _depth_or_zeros(p):
     return np.asarray(p.depth, np.float32)
 
 
-def split_rooms(panoramas: Sequence, fraction: float, *, seed: int = 0) -> tuple[list[int], list[int]]:
+def split_rooms(
+    panoramas: Sequence, fraction: float, *, seed: int = 0
+) -> tuple[list[int], list[int]]:
     """Per-room split: ``ceil``-free ``max(1, round(fraction · n_room))`` training panoramas per room.
 
     Returns (train indices, held-out indices). A room with a single panorama
@@ -796,8 +840,15 @@ def split_rooms(panoramas: Sequence, fraction: float, *, seed: int = 0) -> tuple
 # ----------------------------------------------------------------------------
 
 
-def predict_sharded(model, variables, images: np.ndarray, *, batch_size: int = 4,
-                    devices: Sequence | None = None, progress: bool = False) -> np.ndarray:  # fmt: skip
+def predict_sharded(
+    model,
+    variables,
+    images: np.ndarray,
+    *,
+    batch_size: int = 4,
+    devices: Sequence | None = None,
+    progress: bool = False,
+) -> np.ndarray:
     """Inference over ``images (N, h, w, 3)``, data-parallel over ``devices``.
 
     The batch axis is sharded with a ``NamedSharding`` over a 1-D ``("data",)`` mesh;
@@ -833,8 +884,15 @@ def _metrics(pred, gt) -> dict[str, float]:
     return {k: float(v) for k, v in m.items()}
 
 
-def evaluate(model, variables, panoramas: Sequence, *, batch_size: int = 4,
-             devices: Sequence | None = None, progress: bool = False) -> tuple[list[dict], np.ndarray]:  # fmt: skip
+def evaluate(
+    model,
+    variables,
+    panoramas: Sequence,
+    *,
+    batch_size: int = 4,
+    devices: Sequence | None = None,
+    progress: bool = False,
+) -> tuple[list[dict], np.ndarray]:
     """Per-image depth metrics of ``variables`` over ``panoramas`` (those with depth)."""
     if not panoramas:
         return [], np.zeros((0, 0, 0), np.float32)
@@ -938,8 +996,22 @@ def _floats(metrics: dict) -> dict:
     return {k: float(v) for k, v in metrics.items()}
 
 
-def _run_steps(model, state, config, schedule, panoramas, *, key, source, progress, desc,
-               checkpoint_dir=None, resume=False, stop_after=None, before_step=None):  # fmt: skip
+def _run_steps(
+    model,
+    state,
+    config,
+    schedule,
+    panoramas,
+    *,
+    key,
+    source,
+    progress,
+    desc,
+    checkpoint_dir=None,
+    resume=False,
+    stop_after=None,
+    before_step=None,
+):
     """Drive ``step`` over ``schedule`` (a list of (indices, aug flags, epoch)).
 
     ``before_step(i, batch_indices, state)`` runs before each step (online metrics).
@@ -972,12 +1044,19 @@ def _run_steps(model, state, config, schedule, panoramas, *, key, source, progre
             before_step(s, indices, state)
         src_idx = None
         if method.source:
-            r = jax.random.randint(jax.random.fold_in(src_rng_key, s), (len(indices),), 0, len(source))
+            r = jax.random.randint(
+                jax.random.fold_in(src_rng_key, s), (len(indices),), 0, len(source)
+            )
             src_idx = [int(i) for i in np.asarray(r)]
         batch = make_batch(
-            panoramas, indices, b, aug=aug if method.augment else None,
-            with_depth=True, source=source if method.source else None, source_indices=src_idx,
-        )  # fmt: skip
+            panoramas,
+            indices,
+            b,
+            aug=aug if method.augment else None,
+            with_depth=True,
+            source=source if method.source else None,
+            source_indices=src_idx,
+        )
         t0 = time.perf_counter()
         state, metrics = step_fn(state, batch, jax.random.fold_in(key, s))
         metrics = _floats(jax.device_get(metrics))
@@ -990,7 +1069,11 @@ def _run_steps(model, state, config, schedule, panoramas, *, key, source, progre
         history.append(metrics)
         if not metrics.get("finite", 1.0):
             log.warning("step %d: non-finite loss or gradient, update skipped", s)
-        if checkpoint_dir is not None and config.checkpoint_every and (s + 1) % config.checkpoint_every == 0:
+        if (
+            checkpoint_dir is not None
+            and config.checkpoint_every
+            and (s + 1) % config.checkpoint_every == 0
+        ):
             save_state(Path(checkpoint_dir) / f"step_{s + 1}", state)
         if stop_after is not None and s + 1 >= stop_after:
             break
@@ -1002,10 +1085,19 @@ def _run_steps(model, state, config, schedule, panoramas, *, key, source, progre
     return state, history, timings
 
 
-def calibrate_online(model, variables, stream: Sequence, config: CalibConfig = CalibConfig(), *,
-                     key: jax.Array, progress: bool = True, source: Sequence | None = None,
-                     checkpoint_dir: Path | None = None, resume: bool = False,
-                     stop_after: int | None = None) -> CalibResult:  # fmt: skip
+def calibrate_online(
+    model,
+    variables,
+    stream: Sequence,
+    config: CalibConfig = CalibConfig(),
+    *,
+    key: jax.Array,
+    progress: bool = True,
+    source: Sequence | None = None,
+    checkpoint_dir: Path | None = None,
+    resume: bool = False,
+    stop_after: int | None = None,
+) -> CalibResult:
     """Online calibration over ``stream`` (a sequence of panoramas, in order).
 
     For each batch of ``config.optim.batch_size`` panoramas: predict with the current
@@ -1039,10 +1131,20 @@ def calibrate_online(model, variables, stream: Sequence, config: CalibConfig = C
 
     state = init_state(variables, config)
     state, history, timings = _run_steps(
-        model, state, config, schedule, stream, key=key, source=src, progress=progress,
-        desc=f"calibrate online ({config.method})", checkpoint_dir=checkpoint_dir,
-        resume=resume, stop_after=stop_after, before_step=before_step,
-    )  # fmt: skip
+        model,
+        state,
+        config,
+        schedule,
+        stream,
+        key=key,
+        source=src,
+        progress=progress,
+        desc=f"calibrate online ({config.method})",
+        checkpoint_dir=checkpoint_dir,
+        resume=resume,
+        stop_after=stop_after,
+        before_step=before_step,
+    )
     final = state_variables(state)
     after, _ = evaluate(model, final, stream, batch_size=b, progress=progress)
     timings["total_s"] = time.perf_counter() - t_start
@@ -1059,8 +1161,9 @@ def calibrate_online(model, variables, stream: Sequence, config: CalibConfig = C
     )
 
 
-def offline_schedule(train: Sequence[int], n_aug: int, batch_size: int, epochs: int, *,
-                     key: jax.Array) -> list[tuple[list[int], list[bool], int]]:  # fmt: skip
+def offline_schedule(
+    train: Sequence[int], n_aug: int, batch_size: int, epochs: int, *, key: jax.Array
+) -> list[tuple[list[int], list[bool], int]]:
     """The step list of an offline run: originals plus ``n_aug`` augmented copies of each.
 
     Each epoch shuffles the ``len(train) · (1 + n_aug)`` entries with a permutation
@@ -1077,10 +1180,20 @@ def offline_schedule(train: Sequence[int], n_aug: int, batch_size: int, epochs: 
     return out
 
 
-def calibrate_offline(model, variables, panoramas: Sequence, config: CalibConfig = CalibConfig(), *,
-                      key: jax.Array, progress: bool = True, source: Sequence | None = None,
-                      split_seed: int = 0, checkpoint_dir: Path | None = None,
-                      resume: bool = False, stop_after: int | None = None) -> CalibResult:  # fmt: skip
+def calibrate_offline(
+    model,
+    variables,
+    panoramas: Sequence,
+    config: CalibConfig = CalibConfig(),
+    *,
+    key: jax.Array,
+    progress: bool = True,
+    source: Sequence | None = None,
+    split_seed: int = 0,
+    checkpoint_dir: Path | None = None,
+    resume: bool = False,
+    stop_after: int | None = None,
+) -> CalibResult:
     """Offline calibration (paper Sec. 5.1): train on a per-room split, evaluate on the rest.
 
     ``config.split`` (0.05 or 0.1) of each room's panoramas train, augmented
@@ -1099,14 +1212,27 @@ def calibrate_offline(model, variables, panoramas: Sequence, config: CalibConfig
     src = _source_panoramas(config, h, w, source, split_seed) if method.source else None
     n_aug = config.aug.n_aug if method.augment else 0
     schedule = offline_schedule(
-        train, n_aug, config.optim.batch_size, config.optim.epochs, key=jax.random.fold_in(key, 2**21)
+        train,
+        n_aug,
+        config.optim.batch_size,
+        config.optim.epochs,
+        key=jax.random.fold_in(key, 2**21),
     )
     state = init_state(variables, config)
     state, history, timings = _run_steps(
-        model, state, config, schedule, panoramas, key=key, source=src, progress=progress,
-        desc=f"calibrate offline ({config.method})", checkpoint_dir=checkpoint_dir,
-        resume=resume, stop_after=stop_after,
-    )  # fmt: skip
+        model,
+        state,
+        config,
+        schedule,
+        panoramas,
+        key=key,
+        source=src,
+        progress=progress,
+        desc=f"calibrate offline ({config.method})",
+        checkpoint_dir=checkpoint_dir,
+        resume=resume,
+        stop_after=stop_after,
+    )
     final = state_variables(state)
     held = [panoramas[i] for i in test]
     after, _ = evaluate(model, final, held, batch_size=config.optim.batch_size, progress=progress)
@@ -1122,5 +1248,3 @@ def calibrate_offline(model, variables, panoramas: Sequence, config: CalibConfig
         eval_indices=test,
         train_indices=train,
     )
-
-

@@ -3,6 +3,9 @@
 Subcommands:
 
 * ``demo``: the geometry demo on a built-in box room; writes ``geometry_demo.png``.
+* ``calibrate``: test-time calibration (online or offline) of a checkpoint on synthetic
+  or real panoramas; writes metrics, a summary, the calibrated checkpoint and a figure.
+* ``evaluate``: depth metrics of one or more checkpoints, data-parallel over devices.
 
 Each subcommand reports bad input as one line on stderr and exits with status 2.
 """
@@ -22,10 +25,55 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from jpanocal import pipeline
+
+    if args.command == "evaluate":
+        pipeline.run_evaluate(
+            checkpoints=args.checkpoint,
+            out=args.out,
+            synthetic=args.synthetic,
+            data=args.data,
+            fmt=args.format,
+            h=args.height,
+            w=args.width,
+            rooms=args.rooms,
+            cameras=args.cameras,
+            seed=args.seed,
+            batch_size=args.batch_size,
+            skip_bad=args.skip_bad,
+        )
+        return 0
+    pipeline.run_calibrate(
+        out=args.out,
+        checkpoint=args.checkpoint,
+        synthetic=args.synthetic,
+        data=args.data,
+        fmt=args.format,
+        method=args.method,
+        mode=args.mode,
+        split=args.split,
+        n_aug=args.n_aug,
+        steps=args.steps,
+        seed=args.seed,
+        skip_bad=args.skip_bad,
+        h=args.height,
+        w=args.width,
+        rooms=args.rooms,
+        cameras=args.cameras,
+        lr=args.lr,
+        batch_size=args.batch_size,
+        epochs=args.epochs,
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
-    parser = argparse.ArgumentParser(prog="jpanocal", description="Test-time calibration of panoramic depth.")
+    parser = argparse.ArgumentParser(
+        prog="jpanocal", description="Test-time calibration of panoramic depth."
+    )
     parser.add_argument("--version", action="version", version=f"jpanocal {__version__}")
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("demo", help="geometry demo on a built-in box room")
@@ -33,6 +81,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
     p.set_defaults(func=_cmd_demo)
+    for name in ("calibrate", "evaluate"):
+        ev = name == "evaluate"
+        p = sub.add_parser(
+            name, help="depth metrics of checkpoints" if ev else "test-time calibration"
+        )
+        p.add_argument("--synthetic", default="large", help="built-in synthetic target domain")
+        p.add_argument("--data", default=None, help="dataset folder (instead of --synthetic)")
+        p.add_argument("--format", default="folder", help="stanford | omniscenes | folder")
+        p.add_argument(
+            "--checkpoint",
+            default=["synthetic-small"] if ev else "synthetic-small",
+            nargs="+" if ev else None,
+            help="bundled model name or checkpoint folder",
+        )
+        p.add_argument("--out", default=None if ev else "out/calibrate", type=Path)
+        p.add_argument("--height", type=int, default=64)
+        p.add_argument("--width", type=int, default=128)
+        p.add_argument("--rooms", type=int, default=2, help="synthetic rooms")
+        p.add_argument("--cameras", type=int, default=4, help="synthetic cameras per room")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--batch-size", type=int, default=8 if ev else 4)
+        p.add_argument("--skip-bad", action="store_true", help="log and skip unreadable images")
+        if not ev:
+            p.add_argument("--method", default="ours")
+            p.add_argument("--mode", default="online", help="online | offline")
+            p.add_argument(
+                "--split", type=float, default=0.05, help="offline: training fraction per room"
+            )
+            p.add_argument(
+                "--n-aug",
+                type=int,
+                default=None,
+                help="offline: augmented copies (20 at 5%%, else 10)",
+            )
+            p.add_argument("--steps", type=int, default=None, help="stop after this many steps")
+            p.add_argument("--epochs", type=int, default=1)
+            p.add_argument(
+                "--lr",
+                type=float,
+                default=None,
+                help="Adam learning rate (default 1e-5, the code's)",
+            )
+        p.set_defaults(func=_cmd_calibrate)
     return parser
 
 
@@ -45,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as err:
-        print(f"jpanocal {args.command}: error: {err}", file=sys.stderr)
+        text = str(err).strip().splitlines() or [type(err).__name__]
+        print(f"jpanocal {args.command}: error: {text[0]}", file=sys.stderr)
         return 2
 
 

@@ -73,7 +73,11 @@ def warp(image, depth, R, t, *, mode="soft"):
     wt = (jnp.exp(-2.0 * d / 20.0) * valid).reshape(-1)
     flat = r * w + c
     tot = jnp.zeros(h * w).at[flat].add(wt)
-    img = jnp.zeros((h * w, image.shape[-1])).at[flat].add(wt[:, None] * image.reshape(-1, image.shape[-1]))
+    img = (
+        jnp.zeros((h * w, image.shape[-1]))
+        .at[flat]
+        .add(wt[:, None] * image.reshape(-1, image.shape[-1]))
+    )
     dep = jnp.zeros(h * w).at[flat].add(wt * rng.reshape(-1))
     mask = tot > 1e-3
     safe = jnp.where(mask, tot, 1.0)
@@ -115,8 +119,18 @@ def stretch_loss(depth, stretched_predictions, ks, *, active):
     return jnp.where(active, jnp.mean(vals), 0.0)
 
 
-def chamfer_loss(src_points, R, t, tgt_points, tgt_mask, *, src_mask=None, gate=0.5,
-                 direction="one-way", knn_method="auto"):  # fmt: skip
+def chamfer_loss(
+    src_points,
+    R,
+    t,
+    tgt_points,
+    tgt_mask,
+    *,
+    src_mask=None,
+    gate=0.5,
+    direction="one-way",
+    knn_method="auto",
+):
     src = poses.transform(src_points, R, t)
     src_mask = jnp.ones(src.shape[0], bool) if src_mask is None else src_mask
     _, idx = _knn(src, tgt_points, 1, tgt_mask)
@@ -126,8 +140,9 @@ def chamfer_loss(src_points, R, t, tgt_points, tgt_mask, *, src_mask=None, gate=
     return jnp.where(n > 0, jnp.sum(jnp.where(keep, d2, 0.0)) / jnp.maximum(n, 1), 0.0)
 
 
-def normal_loss(src_points, R, t, tgt_points, tgt_mask, *, src_mask=None, k=15, gate=0.5,
-                knn_method="auto"):  # fmt: skip
+def normal_loss(
+    src_points, R, t, tgt_points, tgt_mask, *, src_mask=None, k=15, gate=0.5, knn_method="auto"
+):
     src = poses.transform(src_points, R, t)
     src_mask = jnp.ones(src.shape[0], bool) if src_mask is None else src_mask
     _, sidx = _knn(src, src, k, src_mask)
@@ -169,8 +184,9 @@ def depth_metrics(pred, gt, *, mask=None):
 # --- augment.synthesize ----------------------------------------------------------
 
 
-def synthesize(key, image, depth, *, sigma=0.8, delta=(1.0, 2.5), trigger="log",
-               direction="code", mode="soft"):  # fmt: skip
+def synthesize(
+    key, image, depth, *, sigma=0.8, delta=(1.0, 2.5), trigger="log", direction="code", mode="soft"
+):
     R, t = poses.sample_pose(key)
     res = warp(image, depth, R, t, mode=mode)
     return jnp.where(res.mask[..., None], res.image, image)
@@ -209,7 +225,11 @@ def make_panoramas(domain, *, n_rooms=1, cameras_per_room=4, h=32, w=64, seed=0)
             image = np.asarray(demo.box_room_image(jnp.asarray(depth)))
             if domain == "low_light":
                 image = image * 0.3
-            out.append(Panorama(image.astype(np.float32), depth, f"{domain}-{room}", cam, {"domain": domain}))
+            out.append(
+                Panorama(
+                    image.astype(np.float32), depth, f"{domain}-{room}", cam, {"domain": domain}
+                )
+            )
     return out
 
 
@@ -227,7 +247,9 @@ def tiny_model():
             z = nn.relu(nn.Conv(8, (3, 3), strides=(2, 2))(y))
             z = nn.BatchNorm(use_running_average=not train, momentum=0.9)(z)
             z = jax.image.resize(z, (z.shape[0], y.shape[1], y.shape[2], z.shape[3]), "bilinear")
-            out = nn.Conv(1, (1, 1), bias_init=nn.initializers.constant(2.0))(jnp.concatenate([y, z], -1))
+            out = nn.Conv(1, (1, 1), bias_init=nn.initializers.constant(2.0))(
+                jnp.concatenate([y, z], -1)
+            )
             return nn.relu(out[..., 0])
 
     return Tiny()
@@ -263,12 +285,25 @@ def install() -> list[str]:
         data = types.ModuleType("jpanocal.data")
         syn = types.ModuleType("jpanocal.data.synthetic")
         syn.make_panoramas = make_panoramas
-        syn.DOMAINS = ("source", "dataset", "low_light", "white_balance", "gamma", "gaussian",
-                       "speckle", "salt_pepper", "large", "small", "rotation")  # fmt: skip
+        syn.DOMAINS = (
+            "source",
+            "dataset",
+            "low_light",
+            "white_balance",
+            "gamma",
+            "gaussian",
+            "speckle",
+            "salt_pepper",
+            "large",
+            "small",
+            "rotation",
+        )
         io = types.ModuleType("jpanocal.data.io")
         io.Panorama = Panorama
         data.synthetic, data.io = syn, io
-        sys.modules.update({"jpanocal.data": data, "jpanocal.data.synthetic": syn, "jpanocal.data.io": io})
+        sys.modules.update(
+            {"jpanocal.data": data, "jpanocal.data.synthetic": syn, "jpanocal.data.io": io}
+        )
         jpanocal.data = data
         USED.append("jpanocal.data")
     return USED
@@ -284,3 +319,62 @@ def model_and_variables(h=32, w=64, seed=0):
         model = tiny_model()
     variables = model.init(jax.random.key(seed), jnp.zeros((1, h, w, 3)), train=False)
     return model, jax.tree_util.tree_map(jnp.asarray, dict(variables))
+
+
+# --- models.checkpoint / load_pretrained -----------------------------------------
+
+
+def _ck_save(path, model, variables, meta=None):
+    import json
+    from pathlib import Path
+
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    path.mkdir(parents=True, exist_ok=True)
+    with ocp.StandardCheckpointer() as ck:
+        ck.save(path / "variables", jax.tree_util.tree_map(np.asarray, dict(variables)), force=True)
+    (path / "meta.json").write_text(json.dumps({**(meta or {}), "standin": "tiny"}, default=str))
+    return path
+
+
+def _ck_load(path):
+    import json
+    from pathlib import Path
+
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    if not (path / "meta.json").exists():
+        raise ValueError(f"{path} is not a jpanocal checkpoint (no meta.json)")
+    meta = json.loads((path / "meta.json").read_text())
+    model, like = model_and_variables(32, 64)
+    with ocp.StandardCheckpointer() as ck:
+        variables = ck.restore(path / "variables", jax.tree_util.tree_map(np.asarray, like))
+    return model, jax.tree_util.tree_map(jnp.asarray, variables), meta
+
+
+def _load_pretrained(name):
+    if name != "synthetic-small":
+        raise ValueError(f"unknown pretrained model {name!r}")
+    model, variables = model_and_variables(32, 64)
+    return model, variables, {"h": 64, "w": 128}
+
+
+def install_models() -> list[str]:
+    """Stand-ins for ``jpanocal.models.checkpoint`` and ``load_pretrained`` if missing."""
+    if _missing("jpanocal.models"):
+        import jpanocal
+
+        sys.modules["jpanocal.models"] = jpanocal.models = types.ModuleType("jpanocal.models")
+    if _missing("jpanocal.models.checkpoint"):
+        import jpanocal.models as models
+
+        ck = types.ModuleType("jpanocal.models.checkpoint")
+        ck.save, ck.load = _ck_save, _ck_load
+        sys.modules["jpanocal.models.checkpoint"] = ck
+        models.checkpoint = ck
+        if not hasattr(models, "load_pretrained"):
+            models.load_pretrained = _load_pretrained
+        USED.append("jpanocal.models.checkpoint")
+    return USED

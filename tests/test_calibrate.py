@@ -46,15 +46,21 @@ def _is_bn_affine(path: str, variables) -> bool:
     # A parameter is BN affine iff its module also owns running statistics.
     module = path.rsplit("[", 1)[0]
     stats = _flat(variables.get("batch_stats", {}))
-    return path.endswith(("['scale']", "['bias']")) and any(k.startswith(module + "[") for k in stats)
+    return path.endswith(("['scale']", "['bias']")) and any(
+        k.startswith(module + "[") for k in stats
+    )
 
 
 def _batch(method, room, source):
     m = C.get_method(method)
     return C.make_batch(
-        room, [0, 1, 2], 4, aug=[False, True, False] if m.augment else None,
-        source=source if m.source else None, source_indices=[0, 1, 0],
-    )  # fmt: skip
+        room,
+        [0, 1, 2],
+        4,
+        aug=[False, True, False] if m.augment else None,
+        source=source if m.source else None,
+        source_indices=[0, 1, 0],
+    )
 
 
 CORE = [m for m in C.METHODS if not m.endswith("-only")]
@@ -109,12 +115,19 @@ def test_optimizer_is_coupled_l2_adam():
     upd, _ = tx.update(grads, tx.init(params), params)
     g = np.asarray([-0.4 + 0.5, 0.3 - 1.0])
     np.testing.assert_allclose(np.asarray(upd["conv"]["kernel"]), -0.1 * np.sign(g), rtol=1e-5)
-    assert C.OptimConfig().learning_rate == 1e-5 and C.OptimConfig(lr_preset="paper").learning_rate == 1e-4
+    assert (
+        C.OptimConfig().learning_rate == 1e-5
+        and C.OptimConfig(lr_preset="paper").learning_rate == 1e-4
+    )
 
 
 def test_weight_presets():
     assert [C.LossConfig().weight(t) for t in ("stretch", "chamfer", "normal")] == [1, 2, 2]
-    assert [C.LossConfig(weights="paper").weight(t) for t in ("stretch", "chamfer", "normal")] == [1, 1, 1]
+    assert [C.LossConfig(weights="paper").weight(t) for t in ("stretch", "chamfer", "normal")] == [
+        1,
+        1,
+        1,
+    ]
     with pytest.raises(ValueError, match="expected weights"):
         C.LossConfig(weights="x").weight("stretch")
     with pytest.raises(ValueError, match="unknown method"):
@@ -159,8 +172,12 @@ def test_adain_matches_style_statistics(maybe_jit):
     content = jnp.asarray(rng.uniform(0.2, 0.8, (H, W, 3)), jnp.float32)
     style = jnp.asarray(0.5 + 0.05 * rng.standard_normal((H, W, 3)), jnp.float32)
     out = np.asarray(maybe_jit(C.adain)(content, style), np.float64)
-    np.testing.assert_allclose(out.mean((0, 1)), np.asarray(style, np.float64).mean((0, 1)), atol=1e-4)
-    np.testing.assert_allclose(out.std((0, 1)), np.asarray(style, np.float64).std((0, 1)), rtol=1e-3)
+    np.testing.assert_allclose(
+        out.mean((0, 1)), np.asarray(style, np.float64).mean((0, 1)), atol=1e-4
+    )
+    np.testing.assert_allclose(
+        out.std((0, 1)), np.asarray(style, np.float64).std((0, 1)), rtol=1e-3
+    )
 
 
 def test_nan_batch_is_skipped(net, room, source):
@@ -208,7 +225,11 @@ def test_skip_bad_filters_and_reports(room, caplog):
     with pytest.raises(ValueError, match="panorama 1: image holds NaN"):
         C.filter_panoramas([room[0], bad], skip_bad=False)
     kept = C.filter_panoramas([room[0], bad, odd, room[3]], skip_bad=True)
-    assert len(kept) == 2 and "skipping panorama 1" in caplog.text and "skipping panorama 2" in caplog.text
+    assert (
+        len(kept) == 2
+        and "skipping panorama 1" in caplog.text
+        and "skipping panorama 2" in caplog.text
+    )
 
 
 def _fixed_loss(model, config, variables, batch, key):
@@ -218,7 +239,9 @@ def _fixed_loss(model, config, variables, batch, key):
 
 def test_online_lowers_the_loss(net, room):
     model, variables = net
-    config = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=3e-3, batch_size=2, epochs=3))
+    config = C.CalibConfig(
+        method="ours-no-aug", optim=C.OptimConfig(lr=3e-3, batch_size=2, epochs=3)
+    )
     res = C.calibrate_online(model, variables, room, config, key=jax.random.key(0), progress=False)
     assert res.steps == 6 and res.skipped == 0 and len(res.online) == len(room)
     assert all("mae" in r for r in res.online) and all("mae" in r for r in res.after)
@@ -232,9 +255,12 @@ def test_online_lowers_the_loss(net, room):
 def test_offline_lowers_the_loss_and_resume_matches(net, room, tmp_path):
     model, variables = net
     config = C.CalibConfig(
-        method="ours", split=0.5, aug=C.AugConfig(n_aug=2), checkpoint_every=1,
+        method="ours",
+        split=0.5,
+        aug=C.AugConfig(n_aug=2),
+        checkpoint_every=1,
         optim=C.OptimConfig(lr=3e-3, batch_size=2),
-    )  # fmt: skip
+    )
     key = jax.random.key(0)
     full = C.calibrate_offline(model, variables, room, config, key=key, progress=False)
     assert full.steps == 3 and len(full.train_indices) == 2 and len(full.eval_indices) == 2

@@ -1,0 +1,372 @@
+"""The jobs behind ``jpanocal calibrate`` and ``jpanocal evaluate``, reusable from experiments.
+
+Loading (synthetic domains, the on-disk loaders, checkpoints), writing the outputs
+(per-image CSV, summary JSON, the calibrated checkpoint, ``before_after.png``) and
+printing the before → after table. Every user error is raised as ``ValueError`` or
+``FileNotFoundError`` with one line of text; ``cli.main`` turns it into one line on
+stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import platform
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from jpanocal import calibrate as C
+
+log = logging.getLogger("jpanocal.pipeline")
+
+FORMATS = ("stanford", "omniscenes", "folder")
+SHOWN = ("mae", "abs_rel", "rmse", "sq_rel", "delta1")
+
+
+# ----------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------
+
+
+def check_resolution(h: int, w: int) -> None:
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
+
+
+def load_panoramas(
+    *,
+    synthetic: str | None,
+    data: str | None,
+    fmt: str | None,
+    h: int,
+    w: int,
+    n_rooms: int = 2,
+    cameras: int = 4,
+    seed: int = 0,
+    skip_bad: bool = False,
+    progress: bool = True,
+) -> list:
+    """Panoramas of a synthetic domain, or read from ``data`` in layout ``fmt``."""
+    check_resolution(h, w)
+    if data is not None:
+        path = Path(data)
+        if not path.exists():
+            raise FileNotFoundError(f"no such dataset folder: {path}")
+        if fmt not in FORMATS:
+            raise ValueError(f"expected --format in {FORMATS}, got {fmt!r}")
+        from jpanocal.data import folder, omniscenes, stanford
+
+        cls = {
+            "stanford": stanford.StanfordDataset,
+            "omniscenes": omniscenes.OmniScenesDataset,
+            "folder": folder.FolderDataset,
+        }[fmt]
+        ds = cls(path, h, w, skip_bad=skip_bad, progress=progress)
+        pans = list(ds)
+        if not pans:
+            raise ValueError(f"no panoramas found in {path} (format {fmt})")
+        return pans
+    from jpanocal.data import synthetic as syn
+
+    if synthetic not in syn.DOMAINS:
+        raise ValueError(f"unknown domain {synthetic!r}; expected one of {', '.join(syn.DOMAINS)}")
+    return syn.make_panoramas(
+        synthetic, n_rooms=n_rooms, cameras_per_room=cameras, h=h, w=w, seed=seed
+    )
+
+
+def load_model(spec: str):
+    """``(model, variables, meta)`` of a bundled model name or a checkpoint folder."""
+    from jpanocal import models
+
+    try:
+        if Path(spec).exists():
+            from jpanocal.models import checkpoint
+
+            return checkpoint.load(Path(spec))
+        return models.load_pretrained(spec)
+    except (FileNotFoundError, KeyError, ValueError) as err:
+        raise ValueError(f"cannot load checkpoint {spec!r}: {_one_line(err)}") from None
+    except Exception as err:  # orbax/msgpack errors on a foreign or corrupt folder
+        raise ValueError(
+            f"incompatible checkpoint {spec!r}: {type(err).__name__}: {_one_line(err)}"
+        ) from None
+
+
+def save_model(path: Path, model, variables, meta: dict) -> Path:
+    from jpanocal.models import checkpoint
+
+    checkpoint.save(Path(path), model, variables, meta)
+    return Path(path)
+
+
+def _one_line(err: Exception) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
+
+
+def check_compatible(model, variables, h: int, w: int) -> None:
+    """Fail with one line if the checkpoint cannot run on ``(h, w)`` images."""
+    x = jax.ShapeDtypeStruct((1, h, w, 3), np.float32)
+    try:
+        jax.eval_shape(lambda v, x: model.apply(v, x, train=False), variables, x)
+    except Exception as err:
+        raise ValueError(f"checkpoint does not run on {h}×{w} images: {_one_line(err)}") from None
+
+
+# ----------------------------------------------------------------------------
+# Outputs
+# ----------------------------------------------------------------------------
+
+
+def versions() -> dict[str, str]:
+    import flax
+    import optax
+
+    import jpanocal
+
+    return {
+        "jpanocal": jpanocal.__version__,
+        "jax": jax.__version__,
+        "flax": flax.__version__,
+        "optax": optax.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "backend": jax.default_backend(),
+        "devices": str(jax.devices()),
+    }
+
+
+def write_csv(path: Path, rows: Sequence[dict]) -> None:
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with open(path, "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=keys)
+        wr.writeheader()
+        wr.writerows(rows)
+
+
+def table(rows: dict[str, dict], metrics: Sequence[str] = SHOWN) -> str:
+    """A Markdown table: one row per label, one column per metric."""
+    head = "| | " + " | ".join(metrics) + " |"
+    sep = "|---|" + "---|" * len(metrics)
+    body = [
+        f"| {label} | " + " | ".join(f"{m.get(k, float('nan')):.4f}" for k in metrics) + " |"
+        for label, m in rows.items()
+    ]
+    return "\n".join([head, sep, *body])
+
+
+def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> Path:
+    """RGB, depth before, depth after and ground truth for the first ``n`` panoramas."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(n, len(panoramas))
+    fig, axes = plt.subplots(n, 4, figsize=(13, 1.9 * n + 0.6), squeeze=False)
+    for i in range(n):
+        p = panoramas[i]
+        gt = np.asarray(p.depth) if p.depth is not None else np.zeros_like(before[i])
+        vmax = float(np.percentile(gt[gt > 0], 99)) if np.any(gt > 0) else float(before[i].max())
+        panels = [
+            ("RGB", np.asarray(p.image)),
+            ("before", before[i]),
+            ("after", after[i]),
+            ("ground truth", gt),
+        ]
+        for ax, (title, img) in zip(axes[i], panels, strict=True):
+            kw = {} if img.ndim == 3 else {"cmap": "turbo", "vmin": 0.0, "vmax": vmax}
+            ax.imshow(np.clip(img, 0, 1) if img.ndim == 3 else img, **kw)
+            ax.set_title(title if i == 0 else "", fontsize=9)
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------
+# Jobs
+# ----------------------------------------------------------------------------
+
+
+def run_calibrate(
+    *,
+    out: Path,
+    checkpoint: str = "synthetic-small",
+    synthetic: str | None = "large",
+    data: str | None = None,
+    fmt: str | None = None,
+    method: str = "ours",
+    mode: str = "online",
+    split: float = 0.05,
+    n_aug: int | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    skip_bad: bool = False,
+    h: int = 64,
+    w: int = 128,
+    rooms: int = 2,
+    cameras: int = 4,
+    lr: float | None = None,
+    batch_size: int = 4,
+    epochs: int = 1,
+    progress: bool = True,
+    printer=print,
+) -> dict:
+    """Calibrate, evaluate before and after, write every output; returns the summary dict."""
+    t0 = time.perf_counter()
+    C.get_method(method)
+    if mode not in ("online", "offline"):
+        raise ValueError(f"expected --mode online or offline, got {mode!r}")
+    check_resolution(h, w)
+    out = Path(out)
+    model, variables, meta = load_model(checkpoint)
+    check_compatible(model, variables, h, w)
+    pans = load_panoramas(
+        synthetic=None if data else synthetic,
+        data=data,
+        fmt=fmt,
+        h=h,
+        w=w,
+        n_rooms=rooms,
+        cameras=cameras,
+        seed=seed,
+        skip_bad=skip_bad,
+        progress=progress,
+    )
+    pans = C.filter_panoramas(pans, skip_bad=skip_bad)
+    t_load = time.perf_counter() - t0
+    if n_aug is None:
+        n_aug = 20 if split <= 0.05 else 10  # the supplement's N_aug per split
+    config = C.CalibConfig(
+        method=method,
+        split=split,
+        skip_bad=skip_bad,
+        optim=C.OptimConfig(lr=lr, batch_size=batch_size, epochs=epochs),
+        aug=C.AugConfig(n_aug=n_aug),
+    )
+    key = jax.random.key(seed)
+    run = C.calibrate_online if mode == "online" else C.calibrate_offline
+    kwargs = {} if mode == "online" else {"split_seed": seed}
+    res = run(
+        model, variables, pans, config, key=key, progress=progress, stop_after=steps, **kwargs
+    )
+    eval_pans = [pans[i] for i in res.eval_indices]
+    before_rows, before_pred = C.evaluate(model, variables, eval_pans, batch_size=batch_size)
+    _, after_pred = C.evaluate(model, res.variables, eval_pans, batch_size=batch_size)
+
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for j, i in enumerate(res.eval_indices):
+        p = pans[i]
+        row = {"index": i, "room": p.room, "camera_id": p.camera_id}
+        row.update({f"before_{k}": v for k, v in before_rows[j].items()})
+        if res.online:
+            row.update({f"online_{k}": v for k, v in res.online[i].items()})
+        row.update({f"after_{k}": v for k, v in res.after[j].items()})
+        rows.append(row)
+    write_csv(out / "metrics.csv", rows)
+    means = {"before": C.summarize(before_rows), "after": C.summarize(res.after)}
+    if res.online:
+        means["online"] = C.summarize(res.online)
+    ck = save_model(
+        out / "checkpoint", model, res.variables, {**dict(meta or {}), "calibrated": method}
+    )
+    before_after_figure(out / "before_after.png", eval_pans, before_pred, after_pred)
+    summary = {
+        "config": dataclasses.asdict(config),
+        "mode": mode,
+        "checkpoint_in": checkpoint,
+        "checkpoint_out": str(ck),
+        "data": data or f"synthetic:{synthetic}",
+        "resolution": [h, w],
+        "n_panoramas": len(pans),
+        "train_indices": res.train_indices,
+        "eval_indices": res.eval_indices,
+        "steps": res.steps,
+        "skipped_steps": res.skipped,
+        "skipped_images": len(pans) - len(C.filter_panoramas(pans, skip_bad=True)),
+        "metrics": means,
+        "timings": {**res.timings, "load_s": t_load, "total_s": time.perf_counter() - t0},
+        "versions": versions(),
+        "history": res.history,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    printer(
+        f"{method} ({mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas, "
+        f"{res.steps} steps ({res.skipped} skipped)"
+    )
+    printer(table({"before": means["before"], "after": means["after"]}))
+    printer(f"wrote {out}/metrics.csv, summary.json, checkpoint/, before_after.png")
+    return summary
+
+
+def run_evaluate(
+    *,
+    checkpoints: Sequence[str],
+    out: Path | None,
+    synthetic: str | None = "large",
+    data: str | None = None,
+    fmt: str | None = None,
+    h: int = 64,
+    w: int = 128,
+    rooms: int = 2,
+    cameras: int = 4,
+    seed: int = 0,
+    batch_size: int = 8,
+    skip_bad: bool = False,
+    progress: bool = True,
+    printer=print,
+) -> dict:
+    """Evaluate each checkpoint over one dataset, data-parallel over ``jax.devices()``."""
+    check_resolution(h, w)
+    loaded = []
+    for spec in checkpoints:
+        model, variables, _ = load_model(spec)
+        check_compatible(model, variables, h, w)
+        loaded.append((spec, model, variables))
+    pans = load_panoramas(
+        synthetic=None if data else synthetic,
+        data=data,
+        fmt=fmt,
+        h=h,
+        w=w,
+        n_rooms=rooms,
+        cameras=cameras,
+        seed=seed,
+        skip_bad=skip_bad,
+        progress=progress,
+    )
+    pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]
+    if not pans:
+        raise ValueError("no panoramas with ground-truth depth to evaluate")
+    results, rows = {}, []
+    for spec, model, variables in loaded:
+        t0 = time.perf_counter()
+        per, _ = C.evaluate(model, variables, pans, batch_size=batch_size, progress=progress)
+        results[spec] = {**C.summarize(per), "seconds": time.perf_counter() - t0}
+        rows += [
+            {"checkpoint": spec, "index": i, "room": p.room, **m}
+            for i, (p, m) in enumerate(zip(pans, per, strict=True))
+        ]
+    printer(f"{len(pans)} panoramas, {len(jax.devices())} device(s) ({jax.default_backend()})")
+    printer(table(results))
+    summary: dict[str, Any] = {"results": results, "n_panoramas": len(pans), "versions": versions()}
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_csv(out / "evaluate.csv", rows)
+        (out / "evaluate.json").write_text(json.dumps(summary, indent=2))
+        printer(f"wrote {out}/evaluate.csv, evaluate.json")
+    return summary

@@ -1,0 +1,171 @@
+"""``jpanocal calibrate`` / ``jpanocal evaluate`` end to end on tiny synthetic data."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import _standins
+import pytest
+
+_standins.install()
+_standins.install_models()
+
+from jpanocal import cli  # noqa: E402
+from jpanocal.models import checkpoint  # noqa: E402
+
+H, W = 32, 64
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    model, variables = _standins.model_and_variables(H, W)
+    path = tmp_path_factory.mktemp("ck") / "tiny"
+    checkpoint.save(path, model, variables, {"preset": "tiny"})
+    return str(path)
+
+
+def _common(ckpt):
+    return [
+        "--checkpoint",
+        ckpt,
+        "--height",
+        str(H),
+        "--width",
+        str(W),
+        "--rooms",
+        "1",
+        "--cameras",
+        "4",
+    ]
+
+
+def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = [
+        "calibrate",
+        *_common(tiny_ckpt),
+        "--synthetic",
+        "large",
+        "--method",
+        "ours",
+        "--steps",
+        "1",
+        "--out",
+        str(out),
+    ]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| before |" in printed and "| after |" in printed
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 4
+    assert {"before_mae", "online_mae", "after_mae", "room", "camera_id"} <= set(rows[0])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 1 and summary["skipped_steps"] == 0
+    assert (
+        summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
+    )
+    assert {"jax", "flax", "optax"} <= set(summary["versions"])
+    assert summary["timings"]["total_s"] > 0
+    assert set(summary["metrics"]) == {"before", "after", "online"}
+    assert (out / "before_after.png").stat().st_size > 1000
+    model, variables, meta = checkpoint.load(out / "checkpoint")
+    assert meta.get("calibrated") == "ours"
+
+
+def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, capsys):
+    out = tmp_path / "off"
+    argv = [
+        "calibrate",
+        *_common(tiny_ckpt),
+        "--mode",
+        "offline",
+        "--split",
+        "0.25",
+        "--n-aug",
+        "1",
+        "--method",
+        "flip",
+        "--out",
+        str(out),
+    ]
+    assert cli.main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["train_indices"]) == 1 and len(summary["eval_indices"]) == 3
+    assert summary["steps"] == 1  # one original + one augmented copy = one batch of 4
+    assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 3
+    ev = tmp_path / "ev"
+    # --checkpoint takes several values: the tiny one and the calibrated one.
+    argv = [
+        "evaluate",
+        "--checkpoint",
+        tiny_ckpt,
+        str(out / "checkpoint"),
+        "--height",
+        str(H),
+        "--width",
+        str(W),
+        "--rooms",
+        "1",
+        "--cameras",
+        "4",
+        "--out",
+        str(ev),
+    ]
+    assert cli.main(argv) == 0
+    rows = list(csv.DictReader(open(ev / "evaluate.csv")))
+    assert len(rows) == 8 and {r["checkpoint"] for r in rows} == {
+        tiny_ckpt,
+        str(out / "checkpoint"),
+    }
+    res = json.loads((ev / "evaluate.json").read_text())["results"]
+    assert all(res[k]["mae"] > 0 for k in res)
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--method", "magic"], "unknown method 'magic'"),
+        (["--synthetic", "moon"], "unknown domain 'moon'"),
+        (["--data", "/nonexistent/dataset"], "no such dataset folder"),
+        (["--height", "30"], "divisible by 32"),
+        (["--mode", "sideways"], "expected --mode online or offline"),
+    ],
+)
+def test_bad_input_is_one_line(tiny_ckpt, tmp_path, capsys, extra, needle):
+    argv = ["calibrate", *_common(tiny_ckpt), "--out", str(tmp_path / "x"), *extra]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_incompatible_checkpoint_is_one_line(tmp_path, capsys):
+    bogus = tmp_path / "bogus"
+    bogus.mkdir()
+    (bogus / "weights.txt").write_text("not a checkpoint")
+    argv = ["evaluate", "--checkpoint", str(bogus), "--height", str(H), "--width", str(W)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "checkpoint" in err and len(err.splitlines()) == 1, err
+
+
+def test_subprocess_exit_status_without_traceback():
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "jpanocal.cli", "calibrate", "--height", "100"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "jpanocal calibrate: error: expected height and width divisible by 32, got 100×128"
+    ]
