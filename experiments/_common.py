@@ -1,0 +1,178 @@
+"""Shared plumbing of the calibration experiments: flags, data, runs, outputs.
+
+Each experiment script parses its flags here, gets panoramas per target domain
+(synthetic by default, ``--data`` for a real dataset), runs
+:func:`jpanocal.calibrate.calibrate_online` / ``calibrate_offline`` and writes JSON,
+CSV and a PNG to ``experiments/results/<name>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jpanocal import calibrate as C
+from jpanocal import pipeline
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TARGETS = (
+    "dataset",
+    "low_light",
+    "white_balance",
+    "gamma",
+    "speckle",
+    "gaussian",
+    "salt_pepper",
+    "large",
+    "small",
+    "rotation",
+)
+# The test-time baselines of Figure 6, then the UDA ones (which also see source data).
+BASELINES = (
+    "tent",
+    "bn-stats",
+    "flip",
+    "mask",
+    "pseudo-label",
+    "photometric",
+    "t2net",
+    "crdoco",
+    "feature-consistency",
+)
+TEST_TIME = ("tent", "bn-stats", "flip", "mask", "pseudo-label", "photometric")
+
+
+def parser(name: str, doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"experiments/{name}.py", description=doc)
+    p.add_argument("--data", default=None, help="real dataset folder (one domain: 'data')")
+    p.add_argument("--format", default="folder", help="stanford | omniscenes | folder")
+    p.add_argument("--checkpoint", default="synthetic-small")
+    p.add_argument("--height", type=int, default=64)
+    p.add_argument("--width", type=int, default=128)
+    p.add_argument("--rooms", type=int, default=2)
+    p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam lr (the paper's 1e-4)")
+    p.add_argument("--domains", nargs="+", default=None)
+    p.add_argument("--methods", nargs="+", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="smoke run: 2 domains, 2 methods, tiny")
+    p.add_argument("--out", type=Path, default=RESULTS / name)
+    return p
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def environment() -> dict:
+    return {
+        **pipeline.versions(),
+        "cpu": cpu_model(),
+        "argv": " ".join(sys.argv),
+    }
+
+
+def domains_of(args) -> list[str]:
+    if args.data is not None:
+        return ["data"]
+    if args.domains:
+        return list(args.domains)
+    return list(TARGETS[7:9]) if args.quick else list(TARGETS)
+
+
+def panoramas(args, domain: str) -> list:
+    if args.quick:
+        args.rooms, args.cameras = min(args.rooms, 1), min(args.cameras, 4)
+    return pipeline.load_panoramas(
+        synthetic=None if args.data else domain,
+        data=args.data,
+        fmt=args.format,
+        h=args.height,
+        w=args.width,
+        n_rooms=args.rooms,
+        cameras=args.cameras,
+        seed=args.seed + 1000 * (TARGETS.index(domain) if domain in TARGETS else 0),
+        progress=False,
+    )
+
+
+def config(args, method: str, **kw) -> C.CalibConfig:
+    return C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), **kw)
+
+
+def source_set(args) -> list:
+    """Labelled source-domain panoramas for the UDA baselines (fixed, seed-independent)."""
+    return pipeline.load_panoramas(
+        synthetic="source",
+        data=None,
+        fmt=None,
+        h=args.height,
+        w=args.width,
+        n_rooms=2,
+        cameras=4,
+        seed=4242,
+        progress=False,
+    )
+
+
+def timed(fn, *a, **kw):
+    t = time.perf_counter()
+    out = fn(*a, **kw)
+    return out, time.perf_counter() - t
+
+
+def write(out: Path, name: str, payload: dict, rows: list[dict]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=str))
+    pipeline.write_csv(out / f"{name}.csv", rows)
+
+
+def bar_figure(path: Path, table: dict[str, dict[str, float]], title: str, ylabel: str = "MAE [m]"):
+    """Grouped bars: one group per domain (outer key), one bar per method (inner key)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(table)
+    methods = list(dict.fromkeys(m for g in groups for m in table[g]))
+    width = 0.8 / max(len(methods), 1)
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(groups) + 2), 3.6))
+    x = np.arange(len(groups))
+    for j, m in enumerate(methods):
+        vals = [table[g].get(m, np.nan) for g in groups]
+        ax.bar(x + (j - len(methods) / 2 + 0.5) * width, vals, width, label=m)
+    ax.set_xticks(x, groups, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=6, ncol=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def markdown(table: dict[str, dict[str, float]], cols: list[str], fmt: str = "{:.3f}") -> str:
+    head = "| | " + " | ".join(cols) + " |"
+    sep = "|---|" + "---|" * len(cols)
+    body = [
+        f"| {r} | " + " | ".join(fmt.format(v[c]) if c in v else "–" for c in cols) + " |"
+        for r, v in table.items()
+    ]
+    return "\n".join([head, sep, *body])
+
+
+def key(args):
+    return jax.random.key(args.seed)
