@@ -6,6 +6,7 @@ Subcommands:
 * ``calibrate``: test-time calibration (online or offline) of a checkpoint on synthetic
   or real panoramas; writes metrics, a summary, the calibrated checkpoint and a figure.
 * ``evaluate``: depth metrics of one or more checkpoints, data-parallel over devices.
+* ``synth``: render synthetic rooms of a domain to disk in the Stanford2D3D layout.
 
 Each subcommand reports bad input as one line on stderr and exits with status 2.
 """
@@ -68,6 +69,25 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from jpanocal.data import synthetic
+
+    paths = synthetic.make_dataset(
+        Path(args.out),
+        args.domain,
+        args.rooms,
+        args.cameras,
+        args.height,
+        args.width,
+        args.seed,
+        area=args.area,
+        samples=args.samples,
+        progress=True,
+    )
+    print(f"wrote {len(paths)} panoramas of domain {args.domain!r} to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
@@ -124,6 +144,19 @@ def build_parser() -> argparse.ArgumentParser:
                 help="Adam learning rate (default 1e-5, the code's)",
             )
         p.set_defaults(func=_cmd_calibrate)
+    p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")
+    p.add_argument("--domain", default="source", help="source or one of the ten target domains")
+    p.add_argument("--rooms", type=int, default=10)
+    p.add_argument("--cameras", type=int, default=4, help="cameras per room")
+    p.add_argument("--height", type=int, default=256)
+    p.add_argument("--width", type=int, default=512)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--area", default="area_1", help="area folder name")
+    p.add_argument(
+        "--samples", type=int, default=4, choices=(1, 4), help="rays per pixel (anti-aliasing)"
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_synth)
     return parser
 
 

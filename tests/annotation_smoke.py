@@ -21,6 +21,7 @@ MODULES = [
     "jpanocal.normals",
     "jpanocal.losses",
     "jpanocal.metrics",
+    "jpanocal.augment",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -55,6 +56,40 @@ def smoke_poses():
     poses.invert(R, t)
     poses.rotation_from_ypr(0.3, 0.1, -0.2)
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
+
+
+def smoke_stretch():
+    from jpanocal import stretch
+
+    stretch.stretch_image(np.asarray(IMAGE), 1.25)
+    stretch.stretch_depth(DEPTH, jnp.float32(0.64), parity=True)
+    jax.jit(stretch.stretch_depth)(np.asarray(DEPTH), jnp.float32(1.3))
+
+
+def smoke_warp():
+    from jpanocal import warp
+
+    R, t = np.eye(3, dtype=np.float32), np.asarray([0.1, 0.0, 0.0], np.float32)
+    warp.warp(np.asarray(IMAGE), np.asarray(DEPTH), R, t)
+    jax.jit(warp.warp, static_argnames=("mode",))(IMAGE, DEPTH, jnp.asarray(R), t, mode="zbuffer")
+
+
+def smoke_metrics():
+    from jpanocal import metrics
+
+    m = metrics.depth_metrics(DEPTH, np.asarray(DEPTH) * 1.1, mask=np.ones((H, W), bool))
+    metrics.aggregate([m, m], pooling="pixel")
+
+
+def smoke_augment():
+    from jpanocal import augment
+
+    if not hasattr(augment, "synthesize"):
+        return
+    key = jax.random.key(0)
+    augment.scene_scale(np.asarray(DEPTH), trigger="mean")
+    augment.synthesis_params(key, DEPTH)
+    jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
 
 
 def main() -> int:

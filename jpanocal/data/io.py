@@ -1,0 +1,310 @@
+"""The record every loader returns, and the shared file helpers of the loaders.
+
+A :class:`Panorama` is one panorama with its ground truth:
+
+* ``image``: ``(h, w, 3)`` float32 RGB in ``[0, 1]``;
+* ``depth``: ``(h, w)`` float32 metres, Euclidean ray length, ``0`` where missing;
+* ``room``: the room's name (``"office_3"``, ``"hallway_1"``), used for per-room splits;
+* ``camera_id``: unique within the dataset;
+* ``meta``: a dict (domain, area, room type, source files, pose when known, ...).
+
+Images and depth are NumPy arrays: loaders run on the host, and callers move batches
+to the device. The panorama frame is the one of :mod:`jpanocal.equirect`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import zlib
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "BadFileError",
+    "Entry",
+    "FileDataset",
+    "Panorama",
+    "SkipCounter",
+    "batched",
+    "split_cameras",
+    "read_depth_png",
+    "read_depth_npy",
+    "read_rgb",
+    "resize_depth",
+    "resize_rgb",
+    "write_depth_png",
+    "write_rgb",
+]
+
+log = logging.getLogger("jpanocal.data")
+
+# Stanford2D3D stores depth as uint16 in units of 1/512 m; 65535 marks a missing value.
+DEPTH_UNITS_PER_METRE = 512.0
+DEPTH_MISSING = 65535
+
+
+class Panorama(NamedTuple):
+    """One panorama: image ``(h, w, 3)`` float32 in [0, 1], depth ``(h, w)`` metres (0 = missing)."""
+
+    image: np.ndarray
+    depth: np.ndarray
+    room: str
+    camera_id: str
+    meta: dict[str, Any]
+
+
+class BadFileError(ValueError):
+    """A data file that cannot be used; the message names the file."""
+
+
+def _open_png(path: Path):
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise BadFileError(f"{path}: file not found")
+    try:
+        with Image.open(path) as im:
+            im.load()  # decode now: a truncated PNG fails here, not later
+            return im.copy()
+    except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as err:
+        raise BadFileError(f"{path}: unreadable or truncated image ({err})") from err
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An 8- or 16-bit RGB(A)/grey PNG or JPEG → ``(h, w, 3)`` float32 in [0, 1]."""
+    path = Path(path)
+    im = _open_png(path)
+    arr = np.asarray(im)
+    if arr.dtype == np.uint16 or im.mode.startswith("I;16"):
+        arr = arr.astype(np.float32) / 65535.0
+    else:
+        if im.mode not in ("RGB", "RGBA", "L"):
+            im = im.convert("RGB")
+            arr = np.asarray(im)
+        arr = arr.astype(np.float32) / 255.0
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=-1)
+    if arr.ndim != 3 or arr.shape[-1] < 3:
+        raise BadFileError(f"{path}: expected an RGB image, got array of shape {arr.shape}")
+    return np.ascontiguousarray(arr[..., :3])
+
+
+def read_depth_png(
+    path: str | Path, *, scale: float = DEPTH_UNITS_PER_METRE, missing: int | None = DEPTH_MISSING
+) -> np.ndarray:
+    """A single-channel 16-bit depth PNG → ``(h, w)`` float32 metres (``value / scale``).
+
+    ``missing`` (65535 for Stanford2D3D) and 0 become depth 0 (invalid).
+    """
+    path = Path(path)
+    im = _open_png(path)
+    raw = np.asarray(im)
+    if raw.ndim != 2:
+        raise BadFileError(f"{path}: expected a single-channel depth PNG, got shape {raw.shape}")
+    raw = raw.astype(np.int64)
+    depth = raw.astype(np.float64) / float(scale)
+    if missing is not None:
+        depth[raw == missing] = 0.0
+    return depth.astype(np.float32)
+
+
+def read_depth_npy(path: str | Path, *, scale: float = 1.0) -> np.ndarray:
+    """A ``(h, w)`` ``.npy`` depth map → float32 metres (``value / scale``); NaN/neg → 0."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadFileError(f"{path}: file not found")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        raise BadFileError(f"{path}: unreadable or truncated .npy ({err})") from err
+    if arr.ndim != 2:
+        raise BadFileError(f"{path}: expected depth of shape (h, w), got {arr.shape}")
+    depth = arr.astype(np.float64) / float(scale)
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth.astype(np.float32)
+
+
+def write_rgb(path: str | Path, image: np.ndarray) -> None:
+    """``(h, w, 3)`` float in [0, 1] → 8-bit RGB PNG (rounded)."""
+    from PIL import Image
+
+    arr = np.clip(np.round(np.asarray(image, np.float64) * 255.0), 0, 255).astype(np.uint8)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(arr, mode="RGB").save(path)
+
+
+def write_depth_png(
+    path: str | Path, depth: np.ndarray, *, scale: float = DEPTH_UNITS_PER_METRE
+) -> None:
+    """``(h, w)`` metres → uint16 PNG in units of ``1/scale`` m; 0/NaN and overflow → 65535."""
+    from PIL import Image
+
+    d = np.asarray(depth, np.float64)
+    raw = np.round(np.where(np.isfinite(d), d, 0.0) * scale)
+    bad = ~np.isfinite(d) | (d <= 0) | (raw >= DEPTH_MISSING)
+    raw = np.where(bad, DEPTH_MISSING, raw).astype(np.uint16)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(raw).save(path)  # uint16 → PIL mode "I;16"
+
+
+def resize_rgb(image: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Area (anti-aliased) resize of ``(H, W, 3)`` to ``(h, w, 3)``; identity when equal."""
+    if image.shape[:2] == (h, w):
+        return image
+    from skimage.transform import resize
+
+    out = resize(image, (h, w, image.shape[2]), order=1, anti_aliasing=True, preserve_range=True)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def resize_depth(depth: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Nearest-neighbour resize ``(H, W)`` → ``(h, w)`` by pixel centres (no blending across edges)."""
+    H, W = depth.shape
+    if (H, W) == (h, w):
+        return depth
+    rows = np.minimum(((np.arange(h) + 0.5) * H / h).astype(np.int64), H - 1)
+    cols = np.minimum(((np.arange(w) + 0.5) * W / w).astype(np.int64), W - 1)
+    return np.ascontiguousarray(depth[rows[:, None], cols[None, :]])
+
+
+def batched(iterable: Iterable, n: int) -> Iterator[list]:
+    """Consecutive lists of ``n`` items (the last may be shorter), lazily."""
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"expected n to be a positive int, got {n!r}")
+    it = iter(iterable)
+    while chunk := list(itertools.islice(it, n)):
+        yield chunk
+
+
+class SkipCounter:
+    """Counts and logs bad files when a loader runs with ``skip_bad=True``."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.errors: list[str] = []
+
+    def record(self, err: Exception) -> None:
+        self.count += 1
+        self.errors.append(str(err))
+        log.warning("skipping bad file: %s", err)
+
+
+class Entry(NamedTuple):
+    """One panorama of an on-disk dataset before it is read: its files and what the name says."""
+
+    camera_id: str
+    room: str
+    files: dict[str, Path]
+    meta: dict[str, Any]
+
+
+class FileDataset:
+    """Base of the on-disk loaders: a list of :class:`Entry`, read lazily one at a time.
+
+    Iterating streams :class:`Panorama` records (nothing is held in memory); with
+    ``skip_bad=True`` a bad file is logged and counted in :attr:`skipped` and the
+    iteration goes on, otherwise it raises :class:`BadFileError` naming the file.
+    Subclasses fill :attr:`entries` and implement :meth:`_read`.
+    """
+
+    name = "dataset"
+
+    def __init__(self, h: int, w: int, *, skip_bad: bool = False, progress: bool = False) -> None:
+        for label, val in (("h", h), ("w", w)):
+            if not isinstance(val, int | np.integer) or val <= 0:
+                raise ValueError(f"expected {label} to be a positive int, got {val!r}")
+        self.h, self.w = int(h), int(w)
+        self.skip_bad = skip_bad
+        self.progress = progress
+        self.skipped = SkipCounter()
+        self.entries: list[Entry] = []
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def _read(self, entry: Entry) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        raise NotImplementedError
+
+    def load(self, index: int | Entry) -> Panorama:
+        """Read one panorama (resized to ``(h, w)``); raises :class:`BadFileError` on bad files."""
+        entry = self.entries[index] if isinstance(index, int | np.integer) else index
+        image, depth, extra = self._read(entry)
+        if image.shape[:2] != depth.shape:
+            raise BadFileError(
+                f"{entry.files.get('rgb')}: RGB of size {image.shape[:2]} but depth "
+                f"{entry.files.get('depth', '')} of size {depth.shape}"
+            )
+        image = resize_rgb(image, self.h, self.w)
+        depth = resize_depth(depth, self.h, self.w)
+        meta = {**entry.meta, **extra, "files": {k: str(v) for k, v in entry.files.items()}}
+        return Panorama(image, depth, entry.room, entry.camera_id, meta)
+
+    def __iter__(self) -> Iterator[Panorama]:
+        entries: Iterable[Entry] = self.entries
+        if self.progress:
+            from tqdm import tqdm
+
+            entries = tqdm(entries, desc=self.name, unit="pano")
+        for entry in entries:
+            try:
+                yield self.load(entry)
+            except BadFileError as err:
+                if not self.skip_bad:
+                    raise
+                self.skipped.record(err)
+
+    def batches(self, n: int) -> Iterator[list[Panorama]]:
+        """Stream lists of ``n`` panoramas."""
+        return batched(iter(self), n)
+
+    def subset(self, entries: Sequence[Entry]) -> FileDataset:
+        """A shallow copy restricted to ``entries`` (e.g. one side of :func:`split_cameras`)."""
+        out = object.__new__(type(self))
+        out.__dict__.update(self.__dict__)
+        out.entries = list(entries)
+        out.skipped = SkipCounter()
+        return out
+
+
+def _room_key(item) -> str:
+    meta = getattr(item, "meta", {}) or {}
+    return f"{meta.get('area', '')}/{item.room}"
+
+
+def split_cameras(panoramas_or_index, fraction: float, seed: int = 0) -> tuple[list, list]:
+    """Per-room split of cameras: about ``fraction`` of each room's cameras for training.
+
+    ``panoramas_or_index`` is a sequence of :class:`Panorama` or :class:`Entry` (anything
+    with ``.room``, ``.camera_id`` and ``.meta``) or a :class:`FileDataset`. Rooms are
+    keyed by ``(meta["area"], room)``, since Stanford2D3D reuses room names across areas.
+    Each room gives ``max(1, round(fraction · n))`` training cameras, always leaving at
+    least one test camera when the room has two or more. Deterministic in ``seed`` and
+    independent of the input order; both lists keep the input order.
+    """
+    items = list(
+        panoramas_or_index.entries
+        if isinstance(panoramas_or_index, FileDataset)
+        else panoramas_or_index
+    )
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"expected fraction in [0, 1], got {fraction!r}")
+    rooms: dict[str, list[int]] = {}
+    for i, item in enumerate(items):
+        rooms.setdefault(_room_key(item), []).append(i)
+    train_idx: set[int] = set()
+    for key, idx in rooms.items():
+        idx = sorted(idx, key=lambda i: items[i].camera_id)
+        rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
+        order = rng.permutation(len(idx))
+        n = len(idx)
+        n_train = max(1, int(round(fraction * n))) if fraction > 0 else 0
+        if n >= 2:
+            n_train = min(n_train, n - 1)
+        train_idx.update(idx[j] for j in order[:n_train])
+    train = [it for i, it in enumerate(items) if i in train_idx]
+    test = [it for i, it in enumerate(items) if i not in train_idx]
+    return train, test
