@@ -151,6 +151,7 @@ class AugConfig:
     sigma: float = 0.8
     delta: tuple[float, float] = (1.0, 2.5)
     trigger: str = "log"
+    thresholds: tuple[float, float] = (0.1, 0.9)
     direction: str = "code"
     warp_mode: str = "soft"
 
@@ -534,8 +535,11 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
                 sigma=ac.sigma,
                 delta=ac.delta,
                 trigger=ac.trigger,
+                thresholds=ac.thresholds,
                 direction=ac.direction,
                 mode=ac.warp_mode,
+                max_translation=ac.max_translation,
+                yaw_range=ac.yaw_range,
             )
         )(sub(0), images, d0)
         images = jnp.where(batch["aug"][:, None, None, None], synth, images)
