@@ -246,7 +246,9 @@ def _skimage_noise(key, image, **kwargs) -> _Array:
 
     seed = _seed(key)  # first: a traced key is the likelier mistake under jit
     if not _v.is_concrete(image):
-        raise ValueError("the skimage noise backend needs a concrete image; use backend='jax' under jit")
+        raise ValueError(
+            "the skimage noise backend needs a concrete image; use backend='jax' under jit"
+        )
     img = _np.asarray(_image(image), _np.float64)
     out = random_noise(img, rng=seed, clip=True, **kwargs)
     return _jnp.asarray(out, _jnp.float32)

@@ -924,29 +924,61 @@ def summarize(rows: Sequence[dict]) -> dict[str, float]:
 # ----------------------------------------------------------------------------
 
 
-def save_state(path: Path, state: CalibState, extra: dict | None = None) -> None:
-    """Write ``state`` (and small JSON-able ``extra``) to the orbax checkpoint ``path``."""
-    import orbax.checkpoint as ocp
+def save_state(path: Path, model, state: CalibState) -> Path:
+    """Write ``state`` mid-run through ``jpanocal.models.checkpoint`` (orbax).
 
-    path = Path(path).absolute()
-    tree = {"state": jax.tree_util.tree_map(np.asarray, state._asdict())}
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(path, tree, force=True)
-    if extra is not None:
-        import json
+    The network goes in as params/batch_stats; the optimiser state, the frozen
+    reference network and the skipped count ride in the checkpoint's ``opt_state``
+    tree, the step counter in its ``step``.
+    """
+    from jpanocal.models import checkpoint
 
-        (path.parent / (path.name + ".json")).write_text(json.dumps(extra))
+    return checkpoint.save_checkpoint(
+        Path(path).absolute(),
+        model=model,
+        params=state.params,
+        batch_stats=state.batch_stats,
+        opt_state=_resumable(state),
+        step=int(state.step),
+    )
 
 
-def restore_state(path: Path, like: CalibState) -> CalibState:
+def _resumable(state: CalibState) -> dict:
+    return {
+        "opt": state.opt_state,
+        "ref_params": state.ref_params,
+        "ref_batch_stats": state.ref_batch_stats,
+        "skipped": state.skipped,
+    }
+
+
+def restore_state(path: Path, model, like: CalibState) -> CalibState:
     """Read a :func:`save_state` checkpoint into the structure of ``like``."""
-    import orbax.checkpoint as ocp
+    from jpanocal.models import checkpoint
 
-    path = Path(path).absolute()
-    target = {"state": jax.tree_util.tree_map(np.asarray, like._asdict())}
-    with ocp.StandardCheckpointer() as ckpt:
-        tree = ckpt.restore(path, target)
-    return CalibState(**jax.tree_util.tree_map(jnp.asarray, tree["state"]))
+    ck = checkpoint.restore_checkpoint(
+        Path(path).absolute(), model, opt_state_like=_resumable(like)
+    )
+    extra = ck["opt_state"]
+    # orbax hands back numpy leaves (and possibly plain dicts): re-type into ``like``.
+    to = lambda tree, ref: jax.tree_util.tree_unflatten(
+        jax.tree_util.tree_structure(ref),
+        [
+            jnp.asarray(x, jnp.asarray(r).dtype)
+            for x, r in zip(
+                jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(ref), strict=True
+            )
+        ],
+    )
+    return CalibState(
+        params=to(ck["params"], like.params),
+        batch_stats=to(ck["batch_stats"], like.batch_stats),
+        ref_params=to(extra["ref_params"], like.ref_params),
+        ref_batch_stats=to(extra["ref_batch_stats"], like.ref_batch_stats),
+        opt_state=to(extra["opt"], like.opt_state),
+        step=jnp.asarray(ck["step"], jnp.int32),
+        skipped=jnp.asarray(extra["skipped"], jnp.int32),
+    )
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
@@ -1029,7 +1061,7 @@ def _run_steps(
     if resume and checkpoint_dir is not None:
         ck = latest_checkpoint(checkpoint_dir)
         if ck is not None:
-            state = restore_state(ck, state)
+            state = restore_state(ck, model, state)
             start = int(state.step)
             log.info("resumed from %s at step %d", ck, start)
     history, t_compile, t_steps = [], None, []
@@ -1078,7 +1110,7 @@ def _run_steps(
             and config.checkpoint_every
             and (s + 1) % config.checkpoint_every == 0
         ):
-            save_state(Path(checkpoint_dir) / f"step_{s + 1}", state)
+            save_state(Path(checkpoint_dir) / f"step_{s + 1}", model, state)
         if stop_after is not None and s + 1 >= stop_after:
             break
     timings = {

@@ -63,9 +63,7 @@ def ray_directions(h: int, w: int) -> Float[Array, "h w 3"]:
     e, a = angles(h, w)
     ce, se = jnp.cos(e)[:, None], jnp.sin(e)[:, None]
     ca, sa = jnp.cos(a)[None, :], jnp.sin(a)[None, :]
-    return jnp.stack(
-        [ce * ca, ce * sa, jnp.broadcast_to(se, (h, w))], axis=-1
-    ).astype(jnp.float32)
+    return jnp.stack([ce * ca, ce * sa, jnp.broadcast_to(se, (h, w))], axis=-1).astype(jnp.float32)
 
 
 def valid_depth(depth: Float[ArrayLike, "h w"]) -> tuple[Float[Array, "h w"], Bool[Array, "h w"]]:

@@ -83,14 +83,19 @@ def load_panoramas(
 
 
 def load_model(spec: str):
-    """``(model, variables, meta)`` of a bundled model name or a checkpoint folder."""
+    """``(model, variables, meta)`` of a bundled model name, a pretrained folder
+    (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``)."""
     from jpanocal import models
 
+    path = Path(spec)
     try:
-        if Path(spec).exists():
+        if path.exists() and not (path / "meta.json").is_file():
             from jpanocal.models import checkpoint
 
-            return checkpoint.load(Path(spec))
+            ck = checkpoint.restore_checkpoint(path)
+            model = model_from_config(ck["config"])
+            variables = {"params": ck["params"], "batch_stats": ck["batch_stats"]}
+            return model, variables, dict(ck.get("extra") or {})
         return models.load_pretrained(spec)
     except (FileNotFoundError, KeyError, ValueError) as err:
         raise ValueError(f"cannot load checkpoint {spec!r}: {_one_line(err)}") from None
@@ -100,11 +105,26 @@ def load_model(spec: str):
         ) from None
 
 
+def model_from_config(config: dict):
+    from jpanocal.models import unet
+
+    kw = {"features": tuple(config["features"]), "bottleneck": config["bottleneck"]}
+    if config.get("conv"):
+        kw["conv"] = config["conv"]
+    return unet.create_model(config.get("preset") or "pano3d", **kw)
+
+
 def save_model(path: Path, model, variables, meta: dict) -> Path:
+    """The calibrated network as an orbax checkpoint (float32; ``meta`` in its manifest)."""
     from jpanocal.models import checkpoint
 
-    checkpoint.save(Path(path), model, variables, meta)
-    return Path(path)
+    return checkpoint.save_checkpoint(
+        Path(path).absolute(),
+        model=model,
+        params=variables["params"],
+        batch_stats=variables["batch_stats"],
+        extra=json.loads(json.dumps(meta, default=str)),
+    )
 
 
 def _one_line(err: Exception) -> str:

@@ -25,9 +25,11 @@ USED: list[str] = []
 
 
 def _missing(name: str) -> bool:
+    if name in sys.modules:
+        return False
     try:
         return importlib.util.find_spec(name) is None
-    except ModuleNotFoundError:
+    except (ModuleNotFoundError, ValueError):
         return True
 
 
@@ -233,28 +235,6 @@ def make_panoramas(domain, *, n_rooms=1, cameras_per_room=4, h=32, w=64, seed=0)
     return out
 
 
-# --- a tiny network with BN ---------------------------------------------------------
-
-
-def tiny_model():
-    import flax.linen as nn
-
-    class Tiny(nn.Module):
-        @nn.compact
-        def __call__(self, x, train: bool = False):
-            y = nn.relu(nn.Conv(6, (3, 3))(x))
-            y = nn.BatchNorm(use_running_average=not train, momentum=0.9)(y)
-            z = nn.relu(nn.Conv(8, (3, 3), strides=(2, 2))(y))
-            z = nn.BatchNorm(use_running_average=not train, momentum=0.9)(z)
-            z = jax.image.resize(z, (z.shape[0], y.shape[1], y.shape[2], z.shape[3]), "bilinear")
-            out = nn.Conv(1, (1, 1), bias_init=nn.initializers.constant(2.0))(
-                jnp.concatenate([y, z], -1)
-            )
-            return nn.relu(out[..., 0])
-
-    return Tiny()
-
-
 def install() -> list[str]:
     """Register stand-ins for whatever is missing; returns the names that were stubbed."""
     table = {
@@ -310,71 +290,83 @@ def install() -> list[str]:
 
 
 def model_and_variables(h=32, w=64, seed=0):
-    """The real ``tiny`` UNet preset when it exists, else the 2-layer stand-in."""
-    if not _missing("jpanocal.models.unet"):
-        from jpanocal.models import unet
+    """The real ``tiny`` UNet preset and its initial variables."""
+    from jpanocal.models import unet
 
-        model = unet.create_model("tiny")
-    else:
-        model = tiny_model()
+    model = unet.create_model("tiny")
     variables = model.init(jax.random.key(seed), jnp.zeros((1, h, w, 3)), train=False)
     return model, jax.tree_util.tree_map(jnp.asarray, dict(variables))
 
 
-# --- models.checkpoint / load_pretrained -----------------------------------------
+# --- models.checkpoint (the unet branch's API, simplified) ------------------------
 
 
-def _ck_save(path, model, variables, meta=None):
+def _save_checkpoint(path, *, model, params, batch_stats, opt_state=None, step=0, extra=None):
     import json
+    import shutil
     from pathlib import Path
 
     import orbax.checkpoint as ocp
 
+    from jpanocal.models import unet
+
     path = Path(path).absolute()
-    path.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    leaves = jax.tree_util.tree_leaves(opt_state) if opt_state is not None else []
+    tree = {
+        "params": params,
+        "batch_stats": batch_stats,
+        "opt": {f"leaf{i:05d}": np.asarray(x) for i, x in enumerate(leaves)},
+    }
+    tree = jax.tree_util.tree_map(np.asarray, tree)
     with ocp.StandardCheckpointer() as ck:
-        ck.save(path / "variables", jax.tree_util.tree_map(np.asarray, dict(variables)), force=True)
-    (path / "meta.json").write_text(json.dumps({**(meta or {}), "standin": "tiny"}, default=str))
+        ck.save(path / "state", tree)
+    manifest = {
+        "config": unet.model_config(model),
+        "step": int(step),
+        "extra": extra or {},
+        "n_opt": len(leaves) if opt_state is not None else None,
+    }
+    (path / "manifest.json").write_text(json.dumps(manifest, default=str))
     return path
 
 
-def _ck_load(path):
+def _restore_checkpoint(path, model=None, *, opt_state_like=None):
     import json
     from pathlib import Path
 
     import orbax.checkpoint as ocp
 
     path = Path(path).absolute()
-    if not (path / "meta.json").exists():
-        raise ValueError(f"{path} is not a jpanocal checkpoint (no meta.json)")
-    meta = json.loads((path / "meta.json").read_text())
-    model, like = model_and_variables(32, 64)
+    if not (path / "manifest.json").exists():
+        raise ValueError(f"{path} is not a jpanocal checkpoint (no manifest.json)")
+    manifest = json.loads((path / "manifest.json").read_text())
     with ocp.StandardCheckpointer() as ck:
-        variables = ck.restore(path / "variables", jax.tree_util.tree_map(np.asarray, like))
-    return model, jax.tree_util.tree_map(jnp.asarray, variables), meta
-
-
-def _load_pretrained(name):
-    if name != "synthetic-small":
-        raise ValueError(f"unknown pretrained model {name!r}")
-    model, variables = model_and_variables(32, 64)
-    return model, variables, {"h": 64, "w": 128}
+        tree = ck.restore(path / "state")
+    opt = None
+    if manifest["n_opt"] is not None and opt_state_like is not None:
+        leaves = [tree["opt"][f"leaf{i:05d}"] for i in range(manifest["n_opt"])]
+        opt = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(opt_state_like), leaves)
+    return {
+        "params": tree["params"],
+        "batch_stats": tree.get("batch_stats", {}),
+        "opt_state": opt,
+        "step": manifest["step"],
+        "config": manifest["config"],
+        "extra": manifest["extra"],
+    }
 
 
 def install_models() -> list[str]:
-    """Stand-ins for ``jpanocal.models.checkpoint`` and ``load_pretrained`` if missing."""
-    if _missing("jpanocal.models"):
-        import jpanocal
-
-        sys.modules["jpanocal.models"] = jpanocal.models = types.ModuleType("jpanocal.models")
+    """A stand-in for ``jpanocal.models.checkpoint`` if it has not landed yet."""
     if _missing("jpanocal.models.checkpoint"):
         import jpanocal.models as models
 
         ck = types.ModuleType("jpanocal.models.checkpoint")
-        ck.save, ck.load = _ck_save, _ck_load
+        ck.save_checkpoint, ck.restore_checkpoint = _save_checkpoint, _restore_checkpoint
         sys.modules["jpanocal.models.checkpoint"] = ck
         models.checkpoint = ck
-        if not hasattr(models, "load_pretrained"):
-            models.load_pretrained = _load_pretrained
         USED.append("jpanocal.models.checkpoint")
     return USED

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 _standins.install()
+_standins.install_models()
 
 from jpanocal import calibrate as C  # noqa: E402
 from jpanocal.data import synthetic  # noqa: E402

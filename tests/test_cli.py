@@ -26,7 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def tiny_ckpt(tmp_path_factory):
     model, variables = _standins.model_and_variables(H, W)
     path = tmp_path_factory.mktemp("ck") / "tiny"
-    checkpoint.save(path, model, variables, {"preset": "tiny"})
+    checkpoint.save_checkpoint(
+        path, model=model, params=variables["params"], batch_stats=variables["batch_stats"]
+    )
     return str(path)
 
 
@@ -74,8 +76,8 @@ def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
     assert summary["timings"]["total_s"] > 0
     assert set(summary["metrics"]) == {"before", "after", "online"}
     assert (out / "before_after.png").stat().st_size > 1000
-    model, variables, meta = checkpoint.load(out / "checkpoint")
-    assert meta.get("calibrated") == "ours"
+    ck = checkpoint.restore_checkpoint(out / "checkpoint")
+    assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "tiny"
 
 
 def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, capsys):
