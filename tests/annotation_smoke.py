@@ -22,6 +22,7 @@ MODULES = [
     "jpanocal.losses",
     "jpanocal.metrics",
     "jpanocal.augment",
+    "jpanocal.data.synthetic",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -81,15 +82,76 @@ def smoke_metrics():
     metrics.aggregate([m, m], pooling="pixel")
 
 
+def smoke_synthetic():
+    from jpanocal.data import synthetic as S
+
+    spec = S.box_room(
+        (-2.0, -1.0, 0.0),
+        (2.0, 1.0, 2.5),
+        [(0.0, 0.0, 1.2)],
+        boxes=[((0.5, -0.3, 0.0), (1.0, 0.3, 0.7))],
+    )
+    # render itself is checked under jit only: eagerly it compiles ~300 ops one by one.
+    S.render_depth(spec, jnp.asarray(0), H, W)
+    jax.jit(S.render, static_argnames=("h", "w", "samples"))(spec, 0, h=H, w=W, samples=1)
+    room = S.sample_room(jax.random.key(0), "rotation", n_cameras=2)
+    S.render_jit(room, 1, h=H, w=W, samples=1)
+    S.make_panoramas("speckle", n_rooms=1, cameras_per_room=1, h=H, w=W, samples=1)
+
+
 def smoke_augment():
     from jpanocal import augment
 
-    if not hasattr(augment, "synthesize"):
-        return
     key = jax.random.key(0)
     augment.scene_scale(np.asarray(DEPTH), trigger="mean")
     augment.synthesis_params(key, DEPTH)
     jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
+    augment.low_light(IMAGE)
+    augment.white_balance(np.asarray(IMAGE))
+    augment.gamma(IMAGE)
+    for fn in (augment.speckle, augment.gaussian, augment.salt_pepper):
+        fn(key, IMAGE)
+        fn(key, IMAGE, backend="jax")
+    for domain in ("source", "low_light", "salt_pepper", "rotation"):
+        augment.apply_shift(key, IMAGE, domain)
+
+
+
+def smoke_neighbors():
+    from jpanocal import neighbors
+
+    pts = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (40, 3)), jnp.float32)
+    for method in ("blockwise", "kdtree"):
+        neighbors.knn(pts, pts[:30], 3, ref_mask=jnp.ones(30, bool), method=method)
+    neighbors.knn(np.asarray(pts), np.asarray(pts), 1)
+
+
+def smoke_normals():
+    from jpanocal import equirect, normals
+
+    pts = equirect.backproject(DEPTH)
+    normals.estimate_normals(pts.reshape(-1, 3), k=5, mask=jnp.ones(H * W, bool))
+    normals.grid_normals(pts)
+    normals.smallest_eigenvector(jnp.eye(3))
+
+
+def smoke_losses():
+    from jpanocal import equirect, losses
+
+    pts = equirect.backproject(DEPTH).reshape(-1, 3)
+    R, t = jnp.eye(3), jnp.zeros(3)
+    m = jnp.ones(H * W, bool)
+    losses.chamfer_loss(pts, R, t, pts, m, direction="symmetric")
+    losses.chamfer_terms(pts, R, t, pts, m, src_mask=m)
+    losses.normal_loss(pts, R, t, pts, m, k=5)
+    losses.normal_terms(pts, R, t, pts, m, k=5)
+    ks, active = losses.stretch_factors(DEPTH)
+    losses.stretch_loss(DEPTH, jnp.stack([DEPTH, DEPTH]), ks, active=active)
+    losses.flip_loss(DEPTH, DEPTH)
+    pm = losses.random_patch_mask(jax.random.key(0), H, W)
+    losses.mask_loss(DEPTH, DEPTH, pm)
+    losses.pseudo_label_loss(DEPTH, jnp.stack([DEPTH] * 4), jnp.arange(4))
+    losses.photometric_loss(IMAGE, IMAGE, pm)
 
 
 def main() -> int:
