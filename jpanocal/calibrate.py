@@ -104,6 +104,7 @@ class LossConfig:
     stretch_trigger: str = "log"
     stretch_thresholds: tuple[float, float] = (0.1, 0.9)
     stretch_sigma: float = 0.8
+    stretch_delta: tuple[float, float] = (1.0, 2.5)  # m, for stretch_trigger="mean"
     mask_patches: tuple[int, int] = (4, 8)  # N_h × N_w patches of the mask baseline
     mask_drop: float = 0.1
     pseudo_rotations: int = 4  # K of the pseudo-label baseline
@@ -167,7 +168,6 @@ class CalibConfig:
     split: float = 0.1  # offline: fraction of each room used for training
     skip_bad: bool = False
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
-    checkpoint_every: int = 0  # steps between orbax checkpoints (0: never)
 
     def replace(self, **kwargs) -> CalibConfig:
         return dataclasses.replace(self, **kwargs)
@@ -443,10 +443,15 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
       stretched images, ``ks (K,)``, ``active ()`` bool;
     * ``"chamfer"``/``"normal"``: ``pred (h, w)``, ``warp_pred (h, w)`` the prediction
       on the warped view, ``warp_mask (h, w)``, ``R (3, 3)``, ``t (3,)``;
-    * ``"flip"``, ``"mask"``, ``"pseudo-label"``, ``"t2net"``, ``"crdoco"``, ``"gt"``:
-      ``a``, ``b``, ``mask`` — a masked RMSE ``‖a − b‖`` (the target ``b`` already
-      stop-gradiented where the baseline says so);
-    * ``"photometric"``, ``"feature"``: the same ``a``, ``b``, ``mask`` triple.
+    * ``"flip"``: ``pred``, ``other = F(flip I)`` (``losses.flip_loss``);
+    * ``"mask"``: ``pred`` (stop-gradiented), ``other = F(M∘I)``, ``mask = M``;
+    * ``"pseudo-label"``: ``pred``, ``other (K, h, w)`` predictions of the rolled
+      panoramas, ``shifts (K,)``;
+    * ``"photometric"``: ``image`` the warped view, ``recon`` its reconstruction from
+      ``I`` by inverse warping with the network's depth of the warped view, ``mask``;
+    * ``"t2net"``, ``"crdoco"``, ``"feature"``, ``"gt"``: ``a``, ``b``, ``mask`` — a
+      masked RMSE ``‖a − b‖`` (the target ``b`` stop-gradiented where the baseline
+      says so).
 
     Returns the weighted sum and the unweighted value of each term.
     """
@@ -483,6 +488,14 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
                     gate=config.gate,
                     knn_method=config.knn_method,
                 )
+        elif name == "flip":
+            values[name] = losses.flip_loss(x["pred"], x["other"])
+        elif name == "mask":
+            values[name] = losses.mask_loss(x["pred"], x["other"], x["mask"])
+        elif name == "pseudo-label":
+            values[name] = losses.pseudo_label_loss(x["pred"], x["other"], x["shifts"])
+        elif name == "photometric":
+            values[name] = losses.photometric_loss(x["image"], x["recon"], x["mask"])
         else:
             values[name] = _masked_rmse(x["a"], x["b"], x["mask"])
     total = sum(config.weight(n) * v for n, v in values.items())
@@ -492,18 +505,6 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
 # ----------------------------------------------------------------------------
 # The step
 # ----------------------------------------------------------------------------
-
-
-def _patch_mask(key, h, w, patches, drop):
-    # Random N_h × N_w patch mask with a fraction ``drop`` of the patches discarded.
-    nh, nw = patches
-    n = nh * nw
-    n_drop = max(1, int(round(drop * n)))
-    order = jax.random.permutation(key, n)
-    keep = jnp.ones((n,), bool).at[order[:n_drop]].set(False).reshape(nh, nw)
-    rows = (jnp.arange(h) * nh) // h
-    cols = (jnp.arange(w) * nw) // w
-    return keep[rows[:, None], cols[None, :]]
 
 
 def _keys(key, n):
@@ -526,23 +527,28 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
 
     if "aug" in batch:
         # Offline augmentation A(I, D̂), online with the current network (no gradient).
-        d0 = sg(_apply(model, params, bs, images))
-        synth = jax.vmap(
-            lambda k, im, d: augment.synthesize(
-                k,
-                im,
-                d,
-                sigma=ac.sigma,
-                delta=ac.delta,
-                trigger=ac.trigger,
-                thresholds=ac.thresholds,
-                direction=ac.direction,
-                mode=ac.warp_mode,
-                max_translation=ac.max_translation,
-                yaw_range=ac.yaw_range,
-            )
-        )(sub(0), images, d0)
-        images = jnp.where(batch["aug"][:, None, None, None], synth, images)
+        # Under lax.cond a batch without augmented views (online mode, ours-no-aug)
+        # skips the extra forward pass at run time while sharing the compiled step.
+        def synthesize(images):
+            d0 = sg(_apply(model, params, bs, images))
+            synth = jax.vmap(
+                lambda k, im, d: augment.synthesize(
+                    k,
+                    im,
+                    d,
+                    sigma=ac.sigma,
+                    delta=ac.delta,
+                    trigger=ac.trigger,
+                    thresholds=ac.thresholds,
+                    direction=ac.direction,
+                    mode=ac.warp_mode,
+                    max_translation=ac.max_translation,
+                    yaw_range=ac.yaw_range,
+                )
+            )(sub(0), images, d0)
+            return sg(jnp.where(batch["aug"][:, None, None, None], synth, images))
+
+        images = jax.lax.cond(jnp.any(batch["aug"]), synthesize, lambda x: x, images)
 
     feats = "feature" in method.terms
     if feats:
@@ -561,6 +567,7 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
                 d,
                 trigger=lc.stretch_trigger,
                 thresholds=lc.stretch_thresholds,
+                delta=lc.stretch_delta,
                 sigma=lc.stretch_sigma,
             )
         )(pred_sg)
@@ -592,19 +599,25 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
         }
     valid = jax.vmap(lambda d: equirect.valid_depth(d)[1])(pred_sg)
     if "flip" in method.terms:
-        flipped = net(images[:, :, ::-1])[:, :, ::-1]
-        terms["flip"] = {"a": flipped, "b": pred, "mask": valid}
+        terms["flip"] = {"pred": pred, "other": net(images[:, :, ::-1])}
     if "mask" in method.terms:
-        m = jax.vmap(lambda k: _patch_mask(k, h, w, lc.mask_patches, lc.mask_drop))(sub(3))
+        nh, nw = lc.mask_patches
+        m = jax.vmap(
+            lambda k: losses.random_patch_mask(k, h, w, n_h=nh, n_w=nw, drop=lc.mask_drop)
+        )(sub(3))
         masked = net(images * m[..., None].astype(images.dtype))
-        terms["mask"] = {"a": masked, "b": pred_sg, "mask": valid & m}
+        # The original prediction is the target (stop_gradient), the masked view learns.
+        terms["mask"] = {"pred": pred_sg, "other": masked, "mask": m}
     if "pseudo-label" in method.terms:
         n_rot = lc.pseudo_rotations
         shifts = [(w * j) // n_rot for j in range(n_rot)]
         rolled = jnp.concatenate([jnp.roll(images, s, axis=2) for s in shifts], axis=0)
         out = net(rolled).reshape(n_rot, b, h, w)
-        label = jnp.mean(jnp.stack([jnp.roll(out[j], -s, axis=2) for j, s in enumerate(shifts)]), 0)
-        terms["pseudo-label"] = {"a": pred, "b": sg(label), "mask": valid}
+        terms["pseudo-label"] = {
+            "pred": pred,
+            "other": jnp.moveaxis(out, 0, 1),
+            "shifts": jnp.broadcast_to(jnp.asarray(shifts, jnp.int32), (b, n_rot)),
+        }
     if "photometric" in method.terms:
         R, t = jax.vmap(pose)(sub(4))
         res = jax.vmap(lambda im, d, R_, t_: warp.warp(im, d, R_, t_, mode=ac.warp_mode))(
@@ -615,7 +628,7 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
         # back-projected with D_warp, moved into the source view and looks up I there.
         recon = jax.vmap(_inverse_warp)(images, d_warp, R, t)
         m = res.mask & jax.vmap(lambda d: equirect.valid_depth(d)[1])(d_warp)
-        terms["photometric"] = {"a": recon, "b": sg(res.image), "mask": m[..., None] & (recon >= 0)}
+        terms["photometric"] = {"image": sg(res.image), "recon": recon, "mask": m}
     if method.source:
         src_img, src_depth = batch["src_image"], batch["src_depth"]
         src_styled = jax.vmap(adain)(src_img, images)  # source in the target's style
@@ -732,8 +745,17 @@ def make_step(model, config: CalibConfig) -> Callable:
     return jax.jit(step, donate_argnums=0)
 
 
-@functools.lru_cache(maxsize=32)
 def _cached_step(model, config: CalibConfig) -> Callable:
+    # Fields that never enter the step (the split, n_aug, skip_bad) are normalised away
+    # so that, e.g., the 5% and 10% offline runs and the online run share one compile.
+    step_config = config.replace(
+        split=0.1, skip_bad=False, aug=dataclasses.replace(config.aug, n_aug=0)
+    )
+    return _step_for(model, step_config)
+
+
+@functools.lru_cache(maxsize=32)
+def _step_for(model, config: CalibConfig) -> Callable:
     # Models and configs are hashable (frozen dataclasses), so repeated runs with the
     # same pair reuse one compiled step instead of tracing a fresh closure each time.
     return make_step(model, config)
@@ -799,9 +821,9 @@ def make_batch(
     }
     if with_depth:
         batch["depth"] = np.stack([_depth_or_zeros(panoramas[i]) for i in pad])
-    if aug is not None:
-        a = list(aug) + [False] * (batch_size - n)
-        batch["aug"] = np.asarray(a, bool)
+    # Always present (all False without augmentation): one batch structure, one compile.
+    a = list(aug) if aug is not None else [False] * n
+    batch["aug"] = np.asarray(a + [False] * (batch_size - n), bool)
     if source is not None:
         sidx = list(source_indices) + [source_indices[-1]] * (batch_size - n)
         batch["src_image"] = np.stack([np.asarray(source[i].image, np.float32) for i in sidx])
@@ -1044,6 +1066,7 @@ def _run_steps(
     progress,
     desc,
     checkpoint_dir=None,
+    checkpoint_every=0,
     resume=False,
     stop_after=None,
     before_step=None,
@@ -1107,8 +1130,8 @@ def _run_steps(
             log.warning("step %d: non-finite loss or gradient, update skipped", s)
         if (
             checkpoint_dir is not None
-            and config.checkpoint_every
-            and (s + 1) % config.checkpoint_every == 0
+            and checkpoint_every
+            and (s + 1) % checkpoint_every == 0
         ):
             save_state(Path(checkpoint_dir) / f"step_{s + 1}", model, state)
         if stop_after is not None and s + 1 >= stop_after:
@@ -1131,6 +1154,7 @@ def calibrate_online(
     progress: bool = True,
     source: Sequence | None = None,
     checkpoint_dir: Path | None = None,
+    checkpoint_every: int = 0,
     resume: bool = False,
     stop_after: int | None = None,
 ) -> CalibResult:
@@ -1177,6 +1201,7 @@ def calibrate_online(
         progress=progress,
         desc=f"calibrate online ({config.method})",
         checkpoint_dir=checkpoint_dir,
+        checkpoint_every=checkpoint_every,
         resume=resume,
         stop_after=stop_after,
         before_step=before_step,
@@ -1227,6 +1252,7 @@ def calibrate_offline(
     source: Sequence | None = None,
     split_seed: int = 0,
     checkpoint_dir: Path | None = None,
+    checkpoint_every: int = 0,
     resume: bool = False,
     stop_after: int | None = None,
 ) -> CalibResult:
@@ -1266,6 +1292,7 @@ def calibrate_offline(
         progress=progress,
         desc=f"calibrate offline ({config.method})",
         checkpoint_dir=checkpoint_dir,
+        checkpoint_every=checkpoint_every,
         resume=resume,
         stop_after=stop_after,
     )

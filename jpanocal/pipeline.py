@@ -265,6 +265,7 @@ def run_calibrate(
         skip_bad=skip_bad,
         progress=progress,
     )
+    n_loaded = len(pans)
     pans = C.filter_panoramas(pans, skip_bad=skip_bad)
     t_load = time.perf_counter() - t0
     if n_aug is None:
@@ -316,7 +317,7 @@ def run_calibrate(
         "eval_indices": res.eval_indices,
         "steps": res.steps,
         "skipped_steps": res.skipped,
-        "skipped_images": len(pans) - len(C.filter_panoramas(pans, skip_bad=True)),
+        "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "timings": {**res.timings, "load_s": t_load, "total_s": time.perf_counter() - t0},
         "versions": versions(),

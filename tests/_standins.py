@@ -235,6 +235,28 @@ def make_panoramas(domain, *, n_rooms=1, cameras_per_room=4, h=32, w=64, seed=0)
     return out
 
 
+def mini_model():
+    """A 2-conv network with BatchNorm and a ReLU head: cheap to compile, so every
+    method's step can be checked; the real ``tiny`` UNet covers the rest."""
+    import flax.linen as nn
+
+    class Mini(nn.Module):
+        @nn.compact
+        def __call__(self, x, train: bool = False):
+            y = nn.relu(nn.Conv(4, (3, 3))(x))
+            y = nn.BatchNorm(use_running_average=not train, momentum=0.9)(y)
+            z = nn.relu(nn.Conv(4, (3, 3), strides=(2, 2))(y))
+            z = nn.BatchNorm(use_running_average=not train, momentum=0.9)(z)
+            z = jnp.repeat(jnp.repeat(z, 2, axis=1), 2, axis=2)
+            out = nn.Conv(1, (1, 1), bias_init=nn.initializers.constant(2.0))(
+                jnp.concatenate([y, z], -1)
+            )
+            return nn.relu(out[..., 0])
+
+    model = Mini()
+    return model
+
+
 def install() -> list[str]:
     """Register stand-ins for whatever is missing; returns the names that were stubbed."""
     table = {

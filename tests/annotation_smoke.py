@@ -116,7 +116,6 @@ def smoke_augment():
         augment.apply_shift(key, IMAGE, domain)
 
 
-
 def smoke_neighbors():
     from jpanocal import neighbors
 

@@ -155,6 +155,7 @@ def depth_metrics(pred, gt, mask=None, min_depth=0.1, max_depth=10.0, quirk=Fals
         "count": int(valid.sum()),
     }
 
+
 def box_entry_depth(dirs: np.ndarray, lo, hi, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Entry distance into the box ``[lo, hi]`` (origin outside) along ``dirs``; ``inf`` if missed.
 

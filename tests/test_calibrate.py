@@ -17,9 +17,28 @@ from jpanocal.data import synthetic  # noqa: E402
 H, W = 32, 64
 
 
+# One configuration for every test on the real tiny UNet, so the suite compiles its
+# step once (make_step results are cached per (model, config)); test_cli.py uses the
+# same one through the CLI flags.
+CFG = C.CalibConfig(
+    method="ours", split=0.5, aug=C.AugConfig(n_aug=2), optim=C.OptimConfig(lr=3e-3, batch_size=2)
+)
+
+
 @pytest.fixture(scope="module")
 def net():
     return _standins.model_and_variables(H, W)
+
+
+@pytest.fixture(scope="module")
+def mini():
+    """The cheap-to-compile BN network and a 16×32 room for the every-method test."""
+    model = _standins.mini_model()
+    variables = dict(model.init(jax.random.key(0), jnp.zeros((1, 16, 32, 3)), train=False))
+    mk = lambda d, n, seed: synthetic.make_panoramas(
+        d, n_rooms=1, cameras_per_room=n, h=16, w=32, seed=seed, samples=1
+    )
+    return model, variables, mk("large", 4, 0), mk("source", 2, 1)
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +87,8 @@ CORE = [m for m in C.METHODS if not m.endswith("-only")]
 
 
 @pytest.mark.parametrize("method", CORE)
-def test_one_step_changes_only_intended_parameters(method, net, room, source):
-    model, variables = net
+def test_one_step_changes_only_intended_parameters(method, mini):
+    model, variables, room, source = mini
     config = C.CalibConfig(method=method, optim=C.OptimConfig(lr=1e-3))
     state = C.init_state(variables, config)
     before = _copy({"params": state.params, "batch_stats": state.batch_stats})
@@ -135,15 +154,20 @@ def test_weight_presets():
         C.get_method("nope")
 
 
-def test_vmapped_panorama_loss_equals_python_loop(net, room, source, maybe_jit):
+@pytest.fixture(scope="module")
+def terms(net, room, source):
     model, variables = net
-    config = C.CalibConfig(method="ours")
-    state = C.init_state(variables, config)
-    batch = jax.tree_util.tree_map(jnp.asarray, _batch("ours", room, source))
-    terms = C._batch_terms(model, config, state.params, state, batch, jax.random.key(3))
-    one = maybe_jit(lambda t: C.panorama_loss(t, config.loss))
+    state = C.init_state(variables, CFG)
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
+    fn = jax.jit(lambda p, s, b, k: C._batch_terms(model, CFG, p, s, b, k))
+    return fn(state.params, state, batch, jax.random.key(3))
+
+
+def test_vmapped_panorama_loss_equals_python_loop(terms, maybe_jit):
+    one = maybe_jit(lambda t: C.panorama_loss(t, CFG.loss))
     per, values = jax.vmap(one)(terms)
-    for i in range(batch["image"].shape[0]):
+    assert set(values) == {"stretch", "chamfer", "normal"} and per.shape == (2,)
+    for i in range(2):
         ti = jax.tree_util.tree_map(lambda x, i=i: x[i], terms)
         li, vi = one(ti)
         np.testing.assert_allclose(float(per[i]), float(li), rtol=1e-5, atol=1e-6)
@@ -152,6 +176,7 @@ def test_vmapped_panorama_loss_equals_python_loop(net, room, source, maybe_jit):
     # The weighted sum uses the code's (1, 2, 2).
     expect = values["stretch"] + 2 * values["chamfer"] + 2 * values["normal"]
     np.testing.assert_allclose(np.asarray(per), np.asarray(expect), rtol=1e-5)
+    assert np.all(np.asarray(values["chamfer"]) > 0) and np.all(np.asarray(values["normal"]) > 0)
 
 
 def test_masked_rmse_guards_empty_mask(maybe_jit):
@@ -181,20 +206,19 @@ def test_adain_matches_style_statistics(maybe_jit):
     )
 
 
-def test_nan_batch_is_skipped(net, room, source):
+def test_nan_batch_is_skipped(net, room):
     model, variables = net
-    config = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=1e-3))
-    state = C.init_state(variables, config)
+    state = C.init_state(variables, CFG)
     before = _copy(state.params)
-    batch = _batch("ours-no-aug", room, source)
+    batch = C.make_batch(room, [0, 1], 2)
     batch["image"][1, 3, 5, 0] = np.nan
-    step = C.make_step(model, config)
+    step = C._cached_step(model, CFG)
     state, metrics = step(state, batch, jax.random.key(0))
     assert not bool(metrics["finite"]) and int(state.skipped) == 1 and int(state.step) == 1
     for k, v in _flat(before).items():
         np.testing.assert_array_equal(v, _flat(state.params)[k])
     # The next, clean batch is applied again.
-    state, metrics = step(state, _batch("ours-no-aug", room, source), jax.random.key(1))
+    state, metrics = step(state, C.make_batch(room, [0, 1], 2), jax.random.key(1))
     assert bool(metrics["finite"]) and int(state.skipped) == 1
 
 
@@ -233,54 +257,45 @@ def test_skip_bad_filters_and_reports(room, caplog):
     )
 
 
-def _fixed_loss(model, config, variables, batch, key):
-    state = C.init_state(variables, config)
-    return float(C.batch_loss(model, config, state.params, state, batch, key)[0])
+def _fixed_loss(model, variables, batch):
+    # The step reports the loss at the parameters it starts from: evaluate with it,
+    # averaged over 6 fixed keys (each draws the Chamfer/normal poses, a noisy loss).
+    step = C._cached_step(model, CFG)
+    losses = [
+        float(step(C.init_state(variables, CFG), batch, jax.random.key(100 + k))[1]["loss"])
+        for k in range(6)
+    ]
+    return float(np.mean(losses))
 
 
 def test_online_lowers_the_loss(net, room):
     model, variables = net
-    config = C.CalibConfig(
-        method="ours-no-aug", optim=C.OptimConfig(lr=3e-3, batch_size=2, epochs=3)
-    )
-    res = C.calibrate_online(model, variables, room, config, key=jax.random.key(0), progress=False)
-    assert res.steps == 6 and res.skipped == 0 and len(res.online) == len(room)
+    stream = room * 3  # three passes over the room: 6 steps of 2
+    res = C.calibrate_online(model, variables, stream, CFG, key=jax.random.key(0), progress=False)
+    assert res.steps == 6 and res.skipped == 0 and len(res.online) == len(stream)
     assert all("mae" in r for r in res.online) and all("mae" in r for r in res.after)
-    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
-    key = jax.random.key(11)
-    before = _fixed_loss(model, config, variables, batch, key)
-    after = _fixed_loss(model, config, res.variables, batch, key)
+    batch = C.make_batch(room, [0, 1], 2)
+    before, after = _fixed_loss(model, variables, batch), _fixed_loss(model, res.variables, batch)
     assert after < before, (before, after)
 
 
 def test_offline_lowers_the_loss_and_resume_matches(net, room, tmp_path):
     model, variables = net
-    config = C.CalibConfig(
-        method="ours",
-        split=0.5,
-        aug=C.AugConfig(n_aug=2),
-        checkpoint_every=1,
-        optim=C.OptimConfig(lr=3e-3, batch_size=2),
-    )
     key = jax.random.key(0)
-    full = C.calibrate_offline(model, variables, room, config, key=key, progress=False)
-    assert full.steps == 3 and len(full.train_indices) == 2 and len(full.eval_indices) == 2
-    assert len(full.after) == 2 and full.skipped == 0
-    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, full.train_indices, 2))
-    k = jax.random.key(11)
-    assert _fixed_loss(model, config, full.variables, batch, k) < _fixed_loss(
-        model, config, variables, batch, k
-    )
-    # Interrupted after 2 of 3 steps, then resumed from the orbax checkpoint.
+    pans = room * 2  # 8 panoramas of one room
+    full = C.calibrate_offline(model, variables, pans, CFG, key=key, progress=False)
+    # 4 of 8 panoramas train, each with 2 augmented copies: 12 entries, 6 steps of 2.
+    assert full.steps == 6 and len(full.train_indices) == 4 and len(full.eval_indices) == 4
+    assert len(full.after) == 4 and full.skipped == 0
+    batch = C.make_batch(room, [0, 1], 2)
+    assert _fixed_loss(model, full.variables, batch) < _fixed_loss(model, variables, batch)
+    # Interrupted after 3 of 6 steps, then resumed from the orbax checkpoint.
     ck = tmp_path / "ck"
-    part = C.calibrate_offline(
-        model, variables, room, config, key=key, progress=False, checkpoint_dir=ck, stop_after=2
-    )
-    assert part.steps == 2 and (ck / "step_2").exists()
-    resumed = C.calibrate_offline(
-        model, variables, room, config, key=key, progress=False, checkpoint_dir=ck, resume=True
-    )
-    assert resumed.steps == 3 and len(resumed.history) == 1
+    kw = dict(key=key, progress=False, checkpoint_dir=ck, checkpoint_every=1)
+    part = C.calibrate_offline(model, variables, pans, CFG, stop_after=3, **kw)
+    assert part.steps == 3 and (ck / "step_3").exists()
+    resumed = C.calibrate_offline(model, variables, pans, CFG, resume=True, **kw)
+    assert resumed.steps == 6 and len(resumed.history) == 3
     for k_, v in _flat(full.variables).items():
         np.testing.assert_array_equal(v, _flat(resumed.variables)[k_])
 

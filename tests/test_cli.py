@@ -32,6 +32,21 @@ def tiny_ckpt(tmp_path_factory):
     return str(path)
 
 
+# The flags of test_calibrate.CFG: in one pytest process the compiled step is shared.
+CFG_FLAGS = [
+    "--method",
+    "ours",
+    "--split",
+    "0.5",
+    "--n-aug",
+    "2",
+    "--lr",
+    "3e-3",
+    "--batch-size",
+    "2",
+]
+
+
 def _common(ckpt):
     return [
         "--checkpoint",
@@ -49,18 +64,7 @@ def _common(ckpt):
 
 def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
     out = tmp_path / "run"
-    argv = [
-        "calibrate",
-        *_common(tiny_ckpt),
-        "--synthetic",
-        "large",
-        "--method",
-        "ours",
-        "--steps",
-        "1",
-        "--out",
-        str(out),
-    ]
+    argv = ["calibrate", *_common(tiny_ckpt), *CFG_FLAGS, "--synthetic", "large", "--out", str(out)]
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
     assert "| before |" in printed and "| after |" in printed
@@ -68,7 +72,7 @@ def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
     assert len(rows) == 4
     assert {"before_mae", "online_mae", "after_mae", "room", "camera_id"} <= set(rows[0])
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 1 and summary["skipped_steps"] == 0
+    assert summary["steps"] == 2 and summary["skipped_steps"] == 0  # 4 panoramas, batch 2
     assert (
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )
@@ -82,25 +86,14 @@ def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
 
 def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, capsys):
     out = tmp_path / "off"
-    argv = [
-        "calibrate",
-        *_common(tiny_ckpt),
-        "--mode",
-        "offline",
-        "--split",
-        "0.25",
-        "--n-aug",
-        "1",
-        "--method",
-        "flip",
-        "--out",
-        str(out),
-    ]
+    argv = ["calibrate", *_common(tiny_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
+    argv += ["--out", str(out)]
     assert cli.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert len(summary["train_indices"]) == 1 and len(summary["eval_indices"]) == 3
-    assert summary["steps"] == 1  # one original + one augmented copy = one batch of 4
-    assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 3
+    assert len(summary["train_indices"]) == 2 and len(summary["eval_indices"]) == 2
+    assert summary["steps"] == 1  # --steps 1 stops the 3-step schedule early
+    assert summary["config"]["aug"]["n_aug"] == 2
+    assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 2
     ev = tmp_path / "ev"
     # --checkpoint takes several values: the tiny one and the calibrated one.
     argv = [
