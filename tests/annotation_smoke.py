@@ -23,6 +23,8 @@ MODULES = [
     "jpanocal.metrics",
     "jpanocal.augment",
     "jpanocal.data.synthetic",
+    "jpanocal.models.unet",
+    "jpanocal.models.fastconv",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -57,6 +59,17 @@ def smoke_poses():
     poses.invert(R, t)
     poses.rotation_from_ypr(0.3, 0.1, -0.2)
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
+
+
+def smoke_unet():
+    from jpanocal.models import unet
+
+    x = jnp.zeros((2, 32, 64, 5))
+    unet.antialiased_max_pool(x)
+    unet.upsample_bilinear2x(x)
+    model = unet.create_model("tiny")
+    variables = unet.init_variables(model, jax.random.key(0), 32, 32)
+    model.apply(variables, jnp.zeros((1, 32, 32, 3)))
 
 
 def smoke_stretch():
@@ -151,6 +164,18 @@ def smoke_losses():
     losses.mask_loss(DEPTH, DEPTH, pm)
     losses.pseudo_label_loss(DEPTH, jnp.stack([DEPTH] * 4), jnp.arange(4))
     losses.photometric_loss(IMAGE, IMAGE, pm)
+
+
+def smoke_fastconv():
+    from jpanocal.models import fastconv
+
+    x = jnp.ones((2, H, W, 3), jnp.float32)
+    k = jnp.ones((3, 3, 3, 4), jnp.float32)
+    y = fastconv.conv2d(x, k, padding="SAME")
+    fastconv.weight_grad(x, y, (3, 3), ((1, 1), (1, 1)))
+    jax.grad(lambda k_: fastconv.conv2d(x, k_).sum())(k)
+    m = fastconv.FastConv(4)
+    m.apply(m.init(jax.random.key(0), x), x)
 
 
 def main() -> int:
