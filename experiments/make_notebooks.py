@@ -83,8 +83,8 @@ NB05 = [
         """# 05 · Comparing methods (a small Figure 6)
 
 Online adaptation, the original's protocol: a stream of panoramas arrives in batches
-of 4; each batch is predicted and scored, then one step is taken. Three target
-domains, our method against two test-time baselines, at 64×128. The full figure is
+of 4; each batch is predicted and scored, then one step is taken. Two target
+domains, our method against a test-time baseline, at 64×128. The full figure is
 `experiments/online_adaptation.py`.""",
     ),
     (
@@ -101,8 +101,8 @@ from jpanocal.data import synthetic
 
 H, W = 64, 128
 model, variables, _ = models.load_pretrained("synthetic-small")
-DOMAINS = ["large", "small", "gamma"]
-METHODS = ["ours", "tent", "flip"]""",
+DOMAINS = ["large", "small"]
+METHODS = ["ours", "flip"]""",
     ),
     (
         "code",
@@ -123,7 +123,7 @@ for d in DOMAINS:
 x = np.arange(len(DOMAINS))
 fig, ax = plt.subplots(figsize=(7, 3.2))
 for j, m in enumerate(labels):
-    ax.bar(x + (j - 1.5) * 0.2, [mae[d][m] for d in DOMAINS], 0.2, label=m)
+    ax.bar(x + (j - (len(labels) - 1) / 2) * 0.25, [mae[d][m] for d in DOMAINS], 0.25, label=m)
 ax.set_xticks(x, DOMAINS); ax.set_ylabel("online MAE [m]"); ax.legend(fontsize=8)
 fig.tight_layout()
 fig.savefig("compare_methods.png", dpi=90)
