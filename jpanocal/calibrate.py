@@ -25,6 +25,23 @@ counted in ``CalibState.skipped``.
 BatchNorm stays in inference mode (running statistics frozen, scale and bias
 trained), as in the original; only the ``bn-stats`` method runs it in train mode.
 
+Baselines (supplement §B), as implemented here:
+
+* ``flip``, ``mask``, ``pseudo-label`` use ``losses.flip_loss``/``mask_loss``/
+  ``pseudo_label_loss``; in ``mask`` the un-masked prediction is the (stop-gradient)
+  target, in ``flip`` both predictions carry gradient.
+* ``photometric``: ``warp`` is not differentiable, so the image is reconstructed by
+  *inverse* warping — each pixel of the synthetic view is back-projected with the
+  network's depth of that view, moved into the source view and looks up I there —
+  and compared with the synthetic view (``losses.photometric_loss``). Differentiable
+  in ``D_warp``, as the paper's formula intends.
+* ``t2net``, ``crdoco``, ``feature-consistency``: the style transfer is AdaIN on
+  per-channel image statistics (:func:`adain`), not a VGG-feature AdaIN network;
+  the source panoramas are labelled renders of the synthetic source domain; the
+  "intermediate activations" are the network's deepest (bottleneck) activation.
+* ``bn-stats``: one train-mode forward pass per batch updates the running
+  statistics (the model's BN momentum); nothing else changes.
+
 Data order and keys are a pure function of ``(seed, step)``: the permutation of an
 epoch is drawn from ``fold_in(key, epoch)`` and the key of a step is
 ``fold_in(key, step)``, so a run resumed from a mid-epoch checkpoint ends with the
