@@ -1145,11 +1145,7 @@ def _run_steps(
         history.append(metrics)
         if not metrics.get("finite", 1.0):
             log.warning("step %d: non-finite loss or gradient, update skipped", s)
-        if (
-            checkpoint_dir is not None
-            and checkpoint_every
-            and (s + 1) % checkpoint_every == 0
-        ):
+        if checkpoint_dir is not None and checkpoint_every and (s + 1) % checkpoint_every == 0:
             save_state(Path(checkpoint_dir) / f"step_{s + 1}", model, state)
         if stop_after is not None and s + 1 >= stop_after:
             break
