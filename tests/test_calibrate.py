@@ -8,11 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-_standins.install()
-_standins.install_models()
-
-from jpanocal import calibrate as C  # noqa: E402
-from jpanocal.data import synthetic  # noqa: E402
+from jpanocal import calibrate as C
+from jpanocal.data import synthetic
 
 H, W = 32, 64
 

@@ -12,11 +12,8 @@ from pathlib import Path
 import _standins
 import pytest
 
-_standins.install()
-_standins.install_models()
-
-from jpanocal import cli  # noqa: E402
-from jpanocal.models import checkpoint  # noqa: E402
+from jpanocal import cli
+from jpanocal.models import checkpoint
 
 H, W = 32, 64
 ROOT = Path(__file__).resolve().parents[1]
