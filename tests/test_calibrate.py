@@ -220,7 +220,7 @@ def test_nan_batch_is_skipped(net, room):
 
 
 def test_split_rooms_per_room():
-    P = _standins.Panorama
+    from jpanocal.data.io import Panorama as P
     pans = [P(None, None, f"r{i % 3}", i, {}) for i in range(30)]
     train, test = C.split_rooms(pans, 0.2, seed=0)
     assert sorted(train + test) == list(range(30))
