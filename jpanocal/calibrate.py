@@ -866,7 +866,9 @@ def split_rooms(
         raise ValueError(f"expected split fraction in (0, 1), got {fraction}")
     rooms: dict[Any, list[int]] = {}
     for i, p in enumerate(panoramas):
-        rooms.setdefault(getattr(p, "room", 0), []).append(i)
+        # Keyed by (area, room): Stanford2D3D reuses room names across areas.
+        area = (getattr(p, "meta", None) or {}).get("area", "")
+        rooms.setdefault(f"{area}/{getattr(p, 'room', 0)}", []).append(i)
     rng = np.random.default_rng(seed)
     train, test = [], []
     for room in sorted(rooms, key=str):
