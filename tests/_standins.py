@@ -1,0 +1,45 @@
+"""Networks for the calibration tests.
+
+* :func:`model_and_variables`: the real ``tiny`` UNet preset and its initial variables;
+* :func:`mini_model`: a 2-conv network with BatchNorm and a ReLU head, cheap to compile,
+  so that one step of every method can be checked within the test budget.
+
+(During development this module also held stand-ins for the layers other branches
+were landing; they were removed once those layers reached main.)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def mini_model():
+    """A 2-conv network with BatchNorm and a ReLU head: cheap to compile, so every
+    method's step can be checked; the real ``tiny`` UNet covers the rest."""
+    import flax.linen as nn
+
+    class Mini(nn.Module):
+        @nn.compact
+        def __call__(self, x, train: bool = False):
+            y = nn.relu(nn.Conv(4, (3, 3))(x))
+            y = nn.BatchNorm(use_running_average=not train, momentum=0.9)(y)
+            z = nn.relu(nn.Conv(4, (3, 3), strides=(2, 2))(y))
+            z = nn.BatchNorm(use_running_average=not train, momentum=0.9)(z)
+            z = jnp.repeat(jnp.repeat(z, 2, axis=1), 2, axis=2)
+            out = nn.Conv(1, (1, 1), bias_init=nn.initializers.constant(2.0))(
+                jnp.concatenate([y, z], -1)
+            )
+            return nn.relu(out[..., 0])
+
+    model = Mini()
+    return model
+
+
+def model_and_variables(h=32, w=64, seed=0):
+    """The real ``tiny`` UNet preset and its initial variables."""
+    from jpanocal.models import unet
+
+    model = unet.create_model("tiny")
+    variables = model.init(jax.random.key(seed), jnp.zeros((1, h, w, 3)), train=False)
+    return model, jax.tree_util.tree_map(jnp.asarray, dict(variables))
