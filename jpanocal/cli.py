@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(
             name, help="depth metrics of checkpoints" if ev else "test-time calibration"
         )
-        p.add_argument("--synthetic", default="large", help="built-in synthetic target domain")
+        p.add_argument("--synthetic", default="small", help="built-in synthetic target domain")
         p.add_argument("--data", default=None, help="dataset folder (instead of --synthetic)")
         p.add_argument("--format", default="folder", help="stanford | omniscenes | folder")
         p.add_argument(
@@ -141,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--skip-bad", action="store_true", help="log and skip unreadable images")
         if not ev:
             p.add_argument("--method", default="ours")
-            p.add_argument("--mode", default="online", help="online | offline")
+            p.add_argument("--mode", default="offline", help="online | offline")
             p.add_argument(
                 "--split", type=float, default=0.05, help="offline: training fraction per room"
             )
