@@ -70,8 +70,15 @@ def main(argv=None) -> int:
             out.append((cols.T @ g2).reshape(3, ci, co))
         return jnp.stack(out)
 
+    def flat_shift(x, k, g):  # 9 GEMMs on contiguous slices of the width-padded flat input
+        return fastconv.weight_grad_flat(x, g, (3, 3), pads)
+
     fns = {
         "xla dW": xla_dw,
+        "flat-shift dW (9 GEMMs, no im2col)": flat_shift,
+        "flat-shift dW, chunked": lambda x, k, g: fastconv.weight_grad_flat(
+            x, g, (3, 3), pads, chunked=True
+        ),
         "fastconv dW": fast_dw,
         "9 shifted GEMMs": nine_gemms,
         "row im2col (3 GEMMs)": row_im2col,
@@ -83,7 +90,7 @@ def main(argv=None) -> int:
     err = {}
     for n, f in jitted.items():
         r = f(x, k, g).block_until_ready()
-        if "dW" in n or "GEMM" in n:
+        if "dW" in n or "GEMM" in n:  # all weight-gradient variants
             err[n] = float(np.linalg.norm(np.asarray(r, np.float64) - ref) / np.linalg.norm(ref))
     torch.set_num_threads(2)
     xt = torch.from_numpy(np.asarray(x).transpose(0, 3, 1, 2).copy()).requires_grad_()

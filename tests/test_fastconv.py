@@ -76,14 +76,15 @@ def test_gradients_equal_default_path(ks, padding, use_bias, maybe_jit):
         assert _rel(a, b) < RTOL
 
 
+@pytest.mark.parametrize("fn", [weight_grad, fastconv.weight_grad_flat], ids=["im2col", "flat"])
 @pytest.mark.parametrize("ks,padding", CASES)
-def test_weight_grad_matches_float64_definition(ks, padding):
+def test_weight_grad_matches_float64_definition(ks, padding, fn):
     x = _data((2, 16, 24, 3), seed=2)
     pads = fastconv._normalise_padding(padding, ks)
     ho = 16 + sum(pads[0]) - ks[0] + 1
     wo = 24 + sum(pads[1]) - ks[1] + 1
     g = _data((2, ho, wo, 4), seed=3)
-    got = weight_grad(x, g, ks, pads)
+    got = fn(x, g, ks, pads)
     want = oracles.conv2d_weight_grad(np.asarray(x), np.asarray(g), *ks, pads)
     assert got.shape == want.shape
     assert _rel(got, want) < 1e-6
@@ -193,3 +194,17 @@ def test_configure_cpu_refuses_after_backend_init():
     jnp.zeros(1).block_until_ready()
     with pytest.raises(RuntimeError, match="before the first JAX computation"):
         fastconv.configure_cpu()
+
+
+@pytest.mark.parametrize("hw", [(64, 128), (96, 128)], ids=["gemm-branch", "xla-branch"])
+def test_both_weight_grad_branches_equal_default_path(hw):
+    # 64×128 = GEMM_MAX_PIXELS takes the flat-shift GEMM, 96×128 XLA's own weight gradient.
+    assert 64 * 128 <= fastconv.GEMM_MAX_PIXELS < 96 * 128
+    x = _data((1, *hw, 3), seed=11)
+    ref = nn.Conv(4, (3, 3), padding=((1, 1), (1, 1)))
+    fast = FastConv(4, (3, 3), padding=((1, 1), (1, 1)))
+    v = ref.init(jax.random.key(12), x)
+    g_ref = jax.jit(jax.grad(_loss(ref), argnums=(0, 1)))(v, x)
+    g_fast = jax.jit(jax.grad(_loss(fast), argnums=(0, 1)))(v, x)
+    for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_ref), strict=True):
+        assert _rel(a, b) < RTOL

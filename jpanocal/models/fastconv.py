@@ -49,7 +49,15 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
 
-__all__ = ["CPU_XLA_FLAGS", "FastConv", "configure_cpu", "conv2d", "weight_grad"]
+__all__ = [
+    "CPU_XLA_FLAGS",
+    "GEMM_MAX_PIXELS",
+    "FastConv",
+    "configure_cpu",
+    "conv2d",
+    "weight_grad",
+    "weight_grad_flat",
+]
 
 _DIMS = ("NHWC", "HWIO", "NHWC")
 # Rows per chunk of the weight-gradient contraction: long enough for GEMM efficiency, short
@@ -59,6 +67,12 @@ _CHUNK_ROWS = 4096
 _MAX_CHUNKS = 64
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
+
+#: Output pixels per sample (``ho·wo``) up to which the backward pass uses the flat-shift
+#: GEMM weight gradient (:func:`weight_grad_flat`); above it, XLA's own. Layer timings on the
+#: 2-core Xeon, B=1 (BENCHMARKS.md): 64×128 128→256: GEMM 75 ms vs XLA 216 ms; 256×512
+#: 32→32: 85 vs 95 ms, 64→32: 168–308 vs 174–218 ms (noisy, no gain).
+GEMM_MAX_PIXELS = 64 * 128
 
 
 def _conv(x: Array, kernel: Array, pads: Pads) -> Array:
@@ -102,6 +116,46 @@ def weight_grad(
     return per_chunk.sum(axis=0).reshape(kh, kw, ci, co)
 
 
+def weight_grad_flat(
+    x: Float[Array, "n h w ci"],
+    g: Float[Array, "n ho wo co"],
+    kernel_size: tuple[int, int],
+    pads: Pads,
+    *,
+    chunked: bool = False,
+) -> Float[Array, "kh kw ci co"]:
+    """Weight gradient of a stride-1 NHWC/HWIO convolution as ``kh·kw`` flat-shift GEMMs.
+
+    Same value as :func:`weight_grad` (``dW[i, j] = Σ x_pad[n, y+i, x+j] g[n, y, x]``) without
+    the ``kh·kw``-fold im2col copy: the padded input is flattened per sample to
+    ``(Hp·Wp, ci)`` and the cotangent is zero-padded to width ``Wp`` and flattened to
+    ``(ho·Wp, co)``; tap ``(i, j)`` is then the contiguous slice starting at ``i·Wp + j``
+    (the ``Wp − wo`` padded columns of ``g`` are zero, so the wrap-around rows contribute 0).
+    """
+    kh, kw = kernel_size
+    n, ho, wo, co = g.shape
+    ci = x.shape[-1]
+    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    hp, wp = xp.shape[1], xp.shape[2]
+    length = ho * wp
+    # kw − 1 extra zeros so that the last tap's slice stays in bounds.
+    xf = jnp.pad(xp.reshape(n, hp * wp, ci), ((0, 0), (0, kw - 1), (0, 0)))
+    gf = jnp.pad(g, ((0, 0), (0, 0), (0, wp - wo), (0, 0))).reshape(n * length, co)
+    rows = n * length
+    p = _num_chunks(rows) if chunked else 1
+    gc = gf.reshape(p, rows // p, co)
+
+    def tap(i: int, j: int) -> Array:
+        xs = lax.slice_in_dim(xf, i * wp + j, i * wp + j + length, axis=1)
+        xs = xs.reshape(p, rows // p, ci)
+        # Chunks as a batch dimension: see _CHUNK_ROWS (long single contractions parallelise
+        # poorly on XLA:CPU).
+        return lax.dot_general(xs, gc, (((1,), (1,)), ((0,), (0,)))).sum(axis=0)
+
+    taps = [tap(i, j) for i in range(kh) for j in range(kw)]
+    return jnp.stack(taps).reshape(kh, kw, ci, co)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _conv2d(x: Array, kernel: Array, pads: Pads) -> Array:
     return _conv(x, kernel, pads)
@@ -117,8 +171,15 @@ def _conv2d_bwd(pads, res, g):
     # traces here is dead code and is removed by XLA.
     _, vjp_x = jax.vjp(lambda x_: _conv(x_, kernel, pads), x)
     (dx,) = vjp_x(g)
-    dw = weight_grad(x, g, kernel.shape[:2], pads).astype(kernel.dtype)
-    return dx, dw
+    ho, wo = g.shape[1], g.shape[2]
+    if ho * wo <= GEMM_MAX_PIXELS:
+        dw = weight_grad_flat(x, g, kernel.shape[:2], pads)
+    else:
+        # High resolution, few channels: XLA's own weight gradient is as fast as any GEMM
+        # formulation measured (BENCHMARKS.md), so keep it.
+        _, vjp_k = jax.vjp(lambda k_: _conv(x, k_, pads), kernel)
+        (dw,) = vjp_k(g)
+    return dx, dw.astype(kernel.dtype)
 
 
 _conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
