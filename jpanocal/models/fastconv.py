@@ -10,30 +10,37 @@ What: ``conv2d`` is a ``jax.custom_vjp`` convolution (NHWC input, HWIO kernel, s
 explicit zero padding). Its backward pass computes
 
 * the input gradient with XLA's own transposed convolution (already fast), and
-* the weight gradient as an im2col contraction: the ``kh·kw`` shifted views of the padded
-  input are concatenated along channels into ``cols (N·H·W, kh·kw·C_in)`` and contracted
-  with the cotangent ``g (N·H·W, C_out)`` over the pixels, ``dW = colsᵀ g``. The pixel
-  axis is split into ``P`` chunks and contracted as a batched ``dot_general`` followed by a
-  sum over chunks: one GEMM with a 10⁵–10⁶-long contraction and only 32–64 output rows
-  is memory-bound and poorly parallelised on XLA:CPU, while ``P`` chunks of a few thousand
-  rows run near GEMM speed.
+* the weight gradient, for layers of at most ``GEMM_MAX_PIXELS`` (64×128) output pixels
+  per sample, as ``kh·kw`` GEMMs on contiguous slices of the width-padded, flattened input
+  (:func:`weight_grad_flat`, no im2col copy); above that, XLA's own weight gradient.
+  :func:`weight_grad` (a chunked im2col GEMM) is kept as a reference implementation.
 
 The numbers are those of ``jax.grad`` through ``lax.conv_general_dilated`` up to float32
-summation order (``tests/test_fastconv.py`` checks 1e-5 relative). The transient memory of
-the weight gradient is ``kh·kw`` times the layer input (about 600 MB for the first Pano3D
-level at B=4, 256×512).
+summation order (``tests/test_fastconv.py`` checks 1e-5 relative, both branches).
 
 ``FastConv`` has the same parameters as ``nn.Conv`` (``kernel`` HWIO, ``bias``), the same
 initialisers and the same call convention, so checkpoints and the torch weight bridge are
 unaffected by the choice.
 
-**Status (measured, BENCHMARKS.md "UNet training on CPU").** At the layer level the
-im2col weight gradient beats XLA's (one 3×3 conv, B=4, 256×512, 32→32: ~340–390 ms vs
-640 ms), but in the whole Pano3D UNet at B=4, 256×512 the Adam step was *slower* with
-``FastConv`` (15.2 s) than with ``nn.Conv`` (12.0 s); torch channels_last took 5.2 s.
-Keep ``conv="default"`` until this is resolved.
+**Status (measured, BENCHMARKS.md "UNet training on CPU", shared 2-core Xeon, jax 0.10.2).**
+In jax 0.10.2 XLA:CPU already runs every convolution as a YNNPACK fusion (``ynn_fusion``).
+A per-op profile of one pano3d B=1 256×512 forward+backward (``experiments/profile_unet.py``)
+attributes ~43 % of the thunk time to weight-gradient convolutions (~26 GFLOP/s at every
+level), ~26 % to forward/input-gradient convolutions, ~10 % to kernel transposes and ~8 %
+to the max-pool backward. Per layer (B=1, ``experiments/bench_conv_wgrad.py``) the
+flat-shift GEMM weight gradient is 2–3× faster than XLA's at 64×128 and below (128→256 at
+64×128: 59 vs 183 ms; 256→512 at 32×64: 50 vs 110 ms) and no faster at 256×512 (32→32:
+94 vs 114 ms; 64→32: 356–411 vs 260 ms), hence the threshold. At 256×512 torch's whole
+layer (fwd+dX+dW, 70 ms for 32→32) is still ~2× XLA's (fwd 22 + dX 14 + dW 94–114 ms): the
+remaining gap is the high-resolution weight gradient, for which no formulation tried
+(XLA's, im2col, chunked im2col, 9 shifted GEMMs, row im2col, flat shifts) exceeds
+~30 GFLOP/s on this machine. Whole-network timings of ``conv="fast"`` are in
+BENCHMARKS.md; ``conv="default"`` remains the default.
 
-``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import.
+``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import, and
+the default flag list is empty: ``--xla_cpu_use_xnnpack=true`` did not help (whole-network
+profile, B=1: YNNPACK fusion time 2.68 s with it vs 2.31 s without; one layer, 64→32 at
+256×512: dW 218 ms with it vs 174 ms without, different load).
 """
 
 from __future__ import annotations
@@ -271,10 +278,7 @@ class FastConv(nn.Module):
         return y
 
 
-# XLA:CPU flags that configure_cpu() adds. Empty: no flag has been measured in the full UNet.
-# On one 3×3 conv layer under heavy load, --xla_cpu_use_xnnpack=true looked promising (XLA dW
-# 455 ms vs 382 ms for torch's whole fwd+dX+dW in the same process, against 1824 vs 943 ms
-# without it); --xla_cpu_use_onednn and --xla_cpu_experimental_onednn_custom_call did not.
+# XLA:CPU flags that configure_cpu() adds. Empty: none measured helped (module docstring).
 CPU_XLA_FLAGS: tuple[str, ...] = ()
 
 

@@ -170,7 +170,11 @@ class UNet(nn.Module):
       features: encoder channels per level, shallow to deep (Pano3D: 32…512).
       bottleneck: bottleneck channels (Pano3D: 1024).
       conv: ``"default"`` (``nn.Conv``) or ``"fast"`` (``jpanocal.models.fastconv.FastConv``,
-        a drop-in with the same parameters and a faster CPU weight gradient) for the 3×3 convs.
+        a drop-in with the same parameters and gradients, whose weight gradient is a GEMM
+        at ≤ 64×128 pixels) for the 3×3 convs. Measured on the shared 2-core Xeon (jax
+        0.10.2, BENCHMARKS.md "UNet training on CPU"): ``"fast"`` is no faster than
+        ``"default"`` on the whole pano3d network at 256×512, and both remain slower than
+        torch (pano3d B=1 Adam step 2.95 s default vs 2.00 s torch channels_last).
       dtype: computation dtype (float32; float64 only to prove exact parity in tests).
 
     ``x`` is NHWC RGB in [0, 1], float, with ``h`` and ``w`` divisible by 32
