@@ -4,7 +4,7 @@ Why: on XLA:CPU the forward convolution and the input gradient run at GEMM speed
 weight gradient of a 3×3 convolution at high resolution is lowered to a "huge-kernel"
 convolution (the kernel is the ``H×W`` output cotangent) that runs several times slower
 (DESIGN.md §5; issue 5 measured ~24 GFLOP/s against ~180 GFLOP/s forward). For the Pano3D
-UNet at 256×512 this makes a training step 2.5–5× slower than torch.
+UNet at 256×512 the Adam step measured 1.5× (B=1) to 2.35× (B=4) torch's (BENCHMARKS.md).
 
 What: ``conv2d`` is a ``jax.custom_vjp`` convolution (NHWC input, HWIO kernel, stride 1,
 explicit zero padding). Its backward pass computes
