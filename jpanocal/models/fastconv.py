@@ -4,36 +4,43 @@ Why: on XLA:CPU the forward convolution and the input gradient run at GEMM speed
 weight gradient of a 3×3 convolution at high resolution is lowered to a "huge-kernel"
 convolution (the kernel is the ``H×W`` output cotangent) that runs several times slower
 (DESIGN.md §5; issue 5 measured ~24 GFLOP/s against ~180 GFLOP/s forward). For the Pano3D
-UNet at 256×512 this makes a training step 2.5–5× slower than torch.
+UNet at 256×512 the Adam step measured 1.5× (B=1) to 2.35× (B=4) torch's (BENCHMARKS.md).
 
 What: ``conv2d`` is a ``jax.custom_vjp`` convolution (NHWC input, HWIO kernel, stride 1,
 explicit zero padding). Its backward pass computes
 
 * the input gradient with XLA's own transposed convolution (already fast), and
-* the weight gradient as an im2col contraction: the ``kh·kw`` shifted views of the padded
-  input are concatenated along channels into ``cols (N·H·W, kh·kw·C_in)`` and contracted
-  with the cotangent ``g (N·H·W, C_out)`` over the pixels, ``dW = colsᵀ g``. The pixel
-  axis is split into ``P`` chunks and contracted as a batched ``dot_general`` followed by a
-  sum over chunks: one GEMM with a 10⁵–10⁶-long contraction and only 32–64 output rows
-  is memory-bound and poorly parallelised on XLA:CPU, while ``P`` chunks of a few thousand
-  rows run near GEMM speed.
+* the weight gradient, for layers of at most ``GEMM_MAX_PIXELS`` (64×128) output pixels
+  per sample, as ``kh·kw`` GEMMs on contiguous slices of the width-padded, flattened input
+  (:func:`weight_grad_flat`, no im2col copy); above that, XLA's own weight gradient.
+  :func:`weight_grad` (a chunked im2col GEMM) is kept as a reference implementation.
 
 The numbers are those of ``jax.grad`` through ``lax.conv_general_dilated`` up to float32
-summation order (``tests/test_fastconv.py`` checks 1e-5 relative). The transient memory of
-the weight gradient is ``kh·kw`` times the layer input (about 600 MB for the first Pano3D
-level at B=4, 256×512).
+summation order (``tests/test_fastconv.py`` checks 1e-5 relative, both branches).
 
 ``FastConv`` has the same parameters as ``nn.Conv`` (``kernel`` HWIO, ``bias``), the same
 initialisers and the same call convention, so checkpoints and the torch weight bridge are
 unaffected by the choice.
 
-**Status (measured, BENCHMARKS.md "UNet training on CPU").** At the layer level the
-im2col weight gradient beats XLA's (one 3×3 conv, B=4, 256×512, 32→32: ~340–390 ms vs
-640 ms), but in the whole Pano3D UNet at B=4, 256×512 the Adam step was *slower* with
-``FastConv`` (15.2 s) than with ``nn.Conv`` (12.0 s); torch channels_last took 5.2 s.
-Keep ``conv="default"`` until this is resolved.
+**Status (measured, BENCHMARKS.md "UNet training on CPU", shared 2-core Xeon, jax 0.10.2).**
+In jax 0.10.2 XLA:CPU already runs every convolution as a YNNPACK fusion (``ynn_fusion``).
+A per-op profile of one pano3d B=1 256×512 forward+backward (``experiments/profile_unet.py``)
+attributes ~43 % of the thunk time to weight-gradient convolutions (~26 GFLOP/s at every
+level), ~26 % to forward/input-gradient convolutions, ~10 % to kernel transposes and ~8 %
+to the max-pool backward. Per layer (B=1, ``experiments/bench_conv_wgrad.py``) the
+flat-shift GEMM weight gradient is 2–3× faster than XLA's at 64×128 and below (128→256 at
+64×128: 59 vs 183 ms; 256→512 at 32×64: 50 vs 110 ms) and no faster at 256×512 (32→32:
+94 vs 114 ms; 64→32: 356–411 vs 260 ms), hence the threshold. At 256×512 torch's whole
+layer (fwd+dX+dW, 70 ms for 32→32) is still ~2× XLA's (fwd 22 + dX 14 + dW 94–114 ms): the
+remaining gap is the high-resolution weight gradient, for which no formulation tried
+(XLA's, im2col, chunked im2col, 9 shifted GEMMs, row im2col, flat shifts) exceeds
+~30 GFLOP/s on this machine. Whole-network timings of ``conv="fast"`` are in
+BENCHMARKS.md; ``conv="default"`` remains the default.
 
-``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import.
+``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import, and
+the default flag list is empty: ``--xla_cpu_use_xnnpack=true`` did not help (whole-network
+profile, B=1: YNNPACK fusion time 2.68 s with it vs 2.31 s without; one layer, 64→32 at
+256×512: dW 218 ms with it vs 174 ms without, different load).
 """
 
 from __future__ import annotations
@@ -49,7 +56,15 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
 
-__all__ = ["CPU_XLA_FLAGS", "FastConv", "configure_cpu", "conv2d", "weight_grad"]
+__all__ = [
+    "CPU_XLA_FLAGS",
+    "GEMM_MAX_PIXELS",
+    "FastConv",
+    "configure_cpu",
+    "conv2d",
+    "weight_grad",
+    "weight_grad_flat",
+]
 
 _DIMS = ("NHWC", "HWIO", "NHWC")
 # Rows per chunk of the weight-gradient contraction: long enough for GEMM efficiency, short
@@ -59,6 +74,12 @@ _CHUNK_ROWS = 4096
 _MAX_CHUNKS = 64
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
+
+#: Output pixels per sample (``ho·wo``) up to which the backward pass uses the flat-shift
+#: GEMM weight gradient (:func:`weight_grad_flat`); above it, XLA's own. Layer timings on the
+#: 2-core Xeon, B=1 (BENCHMARKS.md): 64×128 128→256: GEMM 75 ms vs XLA 216 ms; 256×512
+#: 32→32: 85 vs 95 ms, 64→32: 168–308 vs 174–218 ms (noisy, no gain).
+GEMM_MAX_PIXELS = 64 * 128
 
 
 def _conv(x: Array, kernel: Array, pads: Pads) -> Array:
@@ -102,6 +123,46 @@ def weight_grad(
     return per_chunk.sum(axis=0).reshape(kh, kw, ci, co)
 
 
+def weight_grad_flat(
+    x: Float[Array, "n h w ci"],
+    g: Float[Array, "n ho wo co"],
+    kernel_size: tuple[int, int],
+    pads: Pads,
+    *,
+    chunked: bool = False,
+) -> Float[Array, "kh kw ci co"]:
+    """Weight gradient of a stride-1 NHWC/HWIO convolution as ``kh·kw`` flat-shift GEMMs.
+
+    Same value as :func:`weight_grad` (``dW[i, j] = Σ x_pad[n, y+i, x+j] g[n, y, x]``) without
+    the ``kh·kw``-fold im2col copy: the padded input is flattened per sample to
+    ``(Hp·Wp, ci)`` and the cotangent is zero-padded to width ``Wp`` and flattened to
+    ``(ho·Wp, co)``; tap ``(i, j)`` is then the contiguous slice starting at ``i·Wp + j``
+    (the ``Wp − wo`` padded columns of ``g`` are zero, so the wrap-around rows contribute 0).
+    """
+    kh, kw = kernel_size
+    n, ho, wo, co = g.shape
+    ci = x.shape[-1]
+    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    hp, wp = xp.shape[1], xp.shape[2]
+    length = ho * wp
+    # kw − 1 extra zeros so that the last tap's slice stays in bounds.
+    xf = jnp.pad(xp.reshape(n, hp * wp, ci), ((0, 0), (0, kw - 1), (0, 0)))
+    gf = jnp.pad(g, ((0, 0), (0, 0), (0, wp - wo), (0, 0))).reshape(n * length, co)
+    rows = n * length
+    p = _num_chunks(rows) if chunked else 1
+    gc = gf.reshape(p, rows // p, co)
+
+    def tap(i: int, j: int) -> Array:
+        xs = lax.slice_in_dim(xf, i * wp + j, i * wp + j + length, axis=1)
+        xs = xs.reshape(p, rows // p, ci)
+        # Chunks as a batch dimension: see _CHUNK_ROWS (long single contractions parallelise
+        # poorly on XLA:CPU).
+        return lax.dot_general(xs, gc, (((1,), (1,)), ((0,), (0,)))).sum(axis=0)
+
+    taps = [tap(i, j) for i in range(kh) for j in range(kw)]
+    return jnp.stack(taps).reshape(kh, kw, ci, co)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _conv2d(x: Array, kernel: Array, pads: Pads) -> Array:
     return _conv(x, kernel, pads)
@@ -117,8 +178,15 @@ def _conv2d_bwd(pads, res, g):
     # traces here is dead code and is removed by XLA.
     _, vjp_x = jax.vjp(lambda x_: _conv(x_, kernel, pads), x)
     (dx,) = vjp_x(g)
-    dw = weight_grad(x, g, kernel.shape[:2], pads).astype(kernel.dtype)
-    return dx, dw
+    ho, wo = g.shape[1], g.shape[2]
+    if ho * wo <= GEMM_MAX_PIXELS:
+        dw = weight_grad_flat(x, g, kernel.shape[:2], pads)
+    else:
+        # High resolution, few channels: XLA's own weight gradient is as fast as any GEMM
+        # formulation measured (BENCHMARKS.md), so keep it.
+        _, vjp_k = jax.vjp(lambda k_: _conv(x, k_, pads), kernel)
+        (dw,) = vjp_k(g)
+    return dx, dw.astype(kernel.dtype)
 
 
 _conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
@@ -210,10 +278,7 @@ class FastConv(nn.Module):
         return y
 
 
-# XLA:CPU flags that configure_cpu() adds. Empty: no flag has been measured in the full UNet.
-# On one 3×3 conv layer under heavy load, --xla_cpu_use_xnnpack=true looked promising (XLA dW
-# 455 ms vs 382 ms for torch's whole fwd+dX+dW in the same process, against 1824 vs 943 ms
-# without it); --xla_cpu_use_onednn and --xla_cpu_experimental_onednn_custom_call did not.
+# XLA:CPU flags that configure_cpu() adds. Empty: none measured helped (module docstring).
 CPU_XLA_FLAGS: tuple[str, ...] = ()
 
 
