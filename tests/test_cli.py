@@ -61,7 +61,16 @@ def _common(ckpt):
 
 def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["calibrate", *_common(tiny_ckpt), *CFG_FLAGS, "--synthetic", "large", "--out", str(out)]
+    argv = [
+        "calibrate",
+        *_common(tiny_ckpt),
+        *CFG_FLAGS,
+        "--synthetic",
+        "large",
+        "--mode",
+        "online",
+    ]
+    argv += ["--out", str(out)]
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
     assert "| before |" in printed and "| after |" in printed
