@@ -89,6 +89,7 @@ __all__ = [
     "make_step",
     "panorama_loss",
     "predict_sharded",
+    "resolve_stretch_thresholds",
     "split_rooms",
     "trainable_labels",
 ]
@@ -118,6 +119,10 @@ class LossConfig:
     gate: float = 0.5  # m², squared-distance gate of Chamfer and normal losses
     normal_k: int = 15
     knn_method: str = "auto"
+    # False (parity): Chamfer and normal terms each draw their own pose and warped
+    # view, as the original does. True: they share one, which saves a network pass
+    # on the warped view and one of the three neighbour searches per panorama.
+    shared_pose: bool = False
     stretch_trigger: str = "log"
     stretch_thresholds: tuple[float, float] = (0.1, 0.9)
     stretch_sigma: float = 0.8
@@ -172,6 +177,51 @@ class AugConfig:
     thresholds: tuple[float, float] = (0.1, 0.9)
     direction: str = "code"
     warp_mode: str = "soft"
+
+
+#: The original's trigger thresholds on ``mean(ln D̂)`` (e^0.1 ≈ 1.1 m, e^0.9 ≈ 2.5 m),
+#: tuned to a Matterport-trained network's depth range.
+CODE_THRESHOLDS = (0.1, 0.9)
+#: Key of a model's ``meta.json`` holding its own source-domain thresholds.
+SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
+
+
+def resolve_stretch_thresholds(spec, meta: dict | None = None) -> tuple[float, float]:
+    """The stretch trigger's ``(low, high)`` thresholds on ``mean(ln D̂)`` from ``spec``.
+
+    * ``"code"``: the original's (0.1, 0.9);
+    * ``"source"``: the thresholds recorded in the model's ``meta`` under
+      :data:`SOURCE_THRESHOLDS_KEY`: the 5th and 95th percentiles of ``mean(ln D̂)``
+      of the model's own predictions on held-out *source* panoramas
+      (``experiments/stretch_trigger.py --write-meta``). A scene is then "large" or
+      "small" relative to what this network saw in training, not to Matterport rooms;
+    * ``"LO,HI"`` or a pair of numbers: explicit thresholds, ``LO < HI``.
+    """
+    if isinstance(spec, str):
+        if spec == "code":
+            return CODE_THRESHOLDS
+        if spec == "source":
+            got = (meta or {}).get(SOURCE_THRESHOLDS_KEY)
+            if got is None:
+                raise ValueError(
+                    "stretch thresholds 'source' need the model's meta key "
+                    f"{SOURCE_THRESHOLDS_KEY!r} (experiments/stretch_trigger.py --write-meta); "
+                    "this checkpoint has none"
+                )
+            spec = got
+        else:
+            try:
+                spec = [float(x) for x in spec.split(",")]
+            except ValueError:
+                spec = None
+            if spec is None or len(spec) != 2:
+                raise ValueError(
+                    "expected stretch thresholds 'code', 'source' or 'LO,HI' (two numbers)"
+                ) from None
+    lo, hi = (float(x) for x in spec)
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise ValueError(f"expected stretch thresholds LO < HI (finite), got ({lo}, {hi})")
+    return lo, hi
 
 
 @dataclass(frozen=True)
@@ -475,7 +525,27 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
     from jpanocal import losses
 
     values = {}
+    if "chamfer" in terms and "normal" in terms and terms["chamfer"] is terms["normal"]:
+        # Both terms match the same transformed cloud against the same target: one
+        # shared k-NN search serves both (losses.chamfer_and_normal_loss), two searches
+        # per panorama instead of three. Equal up to the order of exactly tied neighbours.
+        x = terms["chamfer"]
+        src, src_mask = _points(x["pred"])
+        tgt, tgt_valid = _points(x["warp_pred"])
+        values["chamfer"], values["normal"] = losses.chamfer_and_normal_loss(
+            src,
+            x["R"],
+            x["t"],
+            tgt,
+            tgt_valid & x["warp_mask"].reshape(-1),
+            src_mask=src_mask,
+            k=config.normal_k,
+            gate=config.gate,
+            knn_method=config.knn_method,
+        )
     for name, x in terms.items():
+        if name in values:
+            continue
         if name == "stretch":
             values[name] = losses.stretch_loss(x["pred"], x["ref"], x["ks"], active=x["active"])
         elif name in ("chamfer", "normal"):
@@ -601,6 +671,11 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
         }
     for i, name in ((1, "chamfer"), (2, "normal")):
         if name not in method.terms:
+            continue
+        if name == "normal" and lc.shared_pose and "chamfer" in terms:
+            # One pose, one warped view and one network pass for both terms; the
+            # identical entry lets panorama_loss share the neighbour search too.
+            terms["normal"] = terms["chamfer"]
             continue
         # Each geometric term draws its own pose, as in the original.
         R, t = jax.vmap(pose)(sub(i))

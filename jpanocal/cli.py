@@ -67,6 +67,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         lr=args.lr,
         batch_size=args.batch_size,
         epochs=args.epochs,
+        stretch_thresholds=args.stretch_thresholds,
+        shared_pose=args.shared_pose,
     )
     return 0
 
@@ -158,6 +160,17 @@ def build_parser() -> argparse.ArgumentParser:
                 type=float,
                 default=None,
                 help="Adam learning rate (default 1e-5, the code's)",
+            )
+            p.add_argument(
+                "--stretch-thresholds",
+                default="code",
+                help="stretch trigger on mean(ln D): code (0.1,0.9), source (the model's "
+                "own source-domain 5-95%% range, from its meta.json) or LO,HI",
+            )
+            p.add_argument(
+                "--shared-pose",
+                action="store_true",
+                help="one pose for the Chamfer and normal terms (faster; not the original's)",
             )
         p.set_defaults(func=_cmd_calibrate)
     p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")

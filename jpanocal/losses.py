@@ -275,7 +275,10 @@ def chamfer_and_normal_loss(
     the order of exactly tied neighbours), but cheaper: both losses match the same
     transformed source cloud against the same target cloud, so one ``k``-NN search
     serves both, its first column being the Chamfer 1-NN. Two searches remain (that
-    one and the source cloud's own ``k``-NN for its normals) instead of three.
+    one and the source cloud's own ``k``-NN for its normals) instead of three; with
+    the kdtree back end both run in one host callback
+    (:func:`jpanocal.neighbors.knn_indices_many`), and the target neighbours are
+    gathered once for both losses.
     """
     src, n = _points("src_points", src_points, "(n, 3)")
     tgt, m = _points("tgt_points", tgt_points, "(m, 3)")
@@ -284,12 +287,26 @@ def chamfer_and_normal_loss(
     _check_gate(gate)
     if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
         raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
+    if k > m:
+        raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
+    if k > n:
+        raise ValueError(f"expected k ≤ n = {n} source points (their normals), got k = {k}")
     moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
-    d, idx = neighbors.knn(moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
-    d1 = d[:, 0]
-    keep1 = src_ok & (d1 < gate)
+    self_idx, idx = neighbors.knn_indices_many(
+        [(moved, moved, src_ok, k), (moved, tgt, tgt_ok, k)],
+        method=knn_method,
+        block_size=block_size,
+    )
+    nrm = normals._normals_from_neighbors(moved, self_idx, src_ok)
+    valid = idx >= 0
+    q = jnp.where(tgt_ok[:, None], tgt, 0.0)[jnp.where(valid, idx, 0)]  # (n, k, 3), one gather
+    diff = q - moved[:, None, :]
+    d1 = jnp.sum(jnp.square(diff[:, 0]), axis=-1)
+    keep1 = src_ok & valid[:, 0] & (d1 < gate)
     chamfer = masked_mean(jnp.where(keep1, d1, 0.0), keep1)
-    normal = masked_mean(*_normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method))
+    res = jnp.abs(jnp.sum(nrm[:, None, :] * diff, axis=-1))
+    keep = keep1[:, None] & valid
+    normal = masked_mean(jnp.where(keep, res, 0.0), keep)
     return chamfer, normal
 
 

@@ -50,7 +50,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jpanocal import _validate as v
 
-__all__ = ["knn", "METHODS", "TILE"]
+__all__ = ["knn", "knn_indices_many", "METHODS", "TILE"]
 
 METHODS = ("auto", "blockwise", "kdtree")
 TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
@@ -152,9 +152,14 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     q_ok = np.all(np.isfinite(query), axis=-1)
     _, j = tree.query(np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
     j = np.asarray(j).reshape(query.shape[0], k)
-    # cKDTree pads missing neighbours with index n_valid: a sentinel −1 appended to
-    # ``valid`` maps them in one take (a boolean-mask scatter costs ~10 ms at 2M entries).
-    out = np.append(valid, -1).astype(np.int32)[j]
+    if valid.size == ref_ok.size:
+        # Every reference valid (the common case): indices are already global, and
+        # padding (index n_valid) only exists when k > m, which knn() rejects.
+        out = j.astype(np.int32)
+    else:
+        # cKDTree pads missing neighbours with index n_valid: a sentinel −1 appended to
+        # ``valid`` maps them in one take (a boolean-mask scatter costs ~10 ms at 2M entries).
+        out = np.append(valid, -1).astype(np.int32)[j]
     if not q_ok.all():
         out[~q_ok] = -1
     return out
@@ -169,6 +174,77 @@ def _kdtree(query, ref, ref_ok, k: int):
         ref,
         ref_ok,
         vmap_method="sequential",
+    )
+
+
+def _kdtree_many(searches):
+    """Several kdtree searches ``[(query, ref, ref_ok, k), ...]`` in ONE host callback.
+
+    One callback instead of several keeps the searches from running concurrently on
+    the host (each already uses every core through ``workers=-1``) and pays the
+    callback's fixed cost once.
+    """
+    shapes = tuple(jax.ShapeDtypeStruct((q.shape[0], k), jnp.int32) for q, _, _, k in searches)
+    ks = [k for *_, k in searches]
+
+    def host(*flat):
+        return tuple(
+            _kdtree_host(flat[3 * i], flat[3 * i + 1], flat[3 * i + 2], k) for i, k in enumerate(ks)
+        )
+
+    flat = [a for q, r, ok, _ in searches for a in (q, r, ok)]
+    return jax.pure_callback(host, shapes, *flat, vmap_method="sequential")
+
+
+def knn_indices_many(
+    searches: list[
+        tuple[Float[ArrayLike, "n 3"], Float[ArrayLike, "m 3"], Bool[ArrayLike, " m"], int]
+    ],
+    *,
+    method: str = "auto",
+    block_size: int | None = None,
+) -> tuple[Int[Array, "n k"], ...]:
+    """Neighbour *indices* of several independent searches ``(query, ref, ref_mask, k)``.
+
+    The index half of :func:`knn` (same validity, padding and tie rules; no gradient),
+    for callers that gather the neighbours themselves and need more than one search:
+    with ``method="kdtree"`` all of them run in a single host callback. Inputs are
+    checked as in :func:`knn`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"expected method in {METHODS}, got {method!r}")
+    if method == "auto":
+        method = "kdtree" if jax.default_backend() == "cpu" else "blockwise"
+    prepared = []
+    for query, ref, ref_mask, k in searches:
+        n = _check_points("query", query, "(n, 3)")
+        m = _check_points("ref", ref, "(m, 3)")
+        if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
+            raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
+        if k > m:
+            raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
+        query = jnp.asarray(query, jnp.float32)
+        ref = jnp.asarray(ref, jnp.float32)
+        _check_mask("ref_mask", ref_mask, m, "(m,)")
+        ref_ok = jnp.asarray(ref_mask) & jnp.all(jnp.isfinite(ref), axis=-1)
+        q_ok = jnp.all(jnp.isfinite(query), axis=-1)
+        q_s = lax.stop_gradient(jnp.where(q_ok[:, None], query, 0.0))
+        r_s = lax.stop_gradient(jnp.where(ref_ok[:, None], ref, 0.0))
+        prepared.append((q_s, r_s, ref_ok, int(k), q_ok, n))
+    if method == "kdtree":
+        live = [p for p in prepared if p[5] > 0]
+        found = iter(_kdtree_many([p[:4] for p in live]) if live else ())
+        raw = [next(found) if p[5] > 0 else jnp.zeros((0, p[3]), jnp.int32) for p in prepared]
+    else:
+        raw = [
+            _blockwise(q, r, ok, k, block_size or _DEFAULT_BLOCK)
+            if n
+            else jnp.zeros((0, k), jnp.int32)
+            for q, r, ok, k, _, n in prepared
+        ]
+    return tuple(
+        jnp.where((idx >= 0) & p[4][:, None], idx, -1).astype(jnp.int32)
+        for idx, p in zip(raw, prepared, strict=True)
     )
 
 

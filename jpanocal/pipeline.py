@@ -186,29 +186,52 @@ def table(rows: dict[str, dict], metrics: Sequence[str] = SHOWN) -> str:
 
 
 def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> Path:
-    """RGB, depth before, depth after and ground truth for the first ``n`` panoramas."""
+    """RGB, depth before, depth after and ground truth for the first ``n`` panoramas.
+
+    The three depth panels of a row share one colour scale (0 to the 99th percentile of
+    the ground truth) and one colour bar, so that before and after compare by eye; their
+    titles carry the image's MAE.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     n = min(n, len(panoramas))
-    fig, axes = plt.subplots(n, 4, figsize=(13, 1.9 * n + 0.6), squeeze=False)
+    fig, axes = plt.subplots(
+        n,
+        5,
+        figsize=(13.6, 1.9 * n + 0.6),
+        squeeze=False,
+        gridspec_kw={"width_ratios": [1, 1, 1, 1, 0.05]},
+    )
     for i in range(n):
         p = panoramas[i]
+        has_gt = p.depth is not None and np.any(np.asarray(p.depth) > 0)
         gt = np.asarray(p.depth) if p.depth is not None else np.zeros_like(before[i])
-        vmax = float(np.percentile(gt[gt > 0], 99)) if np.any(gt > 0) else float(before[i].max())
+        vmax = float(np.percentile(gt[gt > 0], 99)) if has_gt else float(before[i].max())
+
+        def title(name, d, gt=gt, has_gt=has_gt):
+            if not has_gt:
+                return name
+            ok = gt > 0
+            return f"{name}, MAE {np.mean(np.abs(d[ok] - gt[ok])):.3f} m"
+
         panels = [
             ("RGB", np.asarray(p.image)),
-            ("before", before[i]),
-            ("after", after[i]),
+            (title("before", before[i]), before[i]),
+            (title("after", after[i]), after[i]),
             ("ground truth", gt),
         ]
-        for ax, (title, img) in zip(axes[i], panels, strict=True):
-            kw = {} if img.ndim == 3 else {"cmap": "turbo", "vmin": 0.0, "vmax": vmax}
-            ax.imshow(np.clip(img, 0, 1) if img.ndim == 3 else img, **kw)
-            ax.set_title(title if i == 0 else "", fontsize=9)
+        im = None
+        for ax, (name, img) in zip(axes[i, :4], panels, strict=True):
+            if img.ndim == 3:
+                ax.imshow(np.clip(img, 0, 1))
+            else:
+                im = ax.imshow(img, cmap="turbo", vmin=0.0, vmax=vmax)
+            ax.set_title(name, fontsize=8)
             ax.axis("off")
+        fig.colorbar(im, cax=axes[i, 4], label="depth [m]")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -241,6 +264,8 @@ def run_calibrate(
     lr: float | None = None,
     batch_size: int = 4,
     epochs: int = 1,
+    stretch_thresholds: str = "code",
+    shared_pose: bool = False,
     progress: bool = True,
     printer=print,
 ) -> dict:
@@ -253,6 +278,7 @@ def run_calibrate(
     out = Path(out)
     model, variables, meta = load_model(checkpoint)
     check_compatible(model, variables, h, w)
+    thresholds = C.resolve_stretch_thresholds(stretch_thresholds, meta)
     pans = load_panoramas(
         synthetic=None if data else synthetic,
         data=data,
@@ -274,8 +300,9 @@ def run_calibrate(
         method=method,
         split=split,
         skip_bad=skip_bad,
+        loss=C.LossConfig(stretch_thresholds=thresholds, shared_pose=shared_pose),
         optim=C.OptimConfig(lr=lr, batch_size=batch_size, epochs=epochs),
-        aug=C.AugConfig(n_aug=n_aug),
+        aug=C.AugConfig(n_aug=n_aug, thresholds=thresholds),
     )
     key = jax.random.key(seed)
     run = C.calibrate_online if mode == "online" else C.calibrate_offline

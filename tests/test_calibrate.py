@@ -221,6 +221,7 @@ def test_nan_batch_is_skipped(net, room):
 
 def test_split_rooms_per_room():
     from jpanocal.data.io import Panorama as P
+
     pans = [P(None, None, f"r{i % 3}", i, {}) for i in range(30)]
     train, test = C.split_rooms(pans, 0.2, seed=0)
     assert sorted(train + test) == list(range(30))
@@ -307,3 +308,47 @@ def test_sharded_prediction_equals_unsharded(net, room):
     np.testing.assert_allclose(sharded, single, rtol=1e-5, atol=1e-5)
     direct = np.asarray(model.apply(variables, jnp.asarray(images), train=False))
     np.testing.assert_allclose(sharded, direct, rtol=1e-5, atol=1e-5)
+
+
+def test_shared_pose_shares_one_view_and_matches_the_separate_losses(net, room):
+    """``shared_pose``: one warped view for both terms, and the shared search agrees."""
+    model, variables = net
+    cfg = CFG.replace(loss=C.LossConfig(shared_pose=True))
+    state = C.init_state(variables, cfg)
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
+    t = C._batch_terms(model, cfg, state.params, state, batch, jax.random.key(3))
+    assert t["normal"] is t["chamfer"]
+    ti = jax.tree_util.tree_map(lambda x: x[0], t)
+    _, shared = C.panorama_loss(ti, cfg.loss)
+    # The same inputs as two distinct entries take the separate-loss path (3 searches).
+    split = {**ti, "normal": dict(ti["chamfer"])}
+    _, separate = C.panorama_loss(split, cfg.loss)
+    for k in ("chamfer", "normal"):
+        np.testing.assert_allclose(float(shared[k]), float(separate[k]), rtol=1e-5, atol=1e-7)
+        assert float(shared[k]) > 0
+    state, metrics = C.make_step(model, cfg)(state, batch, jax.random.key(0))
+    assert bool(metrics["finite"]) and np.isfinite(float(metrics["loss"]))
+
+
+def test_resolve_stretch_thresholds():
+    assert C.resolve_stretch_thresholds("code") == (0.1, 0.9)
+    assert C.resolve_stretch_thresholds("0.2,0.7") == (0.2, 0.7)
+    assert C.resolve_stretch_thresholds((0.2, 0.7)) == (0.2, 0.7)
+    meta = {C.SOURCE_THRESHOLDS_KEY: [0.3, 0.6]}
+    assert C.resolve_stretch_thresholds("source", meta) == (0.3, 0.6)
+    with pytest.raises(ValueError, match="meta key"):
+        C.resolve_stretch_thresholds("source", {})
+    for bad in ("0.9,0.1", "abc", "1,2,3", (0.5, float("nan"))):
+        with pytest.raises(ValueError, match="stretch thresholds"):
+            C.resolve_stretch_thresholds(bad)
+
+
+def test_bundled_model_records_source_thresholds():
+    """The bundled model ships the thresholds that ``--stretch-thresholds source`` reads."""
+    from jpanocal.models import load_pretrained
+
+    _, _, meta = load_pretrained("synthetic-small")
+    lo, hi = C.resolve_stretch_thresholds("source", meta)
+    # Within the band of the source domain's mean depths (1.3–2.3 m: ln 0.26–0.83) give
+    # or take the model's error, and wider than a point.
+    assert -0.2 < lo < hi < 1.2 and hi - lo > 0.1

@@ -871,7 +871,10 @@ def sample_room(
         if np.all((m > lo) & (m < hi)):
             return spec
     logging.getLogger("jpanocal.data").warning(
-        "sample_room(%s): no room in the mean-depth band %s after %d tries", domain, (lo, hi), max_tries
+        "sample_room(%s): no room in the mean-depth band %s after %d tries",
+        domain,
+        (lo, hi),
+        max_tries,
     )
     return spec
 

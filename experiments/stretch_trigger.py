@@ -1,0 +1,220 @@
+"""When does the stretch loss fire, and how good are its targets? (paper §3.1, Eq. 2)
+
+The stretch loss only acts on images whose prediction says "large" or "small":
+``mean(ln D̂)`` above or below a threshold (the original: 0.9 and 0.1). For each
+domain this script reports, per image, that statistic for the prediction and for the
+ground truth, which images each threshold choice triggers on, and the MAE of the
+stretch *targets* ``T_k = S_dpt^{1/k}(F(S_img^k(I)))`` against the ground truth. The
+targets bound what the loss can teach: if ``T_k`` is no better than ``D̂``, regressing
+``D̂`` onto it cannot help.
+
+Thresholds compared: ``code`` (0.1, 0.9) and ``source``, the 5th and 95th percentiles
+of the model's own ``mean(ln D̂)`` on held-out source panoramas. ``--write-meta`` stores
+the latter in the checkpoint's ``meta.json`` (key ``stretch_thresholds_source``), where
+``jpanocal calibrate --stretch-thresholds source`` reads them.
+
+    PYTHONPATH=. python experiments/stretch_trigger.py [--quick] [--write-meta]
+
+Writes JSON, CSV and ``stretch_trigger.png`` to ``experiments/results/stretch_trigger/``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import _common as E
+import jax
+import numpy as np
+
+from jpanocal import calibrate as C
+from jpanocal import pipeline, stretch
+
+LARGE_KS = (0.8, 0.64)  # σ, σ²: the factors of a "large" trigger
+SMALL_KS = (1.25, 1.5625)  # 1/σ, 1/σ²
+
+
+def _mean_ln(d: np.ndarray) -> float:
+    ok = np.isfinite(d) & (d > 0)
+    return float(np.mean(np.log(d[ok]))) if ok.any() else float("nan")
+
+
+def _mae(pred: np.ndarray, gt: np.ndarray) -> float:
+    ok = (gt > 0) & np.isfinite(pred) & (pred > 0)
+    return float(np.mean(np.abs(pred[ok] - gt[ok]))) if ok.any() else float("nan")
+
+
+def _targets(model, variables, images: np.ndarray, k: float) -> np.ndarray:
+    """``T_k`` for every image: predict on the k-stretched panorama, un-stretch."""
+    st = np.asarray(jax.vmap(lambda im: stretch.stretch_image(im, k))(images))
+    pk = C.predict_sharded(model, variables, st, batch_size=8)
+    return np.asarray(jax.vmap(lambda d: stretch.stretch_depth(d, 1.0 / k))(pk))
+
+
+def _source_panoramas(args):
+    # Held out from pretraining (its rooms come from seed 0) and from the UDA source set.
+    return pipeline.load_panoramas(
+        synthetic="source",
+        data=None,
+        fmt=None,
+        h=args.height,
+        w=args.width,
+        n_rooms=args.source_rooms,
+        cameras=args.cameras,
+        seed=args.seed + 777,
+        progress=False,
+    )
+
+
+def _figure(path: Path, per_domain: dict, thresholds: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(per_domain)
+    fig, ax = plt.subplots(figsize=(1.0 * len(names) + 3, 3.8))
+    for i, d in enumerate(names):
+        rows = per_domain[d]
+        jitter = np.linspace(-0.15, 0.15, len(rows)) if len(rows) > 1 else np.zeros(1)
+        ax.scatter(
+            i + jitter,
+            [r["ln_pred"] for r in rows],
+            s=12,
+            c="C0",
+            label="prediction" if i == 0 else None,
+        )
+        ax.scatter(
+            i + jitter,
+            [r["ln_gt"] for r in rows],
+            s=12,
+            c="C3",
+            marker="x",
+            label="ground truth" if i == 0 else None,
+        )
+    styles = {"code": ("k", "--"), "source": ("C2", ":")}
+    for name, (lo, hi) in thresholds.items():
+        color, ls = styles.get(name, ("C4", "-."))
+        ax.axhline(lo, color=color, ls=ls, lw=1, label=f"{name} thresholds")
+        ax.axhline(hi, color=color, ls=ls, lw=1)
+    ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("mean ln depth per image")
+    ax.set_title("Stretch trigger statistic: the network's view vs the truth")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = E.parser("stretch_trigger", __doc__.splitlines()[0])
+    p.add_argument("--source-rooms", type=int, default=6, help="held-out source rooms")
+    p.add_argument("--write-meta", action="store_true", help="store the source thresholds")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.source_rooms = min(args.source_rooms, 1)
+    model, variables, meta = pipeline.load_model(args.checkpoint)
+    pipeline.check_compatible(model, variables, args.height, args.width)
+
+    sets = {"source": _source_panoramas(args)}
+    for d in E.domains_of(args):
+        sets[d] = E.panoramas(args, d)
+    per_domain, rows = {}, []
+    for d, pans in sets.items():
+        images = np.stack([p.image for p in pans]).astype(np.float32)
+        gts = np.stack([p.depth for p in pans])
+        pred = C.predict_sharded(model, variables, images, batch_size=8)
+        t_large = [_targets(model, variables, images, k) for k in LARGE_KS]
+        t_small = [_targets(model, variables, images, k) for k in SMALL_KS]
+        out = []
+        for i, p in enumerate(pans):
+            r = {
+                "domain": d,
+                "room": p.room,
+                "camera_id": p.camera_id,
+                "ln_pred": _mean_ln(pred[i]),
+                "ln_gt": _mean_ln(gts[i]),
+                "mae": _mae(pred[i], gts[i]),
+                "mae_targets_large": float(np.mean([_mae(t[i], gts[i]) for t in t_large])),
+                "mae_targets_small": float(np.mean([_mae(t[i], gts[i]) for t in t_small])),
+            }
+            out.append(r)
+        per_domain[d] = out
+        rows.extend(out)
+        print(
+            f"{d:14s} ln D̂ {np.mean([r['ln_pred'] for r in out]):5.2f}  ln D "
+            f"{np.mean([r['ln_gt'] for r in out]):5.2f}  MAE {np.mean([r['mae'] for r in out]):.3f}",
+            flush=True,
+        )
+
+    src = np.asarray([r["ln_pred"] for r in per_domain["source"]])
+    source_thr = (float(np.percentile(src, 5)), float(np.percentile(src, 95)))
+    thresholds = {"code": C.CODE_THRESHOLDS, "source": source_thr}
+    summary = {}
+    for d, out in per_domain.items():
+        s = {
+            "images": len(out),
+            "ln_pred": float(np.mean([r["ln_pred"] for r in out])),
+            "ln_gt": float(np.mean([r["ln_gt"] for r in out])),
+            "mae": float(np.mean([r["mae"] for r in out])),
+            "mae_targets_large": float(np.mean([r["mae_targets_large"] for r in out])),
+            "mae_targets_small": float(np.mean([r["mae_targets_small"] for r in out])),
+        }
+        for name, (lo, hi) in thresholds.items():
+            s[f"fires_large_{name}"] = float(np.mean([r["ln_pred"] > hi for r in out]))
+            s[f"fires_small_{name}"] = float(np.mean([r["ln_pred"] < lo for r in out]))
+        summary[d] = s
+
+    print(
+        "\n| domain | mean ln D̂ | mean ln D | MAE D̂ | MAE T(large k) | MAE T(small k) "
+        "| fires, code (L/S) | fires, source (L/S) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for d, s in summary.items():
+        print(
+            f"| {d} | {s['ln_pred']:.2f} | {s['ln_gt']:.2f} | {s['mae']:.3f} | "
+            f"{s['mae_targets_large']:.3f} | {s['mae_targets_small']:.3f} | "
+            f"{s['fires_large_code']:.0%} / {s['fires_small_code']:.0%} | "
+            f"{s['fires_large_source']:.0%} / {s['fires_small_source']:.0%} |"
+        )
+    print(
+        f"\nsource thresholds (5th, 95th percentile of source mean ln D̂): "
+        f"({source_thr[0]:.3f}, {source_thr[1]:.3f})"
+    )
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "environment": E.environment(),
+        "args": vars(args),
+        "thresholds": thresholds,
+        "summary": summary,
+    }
+    E.write(args.out, "stretch_trigger", payload, rows)
+    _figure(args.out / "stretch_trigger.png", per_domain, thresholds)
+    print(f"wrote {args.out}/stretch_trigger.{{json,csv,png}}")
+
+    if args.write_meta:
+        folder = Path(args.checkpoint)
+        if not (folder / "meta.json").is_file():
+            from jpanocal.models.pretrained import ASSETS
+
+            folder = ASSETS / args.checkpoint
+        path = folder / "meta.json"
+        if not path.is_file():
+            raise SystemExit(
+                f"--write-meta needs a pretrained folder with meta.json, not {args.checkpoint!r}"
+            )
+        m = json.loads(path.read_text())
+        m[C.SOURCE_THRESHOLDS_KEY] = [round(source_thr[0], 4), round(source_thr[1], 4)]
+        m["stretch_thresholds_source_command"] = (
+            "python experiments/stretch_trigger.py --write-meta "
+            f"--source-rooms {args.source_rooms} --cameras {args.cameras} --seed {args.seed}"
+        )
+        path.write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+        print(f"wrote {C.SOURCE_THRESHOLDS_KEY} = {m[C.SOURCE_THRESHOLDS_KEY]} to {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
