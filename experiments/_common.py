@@ -9,6 +9,7 @@ CSV and a PNG to ``experiments/results/<name>/``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -62,6 +63,11 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--domains", nargs="+", default=None)
     p.add_argument("--methods", nargs="+", default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--stretch-thresholds",
+        default="code",
+        help="stretch trigger: code (0.1,0.9), source (the checkpoint's meta) or LO,HI",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 2 domains, 2 methods, tiny")
     p.add_argument("--out", type=Path, default=RESULTS / name)
     return p
@@ -110,7 +116,17 @@ def panoramas(args, domain: str) -> list:
 
 
 def config(args, method: str, **kw) -> C.CalibConfig:
-    return C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), **kw)
+    spec = getattr(args, "stretch_thresholds", "code")
+    meta = pipeline.load_model(args.checkpoint)[2] if spec == "source" else None
+    thr = C.resolve_stretch_thresholds(spec, meta)
+    aug = kw.pop("aug", C.AugConfig())
+    return C.CalibConfig(
+        method=method,
+        optim=C.OptimConfig(lr=args.lr),
+        loss=C.LossConfig(stretch_thresholds=thr),
+        aug=dataclasses.replace(aug, thresholds=thr),
+        **kw,
+    )
 
 
 def source_set(args) -> list:

@@ -122,7 +122,21 @@ def main():
         c, nl = losses.chamfer_and_normal_loss(s, R, t0, q, m)
         return c + nl
 
+    # The floor of any exact kdtree implementation: the two k=15 searches alone
+    # (the source cloud's own neighbours for its normals, and source → target), with
+    # the library's tree settings, on float64 copies, no JAX around them.
+    moved = np.asarray(poses.transform(src, R, t0), np.float64)
+    tgt64 = np.asarray(tgt, np.float64)
+
+    def searches():
+        for ref in (moved, tgt64):
+            cKDTree(
+                ref, leafsize=neighbors._LEAFSIZE, balanced_tree=False, compact_nodes=False
+            ).query(moved, k=15, workers=-1)
+
+    floor = _median(searches, reps_loss)
     print(f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto:")
+    print(f"- floor: the two cKDTree k=15 searches alone (build + query): {floor:.3f} s")
     base = None
     for name, fn in (
         ("chamfer_loss + normal_loss (3 searches)", total),

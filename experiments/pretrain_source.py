@@ -130,7 +130,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--eval-every", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--target-domains", action="store_true", help="also evaluate the ten target domains")
+    ap.add_argument(
+        "--target-domains", action="store_true", help="also evaluate the ten target domains"
+    )
     ap.add_argument(
         "--from-variables",
         help="skip training: package and evaluate the variables.msgpack of an earlier run",

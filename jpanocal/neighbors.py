@@ -42,6 +42,8 @@ order among exactly tied distances is unspecified.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,6 +58,7 @@ METHODS = ("auto", "blockwise", "kdtree")
 TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
 _DEFAULT_BLOCK = 8192  # query block of the tile-minimum pass (measured best of 4k–32k)
 _RESOLVE_BLOCK = 1024  # queries per exact resolve for k > 1: memory 1024·k·256·3 floats
+_LEAFSIZE = 32  # cKDTree leaf size (measured: 16 and 64 are slower at k = 15)
 _FAR = 1e30  # ‖r‖² of masked references: never the minimum, finite so 0·_FAR stays 0
 
 
@@ -148,7 +151,14 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     if valid.size == 0 or query.shape[0] == 0:
         return out
     # Unbalanced, non-compact build: 2× faster to build here, same exact queries.
-    tree = cKDTree(np.asarray(ref, np.float64)[valid], balanced_tree=False, compact_nodes=False)
+    # Leaves of 32 points: 6 % faster than the default 16 for k = 15 at 131k points
+    # (build + query, experiments/bench_neighbors.py), no slower for k = 1.
+    tree = cKDTree(
+        np.asarray(ref, np.float64)[valid],
+        leafsize=_LEAFSIZE,
+        balanced_tree=False,
+        compact_nodes=False,
+    )
     q_ok = np.all(np.isfinite(query), axis=-1)
     _, j = tree.query(np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
     j = np.asarray(j).reshape(query.shape[0], k)
@@ -197,9 +207,7 @@ def _kdtree_many(searches):
 
 
 def knn_indices_many(
-    searches: list[
-        tuple[Float[ArrayLike, "n 3"], Float[ArrayLike, "m 3"], Bool[ArrayLike, " m"], int]
-    ],
+    searches: Sequence[tuple[ArrayLike, ArrayLike, ArrayLike, int]],
     *,
     method: str = "auto",
     block_size: int | None = None,

@@ -55,6 +55,25 @@ def _safe_normalize(x):
     return jnp.where(ok, x * lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def _matvec(M, x):
+    # (..., 3, 3) @ (..., 3) as broadcast multiply + sum: XLA:CPU lowers the batched
+    # einsum to millions of tiny dots (and its transpose to more), ~4× slower here.
+    return jnp.sum(M * x[..., None, :], axis=-1)
+
+
+def _outer_sum(d):
+    """``Σ_k d_k d_kᵀ`` of ``(n, k, 3)`` as ``(n, 3, 3)``, from its six distinct entries.
+
+    Elementwise products and a reduction over ``k`` instead of a batched ``einsum``
+    (a 3×k by k×3 dot per point, whose gradient XLA:CPU runs as batched dots too).
+    """
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    xx, yy, zz = jnp.sum(x * x, -1), jnp.sum(y * y, -1), jnp.sum(z * z, -1)
+    xy, xz, yz = jnp.sum(x * y, -1), jnp.sum(x * z, -1), jnp.sum(y * z, -1)
+    rows = [jnp.stack(r, axis=-1) for r in ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))]
+    return jnp.stack(rows, axis=-2)
+
+
 def _det3(M):
     # Explicit cofactor expansion: jnp.linalg.det is a batched LU on CPU, ~50× slower here.
     return (
@@ -72,7 +91,7 @@ def _solve3(G, b):
     det = jnp.sum(r0 * _cross(r1, r2), axis=-1, keepdims=True)
     # A zero covariance (all neighbours coincide) has no normal to differentiate: 0.
     ok = jnp.abs(det) > 1e-30
-    x = jnp.einsum("...ij,...j->...i", adj, b) / jnp.where(ok, det, 1.0)
+    x = _matvec(adj, b) / jnp.where(ok, det, 1.0)
     return jnp.where(ok, x, 0.0)  # ok depends on primals only: the JVP stays linear
 
 
@@ -125,7 +144,7 @@ def _smallest_eigenvector_jvp(primals, tangents):
     # (C − λI + tr·vvᵀ)⁻¹ = Σ_{j≠0} v_j v_jᵀ/(λ_j − λ) + vvᵀ/tr; the ε·tr·I term bounds
     # the 1/(λ_j − λ) factors for degenerate neighbourhoods (a relative 1e-6 bias).
     G = C - lam[..., None, None] * eye + tr * vvT + 1e-6 * tr * eye
-    rhs = jnp.einsum("...ij,...j->...i", dC, vec)
+    rhs = _matvec(dC, vec)
     rhs = rhs - jnp.sum(rhs * vec, -1, keepdims=True) * vec
     dv = -_solve3(G / tr, rhs / tr[..., 0])  # scaled to O(1) entries before the 3×3 solve
     dv = dv - jnp.sum(dv * vec, -1, keepdims=True) * vec
@@ -184,7 +203,7 @@ def _normals_from_neighbors(points, idx, ok):
     rel = (nb - points[:, None, :]) * w
     mu = jnp.sum(rel, axis=1) / count
     diff = (rel - mu[:, None, :]) * w
-    cov = jnp.einsum("nki,nkj->nij", diff, diff) / count[..., None]
+    cov = _outer_sum(diff) / count[..., None]
     normal = smallest_eigenvector(cov)
     proj = jnp.sum(lax.stop_gradient(normal)[:, None, :] * rel, axis=-1)
     n_pos = jnp.sum((proj > 0) & nb_ok, axis=1)

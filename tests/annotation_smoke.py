@@ -136,6 +136,8 @@ def smoke_neighbors():
     for method in ("blockwise", "kdtree"):
         neighbors.knn(pts, pts[:30], 3, ref_mask=jnp.ones(30, bool), method=method)
     neighbors.knn(np.asarray(pts), np.asarray(pts), 1)
+    ok = jnp.ones(40, bool)
+    neighbors.knn_indices_many([(pts, pts, ok, 3), (pts, pts[:30], ok[:30], 2)], method="kdtree")
 
 
 def smoke_normals():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import oracles
+from jpanocal import neighbors
 from jpanocal.neighbors import knn
 
 METHODS = ["blockwise", "kdtree"]
@@ -154,3 +155,26 @@ def test_auto_is_kdtree_on_cpu():
 def test_bad_input_raises(args, kwargs, match):
     with pytest.raises(ValueError, match=match):
         knn(*args, **kwargs)
+
+
+@pytest.mark.parametrize("method", ["kdtree", "blockwise"])
+def test_knn_indices_many_equals_knn(method):
+    """Several searches in one call give knn()'s indices, padding and masking included."""
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(120, 3)).astype(np.float32)
+    b = rng.normal(size=(90, 3)).astype(np.float32)
+    a[3] = np.nan  # a NaN query gets no neighbours; as a reference it is never chosen
+    ok_a = rng.uniform(size=120) > 0.3
+    ok_b = np.zeros(90, bool)
+    ok_b[:4] = True  # fewer valid references than k: padded with -1
+    got = neighbors.knn_indices_many([(a, a, ok_a, 7), (a, b, ok_b, 6)], method=method)
+    want = (
+        neighbors.knn(a, a, 7, ref_mask=ok_a, method=method)[1],
+        neighbors.knn(a, b, 6, ref_mask=ok_b, method=method)[1],
+    )
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    assert np.all(np.asarray(got[0])[3] == -1) and not np.any(np.asarray(got[0]) == 3)
+    assert np.all(np.asarray(got[1])[:, 4:] == -1)
+    with pytest.raises(ValueError, match="k ≤ m"):
+        neighbors.knn_indices_many([(a, b, ok_b, 91)], method=method)

@@ -63,7 +63,9 @@ def test_masked_points_are_excluded_and_get_zero():
     n = np.asarray(jax.jit(lambda x, m: normals.estimate_normals(x, mask=m))(p, mask))
     assert (n[:20] == 0).all()
     assert np.abs(n[20:, 2]).min() > 0.9999
-    g = jax.jit(jax.grad(lambda x: jnp.sum(normals.estimate_normals(x, mask=jnp.asarray(mask)) ** 3)))(p)
+    g = jax.jit(
+        jax.grad(lambda x: jnp.sum(normals.estimate_normals(x, mask=jnp.asarray(mask)) ** 3))
+    )(p)
     assert np.isfinite(np.asarray(g)).all()
 
 
