@@ -21,12 +21,14 @@ from jpanocal import calibrate as C
 from jpanocal import pipeline
 
 
-def bench(model, variables, h, w, method, knn, repeats, batch):
+def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False):
     pans = pipeline.load_panoramas(
         synthetic="large", data=None, fmt=None, h=h, w=w, n_rooms=1, cameras=batch, progress=False
     )
     cfg = C.CalibConfig(
-        method=method, loss=C.LossConfig(knn_method=knn), optim=C.OptimConfig(batch_size=batch)
+        method=method,
+        loss=C.LossConfig(knn_method=knn, shared_pose=shared_pose),
+        optim=C.OptimConfig(batch_size=batch),
     )
     step = C.make_step(model, cfg)
     state = C.init_state(variables, cfg)
@@ -56,6 +58,7 @@ def bench(model, variables, h, w, method, knn, repeats, batch):
         "batch": batch,
         "method": method,
         "knn": knn,
+        "pose": "shared" if shared_pose else "per term",
         "compile_s": compile_s,
         "step_s": step_s,
         "per_image_s": step_s / batch,
@@ -73,6 +76,11 @@ def main(argv=None) -> int:
     p.add_argument("--knn", default="auto")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batch", type=int, default=4)
+    p.add_argument(
+        "--shared-pose",
+        action="store_true",
+        help="also time LossConfig(shared_pose=True) (one pose for Chamfer and normal)",
+    )
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
     args = p.parse_args(argv)
@@ -87,16 +95,21 @@ def main(argv=None) -> int:
     rows = []
     for size in args.sizes:
         h, w = (int(x) for x in size.split("x"))
-        r = bench(model, variables, h, w, args.method, args.knn, args.repeats, args.batch)
-        rows.append(r)
-        print(r, flush=True)
+        for shared in (False, True) if args.shared_pose else (False,):
+            r = bench(
+                model, variables, h, w, args.method, args.knn, args.repeats, args.batch, shared
+            )
+            rows.append(r)
+            print(r, flush=True)
     print(
-        "| h×w | batch | method | knn | compile [s] | step [s] | per image [s] | forward [s] | step/forward |"
+        "| h×w | batch | method | knn | poses | compile [s] | step [s] | per image [s] "
+        "| forward [s] | step/forward |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['h']}×{r['w']} | {r['batch']} | {r['method']} | {r['knn']} | {r['compile_s']:.1f} | "
+            f"| {r['h']}×{r['w']} | {r['batch']} | {r['method']} | {r['knn']} | {r['pose']} "
+            f"| {r['compile_s']:.1f} | "
             f"{r['step_s']:.2f} | {r['per_image_s']:.2f} | {r['forward_s']:.3f} | "
             f"{r['ratio_step_over_forward']:.1f} |"
         )

@@ -136,6 +136,10 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, cap
         (["--data", "/nonexistent/dataset"], "no such dataset folder"),
         (["--height", "30"], "divisible by 32"),
         (["--mode", "sideways"], "expected --mode online or offline"),
+        (["--stretch-thresholds", "0.9,0.1"], "expected stretch thresholds LO < HI"),
+        (["--stretch-thresholds", "big"], "expected stretch thresholds 'code', 'source'"),
+        # The tiny test checkpoint records no source band.
+        (["--stretch-thresholds", "source"], "need the model's meta key"),
     ],
 )
 def test_bad_input_is_one_line(tiny_ckpt, tmp_path, capsys, extra, needle):
