@@ -79,7 +79,16 @@ def main(argv=None) -> int:
         "flat-shift dW, chunked": lambda x, k, g: fastconv.weight_grad_flat(
             x, g, (3, 3), pads, chunked=True
         ),
-        "fastconv dW": fast_dw,
+        "banded dW (XLA per band of rows, default rows)": lambda x, k, g: (
+            fastconv.weight_grad_banded(x, g, (3, 3), pads)
+        ),
+        "banded dW, 1 row per band": lambda x, k, g: fastconv.weight_grad_banded(
+            x, g, (3, 3), pads, rows=1
+        ),
+        "banded dW, 16 rows per band": lambda x, k, g: fastconv.weight_grad_banded(
+            x, g, (3, 3), pads, rows=16
+        ),
+        "im2col dW (chunked, reference)": fast_dw,
         "9 shifted GEMMs": nine_gemms,
         "row im2col (3 GEMMs)": row_im2col,
         "xla fwd": lambda x, k, g: conv(x, k),

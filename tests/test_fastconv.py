@@ -76,7 +76,11 @@ def test_gradients_equal_default_path(ks, padding, use_bias, maybe_jit):
         assert _rel(a, b) < RTOL
 
 
-@pytest.mark.parametrize("fn", [weight_grad, fastconv.weight_grad_flat], ids=["im2col", "flat"])
+@pytest.mark.parametrize(
+    "fn",
+    [weight_grad, fastconv.weight_grad_flat, fastconv.weight_grad_banded],
+    ids=["im2col", "flat", "banded"],
+)
 @pytest.mark.parametrize("ks,padding", CASES)
 def test_weight_grad_matches_float64_definition(ks, padding, fn):
     x = _data((2, 16, 24, 3), seed=2)
@@ -196,9 +200,9 @@ def test_configure_cpu_refuses_after_backend_init():
         fastconv.configure_cpu()
 
 
-@pytest.mark.parametrize("hw", [(64, 128), (96, 128)], ids=["gemm-branch", "xla-branch"])
+@pytest.mark.parametrize("hw", [(64, 128), (96, 128)], ids=["gemm-branch", "banded-branch"])
 def test_both_weight_grad_branches_equal_default_path(hw):
-    # 64×128 = GEMM_MAX_PIXELS takes the flat-shift GEMM, 96×128 XLA's own weight gradient.
+    # 64×128 = GEMM_MAX_PIXELS takes the flat-shift GEMM, 96×128 the banded weight gradient.
     assert 64 * 128 <= fastconv.GEMM_MAX_PIXELS < 96 * 128
     x = _data((1, *hw, 3), seed=11)
     ref = nn.Conv(4, (3, 3), padding=((1, 1), (1, 1)))
@@ -208,3 +212,25 @@ def test_both_weight_grad_branches_equal_default_path(hw):
     g_fast = jax.jit(jax.grad(_loss(fast), argnums=(0, 1)))(v, x)
     for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_ref), strict=True):
         assert _rel(a, b) < RTOL
+
+
+@pytest.mark.parametrize("rows", [1, 3, 5, 16, 100])
+@pytest.mark.parametrize("ks,padding", CASES)
+def test_banded_weight_grad_any_band_height(ks, padding, rows):
+    """Bands that do not divide the output height (a short last band) and one-band cases."""
+    x = _data((2, 17, 24, 3), seed=4)
+    pads = fastconv._normalise_padding(padding, ks)
+    ho = 17 + sum(pads[0]) - ks[0] + 1
+    wo = 24 + sum(pads[1]) - ks[1] + 1
+    g = _data((2, ho, wo, 4), seed=5)
+    got = fastconv.weight_grad_banded(x, g, ks, pads, rows=rows)
+    want = oracles.conv2d_weight_grad(np.asarray(x), np.asarray(g), *ks, pads)
+    assert _rel(got, want) < 1e-6
+
+
+def test_band_rows():
+    # Powers of two with about BAND_PIXELS pixels per band, never more rows than the output.
+    assert fastconv.band_rows(1, 256, 512, 4096) == 8
+    assert fastconv.band_rows(4, 256, 512, 4096) == 2
+    assert fastconv.band_rows(4, 256, 512, 1024) == 1  # at least one row
+    assert fastconv.band_rows(1, 4, 8, 4096) == 4

@@ -12,7 +12,13 @@ explicit zero padding). Its backward pass computes
 * the input gradient with XLA's own transposed convolution (already fast), and
 * the weight gradient, for layers of at most ``GEMM_MAX_PIXELS`` (64×128) output pixels
   per sample, as ``kh·kw`` GEMMs on contiguous slices of the width-padded, flattened input
-  (:func:`weight_grad_flat`, no im2col copy); above that, XLA's own weight gradient.
+  (:func:`weight_grad_flat`, no im2col copy); above that, as XLA's own weight gradient
+  summed over bands of a few output rows (:func:`weight_grad_banded`, about
+  ``BAND_PIXELS`` pixels per band). XLA lowers a weight gradient to one convolution whose
+  "kernel" is the whole ``ho × wo`` cotangent; cutting it into bands of a few rows made
+  the high-resolution layers 2–2.6× faster (``experiments/bench_conv_wgrad.py``: B=1
+  256×512 32→32 100 → 42 ms; B=4 475 → 181 ms; B=4 128×256 64→64 370 → 185 ms), while
+  bands of 16 rows at B=4 (32 k pixels) are no faster than XLA's single convolution.
   :func:`weight_grad` (a chunked im2col GEMM) is kept as a reference implementation.
 
 The numbers are those of ``jax.grad`` through ``lax.conv_general_dilated`` up to float32
@@ -22,20 +28,16 @@ summation order (``tests/test_fastconv.py`` checks 1e-5 relative, both branches)
 initialisers and the same call convention, so checkpoints and the torch weight bridge are
 unaffected by the choice.
 
-**Status (measured, BENCHMARKS.md "UNet training on CPU", shared 2-core Xeon, jax 0.10.2).**
+**Status (measured, BENCHMARKS.md "UNet training on CPU", 2-core Xeon, jax 0.10.2).**
 In jax 0.10.2 XLA:CPU already runs every convolution as a YNNPACK fusion (``ynn_fusion``).
-A per-op profile of one pano3d B=1 256×512 forward+backward (``experiments/profile_unet.py``)
-attributes ~43 % of the thunk time to weight-gradient convolutions (~26 GFLOP/s at every
-level), ~26 % to forward/input-gradient convolutions, ~10 % to kernel transposes and ~8 %
-to the max-pool backward. Per layer (B=1, ``experiments/bench_conv_wgrad.py``) the
-flat-shift GEMM weight gradient is 2–3× faster than XLA's at 64×128 and below (128→256 at
-64×128: 59 vs 183 ms; 256→512 at 32×64: 50 vs 110 ms) and no faster at 256×512 (32→32:
-94 vs 114 ms; 64→32: 356–411 vs 260 ms), hence the threshold. At 256×512 torch's whole
-layer (fwd+dX+dW, 70 ms for 32→32) is still ~2× XLA's (fwd 22 + dX 14 + dW 94–114 ms): the
-remaining gap is the high-resolution weight gradient, for which no formulation tried
-(XLA's, im2col, chunked im2col, 9 shifted GEMMs, row im2col, flat shifts) exceeds
-~30 GFLOP/s on this machine. Whole-network timings of ``conv="fast"`` are in
-BENCHMARKS.md; ``conv="default"`` remains the default.
+Before the banded weight gradient, a per-op profile of one pano3d B=1 256×512
+forward+backward (``experiments/profile_unet.py``) attributed ~43 % of the thunk time to
+weight-gradient convolutions. With it (``conv="fast"``) they are 16 % (B=1) and 20 % (B=4);
+the largest group is now the forward and input-gradient convolutions (37–39 %), then
+transposes/copies, pad/slice/concatenate and the max-pool backward (9–14 % each). The
+whole Adam step is 1.2–1.26× faster than ``conv="default"`` in the same process, and still
+1.4× (B=1) to 2.0× (B=4) torch channels_last's. ``conv="default"`` remains the default
+(the bundled model and the parity tests use it; the forward pass is identical).
 
 ``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import, and
 the default flag list is empty: ``--xla_cpu_use_xnnpack=true`` did not help (whole-network
@@ -62,7 +64,10 @@ __all__ = [
     "FastConv",
     "configure_cpu",
     "conv2d",
+    "BAND_PIXELS",
+    "band_rows",
     "weight_grad",
+    "weight_grad_banded",
     "weight_grad_flat",
 ]
 
@@ -163,6 +168,57 @@ def weight_grad_flat(
     return jnp.stack(taps).reshape(kh, kw, ci, co)
 
 
+#: Pixels (batch × rows × width) per band of :func:`weight_grad_banded`. Layer sweeps on
+#: the 2-core Xeon (jax 0.10.2, BENCHMARKS.md "Banded weight gradient"): 1–4 k pixels per
+#: band were the fastest at every level of the Pano3D UNet; 16 k and more fall back towards
+#: XLA's single huge-kernel convolution.
+BAND_PIXELS = int(os.environ.get("JPANOCAL_BAND_PIXELS", 4096))
+
+
+def band_rows(n: int, ho: int, wo: int, band_pixels: int = BAND_PIXELS) -> int:
+    """Output rows per band: the largest power of two ``≤ band_pixels / (n·wo)``, at least 1."""
+    rows = 1
+    while rows * 2 * n * wo <= band_pixels and rows * 2 <= ho:
+        rows *= 2
+    return rows
+
+
+def weight_grad_banded(
+    x: Float[Array, "n h w ci"],
+    g: Float[Array, "n ho wo co"],
+    kernel_size: tuple[int, int],
+    pads: Pads,
+    *,
+    rows: int | None = None,
+) -> Float[Array, "kh kw ci co"]:
+    """Weight gradient of a stride-1 NHWC/HWIO convolution, summed over bands of output rows.
+
+    XLA:CPU computes a weight gradient as one convolution whose "kernel" is the whole
+    ``ho × wo`` cotangent; that is the slow operation. Here the output rows are cut into
+    bands of ``rows`` rows (default :func:`band_rows`) and each band's weight gradient is
+    XLA's own, on the band of ``rows + kh − 1`` padded input rows it reads:
+    ``dW = Σ_b dW(x_pad[:, b·r : b·r + r + kh − 1], g[:, b·r : (b + 1)·r])``. The bands
+    are independent operations, so XLA:CPU also runs them on both cores at once. Same
+    value as :func:`weight_grad` up to float32 summation order.
+    """
+    kh, kw = kernel_size
+    n, ho, wo, co = g.shape
+    ci = x.shape[-1]
+    r = rows or band_rows(n, ho, wo)
+    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    zero = jnp.zeros((kh, kw, ci, co), x.dtype)
+    valid = ((0, 0), (0, 0))
+    parts = []
+    for start in range(0, ho, r):
+        stop = min(start + r, ho)
+        xs = lax.slice_in_dim(xp, start, stop + kh - 1, axis=1)
+        gs = lax.slice_in_dim(g, start, stop, axis=1)
+        _, vjp = jax.vjp(lambda k_, xs=xs: _conv(xs, k_, valid), zero)
+        parts.append(vjp(gs)[0])
+    # One reduction over the stacked bands rather than a chain of adds (fewer thunks).
+    return parts[0] if len(parts) == 1 else jnp.sum(jnp.stack(parts), axis=0)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _conv2d(x: Array, kernel: Array, pads: Pads) -> Array:
     return _conv(x, kernel, pads)
@@ -179,14 +235,20 @@ def _conv2d_bwd(pads, res, g):
     _, vjp_x = jax.vjp(lambda x_: _conv(x_, kernel, pads), x)
     (dx,) = vjp_x(g)
     ho, wo = g.shape[1], g.shape[2]
-    if ho * wo <= GEMM_MAX_PIXELS:
+    if _WGRAD == "flat" or (_WGRAD == "auto" and ho * wo <= GEMM_MAX_PIXELS):
         dw = weight_grad_flat(x, g, kernel.shape[:2], pads)
-    else:
-        # High resolution, few channels: XLA's own weight gradient is as fast as any GEMM
-        # formulation measured (BENCHMARKS.md), so keep it.
+    elif _WGRAD == "xla":
         _, vjp_k = jax.vjp(lambda k_: _conv(x, k_, pads), kernel)
         (dw,) = vjp_k(g)
+    else:
+        dw = weight_grad_banded(x, g, kernel.shape[:2], pads)
     return dx, dw.astype(kernel.dtype)
+
+
+# Which weight gradient the backward pass uses: "auto" (flat-shift GEMMs up to
+# GEMM_MAX_PIXELS output pixels, bands above), or one of "banded", "flat", "xla" for
+# experiments (experiments/bench_unet.py --wgrad). Read at trace time.
+_WGRAD = os.environ.get("JPANOCAL_WGRAD", "auto")
 
 
 _conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
