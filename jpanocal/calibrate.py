@@ -510,6 +510,8 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
       stretched images, ``ks (K,)``, ``active ()`` bool;
     * ``"chamfer"``/``"normal"``: ``pred (h, w)``, ``warp_pred (h, w)`` the prediction
       on the warped view, ``warp_mask (h, w)``, ``R (3, 3)``, ``t (3,)``;
+      ``"chamfer+normal"`` (``LossConfig.shared_pose``): the same entries, one pose for
+      both terms, which then share one neighbour search;
     * ``"flip"``: ``pred``, ``other = F(flip I)`` (``losses.flip_loss``);
     * ``"mask"``: ``pred`` (stop-gradiented), ``other = F(M∘I)``, ``mask = M``;
     * ``"pseudo-label"``: ``pred``, ``other (K, h, w)`` predictions of the rolled
@@ -525,11 +527,11 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
     from jpanocal import losses
 
     values = {}
-    if "chamfer" in terms and "normal" in terms and terms["chamfer"] is terms["normal"]:
+    if "chamfer+normal" in terms:
         # Both terms match the same transformed cloud against the same target: one
         # shared k-NN search serves both (losses.chamfer_and_normal_loss), two searches
         # per panorama instead of three. Equal up to the order of exactly tied neighbours.
-        x = terms["chamfer"]
+        x = terms["chamfer+normal"]
         src, src_mask = _points(x["pred"])
         tgt, tgt_valid = _points(x["warp_pred"])
         values["chamfer"], values["normal"] = losses.chamfer_and_normal_loss(
@@ -544,7 +546,7 @@ def panorama_loss(terms: dict, config: LossConfig) -> tuple[jax.Array, dict]:
             knn_method=config.knn_method,
         )
     for name, x in terms.items():
-        if name in values:
+        if name == "chamfer+normal":
             continue
         if name == "stretch":
             values[name] = losses.stretch_loss(x["pred"], x["ref"], x["ks"], active=x["active"])
@@ -673,9 +675,11 @@ def _batch_terms(model, config: CalibConfig, params, state: CalibState, batch, k
         if name not in method.terms:
             continue
         if name == "normal" and lc.shared_pose and "chamfer" in terms:
-            # One pose, one warped view and one network pass for both terms; the
-            # identical entry lets panorama_loss share the neighbour search too.
-            terms["normal"] = terms["chamfer"]
+            # One pose, one warped view and one network pass for both terms, under one
+            # key, so that panorama_loss shares the neighbour search too. (A key, not
+            # two references to one dict: pytree flattening under vmap/jit would
+            # silently turn those into two copies.)
+            terms["chamfer+normal"] = terms.pop("chamfer")
             continue
         # Each geometric term draws its own pose, as in the original.
         R, t = jax.vmap(pose)(sub(i))

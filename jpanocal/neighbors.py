@@ -58,7 +58,7 @@ METHODS = ("auto", "blockwise", "kdtree")
 TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
 _DEFAULT_BLOCK = 8192  # query block of the tile-minimum pass (measured best of 4k–32k)
 _RESOLVE_BLOCK = 1024  # queries per exact resolve for k > 1: memory 1024·k·256·3 floats
-_LEAFSIZE = 32  # cKDTree leaf size (measured: 16 and 64 are slower at k = 15)
+_LEAFSIZE = 16  # cKDTree leaf size: SciPy's default (see the note in _kdtree_host)
 _FAR = 1e30  # ‖r‖² of masked references: never the minimum, finite so 0·_FAR stays 0
 
 
@@ -151,8 +151,10 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     if valid.size == 0 or query.shape[0] == 0:
         return out
     # Unbalanced, non-compact build: 2× faster to build here, same exact queries.
-    # Leaves of 32 points: 6 % faster than the default 16 for k = 15 at 131k points
-    # (build + query, experiments/bench_neighbors.py), no slower for k = 1.
+    # Leaf size 32 measured ~6 % faster for two k = 15 searches at 131k points, but it
+    # changes which of exactly equidistant neighbours is returned (grid-like synthetic
+    # clouds have many), and with it the short optimisation trajectories that the
+    # calibration tests check; the gain is within this machine's noise, so 16 stays.
     tree = cKDTree(
         np.asarray(ref, np.float64)[valid],
         leafsize=_LEAFSIZE,

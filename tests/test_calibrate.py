@@ -317,15 +317,20 @@ def test_shared_pose_shares_one_view_and_matches_the_separate_losses(net, room):
     state = C.init_state(variables, cfg)
     batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
     t = C._batch_terms(model, cfg, state.params, state, batch, jax.random.key(3))
-    assert t["normal"] is t["chamfer"]
-    ti = jax.tree_util.tree_map(lambda x: x[0], t)
-    _, shared = C.panorama_loss(ti, cfg.loss)
-    # The same inputs as two distinct entries take the separate-loss path (3 searches).
-    split = {**ti, "normal": dict(ti["chamfer"])}
-    _, separate = C.panorama_loss(split, cfg.loss)
+    assert "chamfer+normal" in t and "chamfer" not in t and "normal" not in t
+    one = jax.jit(lambda t_: C.panorama_loss(t_, cfg.loss))
+    total, shared = jax.vmap(one)(t)  # under vmap and jit, as the step runs it
+    # The same inputs under the two separate keys take the separate-loss path.
+    x = t.pop("chamfer+normal")
+    _, separate = jax.vmap(one)({**t, "chamfer": x, "normal": x})
+    assert set(shared) == {"stretch", "chamfer", "normal"}
     for k in ("chamfer", "normal"):
-        np.testing.assert_allclose(float(shared[k]), float(separate[k]), rtol=1e-5, atol=1e-7)
-        assert float(shared[k]) > 0
+        np.testing.assert_allclose(
+            np.asarray(shared[k]), np.asarray(separate[k]), rtol=1e-5, atol=1e-7
+        )
+        assert np.all(np.asarray(shared[k]) > 0)
+    expect = shared["stretch"] + 2 * shared["chamfer"] + 2 * shared["normal"]
+    np.testing.assert_allclose(np.asarray(total), np.asarray(expect), rtol=1e-5)
     state, metrics = C.make_step(model, cfg)(state, batch, jax.random.key(0))
     assert bool(metrics["finite"]) and np.isfinite(float(metrics["loss"]))
 
