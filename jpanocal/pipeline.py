@@ -188,8 +188,8 @@ def table(rows: dict[str, dict], metrics: Sequence[str] = SHOWN) -> str:
 def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> Path:
     """RGB, depth before, depth after and ground truth for the first ``n`` panoramas.
 
-    The three depth panels of a row share one colour scale (0 to the 99th percentile of
-    the ground truth) and one colour bar, so that before and after compare by eye; their
+    The three depth panels of a row share one colour scale (0 to the largest 99th
+    percentile of the ground truth and the two predictions) and one colour bar, so that before and after compare by eye; their
     titles carry the image's MAE.
     """
     import matplotlib
@@ -209,7 +209,12 @@ def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> 
         p = panoramas[i]
         has_gt = p.depth is not None and np.any(np.asarray(p.depth) > 0)
         gt = np.asarray(p.depth) if p.depth is not None else np.zeros_like(before[i])
-        vmax = float(np.percentile(gt[gt > 0], 99)) if has_gt else float(before[i].max())
+        # One scale for the row, wide enough for over-estimates to show rather than clip.
+        depths = [np.asarray(d) for d in (gt, before[i], after[i])]
+        p99 = [
+            float(np.percentile(d[np.isfinite(d) & (d > 0)], 99)) for d in depths if np.any(d > 0)
+        ]
+        vmax = max(p99) if p99 else 1.0
 
         def title(name, d, gt=gt, has_gt=has_gt):
             if not has_gt:
