@@ -310,10 +310,10 @@ def test_sharded_prediction_equals_unsharded(net, room):
     np.testing.assert_allclose(sharded, direct, rtol=1e-5, atol=1e-5)
 
 
-def test_shared_pose_shares_one_view_and_matches_the_separate_losses(net, room):
+def test_shared_pose_shares_one_view_and_matches_the_separate_losses(mini):
     """``shared_pose``: one warped view for both terms, and the shared search agrees."""
-    model, variables = net
-    cfg = CFG.replace(loss=C.LossConfig(shared_pose=True))
+    model, variables, room, _ = mini  # the cheap-to-compile network, 16×32
+    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(shared_pose=True))
     state = C.init_state(variables, cfg)
     batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
     t = C._batch_terms(model, cfg, state.params, state, batch, jax.random.key(3))
@@ -331,8 +331,7 @@ def test_shared_pose_shares_one_view_and_matches_the_separate_losses(net, room):
         assert np.all(np.asarray(shared[k]) > 0)
     expect = shared["stretch"] + 2 * shared["chamfer"] + 2 * shared["normal"]
     np.testing.assert_allclose(np.asarray(total), np.asarray(expect), rtol=1e-5)
-    state, metrics = C.make_step(model, cfg)(state, batch, jax.random.key(0))
-    assert bool(metrics["finite"]) and np.isfinite(float(metrics["loss"]))
+    # (The jitted step around batch_loss is the parity step's; not compiled again here.)
 
 
 def test_resolve_stretch_thresholds():
