@@ -129,17 +129,17 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     )
 
 
-def source_set(args) -> list:
-    """Labelled source-domain panoramas for the UDA baselines (fixed, seed-independent)."""
+def source_set(args, *, n_rooms: int = 2, cameras: int = 4, seed: int = 4242) -> list:
+    """Source-domain panoramas; by default the UDA baselines' labelled set (fixed)."""
     return pipeline.load_panoramas(
         synthetic="source",
         data=None,
         fmt=None,
         h=args.height,
         w=args.width,
-        n_rooms=2,
-        cameras=4,
-        seed=4242,
+        n_rooms=n_rooms,
+        cameras=cameras,
+        seed=seed,
         progress=False,
     )
 

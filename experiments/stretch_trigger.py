@@ -52,21 +52,6 @@ def _targets(model, variables, images: np.ndarray, k: float) -> np.ndarray:
     return np.asarray(jax.vmap(lambda d: stretch.stretch_depth(d, 1.0 / k))(pk))
 
 
-def _source_panoramas(args):
-    # Held out from pretraining (its rooms come from seed 0) and from the UDA source set.
-    return pipeline.load_panoramas(
-        synthetic="source",
-        data=None,
-        fmt=None,
-        h=args.height,
-        w=args.width,
-        n_rooms=args.source_rooms,
-        cameras=args.cameras,
-        seed=args.seed + 777,
-        progress=False,
-    )
-
-
 def _figure(path: Path, per_domain: dict, thresholds: dict) -> None:
     import matplotlib
 
@@ -117,7 +102,11 @@ def main(argv=None) -> int:
     model, variables, meta = pipeline.load_model(args.checkpoint)
     pipeline.check_compatible(model, variables, args.height, args.width)
 
-    sets = {"source": _source_panoramas(args)}
+    # Held out from pretraining (its rooms come from seed 0) and from the UDA source set.
+    held_out = E.source_set(
+        args, n_rooms=args.source_rooms, cameras=args.cameras, seed=args.seed + 777
+    )
+    sets = {"source": held_out}
     for d in E.domains_of(args):
         sets[d] = E.panoramas(args, d)
     per_domain, rows = {}, []

@@ -177,18 +177,6 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     return out
 
 
-def _kdtree(query, ref, ref_ok, k: int):
-    shape = jax.ShapeDtypeStruct((query.shape[0], k), jnp.int32)
-    return jax.pure_callback(
-        lambda q, r, ok: _kdtree_host(q, r, ok, k),
-        shape,
-        query,
-        ref,
-        ref_ok,
-        vmap_method="sequential",
-    )
-
-
 def _kdtree_many(searches):
     """Several kdtree searches ``[(query, ref, ref_ok, k), ...]`` in ONE host callback.
 
@@ -209,12 +197,13 @@ def _kdtree_many(searches):
 
 
 def knn_indices_many(
-    searches: Sequence[tuple[ArrayLike, ArrayLike, ArrayLike, int]],
+    searches: Sequence[tuple[ArrayLike, ArrayLike, ArrayLike | None, int]],
     *,
     method: str = "auto",
     block_size: int | None = None,
 ) -> tuple[Int[Array, "n k"], ...]:
-    """Neighbour *indices* of several independent searches ``(query, ref, ref_mask, k)``.
+    """Neighbour *indices* of several independent searches ``(query, ref, ref_mask, k)``
+    (``ref_mask`` may be None: all valid).
 
     The index half of :func:`knn` (same validity, padding and tie rules; no gradient),
     for callers that gather the neighbours themselves and need more than one search:
@@ -223,6 +212,8 @@ def knn_indices_many(
     """
     if method not in METHODS:
         raise ValueError(f"expected method in {METHODS}, got {method!r}")
+    if block_size is not None and (not isinstance(block_size, int) or block_size < 8):
+        raise ValueError(f"expected block_size to be an int ≥ 8, got {block_size!r}")
     if method == "auto":
         method = "kdtree" if jax.default_backend() == "cpu" else "blockwise"
     prepared = []
@@ -235,9 +226,13 @@ def knn_indices_many(
             raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
         query = jnp.asarray(query, jnp.float32)
         ref = jnp.asarray(ref, jnp.float32)
+        if ref_mask is None:
+            ref_mask = jnp.ones((m,), bool)
         _check_mask("ref_mask", ref_mask, m, "(m,)")
         ref_ok = jnp.asarray(ref_mask) & jnp.all(jnp.isfinite(ref), axis=-1)
         q_ok = jnp.all(jnp.isfinite(query), axis=-1)
+        # NaN rows are zeroed before the search (they are already excluded by the
+        # masks), and the search sees no gradient.
         q_s = lax.stop_gradient(jnp.where(q_ok[:, None], query, 0.0))
         r_s = lax.stop_gradient(jnp.where(ref_ok[:, None], ref, 0.0))
         prepared.append((q_s, r_s, ref_ok, int(k), q_ok, n))
@@ -283,38 +278,16 @@ def knn(
       gradients to both clouds; ``idx (n, k)`` int32 indices into ``ref``. Padding:
       ``idx = −1``, ``sq_dist = inf``.
     """
-    n = _check_points("query", query, "(n, 3)")
-    m = _check_points("ref", ref, "(m, 3)")
-    if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
-        raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
-    if k > m:
-        raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
-    if method not in METHODS:
-        raise ValueError(f"expected method in {METHODS}, got {method!r}")
-    if block_size is not None and (not isinstance(block_size, int) or block_size < 8):
-        raise ValueError(f"expected block_size to be an int ≥ 8, got {block_size!r}")
+    (idx,) = knn_indices_many(
+        [(query, ref, ref_mask, k)], method=method, block_size=block_size
+    )  # checks the inputs; −1 marks padding and non-finite queries
     query = jnp.asarray(query, jnp.float32)
     ref = jnp.asarray(ref, jnp.float32)
-    if ref_mask is None:
-        ref_mask = jnp.ones((m,), bool)
-    _check_mask("ref_mask", ref_mask, m, "(m,)")
-    ref_ok = jnp.asarray(ref_mask) & jnp.all(jnp.isfinite(ref), axis=-1)
+    ref_ok = jnp.all(jnp.isfinite(ref), axis=-1)
+    if ref_mask is not None:
+        ref_ok = ref_ok & jnp.asarray(ref_mask)
     q_ok = jnp.all(jnp.isfinite(query), axis=-1)
-    if method == "auto":
-        method = "kdtree" if jax.default_backend() == "cpu" else "blockwise"
-    if n == 0:
-        return jnp.zeros((0, k), jnp.float32), jnp.zeros((0, k), jnp.int32)
-
-    # NaN rows are zeroed before the search (they are already excluded by the masks),
-    # and the search sees no gradient: only the recomputed distances below do.
-    q_s = lax.stop_gradient(jnp.where(q_ok[:, None], query, 0.0))
-    r_s = lax.stop_gradient(jnp.where(ref_ok[:, None], ref, 0.0))
-    if method == "kdtree":
-        idx = _kdtree(q_s, r_s, ref_ok, k)
-    else:
-        idx = _blockwise(q_s, r_s, ref_ok, k, block_size or _DEFAULT_BLOCK)
-    valid = (idx >= 0) & q_ok[:, None]
-    idx = jnp.where(valid, idx, -1)
+    valid = idx >= 0
     # Gather at a safe index so that padding has finite values and a zero gradient.
     # NaN points are replaced by 0 first: where() routes their gradient to 0, and
     # 0·NaN in the backward pass of the unselected branch would otherwise leak NaN.
