@@ -41,5 +41,4 @@ def model_and_variables(h=32, w=64, seed=0):
     from jpanocal.models import unet
 
     model = unet.create_model("tiny")
-    variables = model.init(jax.random.key(seed), jnp.zeros((1, h, w, 3)), train=False)
-    return model, jax.tree_util.tree_map(jnp.asarray, dict(variables))
+    return model, unet.init_variables(model, jax.random.key(seed), h, w)

@@ -69,7 +69,9 @@ def smoke_unet():
     unet.upsample_bilinear2x(x)
     model = unet.create_model("tiny")
     variables = unet.init_variables(model, jax.random.key(0), 32, 32)
-    model.apply(variables, jnp.zeros((1, 32, 32, 3)))
+    # Under jit (the checks run at trace time): eagerly every op of the network is
+    # dispatched and compiled one by one (9 s instead of 1.5 s).
+    jax.jit(model.apply)(variables, jnp.zeros((1, 32, 32, 3)))
 
 
 def smoke_stretch():

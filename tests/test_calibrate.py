@@ -160,8 +160,10 @@ def terms(net, room, source):
     return fn(state.params, state, batch, jax.random.key(3))
 
 
-def test_vmapped_panorama_loss_equals_python_loop(terms, maybe_jit):
-    one = maybe_jit(lambda t: C.panorama_loss(t, CFG.loss))
+def test_vmapped_panorama_loss_equals_python_loop(terms):
+    # Jitted only: the loss runs jitted inside every step, and eagerly (op by op, under
+    # vmap) it took 18 s of the suite's budget; the losses' own tests cover eager mode.
+    one = jax.jit(lambda t: C.panorama_loss(t, CFG.loss))
     per, values = jax.vmap(one)(terms)
     assert set(values) == {"stretch", "chamfer", "normal"} and per.shape == (2,)
     for i in range(2):
@@ -268,13 +270,20 @@ def _fixed_loss(model, variables, batch):
 
 def test_online_lowers_the_loss(net, room):
     model, variables = net
-    stream = room * 3  # three passes over the room: 6 steps of 2
+    # Six passes over the room: 12 steps of 2. With 6 steps the drop was ~1 % and a
+    # last-bit change of the initial weights turned it into a 0.6 % rise; 12 steps
+    # lower it by 2.5 %, 8 % and 27 % with training keys 0, 1 and 3.
+    stream = room * 6
     res = C.calibrate_online(model, variables, stream, CFG, key=jax.random.key(0), progress=False)
-    assert res.steps == 6 and res.skipped == 0 and len(res.online) == len(stream)
+    assert res.steps == 12 and res.skipped == 0 and len(res.online) == len(stream)
     assert all("mae" in r for r in res.online) and all("mae" in r for r in res.after)
     batch = C.make_batch(room, [0, 1], 2)
     before, after = _fixed_loss(model, variables, batch), _fixed_loss(model, res.variables, batch)
     assert after < before, (before, after)
+    # Not by collapsing: a network that predicts 0 everywhere has an empty mask and a
+    # zero loss (training key 2 does this at this learning rate).
+    depth = np.asarray(model.apply(res.variables, jnp.asarray(batch["image"]), train=False))
+    assert np.mean(depth > 0) > 0.9
 
 
 def test_offline_lowers_the_loss_and_resume_matches(net, room, tmp_path):
@@ -306,7 +315,7 @@ def test_sharded_prediction_equals_unsharded(net, room):
     single = C.predict_sharded(model, variables, images, batch_size=2, devices=jax.devices()[:1])
     assert sharded.shape == (3, H, W)
     np.testing.assert_allclose(sharded, single, rtol=1e-5, atol=1e-5)
-    direct = np.asarray(model.apply(variables, jnp.asarray(images), train=False))
+    direct = np.asarray(jax.jit(model.apply)(variables, jnp.asarray(images)))
     np.testing.assert_allclose(sharded, direct, rtol=1e-5, atol=1e-5)
 
 

@@ -240,8 +240,16 @@ def model_config(model: UNet) -> dict[str, Any]:
 def init_variables(model: UNet, key: Array, h: int = 64, w: int = 128) -> dict[str, Any]:
     """Initial ``{"params", "batch_stats"}`` for ``model`` (shapes do not depend on ``h, w``)."""
     x = jnp.zeros((1, h, w, 3), jnp.float32)
-    # Jitted: op-by-op initialisation of the 29M-parameter preset takes tens of seconds.
-    return dict(jax.jit(lambda k: model.init(k, x, train=False))(key))
+    # Jitted (op by op, even the tiny preset takes 25 s), and compiled without XLA's
+    # backend optimisations: the program is hundreds of independent threefry draws that
+    # run once, so optimising them costs more than it saves (tiny/small: 10 s → 2.5 s to
+    # compile; pano3d: 8 s → 5.5 s in all). The draws can differ from an optimised build
+    # in the last bit of a few values.
+    init = jax.jit(
+        lambda k: model.init(k, x, train=False),
+        compiler_options={"xla_backend_optimization_level": 0},
+    )
+    return dict(init(key))
 
 
 def count_params(params: Any) -> int:
