@@ -80,6 +80,17 @@ def _round_up(x: int, m: int) -> int:
     return -(-x // m) * m
 
 
+def _gather_xyz(points, idx):
+    """``points[idx]`` for ``(m, 3)`` points and ``(n, k)`` indices, as three ``(n, k)`` arrays.
+
+    Structure of arrays: XLA:CPU vectorises an ``(n, k)`` array along ``k`` but an
+    ``(n, k, 3)`` one only along its minor 3, so the neighbourhood arithmetic (centring,
+    covariance, residuals) and its gradient run ~4× / ~2× faster this way (131k × 15
+    neighbours: 14 ms instead of 57 ms for the normals' covariance, BENCHMARKS.md).
+    """
+    return tuple(points[:, c][idx] for c in range(3))
+
+
 def _blockwise(query, ref, ref_ok, k: int, block: int):
     """Indices ``(n, k)`` int32 of the nearest valid refs (−1 where none); no gradient."""
     n, m = query.shape[0], ref.shape[0]
@@ -97,7 +108,9 @@ def _blockwise(query, ref, ref_ok, k: int, block: int):
     r_sq = jnp.where(ok, jnp.sum(r * r, axis=-1), _FAR)
     r_aug = jnp.concatenate([r, jnp.ones((m_pad, 1), r.dtype), r_sq[:, None]], axis=-1)
     r_tiles = r_aug.reshape(n_tiles, TILE, 5)
-    r_pts = r.reshape(n_tiles, TILE, 3)
+    # Coordinate-major tiles (n_tiles, 3, TILE): the exact resolve below then works on
+    # (b, TILE) rows (vectorised), not on (b, TILE, 3) (minor dimension 3).
+    r_pts = jnp.swapaxes(r.reshape(n_tiles, TILE, 3), 1, 2)
     r_far = jnp.where(ok, 0.0, jnp.inf).reshape(n_tiles, TILE)
 
     block = min(block, _round_up(n, 8))
@@ -108,9 +121,9 @@ def _blockwise(query, ref, ref_ok, k: int, block: int):
 
     def exact(qs, tiles):
         # Exact squared distances to every point of the chosen tiles (qs: (b,3), tiles: (b,kt)).
-        cand = r_pts[tiles].reshape(qs.shape[0], kt * TILE, 3)
-        d = jnp.sum(jnp.square(cand - qs[:, None, :]), axis=-1)
-        d = d + r_far[tiles].reshape(qs.shape[0], kt * TILE)
+        cand = r_pts[tiles]  # (b, kt, 3, TILE)
+        d = sum(jnp.square(cand[:, :, c, :] - qs[:, None, c, None]) for c in range(3))
+        d = (d + r_far[tiles]).reshape(qs.shape[0], kt * TILE)
         local = jnp.arange(TILE, dtype=jnp.int32)[None, None, :]
         gidx = (tiles[:, :, None] * TILE + local).reshape(qs.shape[0], kt * TILE)
         return d, gidx
@@ -155,16 +168,20 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     # changes which of exactly equidistant neighbours is returned (grid-like synthetic
     # clouds have many), and with it the short optimisation trajectories that the
     # calibration tests check; the gain is within this machine's noise, so 16 stays.
+    all_valid = valid.size == ref_ok.size
+    ref = np.asarray(ref, np.float64)
     tree = cKDTree(
-        np.asarray(ref, np.float64)[valid],
+        ref if all_valid else ref[valid],
         leafsize=_LEAFSIZE,
         balanced_tree=False,
         compact_nodes=False,
     )
+    # knn_indices_many zeroes non-finite queries before the callback; the check keeps
+    # this function safe on its own, and copies only when it has to.
     q_ok = np.all(np.isfinite(query), axis=-1)
-    _, j = tree.query(np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
+    _, j = tree.query(query if q_ok.all() else np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
     j = np.asarray(j).reshape(query.shape[0], k)
-    if valid.size == ref_ok.size:
+    if all_valid:
         # Every reference valid (the common case): indices are already global, and
         # padding (index n_valid) only exists when k > m, which knn() rejects.
         out = j.astype(np.int32)
@@ -293,6 +310,6 @@ def knn(
     # 0·NaN in the backward pass of the unselected branch would otherwise leak NaN.
     ref_clean = jnp.where(ref_ok[:, None], ref, 0.0)
     query_clean = jnp.where(q_ok[:, None], query, 0.0)
-    nearest = ref_clean[jnp.where(valid, idx, 0)]
-    d = jnp.sum(jnp.square(nearest - query_clean[:, None, :]), axis=-1)
+    nearest = _gather_xyz(ref_clean, jnp.where(valid, idx, 0))
+    d = sum(jnp.square(c - query_clean[:, j, None]) for j, c in enumerate(nearest))
     return jnp.where(valid, d, jnp.inf), idx

@@ -61,17 +61,12 @@ def _matvec(M, x):
     return jnp.sum(M * x[..., None, :], axis=-1)
 
 
-def _outer_sum(d):
-    """``Σ_k d_k d_kᵀ`` of ``(n, k, 3)`` as ``(n, 3, 3)``, from its six distinct entries.
-
-    Elementwise products and a reduction over ``k`` instead of a batched ``einsum``
-    (a 3×k by k×3 dot per point, whose gradient XLA:CPU runs as batched dots too).
-    """
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+def _cov_from_xyz(x, y, z, count):
+    """``Σ_k d_k d_kᵀ / count`` of centred coordinates ``x, y, z (n, k)`` as ``(n, 3, 3)``."""
     xx, yy, zz = jnp.sum(x * x, -1), jnp.sum(y * y, -1), jnp.sum(z * z, -1)
     xy, xz, yz = jnp.sum(x * y, -1), jnp.sum(x * z, -1), jnp.sum(y * z, -1)
     rows = [jnp.stack(r, axis=-1) for r in ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))]
-    return jnp.stack(rows, axis=-2)
+    return jnp.stack(rows, axis=-2) / count[:, None, None]
 
 
 def _det3(M):
@@ -195,17 +190,16 @@ def _normals_from_neighbors(points, idx, ok):
     """PCA normals from neighbour indices ``(n, k)`` (−1 = padding) of ``points (n, 3)``."""
     k = idx.shape[1]
     nb_ok = idx >= 0
-    w = nb_ok.astype(points.dtype)[..., None]
-    nb = points[jnp.where(nb_ok, idx, 0)]  # (n, k, 3)
-    count = jnp.maximum(jnp.sum(w, axis=1), 1.0)  # (n, 1)
+    w = nb_ok.astype(points.dtype)  # (n, k)
+    count = jnp.maximum(jnp.sum(w, axis=1), 1.0)  # (n,)
     # Centre on the point first: the covariance is translation invariant, and this
     # avoids the float32 cancellation of ‖x‖ ≫ neighbourhood size.
-    rel = (nb - points[:, None, :]) * w
-    mu = jnp.sum(rel, axis=1) / count
-    diff = (rel - mu[:, None, :]) * w
-    cov = _outer_sum(diff) / count[..., None]
-    normal = smallest_eigenvector(cov)
-    proj = jnp.sum(lax.stop_gradient(normal)[:, None, :] * rel, axis=-1)
+    nb = neighbors._gather_xyz(points, jnp.where(nb_ok, idx, 0))
+    rel = [(c - points[:, j, None]) * w for j, c in enumerate(nb)]
+    diff = [(r - (jnp.sum(r, axis=1) / count)[:, None]) * w for r in rel]
+    normal = smallest_eigenvector(_cov_from_xyz(*diff, count))
+    nsg = lax.stop_gradient(normal)
+    proj = nsg[:, 0, None] * rel[0] + nsg[:, 1, None] * rel[1] + nsg[:, 2, None] * rel[2]
     n_pos = jnp.sum((proj > 0) & nb_ok, axis=1)
     flip = n_pos < 0.5 * k
     normal = jnp.where(flip[:, None], -normal, normal)
