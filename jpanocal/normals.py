@@ -37,30 +37,6 @@ __all__ = ["estimate_normals", "grid_normals", "smallest_eigenvector"]
 _TINY = 1e-30
 
 
-def _cross(a, b):
-    return jnp.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        axis=-1,
-    )
-
-
-def _safe_normalize(x):
-    # Zero vectors stay zero (and get a zero gradient) instead of 0/0.
-    sq = jnp.sum(x * x, axis=-1, keepdims=True)
-    ok = sq > _TINY
-    return jnp.where(ok, x * lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
-def _matvec(M, x):
-    # (..., 3, 3) @ (..., 3) as broadcast multiply + sum: XLA:CPU lowers the batched
-    # einsum to millions of tiny dots (and its transpose to more), ~4× slower here.
-    return jnp.sum(M * x[..., None, :], axis=-1)
-
-
 def _cov_from_xyz(x, y, z, count):
     """``Σ_k d_k d_kᵀ / count`` of centred coordinates ``x, y, z (n, k)`` as ``(n, 3, 3)``."""
     xx, yy, zz = jnp.sum(x * x, -1), jnp.sum(y * y, -1), jnp.sum(z * z, -1)
@@ -69,81 +45,107 @@ def _cov_from_xyz(x, y, z, count):
     return jnp.stack(rows, axis=-2) / count[:, None, None]
 
 
-def _det3(M):
-    # Explicit cofactor expansion: jnp.linalg.det is a batched LU on CPU, ~50× slower here.
-    return (
-        M[..., 0, 0] * (M[..., 1, 1] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 1])
-        - M[..., 0, 1] * (M[..., 1, 0] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 0])
-        + M[..., 0, 2] * (M[..., 1, 0] * M[..., 2, 1] - M[..., 1, 1] * M[..., 2, 0])
-    )
+# The 3×3 algebra below works on the matrix *entries* as separate arrays of shape ``*b``
+# (structure of arrays): on an ``(n, 3, 3)`` array XLA:CPU vectorises only along the minor
+# 3, and the eigenvector's forward and JVP ran ~3× slower that way.
+
+
+def _entries(M):
+    """The nine entries ``M[..., i, j]`` as nested lists of ``*b`` arrays."""
+    return [[M[..., i, j] for j in range(3)] for i in range(3)]
+
+
+def _cross(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _safe_normalize(x):
+    # Zero vectors stay zero (and get a zero gradient) instead of 0/0.
+    sq = _dot(x, x)
+    ok = sq > _TINY
+    inv = lax.rsqrt(jnp.where(ok, sq, 1.0))
+    return [jnp.where(ok, c * inv, 0.0) for c in x]
 
 
 def _solve3(G, b):
-    # Cramer's rule via the adjugate (G is symmetric positive definite here), instead
-    # of a batched LU solve.
-    r0, r1, r2 = G[..., 0, :], G[..., 1, :], G[..., 2, :]
-    adj = jnp.stack([_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)], axis=-1)
-    det = jnp.sum(r0 * _cross(r1, r2), axis=-1, keepdims=True)
+    """``G⁻¹ b`` for symmetric positive definite ``G`` (entries) by Cramer's rule, via the
+    adjugate (instead of a batched LU solve); 0 where ``G`` is singular."""
+    c12, c20, c01 = _cross(G[1], G[2]), _cross(G[2], G[0]), _cross(G[0], G[1])
+    det = _dot(G[0], c12)
     # A zero covariance (all neighbours coincide) has no normal to differentiate: 0.
-    ok = jnp.abs(det) > 1e-30
-    x = _matvec(adj, b) / jnp.where(ok, det, 1.0)
-    return jnp.where(ok, x, 0.0)  # ok depends on primals only: the JVP stays linear
+    ok = jnp.abs(det) > 1e-30  # depends on primals only: the JVP stays linear
+    det = jnp.where(ok, det, 1.0)
+    return [
+        jnp.where(ok, (c12[i] * b[0] + c20[i] * b[1] + c01[i] * b[2]) / det, 0.0) for i in range(3)
+    ]
 
 
 def _eig_min_forward(C):
-    """Smallest eigenvalue and a unit eigenvector of symmetric ``(..., 3, 3)`` matrices."""
-    tr = C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2]
-    s = jnp.maximum(jnp.abs(tr), _TINY)[..., None, None]
-    A = C / s  # scale to O(1): eigenvectors unchanged, float32 range respected
-    q = (A[..., 0, 0] + A[..., 1, 1] + A[..., 2, 2]) / 3
-    off = A[..., 0, 1] ** 2 + A[..., 0, 2] ** 2 + A[..., 1, 2] ** 2
-    p2 = (A[..., 0, 0] - q) ** 2 + (A[..., 1, 1] - q) ** 2 + (A[..., 2, 2] - q) ** 2 + 2 * off
+    """Smallest eigenvalue and a unit eigenvector (three ``*b`` arrays) of symmetric ``C``."""
+    c = _entries(C)
+    tr = c[0][0] + c[1][1] + c[2][2]
+    s = jnp.maximum(jnp.abs(tr), _TINY)
+    A = [[x / s for x in row] for row in c]  # scale to O(1): eigenvectors unchanged
+    q = (A[0][0] + A[1][1] + A[2][2]) / 3
+    off = A[0][1] ** 2 + A[0][2] ** 2 + A[1][2] ** 2
+    p2 = (A[0][0] - q) ** 2 + (A[1][1] - q) ** 2 + (A[2][2] - q) ** 2 + 2 * off
     p = jnp.sqrt(jnp.maximum(p2 / 6, 0.0))
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=C.dtype), C.shape)
-    B = (A - q[..., None, None] * eye) / jnp.maximum(p, _TINY)[..., None, None]
-    r = jnp.clip(_det3(B) / 2, -1.0, 1.0)
+    pp = jnp.maximum(p, _TINY)
+    B = [[(A[i][j] - (q if i == j else 0.0)) / pp for j in range(3)] for i in range(3)]
+    det_b = _dot(B[0], _cross(B[1], B[2]))
+    r = jnp.clip(det_b / 2, -1.0, 1.0)
     phi = jnp.arccos(r) / 3
     lam = q + 2 * p * jnp.cos(phi + 2 * np.pi / 3)
-    M = A - lam[..., None, None] * eye
-    crosses = jnp.stack(
-        [
-            _cross(M[..., 0, :], M[..., 1, :]),
-            _cross(M[..., 0, :], M[..., 2, :]),
-            _cross(M[..., 1, :], M[..., 2, :]),
-        ],
-        axis=-2,
-    )
-    norms = jnp.sum(crosses * crosses, axis=-1)
-    best = jnp.take_along_axis(crosses, jnp.argmax(norms, axis=-1)[..., None, None], axis=-2)[
-        ..., 0, :
+    M = [[A[i][j] - (lam if i == j else 0.0) for j in range(3)] for i in range(3)]
+    crosses = [_cross(M[0], M[1]), _cross(M[0], M[2]), _cross(M[1], M[2])]
+    norms = [_dot(x, x) for x in crosses]
+    # The largest cross product (the first one on ties, as argmax).
+    first = (norms[0] >= norms[1]) & (norms[0] >= norms[2])
+    second = norms[1] >= norms[2]
+    best = [
+        jnp.where(first, crosses[0][i], jnp.where(second, crosses[1][i], crosses[2][i]))
+        for i in range(3)
     ]
     vec = _safe_normalize(best)
     # A fully isotropic (or zero) covariance has no preferred direction: report +z.
-    vec = jnp.where(jnp.max(norms, axis=-1, keepdims=True) > 1e-20, vec, eye[..., 2, :])
-    return lam * s[..., 0, 0], vec
+    some = jnp.maximum(jnp.maximum(norms[0], norms[1]), norms[2]) > 1e-20
+    vec = [jnp.where(some, vec[i], float(i == 2)) for i in range(3)]
+    return lam * s, vec
 
 
 @jax.custom_jvp
 def smallest_eigenvector(C: Float[Array, "*b 3 3"]) -> Float[Array, "*b 3"]:
     """Unit eigenvector of the smallest eigenvalue of symmetric ``C (..., 3, 3)`` (sign arbitrary)."""
-    return _eig_min_forward(C)[1]
+    return jnp.stack(_eig_min_forward(C)[1], axis=-1)
 
 
 @smallest_eigenvector.defjvp
 def _smallest_eigenvector_jvp(primals, tangents):
     (C,), (dC,) = primals, tangents
-    lam, vec = _eig_min_forward(C)
-    tr = jnp.maximum(jnp.abs(jnp.trace(C, axis1=-2, axis2=-1)), _TINY)[..., None, None]
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=C.dtype), C.shape)
-    vvT = vec[..., :, None] * vec[..., None, :]
+    lam, v = _eig_min_forward(C)
+    c, dc = _entries(C), _entries(dC)
+    tr = jnp.maximum(jnp.abs(c[0][0] + c[1][1] + c[2][2]), _TINY)
     # (C − λI + tr·vvᵀ)⁻¹ = Σ_{j≠0} v_j v_jᵀ/(λ_j − λ) + vvᵀ/tr; the ε·tr·I term bounds
     # the 1/(λ_j − λ) factors for degenerate neighbourhoods (a relative 1e-6 bias).
-    G = C - lam[..., None, None] * eye + tr * vvT + 1e-6 * tr * eye
-    rhs = _matvec(dC, vec)
-    rhs = rhs - jnp.sum(rhs * vec, -1, keepdims=True) * vec
-    dv = -_solve3(G / tr, rhs / tr[..., 0])  # scaled to O(1) entries before the 3×3 solve
-    dv = dv - jnp.sum(dv * vec, -1, keepdims=True) * vec
-    return vec, dv
+    # Scaled by 1/tr to O(1) entries before the 3×3 solve.
+    G = [
+        [
+            (c[i][j] + tr * v[i] * v[j]) / tr + ((1e-6 - lam / tr) if i == j else 0.0)
+            for j in range(3)
+        ]
+        for i in range(3)
+    ]
+    rhs = [_dot(dc[i], v) for i in range(3)]
+    along = _dot(rhs, v)
+    rhs = [(rhs[i] - along * v[i]) / tr for i in range(3)]
+    dv = _solve3(G, rhs)
+    along = _dot(dv, v)
+    dv = [-(dv[i] - along * v[i]) for i in range(3)]
+    return jnp.stack(v, axis=-1), jnp.stack(dv, axis=-1)
 
 
 def _check_points(points) -> int:
@@ -224,6 +226,7 @@ def grid_normals(points: Float[ArrayLike, "h w 3"]) -> Float[Array, "h w 3"]:
     down = jnp.concatenate([p[1:], p[-1:]], axis=0)
     up = jnp.concatenate([p[:1], p[:-1]], axis=0)
     dv = down - up
-    n = _safe_normalize(_cross(du, dv))
+    xyz = lambda a: [a[..., i] for i in range(3)]
+    n = jnp.stack(_safe_normalize(_cross(xyz(du), xyz(dv))), axis=-1)
     toward_viewer = jnp.sum(n * p, axis=-1, keepdims=True) <= 0
     return jnp.where(toward_viewer, n, -n)
