@@ -1,7 +1,7 @@
 # ruff: noqa: B023  (the timing closures are called before the loop variables change)
 """Benchmark exact kNN and the geometric losses' value_and_grad (issue 3, Performance).
 
-    python experiments/bench_neighbors.py [--quick]
+    python experiments/bench_neighbors.py [--quick] [--loss-only] [--pieces]
 
 Compares, in one process, jpanocal blockwise / kdtree, torch blockwise (addmm + min,
 2 threads) and SciPy cKDTree at n = m ∈ {16k, 65k, 131k}, k ∈ {1, 15}; reports medians,
@@ -46,7 +46,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--loss-only", action="store_true", help="only the value_and_grad timing")
+    ap.add_argument(
+        "--pieces", action="store_true", help="only the non-search pieces of the loss (see _pieces)"
+    )
     args = ap.parse_args()
+    if args.pieces:
+        return _pieces(quick=args.quick)
     import torch
     from scipy.spatial import cKDTree
 
@@ -146,6 +151,64 @@ def main():
         s = _median(lambda: jax.block_until_ready(vg(src, tgt, mask)), reps_loss)
         base = base or s
         print(f"- {name}: {s:.3f} s (median of {reps_loss}), {base / s:.2f}× the separate losses")
+
+
+def _pieces(quick: bool = False):
+    """The loss's XLA work without its searches: indices computed once, then fixed.
+
+    Only calls that exist with the same signatures since commit 04a8796, so the same
+    command run against an older ``jpanocal/`` gives the "before" column.
+    """
+    from jpanocal import demo, equirect, losses, neighbors, normals, poses
+
+    h, w = (64, 128) if quick else (256, 512)
+    reps = 3 if quick else 15
+    rng = np.random.default_rng(0)
+    src = equirect.backproject(demo.box_room_depth(h, w)).reshape(-1, 3)
+    R, t0 = poses.rotation_from_ypr(0.3), jnp.asarray([0.2, -0.1, 0.05])
+    tgt = src @ R.T + t0 + 0.01 * jnp.asarray(rng.normal(size=src.shape), jnp.float32)
+    moved = poses.transform(src, R, t0)
+    ok = jnp.ones(src.shape[0], bool)
+    searches = jax.jit(
+        lambda m, t: neighbors.knn_indices_many([(m, m, None, 15), (m, t, None, 15)])
+    )
+    self_idx, idx = searches(moved, tgt)
+    a = jnp.asarray(rng.normal(size=(src.shape[0], 3, 3)), jnp.float32)
+    cov = a @ jnp.swapaxes(a, 1, 2)
+    real = neighbors.knn_indices_many
+    neighbors.knn_indices_many = lambda s, **kw: (self_idx, idx)  # the searches, fixed
+    try:
+
+        def loss(s, q, m):
+            c, n = losses.chamfer_and_normal_loss(s, R, t0, q, m)
+            return c + n
+
+        cases = [
+            (
+                "PCA normals, forward",
+                lambda p: normals._normals_from_neighbors(p, self_idx, ok),
+                (moved,),
+            ),
+            (
+                "eigenvector of 3×3 covariances, value_and_grad",
+                jax.value_and_grad(lambda c: normals.smallest_eigenvector(c).sum()),
+                (cov,),
+            ),
+            ("chamfer_and_normal_loss without searches, forward", loss, (src, tgt, ok)),
+            (
+                "chamfer_and_normal_loss without searches, value_and_grad",
+                jax.value_and_grad(loss, argnums=(0, 1)),
+                (src, tgt, ok),
+            ),
+        ]
+        print(f"jax {jax.__version__}, {_cpu()}; {h * w} points, k = 15, median of {reps}")
+        print("| piece | ms |\n|---|---:|")
+        for name, fn, args_ in cases:
+            f = jax.jit(fn)
+            s = _median(lambda f=f, a_=args_: jax.block_until_ready(f(*a_)), reps)
+            print(f"| {name} | {s * 1e3:.1f} |", flush=True)
+    finally:
+        neighbors.knn_indices_many = real
 
 
 if __name__ == "__main__":
