@@ -15,6 +15,8 @@ Compile time (lower + compile of the jitted step) is reported separately.
 
     flock /tmp/cpu.lock python experiments/bench_unet.py            # the full table
     python experiments/bench_unet.py --quick                        # smoke run (~1 min)
+    python experiments/bench_unet.py --impls jpanocal:default,jpanocal:default+xlapool ...
+                                   # "+xlapool": XLA's max-pool derivative (ablation)
 """
 
 from __future__ import annotations
@@ -53,7 +55,26 @@ def load() -> str:
 
 
 # ----------------------------------------------------------------------------- jpanocal
-def jax_impl(preset: str, conv: str, x_np: np.ndarray, t_np: np.ndarray):
+def jax_impl(preset: str, variant: str, x_np: np.ndarray, t_np: np.ndarray):
+    """``variant`` is the conv kind, optionally ``+xlapool``: the dense max-pool then uses
+    XLA's own derivative instead of the library's custom JVP (the ablation of that JVP)."""
+    import flax.linen as nn
+
+    from jpanocal.models import unet
+
+    conv, _, option = variant.partition("+")
+    if option not in ("", "xlapool"):
+        raise ValueError(f"unknown jpanocal variant option {option!r}")
+    custom = unet._max_pool3
+    if option == "xlapool":
+        unet._max_pool3 = lambda x: nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
+    try:
+        return _jax_impl(preset, conv, x_np, t_np)  # traced and compiled in here
+    finally:
+        unet._max_pool3 = custom
+
+
+def _jax_impl(preset: str, conv: str, x_np: np.ndarray, t_np: np.ndarray):
     import jax
     import jax.numpy as jnp
     import optax

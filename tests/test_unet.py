@@ -95,3 +95,24 @@ def test_fast_conv_is_a_drop_in_or_reports_its_absence(tiny):
     np.testing.assert_allclose(
         jax.jit(fast.apply)(variables, x), jax.jit(model.apply)(variables, x), rtol=1e-5, atol=1e-5
     )
+
+
+@pytest.mark.parametrize("shape", [(2, 8, 16, 3), (1, 32, 64, 5)])
+def test_max_pool_derivatives_equal_xla_reduce_window(shape):
+    """The custom JVP of the dense 3×3 max-pool routes like XLA's own derivative, ties
+    included (inputs in {0, 1, 2}: most windows hold several maxima), in both modes."""
+    import flax.linen as nn
+
+    from jpanocal.models.unet import _max_pool3
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.integers(0, 3, shape), jnp.float32)
+    g = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    ref = lambda x: nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
+    np.testing.assert_array_equal(_max_pool3(x), ref(x))
+    vjp = lambda f: jax.jit(lambda x, g: jax.vjp(f, x)[1](g)[0])(x, g)
+    np.testing.assert_array_equal(vjp(_max_pool3), vjp(ref))
+    jvp = lambda f: jax.jit(lambda x, g: jax.jvp(f, (x,), (g,))[1])(x, g)
+    np.testing.assert_array_equal(jvp(_max_pool3), jvp(ref))
+    # Each output's cotangent lands on exactly one input: the totals agree.
+    np.testing.assert_allclose(float(vjp(_max_pool3).sum()), float(g.sum()), rtol=1e-5)

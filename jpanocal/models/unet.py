@@ -104,6 +104,38 @@ class Block(nn.Module):
         )(x)
 
 
+def _window_views(x: Array, fill: float) -> list[Array]:
+    """The nine 3×3-window offsets of ``x`` (padded by 1 with ``fill``), in row-major order."""
+    h, w = x.shape[1], x.shape[2]
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=fill)
+    return [xp[:, i : i + h, j : j + w] for i in range(3) for j in range(3)]
+
+
+@jax.custom_jvp
+def _max_pool3(x: Array) -> Array:
+    """Dense 3×3 max-pool, stride 1, −∞ padding 1 (torch ``MaxPool2d(3, 1, 1)``)."""
+    return nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
+
+
+@_max_pool3.defjvp
+def _max_pool3_jvp(primals, tangents):
+    # The derivative routes each output to the first maximum of its window in row-major
+    # order (torch's and XLA's rule on ties; ties are common here, after ReLU → BN).
+    # Written as nine masked shifts, elementwise work that XLA fuses; its transpose (the
+    # VJP) is nine masked pads. XLA's own VJP of the max reduce-window is a variadic
+    # reduce-window + iota + scatter, ~10 % of a pano3d training step on the CPU. The
+    # gradients are bitwise equal to it (tests/test_unet.py).
+    (x,), (dx,) = primals, tangents
+    y = _max_pool3(x)
+    taken, dy = None, None
+    for win, dwin in zip(_window_views(x, -jnp.inf), _window_views(dx, 0.0), strict=True):
+        first = win == y if taken is None else (win == y) & ~taken
+        taken = first if taken is None else taken | first
+        part = jnp.where(first, dwin, 0.0)
+        dy = part if dy is None else dy + part
+    return y, dy
+
+
 def antialiased_max_pool(x: Float[Array, "b h w c"]) -> Float[Array, "b h//2 w//2 c"]:
     """Pano3D's ``AntialiasedMaxPool2d(kernel_size=3)``: dense max, reflect pad, blur, stride 2.
 
@@ -111,7 +143,7 @@ def antialiased_max_pool(x: Float[Array, "b h w c"]) -> Float[Array, "b h//2 w//
     strided 1-D passes (elementwise work only) instead of a grouped convolution;
     the result equals torch's 3×3 grouped conv up to float rounding.
     """
-    pooled = nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
+    pooled = _max_pool3(x)
     p = jnp.pad(pooled, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
     h, w = x.shape[1], x.shape[2]
     # Output row i covers padded rows 2i, 2i+1, 2i+2 (torch: kernel 3, stride 2).
@@ -245,11 +277,12 @@ def init_variables(model: UNet, key: Array, h: int = 64, w: int = 128) -> dict[s
     # run once, so optimising them costs more than it saves (tiny/small: 10 s → 2.5 s to
     # compile; pano3d: 8 s → 5.5 s in all). The draws can differ from an optimised build
     # in the last bit of a few values.
-    init = jax.jit(
-        lambda k: model.init(k, x, train=False),
-        compiler_options={"xla_backend_optimization_level": 0},
-    )
-    return dict(init(key))
+    init = lambda k: model.init(k, x, train=False)
+    if isinstance(key, jax.core.Tracer):
+        # Already inside a trace (jit, eval_shape): compiler options only apply to a
+        # top-level jit, and the caller's compilation covers this one.
+        return dict(init(key))
+    return dict(jax.jit(init, compiler_options={"xla_backend_optimization_level": 0})(key))
 
 
 def count_params(params: Any) -> int:
