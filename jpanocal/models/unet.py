@@ -123,7 +123,7 @@ def _max_pool3_jvp(primals, tangents):
     # order (torch's and XLA's rule on ties; ties are common here, after ReLU → BN).
     # Written as nine masked shifts, elementwise work that XLA fuses; its transpose (the
     # VJP) is nine masked pads. XLA's own VJP of the max reduce-window is a variadic
-    # reduce-window + iota + scatter, ~10 % of a pano3d training step on the CPU. The
+    # reduce-window + iota + scatter, ~2× slower (experiments/bench_maxpool.py). The
     # gradients are bitwise equal to it (tests/test_unet.py).
     (x,), (dx,) = primals, tangents
     y = _max_pool3(x)
