@@ -109,6 +109,20 @@ def _bool(name, x):
         raise ValueError(f"expected {name} to have dtype bool, got {jnp.result_type(x)}")
 
 
+def _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate):
+    """The checked inputs of a geometric loss: ``(T(src), src_ok, tgt, tgt_ok)``.
+
+    Validates shapes, dtypes, masks and the gate; invalid source points are moved as the
+    origin (their rows are masked out by ``src_ok``)."""
+    src, n = _points("src_points", src_points, "(n, 3)")
+    tgt, m = _points("tgt_points", tgt_points, "(m, 3)")
+    tgt_ok = _ok(tgt, _mask("tgt_mask", tgt_mask, m, "(m,)"))
+    src_ok = _ok(src, _mask("src_mask", src_mask, n, "(n,)"))
+    _check_gate(gate)
+    moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
+    return moved, src_ok, tgt, tgt_ok
+
+
 # ---------------------------------------------------------------- Chamfer (Eq. 3)
 
 
@@ -131,12 +145,7 @@ def chamfer_terms(
     validity). The mask is True where the source point is valid, a valid target
     exists, and the squared distance is ``< gate`` (the original's 0.5 m² gate).
     """
-    src, n = _points("src_points", src_points, "(n, 3)")
-    tgt, m = _points("tgt_points", tgt_points, "(m, 3)")
-    tgt_ok = _ok(tgt, _mask("tgt_mask", tgt_mask, m, "(m,)"))
-    src_ok = _ok(src, _mask("src_mask", src_mask, n, "(n,)"))
-    _check_gate(gate)
-    moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
+    moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
     d, _ = neighbors.knn(moved, tgt, 1, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
     d = d[:, 0]
     keep = src_ok & (d < gate)
@@ -204,14 +213,9 @@ def normal_terms(
     (fewer than ``k`` valid targets) are masked out. Gradients flow through ``p``,
     ``q_j`` and the normals.
     """
-    src, n = _points("src_points", src_points, "(n, 3)")
-    tgt, m = _points("tgt_points", tgt_points, "(m, 3)")
-    tgt_ok = _ok(tgt, _mask("tgt_mask", tgt_mask, m, "(m,)"))
-    src_ok = _ok(src, _mask("src_mask", src_mask, n, "(n,)"))
-    _check_gate(gate)
+    moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
     if not isinstance(k, int | np.integer) or k < 1:
         raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
-    moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
     d, idx = neighbors.knn(moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
     return _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method)
 
@@ -294,18 +298,14 @@ def chamfer_and_normal_loss(
     (:func:`jpanocal.neighbors.knn_indices_many`), and the target neighbours are
     gathered once for both losses.
     """
-    src, n = _points("src_points", src_points, "(n, 3)")
-    tgt, m = _points("tgt_points", tgt_points, "(m, 3)")
-    tgt_ok = _ok(tgt, _mask("tgt_mask", tgt_mask, m, "(m,)"))
-    src_ok = _ok(src, _mask("src_mask", src_mask, n, "(n,)"))
-    _check_gate(gate)
+    moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
+    n, m = moved.shape[0], tgt.shape[0]
     if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
         raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
     if k > m:
         raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
     if k > n:
         raise ValueError(f"expected k ≤ n = {n} source points (their normals), got k = {k}")
-    moved = poses.transform(jnp.where(src_ok[:, None], src, 0.0), R, t)
     self_idx, idx = neighbors.knn_indices_many(
         [(moved, moved, src_ok, k), (moved, tgt, tgt_ok, k)],
         method=knn_method,
