@@ -35,6 +35,10 @@ from jpanocal import neighbors
 __all__ = ["estimate_normals", "grid_normals", "smallest_eigenvector"]
 
 _TINY = 1e-30
+# Covariance traces (m²) at or below this are degenerate for the eigenvector's JVP: a
+# neighbourhood spread of 1e-10 m; above it, 1/trace times the regularised solve's
+# 1/det (≤ ~1e12) stays far inside float32's range.
+_DEGENERATE_TRACE = 1e-20
 
 
 def _cov_from_xyz(x, y, z, count):
@@ -126,6 +130,12 @@ def smallest_eigenvector(C: Float[Array, "*b 3 3"]) -> Float[Array, "*b 3"]:
 @smallest_eigenvector.defjvp
 def _smallest_eigenvector_jvp(primals, tangents):
     (C,), (dC,) = primals, tangents
+    # A (numerically) zero covariance, e.g. a point whose neighbours are all padding, has
+    # no normal to differentiate: dv = 0. Differentiated as it is, its clamped 1/trace
+    # factors gave NaN gradients under jit (not eagerly) even for a zero cotangent, so the
+    # rule runs on the identity there (same eigenvector: +z) and selects dv = 0.
+    degenerate = jnp.abs(jnp.trace(C, axis1=-2, axis2=-1)) <= _DEGENERATE_TRACE
+    C = jnp.where(degenerate[..., None, None], jnp.eye(3, dtype=C.dtype), C)
     lam, v = _eig_min_forward(C)
     c, dc = _entries(C), _entries(dC)
     tr = jnp.maximum(jnp.abs(c[0][0] + c[1][1] + c[2][2]), _TINY)
@@ -144,7 +154,7 @@ def _smallest_eigenvector_jvp(primals, tangents):
     rhs = [(rhs[i] - along * v[i]) / tr for i in range(3)]
     dv = _solve3(G, rhs)
     along = _dot(dv, v)
-    dv = [-(dv[i] - along * v[i]) for i in range(3)]
+    dv = [jnp.where(degenerate, 0.0, -(dv[i] - along * v[i])) for i in range(3)]
     return jnp.stack(v, axis=-1), jnp.stack(dv, axis=-1)
 
 

@@ -246,3 +246,22 @@ def test_bad_input():
         losses.stretch_loss(D, D, jnp.ones(1))
     with pytest.raises(ValueError, match="shifts"):
         losses.pseudo_label_loss(D, jnp.stack([D] * 4), jnp.arange(4.0))
+
+
+def test_normal_loss_gradient_finite_on_a_collapsed_prediction():
+    """A network that has collapsed to (almost) zero depth: one valid pixel, every other
+    point at the origin and masked. Under jit the gradient must stay finite: the lone
+    point's covariance is zero, and the eigenvector JVP used to return NaN there
+    (calibration skipped such steps as non-finite)."""
+    from jpanocal import equirect
+
+    depth = np.zeros((16, 32), np.float32)
+    depth[8, 5] = 0.004
+    mask = jnp.asarray(depth.reshape(-1) > 0)
+
+    def loss(d):
+        pts = equirect.backproject(d).reshape(-1, 3)
+        return losses.normal_loss(pts, R, T, pts + 0.01, mask, src_mask=mask)
+
+    value, g = jax.jit(jax.value_and_grad(loss))(jnp.asarray(depth))
+    assert np.isfinite(float(value)) and np.isfinite(np.asarray(g)).all()

@@ -56,6 +56,11 @@ def test_degenerate_covariances_are_finite(c):
     jac = jax.jit(jax.jacfwd(normals.smallest_eigenvector))(c)
     assert np.isfinite(np.asarray(v)).all() and np.isfinite(np.asarray(jac)).all()
     assert abs(float(jnp.linalg.norm(v)) - 1) < 1e-5
+    # Reverse mode under jit too: for the zero covariance this was NaN (XLA-optimised
+    # transpose of the clamped 1/trace factors), even with a zero cotangent.
+    for weight in (0.0, 1.0):
+        g = jax.jit(jax.grad(lambda c_, w=weight: w * normals.smallest_eigenvector(c_).sum()))(c)
+        assert np.isfinite(np.asarray(g)).all()
 
 
 def test_estimate_normals_matches_pca_oracle(maybe_jit):
