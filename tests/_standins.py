@@ -1,6 +1,8 @@
 """Networks for the calibration tests.
 
 * :func:`model_and_variables`: the real ``tiny`` UNet preset and its initial variables;
+* :func:`pretrained_model_and_variables`: the bundled source-domain model, the
+  well-conditioned start for tests that check what calibration *does*;
 * :func:`mini_model`: a 2-conv network with BatchNorm and a ReLU head, cheap to compile,
   so that one step of every method can be checked within the test budget.
 
@@ -42,3 +44,21 @@ def model_and_variables(h=32, w=64, seed=0):
 
     model = unet.create_model("tiny")
     return model, unet.init_variables(model, jax.random.key(seed), h, w)
+
+
+def pretrained_model_and_variables():
+    """The bundled ``synthetic-small`` model and its variables.
+
+    Tests that assert that calibration lowers its loss start here, not from a random
+    initialisation. A random-init UNet predicts ~1 mm depth everywhere; Adam then
+    either drifts at random or finds the loss's trivial minimum (zero depth, empty
+    masks, zero loss). Over 12 steps the outcome flipped with last-bit changes of the
+    weights, and with the training key. From the trained model at the paper's
+    learning rate (1e-4), 12 online steps lowered the fixed-batch loss by 5–25 % for
+    each of training keys 0–5, and 6 offline steps by 14–23 % for keys 0–3 (measured
+    2026-12-15, the ``large`` room at 32×64).
+    """
+    from jpanocal.models import load_pretrained
+
+    model, variables, _ = load_pretrained("synthetic-small")
+    return model, variables

@@ -14,17 +14,19 @@ from jpanocal.data import synthetic
 H, W = 32, 64
 
 
-# One configuration for every test on the real tiny UNet, so the suite compiles its
+# One configuration for every test on the real UNet, so the suite compiles its
 # step once (make_step results are cached per (model, config)); test_cli.py uses the
 # same one through the CLI flags.
+# The network is the bundled model and the learning rate the paper's (1e-4); the
+# reason is in _standins.pretrained_model_and_variables.
 CFG = C.CalibConfig(
-    method="ours", split=0.5, aug=C.AugConfig(n_aug=2), optim=C.OptimConfig(lr=3e-3, batch_size=2)
+    method="ours", split=0.5, aug=C.AugConfig(n_aug=2), optim=C.OptimConfig(lr=1e-4, batch_size=2)
 )
 
 
 @pytest.fixture(scope="module")
 def net():
-    return _standins.model_and_variables(H, W)
+    return _standins.pretrained_model_and_variables()
 
 
 @pytest.fixture(scope="module")
@@ -270,9 +272,8 @@ def _fixed_loss(model, variables, batch):
 
 def test_online_lowers_the_loss(net, room):
     model, variables = net
-    # Six passes over the room: 12 steps of 2. With 6 steps the drop was ~1 % and a
-    # last-bit change of the initial weights turned it into a 0.6 % rise; 12 steps
-    # lower it by 2.5 %, 8 % and 27 % with training keys 0, 1 and 3.
+    # Six passes over the room: 12 steps of 2 (a 15 % drop with training key 0; 5–25 %
+    # with keys 0–5).
     stream = room * 6
     res = C.calibrate_online(model, variables, stream, CFG, key=jax.random.key(0), progress=False)
     assert res.steps == 12 and res.skipped == 0 and len(res.online) == len(stream)
@@ -281,7 +282,7 @@ def test_online_lowers_the_loss(net, room):
     before, after = _fixed_loss(model, variables, batch), _fixed_loss(model, res.variables, batch)
     assert after < before, (before, after)
     # Not by collapsing: a network that predicts 0 everywhere has an empty mask and a
-    # zero loss (training key 2 does this at this learning rate).
+    # zero loss (from a random initialisation at lr 3e-3, training key 2 did this).
     depth = np.asarray(model.apply(res.variables, jnp.asarray(batch["image"]), train=False))
     assert np.mean(depth > 0) > 0.9
 

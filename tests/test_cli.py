@@ -20,9 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    model, variables = _standins.model_and_variables(H, W)
-    path = tmp_path_factory.mktemp("ck") / "tiny"
+def small_ckpt(tmp_path_factory):
+    model, variables = _standins.pretrained_model_and_variables()
+    path = tmp_path_factory.mktemp("ck") / "small"
     checkpoint.save_checkpoint(
         path, model=model, params=variables["params"], batch_stats=variables["batch_stats"]
     )
@@ -38,7 +38,7 @@ CFG_FLAGS = [
     "--n-aug",
     "2",
     "--lr",
-    "3e-3",
+    "1e-4",
     "--batch-size",
     "2",
 ]
@@ -59,11 +59,11 @@ def _common(ckpt):
     ]
 
 
-def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
+def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     out = tmp_path / "run"
     argv = [
         "calibrate",
-        *_common(tiny_ckpt),
+        *_common(small_ckpt),
         *CFG_FLAGS,
         "--synthetic",
         "large",
@@ -87,12 +87,12 @@ def test_calibrate_online_writes_every_output(tiny_ckpt, tmp_path, capsys):
     assert set(summary["metrics"]) == {"before", "after", "online"}
     assert (out / "before_after.png").stat().st_size > 1000
     ck = checkpoint.restore_checkpoint(out / "checkpoint")
-    assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "tiny"
+    assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "small"
 
 
-def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, capsys):
+def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, capsys):
     out = tmp_path / "off"
-    argv = ["calibrate", *_common(tiny_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
+    argv = ["calibrate", *_common(small_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
     argv += ["--out", str(out)]
     assert cli.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -105,7 +105,7 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, cap
     argv = [
         "evaluate",
         "--checkpoint",
-        tiny_ckpt,
+        small_ckpt,
         str(out / "checkpoint"),
         "--height",
         str(H),
@@ -121,7 +121,7 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, cap
     assert cli.main(argv) == 0
     rows = list(csv.DictReader(open(ev / "evaluate.csv")))
     assert len(rows) == 8 and {r["checkpoint"] for r in rows} == {
-        tiny_ckpt,
+        small_ckpt,
         str(out / "checkpoint"),
     }
     res = json.loads((ev / "evaluate.json").read_text())["results"]
@@ -142,8 +142,8 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(tiny_ckpt, tmp_path, cap
         (["--stretch-thresholds", "source"], "need the model's meta key"),
     ],
 )
-def test_bad_input_is_one_line(tiny_ckpt, tmp_path, capsys, extra, needle):
-    argv = ["calibrate", *_common(tiny_ckpt), "--out", str(tmp_path / "x"), *extra]
+def test_bad_input_is_one_line(small_ckpt, tmp_path, capsys, extra, needle):
+    argv = ["calibrate", *_common(small_ckpt), "--out", str(tmp_path / "x"), *extra]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1, err
