@@ -224,19 +224,10 @@ def _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method):
     """Point-to-plane residuals from the ``k``-NN ``(d, idx)`` of ``moved`` in ``tgt``."""
     nrm = normals.estimate_normals(moved, k=idx.shape[1], mask=src_ok, knn_method=knn_method)
     valid = idx >= 0
-    diff = _neighbor_offsets(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)
+    diff = neighbors._offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)
     res = jnp.abs(_dot_xyz(nrm, diff))
     keep = (src_ok & (d[:, 0] < gate))[:, None] & valid
     return jnp.where(keep, res, 0.0), keep
-
-
-def _neighbor_offsets(points, ref, idx):
-    """``ref[idx] − points[:, None]`` as three ``(n, k)`` arrays (x, y, z); −1 reads row 0.
-
-    Structure of arrays, as in :func:`jpanocal.neighbors._gather_xyz` (the reason is there).
-    """
-    nb = neighbors._gather_xyz(ref, jnp.where(idx >= 0, idx, 0))
-    return [c - points[:, j, None] for j, c in enumerate(nb)]
 
 
 def _dot_xyz(vec, xyz):
@@ -313,7 +304,7 @@ def chamfer_and_normal_loss(
     )
     nrm = normals._normals_from_neighbors(moved, self_idx, src_ok)
     valid = idx >= 0
-    diff = _neighbor_offsets(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)  # one gather
+    diff = neighbors._offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)  # one gather
     d1 = sum(jnp.square(c[:, 0]) for c in diff)
     keep1 = src_ok & valid[:, 0] & (d1 < gate)
     chamfer = masked_mean(jnp.where(keep1, d1, 0.0), keep1)

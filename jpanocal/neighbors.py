@@ -91,6 +91,15 @@ def _gather_xyz(points, idx):
     return tuple(points[:, c][idx] for c in range(3))
 
 
+def _offsets_xyz(query, ref, idx):
+    """``ref[idx] − query[:, None]`` as three ``(n, k)`` arrays (x, y, z).
+
+    Padding (``idx = −1``) reads ``ref[0]``: callers mask those entries.
+    """
+    nb = _gather_xyz(ref, jnp.where(idx >= 0, idx, 0))
+    return [c - query[:, j, None] for j, c in enumerate(nb)]
+
+
 def _blockwise(query, ref, ref_ok, k: int, block: int):
     """Indices ``(n, k)`` int32 of the nearest valid refs (−1 where none); no gradient."""
     n, m = query.shape[0], ref.shape[0]

@@ -206,8 +206,7 @@ def _normals_from_neighbors(points, idx, ok):
     count = jnp.maximum(jnp.sum(w, axis=1), 1.0)  # (n,)
     # Centre on the point first: the covariance is translation invariant, and this
     # avoids the float32 cancellation of ‖x‖ ≫ neighbourhood size.
-    nb = neighbors._gather_xyz(points, jnp.where(nb_ok, idx, 0))
-    rel = [(c - points[:, j, None]) * w for j, c in enumerate(nb)]
+    rel = [r * w for r in neighbors._offsets_xyz(points, points, idx)]
     diff = [(r - (jnp.sum(r, axis=1) / count)[:, None]) * w for r in rel]
     normal = smallest_eigenvector(_cov_from_xyz(*diff, count))
     nsg = lax.stop_gradient(normal)
