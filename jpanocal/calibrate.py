@@ -777,8 +777,38 @@ def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key
     # where, not multiply: a padded panorama must not leak a NaN into the mean.
     mean = lambda x: jnp.sum(jnp.where(batch["valid"], x, 0.0)) / n
     aux = {name: mean(v) for name, v in values.items()}
+    pred = next((x["pred"] for x in terms.values() if "pred" in x), None)
+    if pred is not None:
+        # Diagnostic, no gradient: the fraction of pixels with a valid (> 0, finite)
+        # prediction. The geometric losses vanish on an empty mask, so a network that
+        # learns to predict 0 lowers its loss to 0 (see _collapse_warning).
+        cov = jnp.mean((jnp.isfinite(pred) & (pred > 0)).astype(jnp.float32), axis=(1, 2))
+        aux["coverage"] = jax.lax.stop_gradient(mean(cov))
     aux["per_panorama"] = per
     return mean(per), aux
+
+
+# A step whose coverage (batch_loss) falls below this fraction of the first step's
+# triggers the collapse warning.
+COLLAPSE_RATIO = 0.5
+
+
+def _collapse_warning(history: list[dict], ratio: float = COLLAPSE_RATIO) -> str | None:
+    """A warning if the latest step's ``coverage`` fell below ``ratio`` × the first's.
+
+    The geometric losses are means over valid points, and zero on an empty mask: a
+    network driven to predict 0 depth (too high a learning rate, for example) reports
+    a falling loss while it collapses. Returns None when there is nothing to report.
+    """
+    cov = [h["coverage"] for h in history if "coverage" in h]
+    if len(cov) < 2 or not cov[0] > 0 or cov[-1] >= ratio * cov[0]:
+        return None
+    return (
+        f"step {history[-1].get('step', len(history) - 1)}: the network predicts valid "
+        f"(> 0) depth on {cov[-1]:.0%} of the pixels, {cov[0]:.0%} at the first step; "
+        "calibration may be collapsing towards zero depth, where its losses vanish "
+        "(try a lower learning rate)"
+    )
 
 
 def make_step(model, config: CalibConfig) -> Callable:
@@ -788,7 +818,9 @@ def make_step(model, config: CalibConfig) -> Callable:
     ``valid (B,)`` bool (False for padding), optionally ``depth (B, h, w)`` ground truth
     (``gt`` method), ``aug (B,)`` bool (offline augmented views, synthesised inside the
     step with the current network) and ``src_image``/``src_depth`` (UDA baselines).
-    ``metrics`` holds ``loss``, each term, ``finite`` and the running ``skipped`` count.
+    ``metrics`` holds ``loss``, each term, ``finite``, the running ``skipped`` count and
+    ``coverage`` (the fraction of pixels with a valid prediction, for methods that
+    predict on the batch; see :func:`_collapse_warning`).
     """
     method = get_method(config.method)
     tx = make_optimizer(config)
@@ -1185,7 +1217,7 @@ def _run_steps(
             state = restore_state(ck, model, state)
             start = int(state.step)
             log.info("resumed from %s at step %d", ck, start)
-    history, t_compile, t_steps = [], None, []
+    history, t_compile, t_steps, warned_collapse = [], None, [], False
     it = range(start, len(schedule))
     if progress:
         from tqdm import tqdm
@@ -1226,6 +1258,9 @@ def _run_steps(
         history.append(metrics)
         if not metrics.get("finite", 1.0):
             log.warning("step %d: non-finite loss or gradient, update skipped", s)
+        if not warned_collapse and (why := _collapse_warning(history)):
+            log.warning(why)  # once per run
+            warned_collapse = True
         if checkpoint_dir is not None and checkpoint_every and (s + 1) % checkpoint_every == 0:
             save_state(Path(checkpoint_dir) / f"step_{s + 1}", model, state)
         if stop_after is not None and s + 1 >= stop_after:

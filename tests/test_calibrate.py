@@ -223,6 +223,32 @@ def test_nan_batch_is_skipped(net, room):
     assert bool(metrics["finite"]) and int(state.skipped) == 1
 
 
+def test_collapse_warning_rule():
+    h = lambda *cov: [{"step": i, "coverage": c} for i, c in enumerate(cov)]
+    assert C._collapse_warning([]) is None and C._collapse_warning(h(0.9)) is None
+    assert C._collapse_warning(h(1.0, 0.9, 0.51)) is None  # above half the first step's
+    msg = C._collapse_warning(h(1.0, 0.9, 0.4))
+    assert msg.startswith("step 2:") and "40%" in msg and "100%" in msg
+    assert C._collapse_warning(h(0.0, 0.0)) is None  # nothing valid to begin with
+    assert C._collapse_warning([{"step": 0, "loss": 1.0}] * 3) is None  # no coverage metric
+
+
+def test_collapse_is_warned_once(mini, room, caplog):
+    """A learning rate far too high drives the network to 0 depth, and the run says so."""
+    model, variables, _, _ = mini  # the cheap network; the 32×64 room (calibrate's size rule)
+    cfg = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=1.0, batch_size=2))
+    with caplog.at_level("WARNING", logger="jpanocal.calibrate"):
+        res = C.calibrate_online(
+            model, variables, room * 2, cfg, key=jax.random.key(0), progress=False
+        )
+    cov = [h["coverage"] for h in res.history]  # measured: 1, 1, 0, 0
+    assert cov[0] > 0.9 and cov[-1] < 0.5 * cov[0], cov
+    # The trap the warning is for: the loss falls while the network collapses.
+    assert res.history[-1]["loss"] < res.history[0]["loss"]
+    warned = [r for r in caplog.records if "collapsing towards zero depth" in r.getMessage()]
+    assert len(warned) == 1, [r.getMessage() for r in caplog.records]
+
+
 def test_split_rooms_per_room():
     from jpanocal.data.io import Panorama as P
 
@@ -285,6 +311,10 @@ def test_online_lowers_the_loss(net, room):
     # zero loss (from a random initialisation at lr 3e-3, training key 2 did this).
     depth = np.asarray(model.apply(res.variables, jnp.asarray(batch["image"]), train=False))
     assert np.mean(depth > 0) > 0.9
+    # The step's coverage diagnostic says the same about every step's batch.
+    assert all(0.9 < h["coverage"] <= 1.0 for h in res.history), [
+        h["coverage"] for h in res.history
+    ]
 
 
 def test_offline_lowers_the_loss_and_resume_matches(net, room, tmp_path):
