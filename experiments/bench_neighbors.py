@@ -3,8 +3,9 @@
 
     python experiments/bench_neighbors.py [--quick] [--loss-only] [--pieces]
 
-Compares, in one process, jpanocal blockwise / kdtree, torch blockwise (addmm + min,
-2 threads) and SciPy cKDTree at n = m ∈ {16k, 65k, 131k}, k ∈ {1, 15}; reports medians,
+Compares, in one process, jpanocal blockwise / kdtree (with each tree back end: pykdtree
+and SciPy, forced through $JPANOCAL_KDTREE), torch blockwise (addmm + min, 2 threads),
+SciPy cKDTree and pykdtree at n = m ∈ {16k, 65k, 131k}, k ∈ {1, 15}; reports medians,
 G pairs/s and the ratio to this CPU's float32 matmul ceiling (pairs/s of a 5-wide
 distance matmul if it ran at the measured GEMM FLOP rate: 10 flops per pair).
 Prints a Markdown table.
@@ -13,6 +14,7 @@ Prints a Markdown table.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -30,6 +32,24 @@ def _cpu():
     except OSError:
         pass
     return platform.processor()
+
+
+class _kdtree:
+    """``with _kdtree("scipy"):`` forces the kd-tree back end (None: leave it)."""
+
+    def __init__(self, backend):
+        self.backend = backend
+
+    def __enter__(self):
+        self.old = os.environ.get("JPANOCAL_KDTREE")
+        if self.backend:
+            os.environ["JPANOCAL_KDTREE"] = self.backend
+
+    def __exit__(self, *exc):
+        if self.old is None:
+            os.environ.pop("JPANOCAL_KDTREE", None)
+        else:
+            os.environ["JPANOCAL_KDTREE"] = self.old
 
 
 def _median(fn, reps):
@@ -56,6 +76,8 @@ def main():
     from scipy.spatial import cKDTree
 
     from jpanocal import demo, equirect, losses, neighbors, poses
+
+    KDTree = neighbors._pykdtree()  # loaded as the library loads it (its OpenMP policy)
 
     torch.set_num_threads(2)
     sizes = [] if args.loss_only else [4096] if args.quick else [16384, 65536, 131072]
@@ -84,11 +106,12 @@ def main():
         qj, rj = jnp.asarray(q), jnp.asarray(r)
         for k in ks:
             res = {}
-            for meth in ("blockwise", "kdtree"):
+            for meth, backend in (("blockwise", None), ("kdtree", "pykdtree"), ("kdtree", "scipy")):
                 f = jax.jit(lambda q, r, meth=meth, k=k: neighbors.knn(q, r, k, method=meth))
-                res[f"jpanocal {meth}"] = _median(
-                    lambda f=f: jax.block_until_ready(f(qj, rj)), reps
-                )
+                with _kdtree(backend):
+                    res[f"jpanocal {meth}" + (f" ({backend})" if backend else "")] = _median(
+                        lambda f=f: jax.block_until_ready(f(qj, rj)), reps
+                    )
             tq, trr = torch.from_numpy(q), torch.from_numpy(r)
 
             def torch_bw(k=k):
@@ -103,6 +126,8 @@ def main():
             if n <= 65536 or args.quick:
                 res["torch blockwise"] = _median(torch_bw, 1 if n > 16384 else reps)
             res["scipy cKDTree"] = _median(lambda k=k: cKDTree(r).query(q, k=k, workers=-1), reps)
+            r64, q64 = r.astype(np.float64), q.astype(np.float64)
+            res["pykdtree (float64)"] = _median(lambda k=k: KDTree(r64).query(q64, k=k), reps)
             base = res.get("torch blockwise")
             for name, s in res.items():
                 pairs = n * n / s
@@ -139,18 +164,25 @@ def main():
                 ref, leafsize=neighbors._LEAFSIZE, balanced_tree=False, compact_nodes=False
             ).query(moved, k=15, workers=-1)
 
-    floor = _median(searches, reps_loss)
+    def searches_pyk():
+        for ref in (moved, tgt64):
+            KDTree(ref, leafsize=neighbors._LEAFSIZE).query(moved, k=15, sqr_dists=True)
+
     print(f"\nvalue_and_grad(Chamfer + normal), one {h}×{w} pair ({h * w} points), method auto:")
-    print(f"- floor: the two cKDTree k=15 searches alone (build + query): {floor:.3f} s")
-    base = None
-    for name, fn in (
-        ("chamfer_loss + normal_loss (3 searches)", total),
-        ("chamfer_and_normal_loss (2 searches)", combined),
-    ):
-        vg = jax.jit(jax.value_and_grad(fn))
-        s = _median(lambda: jax.block_until_ready(vg(src, tgt, mask)), reps_loss)
-        base = base or s
-        print(f"- {name}: {s:.3f} s (median of {reps_loss}), {base / s:.2f}× the separate losses")
+    print(
+        "| tree | the two k=15 searches alone | 3 searches (separate losses) | 2 searches (chamfer_and_normal_loss) |"
+    )
+    print("| --- | ---: | ---: | ---: |")
+    vgs = [jax.jit(jax.value_and_grad(fn)) for fn in (total, combined)]
+    for backend, floor_fn in (("pykdtree", searches_pyk), ("scipy", searches)):
+        with _kdtree(backend):
+            floor = _median(floor_fn, reps_loss)
+            t3, t2 = (
+                _median(lambda vg=vg: jax.block_until_ready(vg(src, tgt, mask)), reps_loss)
+                for vg in vgs
+            )
+        print(f"| {backend} | {floor:.3f} s | {t3:.3f} s | {t2:.3f} s |", flush=True)
+    print(f"(medians of {reps_loss}; method auto = kdtree on this CPU)")
 
 
 def _pieces(quick: bool = False):

@@ -21,10 +21,21 @@ contract:
     nearest, up to ties). Those k tiles (k · 256 candidates) are gathered and an
     exact ``top_k`` taken.
 
-* ``method="kdtree"``: SciPy's ``cKDTree`` through :func:`jax.pure_callback`
+* ``method="kdtree"``: a host kd-tree through :func:`jax.pure_callback`
   (``vmap_method="sequential"``), so it works under ``jit``, ``vmap`` and
   ``grad``. About 16× faster than blockwise on this 2-core CPU at 131k points
-  (BENCHMARKS.md, contended run).
+  (BENCHMARKS.md, contended run). Two tree back ends give the same exact result
+  (up to the order of exactly tied neighbours):
+
+  - ``pykdtree`` (the optional ``fast`` extra, ``pip install "jpanocal[fast]"``;
+    LGPL-3.0, imported, not bundled): OpenMP queries, ~1.8× faster than SciPy for
+    the losses' two k = 15 searches at 131k points (BENCHMARKS.md). Used when it is
+    installed.
+  - SciPy's ``cKDTree``: always available (SciPy comes with scikit-image).
+
+  ``JPANOCAL_KDTREE=scipy`` or ``=pykdtree`` in the environment forces one; it is
+  read at every search, so it also applies to functions already compiled.
+  :func:`kdtree_backend` says which one runs. Both search in float64.
 
 * ``method="auto"``: kdtree on the CPU backend, blockwise on accelerators.
 
@@ -42,6 +53,8 @@ order among exactly tied distances is unspecified.
 
 from __future__ import annotations
 
+import functools
+import os
 from collections.abc import Sequence
 
 import jax
@@ -52,14 +65,56 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jpanocal import _validate as v
 
-__all__ = ["knn", "knn_indices_many", "METHODS", "TILE"]
+__all__ = ["knn", "knn_indices_many", "kdtree_backend", "KDTREE_BACKENDS", "METHODS", "TILE"]
 
 METHODS = ("auto", "blockwise", "kdtree")
 TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
 _DEFAULT_BLOCK = 8192  # query block of the tile-minimum pass (measured best of 4k–32k)
 _RESOLVE_BLOCK = 1024  # queries per exact resolve for k > 1: memory 1024·k·256·3 floats
-_LEAFSIZE = 16  # cKDTree leaf size: SciPy's default (see the note in _kdtree_host)
+_LEAFSIZE = 16  # kd-tree leaf size: both libraries' default (see the note in _scipy_host)
 _FAR = 1e30  # ‖r‖² of masked references: never the minimum, finite so 0·_FAR stays 0
+KDTREE_BACKENDS = ("pykdtree", "scipy")
+_KDTREE_ENV = "JPANOCAL_KDTREE"
+_UINT32_PAD = np.iinfo(np.uint32).max  # pykdtree's index of a missing neighbour
+
+
+@functools.cache
+def _pykdtree():
+    # pykdtree ships its own libgomp, which reads OMP_WAIT_POLICY once, when it loads.
+    # The default (active) policy leaves its 2 worker threads spinning after each
+    # query, on the cores that the tree build and XLA's work need next: at 131k points
+    # the losses' value_and_grad took 0.46 s that way and 0.37 s with PASSIVE
+    # (BENCHMARKS.md). PASSIVE is set for this import only, unless the user chose a
+    # policy; other OpenMP runtimes loaded later do not see it.
+    unset = "OMP_WAIT_POLICY" not in os.environ
+    if unset:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    try:
+        from pykdtree.kdtree import KDTree
+    except ImportError:
+        return None
+    finally:
+        if unset:
+            del os.environ["OMP_WAIT_POLICY"]
+    return KDTree
+
+
+def kdtree_backend() -> str:
+    """The tree behind ``method="kdtree"`` now: ``"pykdtree"`` or ``"scipy"``.
+
+    ``$JPANOCAL_KDTREE`` if set, else pykdtree when it is installed, else SciPy.
+    """
+    want = os.environ.get(_KDTREE_ENV, "").strip().lower()
+    if want and want not in KDTREE_BACKENDS:
+        raise ValueError(f"expected ${_KDTREE_ENV} in {KDTREE_BACKENDS}, got {want!r}")
+    if want == "pykdtree" and _pykdtree() is None:
+        raise ImportError(
+            f"${_KDTREE_ENV}=pykdtree but pykdtree is not installed: "
+            'pip install "jpanocal[fast]" (or pip install pykdtree)'
+        )
+    if want:
+        return want
+    return "pykdtree" if _pykdtree() is not None else "scipy"
 
 
 def _check_points(name: str, x, layout: str) -> int:
@@ -164,43 +219,58 @@ def _blockwise(query, ref, ref_ok, k: int, block: int):
 
 
 def _kdtree_host(query, ref, ref_ok, k: int):
-    from scipy.spatial import cKDTree
-
     query = np.asarray(query, np.float64)
     ref_ok = np.asarray(ref_ok, bool)
-    valid = np.flatnonzero(ref_ok)
     out = np.full((query.shape[0], k), -1, np.int32)
-    if valid.size == 0 or query.shape[0] == 0:
+    if query.shape[0] == 0 or not ref_ok.any():
         return out
+    all_valid = bool(ref_ok.all())
+    ref = np.asarray(ref, np.float64)
+    # knn_indices_many zeroes non-finite queries before the callback; the check keeps
+    # this function safe on its own, and copies only when it has to.
+    q_ok = np.all(np.isfinite(query), axis=-1)
+    if not q_ok.all():
+        query = np.where(q_ok[:, None], query, 0.0)
+    if kdtree_backend() == "pykdtree":
+        if not all_valid:  # excluded by the mask, but NaN would still steer the splits
+            ref = np.where(ref_ok[:, None], ref, 0.0)
+        tree = _pykdtree()(ref, leafsize=_LEAFSIZE)
+        # The mask (True = excluded) keeps indices global; missing neighbours come
+        # back as uint32's maximum.
+        _, j = tree.query(query, k=k, sqr_dists=True, mask=None if all_valid else ~ref_ok)
+        j = np.asarray(j).reshape(query.shape[0], k)
+        out = np.where(j == _UINT32_PAD, -1, j).astype(np.int32)
+    else:
+        out = _scipy_host(query, ref, ref_ok, k, all_valid)
+    if not q_ok.all():
+        out[~q_ok] = -1
+    return out
+
+
+def _scipy_host(query, ref, ref_ok, k, all_valid):
+    from scipy.spatial import cKDTree
+
     # Unbalanced, non-compact build: 2× faster to build here, same exact queries.
     # Leaf size 32 measured ~6 % faster for two k = 15 searches at 131k points, but it
     # changes which of exactly equidistant neighbours is returned (grid-like synthetic
     # clouds have many), and with it the short optimisation trajectories that the
     # calibration tests check; the gain is within this machine's noise, so 16 stays.
-    all_valid = valid.size == ref_ok.size
-    ref = np.asarray(ref, np.float64)
+    valid = None if all_valid else np.flatnonzero(ref_ok)
     tree = cKDTree(
         ref if all_valid else ref[valid],
         leafsize=_LEAFSIZE,
         balanced_tree=False,
         compact_nodes=False,
     )
-    # knn_indices_many zeroes non-finite queries before the callback; the check keeps
-    # this function safe on its own, and copies only when it has to.
-    q_ok = np.all(np.isfinite(query), axis=-1)
-    _, j = tree.query(query if q_ok.all() else np.where(q_ok[:, None], query, 0.0), k=k, workers=-1)
+    _, j = tree.query(query, k=k, workers=-1)
     j = np.asarray(j).reshape(query.shape[0], k)
     if all_valid:
         # Every reference valid (the common case): indices are already global, and
         # padding (index n_valid) only exists when k > m, which knn() rejects.
-        out = j.astype(np.int32)
-    else:
-        # cKDTree pads missing neighbours with index n_valid: a sentinel −1 appended to
-        # ``valid`` maps them in one take (a boolean-mask scatter costs ~10 ms at 2M entries).
-        out = np.append(valid, -1).astype(np.int32)[j]
-    if not q_ok.all():
-        out[~q_ok] = -1
-    return out
+        return j.astype(np.int32)
+    # cKDTree pads missing neighbours with index n_valid: a sentinel −1 appended to
+    # ``valid`` maps them in one take (a boolean-mask scatter costs ~10 ms at 2M entries).
+    return np.append(valid, -1).astype(np.int32)[j]
 
 
 def _kdtree_many(searches):

@@ -30,3 +30,14 @@ def maybe_jit(request):
         return jax.jit(fn, **kwargs) if request.param else fn
 
     return wrap
+
+
+@pytest.fixture(autouse=True)
+def _kdtree_backend(request, monkeypatch):
+    """``@pytest.mark.kdtree_backend(name)`` (tests/_params.py) sets ``$JPANOCAL_KDTREE``;
+    unmarked tests run with the variable unset (pykdtree when installed)."""
+    mark = request.node.get_closest_marker("kdtree_backend")
+    if mark is not None:
+        monkeypatch.setenv("JPANOCAL_KDTREE", mark.args[0])
+    else:
+        monkeypatch.delenv("JPANOCAL_KDTREE", raising=False)

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _params import KNN_METHODS
 
 from jpanocal import losses, poses
 
@@ -28,7 +29,7 @@ def _combined(s, q, m, method, **kw):
     return losses.chamfer_and_normal_loss(s, R, T, q, m, knn_method=method, src_mask=SMASK, **kw)
 
 
-@pytest.mark.parametrize("method", ["kdtree", "blockwise"])
+@pytest.mark.parametrize("method", KNN_METHODS)
 @pytest.mark.parametrize("gate", [0.5, 0.005])
 def test_combined_equals_separate(maybe_jit, method, gate):
     want = maybe_jit(lambda s, q, m: _separate(s, q, m, method, gate=gate))(SRC, TGT, TMASK)
@@ -38,7 +39,7 @@ def test_combined_equals_separate(maybe_jit, method, gate):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
 
 
-@pytest.mark.parametrize("method", ["kdtree", "blockwise"])
+@pytest.mark.parametrize("method", KNN_METHODS)
 def test_combined_gradients_equal_separate(method):
     def total(f):
         return jax.jit(jax.grad(lambda s, q: sum(f(s, q, TMASK, method)), argnums=(0, 1)))

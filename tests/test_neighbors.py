@@ -6,12 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _params import KNN_METHODS
 
 import oracles
 from jpanocal import neighbors
 from jpanocal.neighbors import knn
 
-METHODS = ["blockwise", "kdtree"]
+METHODS = KNN_METHODS
 
 
 def _cloud(n, seed):
@@ -178,3 +179,55 @@ def test_knn_indices_many_equals_knn(method):
     assert np.all(np.asarray(got[1])[:, 4:] == -1)
     with pytest.raises(ValueError, match="k ≤ m"):
         neighbors.knn_indices_many([(a, b, ok_b, 91)], method=method)
+
+
+def test_kdtree_backend_choice(monkeypatch):
+    monkeypatch.delenv("JPANOCAL_KDTREE", raising=False)
+    assert neighbors.kdtree_backend() == "pykdtree"  # the test extra installs it
+    monkeypatch.setenv("JPANOCAL_KDTREE", "SciPy ")
+    assert neighbors.kdtree_backend() == "scipy"
+    monkeypatch.setenv("JPANOCAL_KDTREE", "faiss")
+    with pytest.raises(ValueError, match="JPANOCAL_KDTREE"):
+        neighbors.kdtree_backend()
+    monkeypatch.setenv("JPANOCAL_KDTREE", "pykdtree")
+    monkeypatch.setattr(neighbors, "_pykdtree", lambda: None)  # as if not installed
+    with pytest.raises(ImportError, match=r"jpanocal\[fast\]"):
+        neighbors.kdtree_backend()
+    monkeypatch.delenv("JPANOCAL_KDTREE")
+    assert neighbors.kdtree_backend() == "scipy"  # the fallback
+
+
+def test_kdtree_backends_agree_on_a_panorama(monkeypatch):
+    """Both trees on a grid-like panorama cloud (many exact ties), masked and NaN refs,
+    through one compiled function: the variable is read at run time."""
+    from jpanocal import demo, equirect, poses
+
+    src = np.asarray(equirect.backproject(demo.box_room_depth(32, 64)).reshape(-1, 3))
+    R, t = poses.rotation_from_ypr(0.3), np.asarray([0.2, -0.1, 0.05], np.float32)
+    q = np.asarray(poses.transform(src, R, t))
+    r = src.copy()
+    r[::7] = np.nan
+    mask = np.random.default_rng(0).uniform(size=len(r)) > 0.2
+    f = jax.jit(lambda q, r, m: knn(q, r, 15, ref_mask=m, method="kdtree"))
+    calls = {"scipy": 0}
+    real = neighbors._scipy_host
+
+    def counted(*a):
+        calls["scipy"] += 1
+        return real(*a)
+
+    monkeypatch.setattr(neighbors, "_scipy_host", counted)
+    out = {}
+    for backend in ("pykdtree", "scipy"):
+        monkeypatch.setenv("JPANOCAL_KDTREE", backend)
+        out[backend] = [np.asarray(a) for a in f(q, r, mask)]
+    assert calls["scipy"] == 1  # the second call ran SciPy, the first did not
+    (d_p, i_p), (d_s, i_s) = out["pykdtree"], out["scipy"]
+    ok = mask & np.isfinite(r).all(1)
+    assert ok[i_p].all() and ok[i_s].all()
+    np.testing.assert_array_equal(d_p, d_s)  # the same distances, column by column
+    # Indices differ only where distances tie exactly.
+    differ = i_p != i_s
+    assert differ.mean() < 0.05
+    for row, col in zip(*np.nonzero(differ), strict=True):
+        assert np.count_nonzero(d_s[row] == d_s[row, col]) > 1

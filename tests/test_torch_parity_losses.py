@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 import torch
 import torch_reference as tr
+from _params import KNN_METHODS
 
 from jpanocal import demo, equirect, losses, neighbors, normals, poses
 
-METHODS = ["blockwise", "kdtree"]
+METHODS = KNN_METHODS
 
 
 @pytest.fixture(scope="module")
