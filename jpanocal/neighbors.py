@@ -75,7 +75,6 @@ _LEAFSIZE = 16  # kd-tree leaf size: both libraries' default (see the note in _s
 _FAR = 1e30  # ‖r‖² of masked references: never the minimum, finite so 0·_FAR stays 0
 KDTREE_BACKENDS = ("pykdtree", "scipy")
 _KDTREE_ENV = "JPANOCAL_KDTREE"
-_UINT32_PAD = np.iinfo(np.uint32).max  # pykdtree's index of a missing neighbour
 
 
 @functools.cache
@@ -236,10 +235,10 @@ def _kdtree_host(query, ref, ref_ok, k: int):
             ref = np.where(ref_ok[:, None], ref, 0.0)
         tree = _pykdtree()(ref, leafsize=_LEAFSIZE)
         # The mask (True = excluded) keeps indices global; missing neighbours come
-        # back as uint32's maximum.
+        # back as uint32's maximum, whose int32 view is −1: a view, no copy.
         _, j = tree.query(query, k=k, sqr_dists=True, mask=None if all_valid else ~ref_ok)
-        j = np.asarray(j).reshape(query.shape[0], k)
-        out = np.where(j == _UINT32_PAD, -1, j).astype(np.int32)
+        j = np.ascontiguousarray(j, np.uint32).reshape(query.shape[0], k)
+        out = j.view(np.int32)
     else:
         out = _scipy_host(query, ref, ref_ok, k, all_valid)
     if not q_ok.all():
