@@ -28,8 +28,8 @@ contract:
   (up to the order of exactly tied neighbours):
 
   - ``pykdtree`` (the optional ``fast`` extra, ``pip install "jpanocal[fast]"``;
-    LGPL-3.0, imported, not bundled): OpenMP queries, ~1.8× faster than SciPy for
-    the losses' two k = 15 searches at 131k points (BENCHMARKS.md). Used when it is
+    LGPL-3.0, imported, not bundled): OpenMP queries, 1.3–1.6× faster than SciPy
+    for the losses' two k = 15 searches at 131k points (BENCHMARKS.md). Used when it is
     installed.
   - SciPy's ``cKDTree``: always available (SciPy comes with scikit-image).
 
