@@ -5,11 +5,15 @@ baseline, run in the same process, is one inference forward pass of the same bat
 the table gives step time / forward time.
 
     PYTHONPATH=. flock /tmp/cpu.lock python experiments/bench_calibrate.py [--quick]
+
+``--kdtree pykdtree scipy`` times the same compiled step under each kd-tree back end
+(``$JPANOCAL_KDTREE`` is read at every search), the repeats interleaved.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -21,7 +25,7 @@ from jpanocal import calibrate as C
 from jpanocal import pipeline
 
 
-def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False):
+def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False, trees=(None,)):
     pans = pipeline.load_panoramas(
         synthetic="large", data=None, fmt=None, h=h, w=w, n_rooms=1, cameras=batch, progress=False
     )
@@ -37,12 +41,15 @@ def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False
     state, m = step(state, b, jax.random.key(0))
     jax.block_until_ready(m["loss"])
     compile_s = time.perf_counter() - t
-    times = []
+    times = {tree: [] for tree in trees}
     for i in range(repeats):
-        t = time.perf_counter()
-        state, m = step(state, b, jax.random.key(i + 1))
-        jax.block_until_ready(m["loss"])
-        times.append(time.perf_counter() - t)
+        for tree in trees:  # interleaved: the machine's drift hits every tree alike
+            if tree:
+                os.environ["JPANOCAL_KDTREE"] = tree
+            t = time.perf_counter()
+            state, m = step(state, b, jax.random.key(i + 1))
+            jax.block_until_ready(m["loss"])
+            times[tree].append(time.perf_counter() - t)
     predict = C.make_predict(model)
     v = C.state_variables(state)
     jax.block_until_ready(predict(v, b["image"]))
@@ -51,21 +58,27 @@ def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False
         t = time.perf_counter()
         jax.block_until_ready(predict(v, b["image"]))
         fwd.append(time.perf_counter() - t)
-    step_s, fwd_s = statistics.median(times), statistics.median(fwd)
-    return {
-        "h": h,
-        "w": w,
-        "batch": batch,
-        "method": method,
-        "knn": knn,
-        "pose": "shared" if shared_pose else "per term",
-        "compile_s": compile_s,
-        "step_s": step_s,
-        "per_image_s": step_s / batch,
-        "forward_s": fwd_s,
-        "ratio_step_over_forward": step_s / fwd_s,
-        "finite": bool(m["finite"]),
-    }
+    fwd_s = statistics.median(fwd)
+    rows = []
+    for tree, ts in times.items():
+        step_s = statistics.median(ts)
+        rows.append(
+            {
+                "h": h,
+                "w": w,
+                "batch": batch,
+                "method": method,
+                "knn": knn + (f" ({tree})" if tree else ""),
+                "pose": "shared" if shared_pose else "per term",
+                "compile_s": compile_s,
+                "step_s": step_s,
+                "per_image_s": step_s / batch,
+                "forward_s": fwd_s,
+                "ratio_step_over_forward": step_s / fwd_s,
+                "finite": bool(m["finite"]),
+            }
+        )
+    return rows
 
 
 def main(argv=None) -> int:
@@ -80,6 +93,13 @@ def main(argv=None) -> int:
         "--shared-pose",
         action="store_true",
         help="also time LossConfig(shared_pose=True) (one pose for Chamfer and normal)",
+    )
+    p.add_argument(
+        "--kdtree",
+        nargs="+",
+        default=None,
+        choices=["pykdtree", "scipy"],
+        help="time the step under each kd-tree back end (same compiled step, interleaved)",
     )
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
@@ -96,11 +116,20 @@ def main(argv=None) -> int:
     for size in args.sizes:
         h, w = (int(x) for x in size.split("x"))
         for shared in (False, True) if args.shared_pose else (False,):
-            r = bench(
-                model, variables, h, w, args.method, args.knn, args.repeats, args.batch, shared
-            )
-            rows.append(r)
-            print(r, flush=True)
+            for r in bench(
+                model,
+                variables,
+                h,
+                w,
+                args.method,
+                args.knn,
+                args.repeats,
+                args.batch,
+                shared,
+                trees=tuple(args.kdtree or (None,)),
+            ):
+                rows.append(r)
+                print(r, flush=True)
     print(
         "| h×w | batch | method | knn | poses | compile [s] | step [s] | per image [s] "
         "| forward [s] | step/forward |"
