@@ -71,7 +71,7 @@ METHODS = ("auto", "blockwise", "kdtree")
 TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
 _DEFAULT_BLOCK = 8192  # query block of the tile-minimum pass (measured best of 4k–32k)
 _RESOLVE_BLOCK = 1024  # queries per exact resolve for k > 1: memory 1024·k·256·3 floats
-_LEAFSIZE = 16  # kd-tree leaf size: both libraries' default (see the note in _scipy_host)
+_LEAFSIZE = 16  # kd-tree leaf size: both libraries' default (see the note in _scipy_query)
 _FAR = 1e30  # ‖r‖² of masked references: never the minimum, finite so 0·_FAR stays 0
 KDTREE_BACKENDS = ("pykdtree", "scipy")
 _KDTREE_ENV = "JPANOCAL_KDTREE"
@@ -223,30 +223,39 @@ def _kdtree_host(query, ref, ref_ok, k: int):
     out = np.full((query.shape[0], k), -1, np.int32)
     if query.shape[0] == 0 or not ref_ok.any():
         return out
-    all_valid = bool(ref_ok.all())
+    # The tree holds the valid references only. (pykdtree's query mask would keep the
+    # rest in the tree: masked points sit at the origin, where the masked *queries* also
+    # sit, and each of those queries then scanned a leaf of ~10⁵ identical points: a
+    # calibration step at 256×512 took 35 s instead of 7.)
+    valid = None if ref_ok.all() else np.flatnonzero(ref_ok)
     ref = np.asarray(ref, np.float64)
+    ref = ref if valid is None else ref[valid]
     # knn_indices_many zeroes non-finite queries before the callback; the check keeps
     # this function safe on its own, and copies only when it has to.
     q_ok = np.all(np.isfinite(query), axis=-1)
     if not q_ok.all():
         query = np.where(q_ok[:, None], query, 0.0)
     if kdtree_backend() == "pykdtree":
-        if not all_valid:  # excluded by the mask, but NaN would still steer the splits
-            ref = np.where(ref_ok[:, None], ref, 0.0)
-        tree = _pykdtree()(ref, leafsize=_LEAFSIZE)
-        # The mask (True = excluded) keeps indices global; missing neighbours come
-        # back as uint32's maximum, whose int32 view is −1: a view, no copy.
-        _, j = tree.query(query, k=k, sqr_dists=True, mask=None if all_valid else ~ref_ok)
-        j = np.ascontiguousarray(j, np.uint32).reshape(query.shape[0], k)
-        out = j.view(np.int32)
+        _, j = _pykdtree()(ref, leafsize=_LEAFSIZE).query(query, k=k, sqr_dists=True)
+        # Missing neighbours come back as uint32's maximum, whose int32 view is −1.
+        j = np.ascontiguousarray(j, np.uint32).reshape(query.shape[0], k).view(np.int32)
     else:
-        out = _scipy_host(query, ref, ref_ok, k, all_valid)
+        j = _scipy_query(query, ref, k)  # missing neighbours: index len(ref)
+        if valid is None:
+            j = j.astype(np.int32)
+    if valid is not None:
+        # Back to global indices: a sentinel −1 appended to ``valid`` maps both padding
+        # conventions (−1 and len(valid)) in one take (a boolean-mask scatter costs
+        # ~10 ms at 2M entries).
+        j = np.append(valid, -1).astype(np.int32)[j]
+    # (Every reference valid: padding only exists when k > m, which knn() rejects.)
+    out = j
     if not q_ok.all():
         out[~q_ok] = -1
     return out
 
 
-def _scipy_host(query, ref, ref_ok, k, all_valid):
+def _scipy_query(query, ref, k):
     from scipy.spatial import cKDTree
 
     # Unbalanced, non-compact build: 2× faster to build here, same exact queries.
@@ -254,22 +263,9 @@ def _scipy_host(query, ref, ref_ok, k, all_valid):
     # changes which of exactly equidistant neighbours is returned (grid-like synthetic
     # clouds have many), and with it the short optimisation trajectories that the
     # calibration tests check; the gain is within this machine's noise, so 16 stays.
-    valid = None if all_valid else np.flatnonzero(ref_ok)
-    tree = cKDTree(
-        ref if all_valid else ref[valid],
-        leafsize=_LEAFSIZE,
-        balanced_tree=False,
-        compact_nodes=False,
-    )
+    tree = cKDTree(ref, leafsize=_LEAFSIZE, balanced_tree=False, compact_nodes=False)
     _, j = tree.query(query, k=k, workers=-1)
-    j = np.asarray(j).reshape(query.shape[0], k)
-    if all_valid:
-        # Every reference valid (the common case): indices are already global, and
-        # padding (index n_valid) only exists when k > m, which knn() rejects.
-        return j.astype(np.int32)
-    # cKDTree pads missing neighbours with index n_valid: a sentinel −1 appended to
-    # ``valid`` maps them in one take (a boolean-mask scatter costs ~10 ms at 2M entries).
-    return np.append(valid, -1).astype(np.int32)[j]
+    return np.asarray(j).reshape(query.shape[0], k)
 
 
 def _kdtree_many(searches):

@@ -210,13 +210,13 @@ def test_kdtree_backends_agree_on_a_panorama(monkeypatch):
     mask = np.random.default_rng(0).uniform(size=len(r)) > 0.2
     f = jax.jit(lambda q, r, m: knn(q, r, 15, ref_mask=m, method="kdtree"))
     calls = {"scipy": 0}
-    real = neighbors._scipy_host
+    real = neighbors._scipy_query
 
     def counted(*a):
         calls["scipy"] += 1
         return real(*a)
 
-    monkeypatch.setattr(neighbors, "_scipy_host", counted)
+    monkeypatch.setattr(neighbors, "_scipy_query", counted)
     out = {}
     for backend in ("pykdtree", "scipy"):
         monkeypatch.setenv("JPANOCAL_KDTREE", backend)
@@ -231,3 +231,36 @@ def test_kdtree_backends_agree_on_a_panorama(monkeypatch):
     assert differ.mean() < 0.05
     for row, col in zip(*np.nonzero(differ), strict=True):
         assert np.count_nonzero(d_s[row] == d_s[row, col]) > 1
+
+
+@pytest.mark.parametrize("backend", ["pykdtree", "scipy"])
+def test_kdtree_holds_only_valid_refs(monkeypatch, backend):
+    """Masked refs stay out of the tree. pykdtree's own query mask would keep them in
+    it: zeroed at the origin, next to the zeroed masked queries, they made each such
+    query scan one leaf of ~10⁵ identical points (a 256×512 step: 35 s instead of 7)."""
+    monkeypatch.setenv("JPANOCAL_KDTREE", backend)
+    sizes = []
+    if backend == "pykdtree":
+        real = neighbors._pykdtree()
+
+        def tree(data, **kw):
+            sizes.append(len(data))
+            return real(data, **kw)
+
+        monkeypatch.setattr(neighbors, "_pykdtree", lambda: tree)
+    else:
+        real = neighbors._scipy_query
+
+        def tree(query, ref, k):
+            sizes.append(len(ref))
+            return real(query, ref, k)
+
+        monkeypatch.setattr(neighbors, "_scipy_query", tree)
+    q, r = _cloud(200, 0), _cloud(500, 1)
+    mask = np.zeros(500, bool)
+    mask[::5] = True
+    q[:50] = 0.0  # queries at the origin, where the masked refs are zeroed
+    d, idx = jax.jit(lambda q, r, m: knn(q, r, 4, ref_mask=m, method="kdtree"))(q, r, mask)
+    assert sizes == [100]
+    od, oidx = oracles.knn_brute(q, r, 4, mask)
+    np.testing.assert_array_equal(np.asarray(idx), oidx)
