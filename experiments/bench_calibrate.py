@@ -8,6 +8,12 @@ the table gives step time / forward time.
 
 ``--kdtree pykdtree scipy`` times the same compiled step under each kd-tree back end
 (``$JPANOCAL_KDTREE`` is read at every search), the repeats interleaved.
+
+The bundled model is native at 64×128; at 256×512 it predicts valid (> 0) depth on only
+~16 % of the pixels, so its clouds are mostly masked and the searches cheap. The table's
+``coverage`` column says how much was valid. ``--depth-offset M`` adds M metres to the
+depth head's bias, so that the network predicts depth everywhere, as a model trained at
+that size would. Use it to time the searches at full size.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from jpanocal import pipeline
 
 
 def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False, trees=(None,)):
+    """Rows of timings, one per kd-tree back end in ``trees`` (None: as configured)."""
     pans = pipeline.load_panoramas(
         synthetic="large", data=None, fmt=None, h=h, w=w, n_rooms=1, cameras=batch, progress=False
     )
@@ -76,6 +83,7 @@ def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False
                 "forward_s": fwd_s,
                 "ratio_step_over_forward": step_s / fwd_s,
                 "finite": bool(m["finite"]),
+                "coverage": float(m["coverage"]),
             }
         )
     return rows
@@ -101,16 +109,28 @@ def main(argv=None) -> int:
         choices=["pykdtree", "scipy"],
         help="time the step under each kd-tree back end (same compiled step, interleaved)",
     )
+    p.add_argument(
+        "--depth-offset",
+        type=float,
+        default=0.0,
+        help="metres added to the depth head's bias (coverage at sizes the model was not trained at)",
+    )
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats, args.batch = ["64x128"], 1, 2
     model, variables, meta = pipeline.load_model(args.checkpoint)
+    if args.depth_offset:
+        variables = jax.tree_util.tree_map(lambda x: x, variables)  # a copy to edit
+        variables["params"]["pred"]["bias"] = (
+            variables["params"]["pred"]["bias"] + args.depth_offset
+        )
     env = E.environment()
     print(
         f"device: {env['cpu']} ({jax.default_backend()}, {len(jax.devices())} device(s)), "
         f"jax {jax.__version__}, checkpoint {args.checkpoint} {meta.get('preset', '') if meta else ''}"
+        f", depth offset {args.depth_offset} m"
     )
     rows = []
     for size in args.sizes:
@@ -132,15 +152,15 @@ def main(argv=None) -> int:
                 print(r, flush=True)
     print(
         "| h×w | batch | method | knn | poses | compile [s] | step [s] | per image [s] "
-        "| forward [s] | step/forward |"
+        "| forward [s] | step/forward | coverage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['h']}×{r['w']} | {r['batch']} | {r['method']} | {r['knn']} | {r['pose']} "
             f"| {r['compile_s']:.1f} | "
             f"{r['step_s']:.2f} | {r['per_image_s']:.2f} | {r['forward_s']:.3f} | "
-            f"{r['ratio_step_over_forward']:.1f} |"
+            f"{r['ratio_step_over_forward']:.1f} | {r['coverage']:.2f} |"
         )
     from pathlib import Path
 
