@@ -9,11 +9,10 @@ the table gives step time / forward time.
 ``--kdtree pykdtree scipy`` times the same compiled step under each kd-tree back end
 (``$JPANOCAL_KDTREE`` is read at every search), the repeats interleaved.
 
-The bundled model is native at 64×128; at 256×512 it predicts valid (> 0) depth on only
-~16 % of the pixels, so its clouds are mostly masked and the searches cheap. The table's
-``coverage`` column says how much was valid. ``--depth-offset M`` adds M metres to the
-depth head's bias, so that the network predicts depth everywhere, as a model trained at
-that size would. Use it to time the searches at full size.
+The bundled model is native at 64×128. At 128×256 it predicts valid (> 0) depth on
+~65 % of the pixels, at 256×512 on ~16–33 %, so there its clouds are mostly masked and the
+searches cheaper than with a model trained at that size. The ``coverage`` column gives
+the fraction. ``experiments/bench_neighbors.py`` times the losses on full clouds.
 """
 
 from __future__ import annotations
@@ -109,28 +108,16 @@ def main(argv=None) -> int:
         choices=["pykdtree", "scipy"],
         help="time the step under each kd-tree back end (same compiled step, interleaved)",
     )
-    p.add_argument(
-        "--depth-offset",
-        type=float,
-        default=0.0,
-        help="metres added to the depth head's bias (coverage at sizes the model was not trained at)",
-    )
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats, args.batch = ["64x128"], 1, 2
     model, variables, meta = pipeline.load_model(args.checkpoint)
-    if args.depth_offset:
-        variables = jax.tree_util.tree_map(lambda x: x, variables)  # a copy to edit
-        variables["params"]["pred"]["bias"] = (
-            variables["params"]["pred"]["bias"] + args.depth_offset
-        )
     env = E.environment()
     print(
         f"device: {env['cpu']} ({jax.default_backend()}, {len(jax.devices())} device(s)), "
         f"jax {jax.__version__}, checkpoint {args.checkpoint} {meta.get('preset', '') if meta else ''}"
-        f", depth offset {args.depth_offset} m"
     )
     rows = []
     for size in args.sizes:
