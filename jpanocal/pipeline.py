@@ -161,7 +161,21 @@ def versions() -> dict[str, str]:
         "python": platform.python_version(),
         "backend": jax.default_backend(),
         "devices": str(jax.devices()),
+        # Which exact kd-tree served method="kdtree"/"auto" (same neighbours up to ties).
+        "kdtree": _kdtree_version(),
     }
+
+
+def _kdtree_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    from jpanocal import neighbors
+
+    name = neighbors.kdtree_backend()
+    try:
+        return f"{name} {version(name)}"
+    except PackageNotFoundError:
+        return name
 
 
 def write_csv(path: Path, rows: Sequence[dict]) -> None:

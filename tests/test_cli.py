@@ -83,6 +83,7 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )
     assert {"jax", "flax", "optax"} <= set(summary["versions"])
+    assert summary["versions"]["kdtree"].startswith("pykdtree ")  # the test extra has it
     assert summary["timings"]["total_s"] > 0
     assert set(summary["metrics"]) == {"before", "after", "online"}
     assert (out / "before_after.png").stat().st_size > 1000
