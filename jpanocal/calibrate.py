@@ -799,13 +799,16 @@ def _collapse_warning(history: list[dict], ratio: float = COLLAPSE_RATIO) -> str
     The geometric losses are means over valid points, and zero on an empty mask: a
     network driven to predict 0 depth (too high a learning rate, for example) reports
     a falling loss while it collapses. Returns None when there is nothing to report.
+    Reads only the first and the latest entry, so calling it every step stays O(1).
     """
-    cov = [h["coverage"] for h in history if "coverage" in h]
-    if len(cov) < 2 or not cov[0] > 0 or cov[-1] >= ratio * cov[0]:
+    if len(history) < 2:
+        return None
+    first, last = history[0].get("coverage"), history[-1].get("coverage")
+    if first is None or last is None or not first > 0 or last >= ratio * first:
         return None
     return (
         f"step {history[-1].get('step', len(history) - 1)}: the network predicts valid "
-        f"(> 0) depth on {cov[-1]:.0%} of the pixels, {cov[0]:.0%} at the first step; "
+        f"(> 0) depth on {last:.0%} of the pixels, {first:.0%} at the first step; "
         "calibration may be collapsing towards zero depth, where its losses vanish "
         "(try a lower learning rate)"
     )
