@@ -104,16 +104,16 @@ def kdtree_backend() -> str:
     ``$JPANOCAL_KDTREE`` if set, else pykdtree when it is installed, else SciPy.
     """
     want = os.environ.get(_KDTREE_ENV, "").strip().lower()
-    if want and want not in KDTREE_BACKENDS:
+    if not want:
+        return "pykdtree" if _pykdtree() is not None else "scipy"
+    if want not in KDTREE_BACKENDS:
         raise ValueError(f"expected ${_KDTREE_ENV} in {KDTREE_BACKENDS}, got {want!r}")
     if want == "pykdtree" and _pykdtree() is None:
         raise ImportError(
             f"${_KDTREE_ENV}=pykdtree but pykdtree is not installed: "
             'pip install "jpanocal[fast]" (or pip install pykdtree)'
         )
-    if want:
-        return want
-    return "pykdtree" if _pykdtree() is not None else "scipy"
+    return want
 
 
 def _check_points(name: str, x, layout: str) -> int:
@@ -259,10 +259,8 @@ def _scipy_query(query, ref, k):
     from scipy.spatial import cKDTree
 
     # Unbalanced, non-compact build: 2× faster to build here, same exact queries.
-    # Leaf size 32 measured ~6 % faster for two k = 15 searches at 131k points, but it
-    # changes which of exactly equidistant neighbours is returned (grid-like synthetic
-    # clouds have many), and with it the short optimisation trajectories that the
-    # calibration tests check; the gain is within this machine's noise, so 16 stays.
+    # Leaf size 32 measured ~6 % faster for two k = 15 searches at 131k points, within
+    # this machine's noise, so both trees keep 16.
     tree = cKDTree(ref, leafsize=_LEAFSIZE, balanced_tree=False, compact_nodes=False)
     _, j = tree.query(query, k=k, workers=-1)
     return np.asarray(j).reshape(query.shape[0], k)

@@ -1,6 +1,5 @@
 """Networks for the calibration tests.
 
-* :func:`model_and_variables`: the real ``tiny`` UNet preset and its initial variables;
 * :func:`pretrained_model_and_variables`: the bundled source-domain model, the
   well-conditioned start for tests that check what calibration *does*;
 * :func:`mini_model`: a 2-conv network with BatchNorm and a ReLU head, cheap to compile,
@@ -12,13 +11,12 @@ were landing; they were removed once those layers reached main.)
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 
 def mini_model():
     """A 2-conv network with BatchNorm and a ReLU head: cheap to compile, so every
-    method's step can be checked; the real ``tiny`` UNet covers the rest."""
+    method's step can be checked; the bundled UNet covers the rest."""
     import flax.linen as nn
 
     class Mini(nn.Module):
@@ -36,14 +34,6 @@ def mini_model():
 
     model = Mini()
     return model
-
-
-def model_and_variables(h=32, w=64, seed=0):
-    """The real ``tiny`` UNet preset and its initial variables."""
-    from jpanocal.models import unet
-
-    model = unet.create_model("tiny")
-    return model, unet.init_variables(model, jax.random.key(seed), h, w)
 
 
 def pretrained_model_and_variables():
