@@ -53,7 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="pano3d")
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--size", default="256,512")
-    ap.add_argument("--conv", default="default")
+    ap.add_argument("--conv", default="default", help="default, fast or onednn")
+    ap.add_argument("--top", type=int, default=0, help="also list the N slowest thunks")
     args = ap.parse_args(argv)
     import jax
     import jax.numpy as jnp
@@ -84,6 +85,7 @@ def main(argv=None) -> int:
         jax.profiler.stop_trace()
         trace = json.load(gzip.open(glob.glob(f"{tmp}/plugins/profile/*/*.trace.json.gz")[0]))
     agg: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0])
+    per_thunk: dict[tuple[str, str], float] = collections.defaultdict(float)
     for e in trace["traceEvents"]:
         name = e.get("name", "")
         if e.get("ph") != "X" or name.startswith(("ThunkExecutor", "$", "Slinky", "end:", "Pjit")):
@@ -93,6 +95,8 @@ def main(argv=None) -> int:
         base = re.sub(r"\.\d+$", "", name)
         if name in groups:
             g = groups[name]
+        elif base.startswith("custom-call"):
+            g = "oneDNN custom calls (conv fwd, input-grad, weight-grad)"
         elif base in ("wrapped_reduce-window", "wrapped_iota", "wrapped_scatter"):
             g = "max-pool backward (reduce-window, iota, scatter)"
         elif "transpose" in base or base.startswith(("bitcast_copy", "wrapped_copy")):
@@ -103,6 +107,7 @@ def main(argv=None) -> int:
             g = "other elementwise / reductions"
         agg[g][0] += e["dur"] / 1e3
         agg[g][1] += 1
+        per_thunk[(g, base)] += e["dur"] / 1e3
     total = sum(a[0] for a in agg.values())
     print(
         f"# {preset} B={args.batch} {h}×{w} conv={args.conv}, jax {jax.__version__}, "
@@ -113,6 +118,8 @@ def main(argv=None) -> int:
     print("|---|---:|---:|---:|")
     for g, (ms, n) in sorted(agg.items(), key=lambda kv: -kv[1][0]):
         print(f"| {g} | {n} | {ms:.0f} | {ms / total:.0%} |")
+    for (g, base), ms in sorted(per_thunk.items(), key=lambda kv: -kv[1])[: args.top]:
+        print(f"#   {ms:8.1f} ms  {base}  ({g})")
     return 0
 
 

@@ -333,11 +333,16 @@ class FastConv(nn.Module):
         )
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         lead = x.shape[:-3]
-        y = conv2d(x.reshape((-1, *x.shape[-3:])), kernel, padding=self.padding)
+        y = self._conv2d(x.reshape((-1, *x.shape[-3:])), kernel, self.padding)
         y = y.reshape((*lead, *y.shape[1:]))
         if bias is not None:
             y = y + bias.reshape((1,) * (y.ndim - 1) + (-1,))
         return y
+
+
+    def _conv2d(self, x, kernel, padding):
+        # The convolution itself; jpanocal.models.onednn.OneDNNConv overrides it.
+        return conv2d(x, kernel, padding=padding)
 
 
 # XLA:CPU flags that configure_cpu() adds. Empty: none measured helped (module docstring).

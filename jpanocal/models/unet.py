@@ -61,6 +61,10 @@ _BN_MOMENTUM = 0.9
 _BN_EPSILON = 1e-5
 
 
+#: The convolution implementations ``UNet.conv`` accepts (see the UNet docstring).
+CONVS = ("default", "fast", "onednn")
+
+
 def _conv_cls(conv: str):
     if conv == "default":
         return nn.Conv
@@ -73,7 +77,11 @@ def _conv_cls(conv: str):
                 f"{err}; use conv='default'"
             ) from err
         return FastConv
-    raise ValueError(f"expected conv to be 'default' or 'fast', got {conv!r}")
+    if conv == "onednn":
+        from jpanocal.models.onednn import OneDNNConv
+
+        return OneDNNConv
+    raise ValueError(f"expected conv to be one of {CONVS}, got {conv!r}")
 
 
 class Block(nn.Module):
@@ -221,8 +229,11 @@ class UNet(nn.Module):
     @nn.compact
     def __call__(self, x: Float[Array, "b h w 3"], train: bool = False) -> Float[Array, "b h w"]:
         _check_input(x)
-        if self.conv not in ("default", "fast"):
-            raise ValueError(f"expected conv to be 'default' or 'fast', got {self.conv!r}")
+        if self.conv not in CONVS:
+            raise ValueError(f"expected conv to be one of {CONVS}, got {self.conv!r}")
+        # conv="onednn" also runs the 1×1 convolutions in oneDNN; "fast" only rewrites the
+        # 3×3 ones (its weight-gradient rewrite is for 3×3 kernels).
+        conv1 = _conv_cls(self.conv) if self.conv == "onednn" else nn.Conv
         x = x.astype(self.dtype)
         skips = []
         for f in self.features:
@@ -234,11 +245,11 @@ class UNet(nn.Module):
             x = Block(self.bottleneck, self.conv, self.dtype, name=f"bottleneck{i}")(x, train)
         for f, skip in zip(reversed(self.features), reversed(skips), strict=True):
             x = upsample_bilinear2x(x)
-            x = nn.Conv(f, (1, 1), use_bias=False, dtype=self.dtype, name=f"up{f}")(x)
+            x = conv1(f, (1, 1), use_bias=False, dtype=self.dtype, name=f"up{f}")(x)
             x = jnp.concatenate([x, skip], axis=-1)
             for i in range(2):
                 x = Block(f, self.conv, self.dtype, name=f"dec{f}_{i}")(x, train)
-        x = nn.Conv(1, (1, 1), use_bias=True, dtype=self.dtype, name="pred")(x)
+        x = conv1(1, (1, 1), use_bias=True, dtype=self.dtype, name="pred")(x)
         return nn.relu(x[..., 0])
 
 
