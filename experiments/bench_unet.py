@@ -4,8 +4,9 @@ In ONE process, for each (preset, batch, h, w): forward, forward+backward (loss.
 jax.grad) and a full Adam step (Adam lr 1e-5 with coupled L2 weight decay 1e-4, as in the
 original calibration; BatchNorm in inference mode, all parameters trained) for
 
-* jpanocal ``UNet(conv="default")`` (``nn.Conv``) and ``UNet(conv="fast")`` (``FastConv``),
-  each step jitted once, with the optimiser state donated;
+* jpanocal ``UNet(conv="default")`` (``nn.Conv``), ``UNet(conv="fast")`` (``FastConv``)
+  and ``UNet(conv="onednn")`` (oneDNN custom calls, the ``onednn`` extra), each step jitted
+  once, with the optimiser state donated;
 * ``tests/torch_unet_reference.TorchUNet`` (same architecture) in NCHW and channels_last,
   ``torch.set_num_threads(2)``.
 
@@ -15,6 +16,7 @@ Compile time (lower + compile of the jitted step) is reported separately.
 
     flock /tmp/cpu.lock python experiments/bench_unet.py            # the full table
     python experiments/bench_unet.py --quick                        # smoke run (~1 min)
+    python experiments/bench_unet.py --impls jpanocal:onednn,torch:channels_last ...
     python experiments/bench_unet.py --impls jpanocal:default,jpanocal:default+xlapool ...
                                    # "+xlapool": XLA's max-pool derivative (ablation)
 """

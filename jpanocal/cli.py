@@ -69,6 +69,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         epochs=args.epochs,
         stretch_thresholds=args.stretch_thresholds,
         shared_pose=args.shared_pose,
+        conv=args.conv,
     )
     return 0
 
@@ -171,6 +172,13 @@ def build_parser() -> argparse.ArgumentParser:
                 "--shared-pose",
                 action="store_true",
                 help="one pose for the Chamfer and normal terms (faster; not the original's)",
+            )
+            p.add_argument(
+                "--conv",
+                default=None,
+                choices=("default", "fast", "onednn"),
+                help="convolution implementation (default: the checkpoint's); onednn runs "
+                "them in oneDNN on CPU (pip install 'jpanocal[onednn]')",
             )
         p.set_defaults(func=_cmd_calibrate)
     p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")

@@ -64,6 +64,7 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jpanocal import _validate as v
+from jpanocal._openmp import passive_wait
 
 __all__ = ["knn", "knn_indices_many", "kdtree_backend", "KDTREE_BACKENDS", "METHODS", "TILE"]
 
@@ -79,22 +80,13 @@ _KDTREE_ENV = "JPANOCAL_KDTREE"
 
 @functools.cache
 def _pykdtree():
-    # pykdtree ships its own libgomp, which reads OMP_WAIT_POLICY once, when it loads.
-    # The default (active) policy leaves its 2 worker threads spinning after each
-    # query, on the cores that the tree build and XLA's work need next: at 131k points
-    # the losses' value_and_grad took 0.46 s that way and 0.37 s with PASSIVE
-    # (BENCHMARKS.md). PASSIVE is set for this import only, unless the user chose a
-    # policy; other OpenMP runtimes loaded later do not see it.
-    unset = "OMP_WAIT_POLICY" not in os.environ
-    if unset:
-        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-    try:
-        from pykdtree.kdtree import KDTree
-    except ImportError:
-        return None
-    finally:
-        if unset:
-            del os.environ["OMP_WAIT_POLICY"]
+    # pykdtree ships its own libgomp; it loads with OMP_WAIT_POLICY=PASSIVE unless the
+    # user chose a policy (jpanocal._openmp: its spinning workers slowed the losses).
+    with passive_wait():
+        try:
+            from pykdtree.kdtree import KDTree
+        except ImportError:
+            return None
     return KDTree
 
 

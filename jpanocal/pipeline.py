@@ -82,9 +82,24 @@ def load_panoramas(
     )
 
 
-def load_model(spec: str):
+def load_model(spec: str, conv: str | None = None):
     """``(model, variables, meta)`` of a bundled model name, a pretrained folder
-    (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``)."""
+    (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``).
+
+    ``conv`` (``"default"``, ``"fast"`` or ``"onednn"``, see ``UNet``) replaces the
+    convolution implementation the checkpoint recorded; the weights are the same for all.
+    """
+    model, variables, meta = _load_model(spec)
+    if conv is not None:
+        from jpanocal.models.unet import CONVS
+
+        if conv not in CONVS:
+            raise ValueError(f"expected --conv in {CONVS}, got {conv!r}")
+        model = model.clone(conv=conv)
+    return model, variables, meta
+
+
+def _load_model(spec: str):
     from jpanocal import models
 
     path = Path(spec)
@@ -163,7 +178,15 @@ def versions() -> dict[str, str]:
         "devices": str(jax.devices()),
         # Which exact kd-tree served method="kdtree"/"auto" (same neighbours up to ties).
         "kdtree": _kdtree_version(),
+        # The oneDNN behind conv="onednn", if it is installed and builds here.
+        "onednn": _onednn_version(),
     }
+
+
+def _onednn_version() -> str | None:
+    from jpanocal.models import onednn
+
+    return onednn.version()
 
 
 def _kdtree_version() -> str:
@@ -285,17 +308,20 @@ def run_calibrate(
     epochs: int = 1,
     stretch_thresholds: str = "code",
     shared_pose: bool = False,
+    conv: str | None = None,
     progress: bool = True,
     printer=print,
 ) -> dict:
-    """Calibrate, evaluate before and after, write every output; returns the summary dict."""
+    """Calibrate, evaluate before and after, write every output; returns the summary dict.
+
+    ``conv`` overrides the checkpoint's convolution implementation (:func:`load_model`)."""
     t0 = time.perf_counter()
     C.get_method(method)
     if mode not in ("online", "offline"):
         raise ValueError(f"expected --mode online or offline, got {mode!r}")
     check_resolution(h, w)
     out = Path(out)
-    model, variables, meta = load_model(checkpoint)
+    model, variables, meta = load_model(checkpoint, conv=conv)
     check_compatible(model, variables, h, w)
     thresholds = C.resolve_stretch_thresholds(stretch_thresholds, meta)
     pans = load_panoramas(
@@ -358,6 +384,7 @@ def run_calibrate(
         "checkpoint_out": str(ck),
         "data": data or f"synthetic:{synthetic}",
         "resolution": [h, w],
+        "conv": model.conv,
         "n_panoramas": len(pans),
         "train_indices": res.train_indices,
         "eval_indices": res.eval_indices,

@@ -13,7 +13,7 @@ import _standins
 import pytest
 
 from jpanocal import cli
-from jpanocal.models import checkpoint
+from jpanocal.models import checkpoint, onednn
 
 H, W = 32, 64
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,6 +127,30 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, ca
     }
     res = json.loads((ev / "evaluate.json").read_text())["results"]
     assert all(res[k]["mae"] > 0 for k in res)
+
+
+@pytest.mark.skipif(not onednn.available(), reason=onednn.status())
+def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
+    """--conv onednn swaps the convolutions only: one offline step from the same start
+    gives the same metrics as XLA's convolutions, up to float32 summation order."""
+    summaries = {}
+    for conv in ("default", "onednn"):
+        out = tmp_path / conv
+        argv = ["calibrate", *_common(small_ckpt), *CFG_FLAGS, "--mode", "offline"]
+        argv += ["--steps", "1", "--conv", conv, "--out", str(out)]
+        assert cli.main(argv) == 0
+        summaries[conv] = json.loads((out / "summary.json").read_text())
+    s = summaries["onednn"]
+    assert s["conv"] == "onednn" and s["versions"]["onednn"].startswith("oneDNN 3.")
+    assert s["steps"] == 1 and s["train_indices"] == summaries["default"]["train_indices"]
+    # The loss is a mean over ~10^3 points of kNN distances; one Adam step at lr 1e-4
+    # moves the metrics by ~1e-2 relative. 1e-4 is 100× the float32 differences seen
+    # (~1e-6) and 100× below the step's own effect.
+    for when in ("before", "after"):
+        for k, ref in summaries["default"]["metrics"][when].items():
+            assert s["metrics"][when][k] == pytest.approx(ref, rel=1e-4, abs=1e-6), (when, k)
+    ck = checkpoint.restore_checkpoint(tmp_path / "onednn" / "checkpoint")
+    assert ck["config"]["conv"] == "onednn"
 
 
 @pytest.mark.parametrize(

@@ -1,7 +1,9 @@
-"""conv="onednn": the convolutions as oneDNN custom calls (jpanocal/models/onednn.py).
+"""conv="onednn": the convolutions and the dense max-pool as oneDNN custom calls
+(jpanocal/models/onednn.py).
 
-Checked against a float64 NumPy oracle (forward, input gradient, weight gradient) and,
-through the whole UNet, against ``conv="default"`` (``nn.Conv``); plus the error paths:
+Checked against a float64 NumPy oracle (forward, input gradient, weight gradient), XLA's
+max-pool derivative (ties included) and, through the whole UNet, against
+``conv="default"`` (``nn.Conv``, the XLA max-pool); plus the error paths:
 no oneDNN, a compiler that fails, wrong dtype, rank and padding.
 """
 
@@ -125,6 +127,27 @@ def test_gradient_is_the_adjoint_at_the_unet_resolution():
 
 
 @needs_onednn
+@pytest.mark.parametrize("shape", [(2, 9, 13, 3), (2, 32, 64, 16)])
+def test_max_pool_routes_like_xla_ties_included(shape):
+    """oneDNN's dense 3×3 max-pool: XLA's values, and its derivative sends each output's
+    cotangent to the same input as XLA's (first maximum in row-major order). Inputs in
+    {0, 1, 2}, so most windows tie; integer cotangents, so the sums are exact in any order
+    and the comparison can be bitwise."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.integers(0, 3, shape), jnp.float32)
+    g = jnp.asarray(rng.integers(-4, 5, shape), jnp.float32)
+
+    def ref(x):
+        return nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
+
+    def vjp(f):
+        return jax.jit(lambda x, g: jax.vjp(f, x)[1](g)[0])(x, g)
+
+    np.testing.assert_array_equal(onednn.max_pool3(x), ref(x))
+    np.testing.assert_array_equal(vjp(onednn.max_pool3), vjp(ref))
+
+
+@needs_onednn
 def test_module_has_nn_conv_parameters_and_values():
     x = jax.random.normal(jax.random.key(0), (2, 3, 16, 24, 5))  # two leading batch axes
     ref = nn.Conv(7, (3, 3), padding=((1, 1), (1, 1)))
@@ -185,6 +208,10 @@ def test_bad_input_is_rejected():
         onednn.conv2d(jnp.zeros((1, 8, 8, 5)), w)
     with pytest.raises(ValueError, match="leaves no output"):
         onednn.conv2d(jnp.zeros((1, 2, 2, 4)), w, padding="VALID")
+    with pytest.raises(ValueError, match="float32 only"):
+        onednn.max_pool3(jnp.zeros((1, 8, 8, 4), jnp.bfloat16))
+    with pytest.raises(ValueError, match=r"\(n, h, w, c\)"):
+        onednn.max_pool3(jnp.zeros((8, 8, 4)))
 
 
 def test_missing_onednn_is_reported_with_the_extra_to_install(tmp_path, monkeypatch):

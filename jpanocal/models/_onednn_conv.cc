@@ -13,6 +13,8 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <stdexcept>
+#include <string>
 #include <tuple>
 #include <vector>
 
@@ -115,10 +117,11 @@ struct BwdWeights {
   }
 };
 
-template <typename T>
-std::shared_ptr<T> cached(const Key& k) {
+// One primitive per shape, created on first use (one cache and lock per primitive kind).
+template <typename T, typename K>
+std::shared_ptr<T> cached(const K& k) {
   static std::mutex mu;
-  static std::map<Key, std::shared_ptr<T>> cache;
+  static std::map<K, std::shared_ptr<T>> cache;
   std::lock_guard<std::mutex> lock(mu);
   auto it = cache.find(k);
   if (it != cache.end()) return it->second;
@@ -127,10 +130,16 @@ std::shared_ptr<T> cached(const Key& k) {
   return p;
 }
 
+// A 64-byte aligned view of at least `size` bytes of `buf` (grown as needed, kept per thread).
+void* aligned(std::vector<char>& buf, size_t size) {
+  buf.resize(size + 64);
+  auto p = reinterpret_cast<std::uintptr_t>(buf.data());
+  return reinterpret_cast<void*>((p + 63) & ~std::uintptr_t(63));
+}
+
 memory scratch_for(const dnnl::primitive_desc_base& pd, std::vector<char>& buf) {
   auto d = pd.scratchpad_desc();
-  buf.resize(d.get_size() + 64);
-  return memory(d, engine(), buf.data());
+  return memory(d, engine(), aligned(buf, d.get_size()));
 }
 
 Key make_key(ffi::AnyBuffer::Dimensions xd, int64_t co, int64_t kh, int64_t kw, int64_t pt,
@@ -167,6 +176,7 @@ ffi::Error guarded(F&& f) {
 ffi::Error ConvFwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y,
                    int64_t pt, int64_t pb, int64_t pl, int64_t pr) {
   if (auto e = check4(x.dimensions(), "x"); e.failure()) return e;
+  if (auto e = check4(w.dimensions(), "w"); e.failure()) return e;
   auto wd = w.dimensions();
   Key k = make_key(x.dimensions(), wd[3], wd[0], wd[1], pt, pb, pl, pr);
   return guarded([&] {
@@ -179,8 +189,7 @@ ffi::Error ConvFwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Result
     memory wu(memory::desc(g.wei, dt::f32, tag::hwio), engine(), w.typed_data());
     memory wei = wu;
     if (p->reorder) {
-      wbuf.resize(p->pd.weights_desc().get_size());
-      wei = memory(p->pd.weights_desc(), engine(), wbuf.data());
+      wei = memory(p->pd.weights_desc(), engine(), aligned(wbuf, p->pd.weights_desc().get_size()));
       p->wei_reorder.execute(s, wu, wei);
     }
     p->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_DST, dst},
@@ -193,6 +202,8 @@ ffi::Error ConvFwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Result
 ffi::Error ConvBwdData(ffi::Buffer<ffi::F32> g_, ffi::Buffer<ffi::F32> w,
                        ffi::ResultBuffer<ffi::F32> dx, int64_t pt, int64_t pb, int64_t pl,
                        int64_t pr) {
+  if (auto e = check4(dx->dimensions(), "dx"); e.failure()) return e;
+  if (auto e = check4(w.dimensions(), "w"); e.failure()) return e;
   auto wd = w.dimensions();
   Key k = make_key(dx->dimensions(), wd[3], wd[0], wd[1], pt, pb, pl, pr);
   return guarded([&] {
@@ -205,8 +216,7 @@ ffi::Error ConvBwdData(ffi::Buffer<ffi::F32> g_, ffi::Buffer<ffi::F32> w,
     memory wu(memory::desc(g.wei, dt::f32, tag::hwio), engine(), w.typed_data());
     memory wei = wu;
     if (p->reorder) {
-      wbuf.resize(p->pd.weights_desc().get_size());
-      wei = memory(p->pd.weights_desc(), engine(), wbuf.data());
+      wei = memory(p->pd.weights_desc(), engine(), aligned(wbuf, p->pd.weights_desc().get_size()));
       p->wei_reorder.execute(s, wu, wei);
     }
     p->prim.execute(s, {{DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_WEIGHTS, wei},
@@ -219,6 +229,8 @@ ffi::Error ConvBwdData(ffi::Buffer<ffi::F32> g_, ffi::Buffer<ffi::F32> w,
 ffi::Error ConvBwdWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g_,
                           ffi::ResultBuffer<ffi::F32> dw, int64_t pt, int64_t pb, int64_t pl,
                           int64_t pr) {
+  if (auto e = check4(x.dimensions(), "x"); e.failure()) return e;
+  if (auto e = check4(dw->dimensions(), "dw"); e.failure()) return e;
   auto wd = dw->dimensions();
   Key k = make_key(x.dimensions(), wd[3], wd[0], wd[1], pt, pb, pl, pr);
   return guarded([&] {
@@ -231,12 +243,85 @@ ffi::Error ConvBwdWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g_,
     memory wu(memory::desc(g.wei, dt::f32, tag::hwio), engine(), dw->typed_data());
     memory dwei = wu;
     if (p->reorder) {
-      wbuf.resize(p->pd.diff_weights_desc().get_size());
-      dwei = memory(p->pd.diff_weights_desc(), engine(), wbuf.data());
+      auto d = p->pd.diff_weights_desc();
+      dwei = memory(d, engine(), aligned(wbuf, d.get_size()));
     }
     p->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, ddst},
                         {DNNL_ARG_DIFF_WEIGHTS, dwei}, {DNNL_ARG_SCRATCHPAD, scratch_for(p->pd, sbuf)}});
     if (p->reorder) p->wei_reorder.execute(s, dwei, wu);
+    s.wait();
+  });
+}
+
+// ---------------------------------------------------------------------------------------
+// Dense 3×3 max-pool, stride 1, padding 1 (padded cells never win: torch MaxPool2d(3, 1, 1)),
+// NHWC float32. The forward writes oneDNN's workspace (which window cell won, first maximum
+// in row-major window order, the tie rule of torch and XLA); the backward routes each
+// output's gradient to that cell.
+
+using PoolKey = std::array<int64_t, 4>;  // n, h, w, c
+
+struct PoolFwd {
+  dnnl::pooling_forward::primitive_desc pd;
+  dnnl::pooling_forward prim;
+  explicit PoolFwd(const PoolKey& k) {
+    memory::desc md({k[0], k[3], k[1], k[2]}, dt::f32, tag::nhwc);
+    pd = dnnl::pooling_forward::primitive_desc(
+        engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::pooling_max, md, md,
+        {1, 1}, {3, 3}, {0, 0}, {1, 1}, {1, 1}, user_scratchpad());
+    prim = dnnl::pooling_forward(pd);
+  }
+};
+
+struct PoolBwd {
+  dnnl::pooling_backward::primitive_desc pd;
+  dnnl::pooling_backward prim;
+  explicit PoolBwd(const PoolKey& k) {
+    memory::desc md({k[0], k[3], k[1], k[2]}, dt::f32, tag::nhwc);
+    auto hint = cached<PoolFwd>(k)->pd;
+    pd = dnnl::pooling_backward::primitive_desc(engine(), dnnl::algorithm::pooling_max, md, md,
+                                                {1, 1}, {3, 3}, {0, 0}, {1, 1}, {1, 1}, hint,
+                                                user_scratchpad());
+    prim = dnnl::pooling_backward(pd);
+  }
+};
+
+PoolKey pool_key(ffi::AnyBuffer::Dimensions d) { return PoolKey{d[0], d[1], d[2], d[3]}; }
+
+// y = maxpool(x), ws = the workspace (bytes, size from JpanocalPoolWorkspaceBytes).
+ffi::Error PoolFwdImpl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y,
+                       ffi::ResultBuffer<ffi::U8> ws) {
+  if (auto e = check4(x.dimensions(), "x"); e.failure()) return e;
+  PoolKey k = pool_key(x.dimensions());
+  return guarded([&] {
+    auto p = cached<PoolFwd>(k);
+    if (ws->element_count() < p->pd.workspace_desc().get_size())
+      throw std::runtime_error("max-pool workspace buffer too small");
+    thread_local std::vector<char> sbuf;
+    dnnl::stream s(engine());
+    memory src(p->pd.src_desc(), engine(), x.typed_data());
+    memory dst(p->pd.dst_desc(), engine(), y->typed_data());
+    memory wsm(p->pd.workspace_desc(), engine(), ws->typed_data());
+    p->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DST, dst}, {DNNL_ARG_WORKSPACE, wsm},
+                        {DNNL_ARG_SCRATCHPAD, scratch_for(p->pd, sbuf)}});
+    s.wait();
+  });
+}
+
+// dx = the max-pool's VJP applied to g, from the forward's workspace.
+ffi::Error PoolBwdImpl(ffi::Buffer<ffi::F32> g_, ffi::Buffer<ffi::U8> ws,
+                       ffi::ResultBuffer<ffi::F32> dx) {
+  if (auto e = check4(dx->dimensions(), "dx"); e.failure()) return e;
+  PoolKey k = pool_key(dx->dimensions());
+  return guarded([&] {
+    auto p = cached<PoolBwd>(k);
+    thread_local std::vector<char> sbuf;
+    dnnl::stream s(engine());
+    memory ddst(p->pd.diff_dst_desc(), engine(), g_.typed_data());
+    memory dsrc(p->pd.diff_src_desc(), engine(), dx->typed_data());
+    memory wsm(p->pd.workspace_desc(), engine(), ws.typed_data());
+    p->prim.execute(s, {{DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_WORKSPACE, wsm},
+                        {DNNL_ARG_DIFF_SRC, dsrc}, {DNNL_ARG_SCRATCHPAD, scratch_for(p->pd, sbuf)}});
     s.wait();
   });
 }
@@ -261,7 +346,27 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpanocalConvBwdWeights, ConvBwdWeights,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>() PADS);
 
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpanocalPoolFwd, PoolFwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::U8>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpanocalPoolBwd, PoolBwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::U8>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
 extern "C" {
+// Bytes of the max-pool workspace for an (n, h, w, c) input; -1 if oneDNN refuses the shape.
+int64_t JpanocalPoolWorkspaceBytes(int64_t n, int64_t h, int64_t w, int64_t c) {
+  try {
+    return static_cast<int64_t>(cached<PoolFwd>(PoolKey{n, h, w, c})->pd.workspace_desc().get_size());
+  } catch (const std::exception&) {
+    return -1;
+  }
+}
+
 // 1: one oneDNN execution at a time (the default); 0: let XLA threads run them concurrently.
 void JpanocalSetSerial(int on) { serial = on != 0; }
 }

@@ -39,6 +39,10 @@ whole Adam step is 1.2–1.26× faster than ``conv="default"`` in the same proce
 1.4× (B=1) to 2.0× (B=4) torch channels_last's. ``conv="default"`` remains the default
 (the bundled model and the parity tests use it; the forward pass is identical).
 
+Superseded for speed by ``conv="onednn"`` (``jpanocal.models.onednn``: the convolutions
+as oneDNN custom calls), which reaches torch's step time; ``conv="fast"`` remains the
+pure-XLA option.
+
 ``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import, and
 the default flag list is empty: ``--xla_cpu_use_xnnpack=true`` did not help (whole-network
 profile, B=1: YNNPACK fusion time 2.68 s with it vs 2.31 s without; one layer, 64→32 at
@@ -338,7 +342,6 @@ class FastConv(nn.Module):
         if bias is not None:
             y = y + bias.reshape((1,) * (y.ndim - 1) + (-1,))
         return y
-
 
     def _conv2d(self, x, kernel, padding):
         # The convolution itself; jpanocal.models.onednn.OneDNNConv overrides it.

@@ -12,7 +12,10 @@ FFI custom calls (``jax.ffi.ffi_call``) implemented with oneDNN, in
 ``_onednn_conv.cc``. :func:`conv2d` is a ``jax.custom_vjp`` over them with the signature and
 values of ``fastconv.conv2d`` (stride 1, NHWC input, HWIO kernel, zero padding, float32),
 and :class:`OneDNNConv` is the ``nn.Conv`` drop-in (same parameters, so checkpoints and the
-torch bridge are unaffected). Everything else in the network stays XLA.
+torch bridge are unaffected). :func:`max_pool3` is the dense 3×3 max-pool of the UNet's
+antialiased downsampling in oneDNN, with a ``custom_vjp`` that reads the winning window cell
+from oneDNN's workspace (XLA's version recomputes nine comparison masks in the backward).
+Everything else in the network (BN, ReLU, blur, upsampling, concatenation) stays XLA.
 
 How it is built: not at install time. The first use compiles ``_onednn_conv.cc`` (~5 s)
 with the system C++ compiler (``$CXX``, else ``c++``/``g++``) against jaxlib's FFI headers
@@ -59,20 +62,33 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float
 
+from jpanocal._openmp import passive_wait
 from jpanocal.models import fastconv
 
-__all__ = ["OneDNNConv", "OneDNNUnavailable", "available", "conv2d", "status", "version"]
+__all__ = [
+    "OneDNNConv",
+    "OneDNNUnavailable",
+    "available",
+    "conv2d",
+    "max_pool3",
+    "status",
+    "version",
+]
 
 SOURCE = Path(__file__).with_name("_onednn_conv.cc")
 _TARGETS = {
     "fwd": "jpanocal_onednn_conv_fwd",
     "bwd_data": "jpanocal_onednn_conv_bwd_data",
     "bwd_weights": "jpanocal_onednn_conv_bwd_weights",
+    "pool_fwd": "jpanocal_onednn_max_pool3_fwd",
+    "pool_bwd": "jpanocal_onednn_max_pool3_bwd",
 }
 _SYMBOLS = {
     "fwd": "JpanocalConvFwd",
     "bwd_data": "JpanocalConvBwdData",
     "bwd_weights": "JpanocalConvBwdWeights",
+    "pool_fwd": "JpanocalPoolFwd",
+    "pool_bwd": "JpanocalPoolBwd",
 }
 _INSTALL_HINT = (
     'install the onednn extra (pip install "jpanocal[onednn]") or set $JPANOCAL_ONEDNN_ROOT'
@@ -182,9 +198,13 @@ def _library() -> tuple[ctypes.CDLL, str, str]:
     inc, lib = _find_onednn()
     so = _build(inc, lib)
     try:
-        ext = ctypes.CDLL(str(so))
+        # Loads libdnnl and, with it, the system libgomp (see jpanocal._openmp).
+        with passive_wait():
+            ext = ctypes.CDLL(str(so))
     except OSError as err:
         raise OneDNNUnavailable(f"loading the oneDNN extension {so} failed: {err}") from err
+    ext.JpanocalPoolWorkspaceBytes.restype = ctypes.c_int64
+    ext.JpanocalPoolWorkspaceBytes.argtypes = [ctypes.c_int64] * 4
     for op, target in _TARGETS.items():
         jax.ffi.register_ffi_target(
             target, jax.ffi.pycapsule(getattr(ext, _SYMBOLS[op])), platform="cpu"
@@ -221,6 +241,14 @@ def version() -> str | None:
 def set_serial(on: bool) -> None:
     """Serialise oneDNN executions across XLA threads (default True; see module docstring)."""
     _library()[0].JpanocalSetSerial(ctypes.c_int(int(bool(on))))
+
+
+def _check_cpu() -> None:
+    if jax.default_backend() != "cpu":
+        raise ValueError(
+            f"the oneDNN kernels run on CPU only, and JAX's default backend is "
+            f"{jax.default_backend()!r}: use conv='default' there"
+        )
 
 
 def _attrs(pads: fastconv.Pads) -> dict[str, Any]:
@@ -283,6 +311,7 @@ def conv2d(
             f"the oneDNN convolution is float32 only, got x {x.dtype} and kernel {kernel.dtype}; "
             "use conv='default' for other dtypes"
         )
+    _check_cpu()
     pads = fastconv._normalise_padding(padding, tuple(kernel.shape[:2]))
     ho, wo = _out_hw(x.shape, kernel.shape, pads)
     if ho < 1 or wo < 1:
@@ -295,6 +324,52 @@ def conv2d(
             x, kernel, (1, 1), pads, dimension_numbers=("NHWC", "HWIO", "NHWC")
         )
     return _conv2d(x, kernel, pads)
+
+
+def _pool_workspace_bytes(shape: tuple[int, ...]) -> int:
+    n = int(_library()[0].JpanocalPoolWorkspaceBytes(*(int(d) for d in shape)))
+    if n < 0:
+        raise ValueError(f"oneDNN has no max-pool for input shape {shape}")
+    return n
+
+
+@jax.custom_vjp
+def _max_pool3(x: Array) -> Array:
+    return _max_pool3_fwd(x)[0]
+
+
+def _max_pool3_fwd(x):
+    ws = jax.ShapeDtypeStruct((_pool_workspace_bytes(x.shape),), np.uint8)
+    y, ws = jax.ffi.ffi_call(
+        _TARGETS["pool_fwd"],
+        (jax.ShapeDtypeStruct(x.shape, x.dtype), ws),
+        vmap_method="sequential",
+    )(x)
+    return y, ws
+
+
+def _max_pool3_bwd(ws, g):
+    out = jax.ShapeDtypeStruct(g.shape, g.dtype)
+    return (jax.ffi.ffi_call(_TARGETS["pool_bwd"], out, vmap_method="sequential")(g, ws),)
+
+
+_max_pool3.defvjp(_max_pool3_fwd, _max_pool3_bwd)
+
+
+def max_pool3(x: Float[Array, "n h w c"]) -> Float[Array, "n h w c"]:
+    """Dense 3×3 max-pool, stride 1, padding 1 (torch ``MaxPool2d(3, 1, 1)``), in oneDNN.
+
+    The values of ``jpanocal.models.unet._max_pool3``; the gradient goes to the first
+    maximum of each window in row-major order (the tie rule of torch and XLA), read from
+    the workspace that the forward wrote. Reverse mode only (a ``custom_vjp``); float32,
+    CPU. ``UNet(conv="onednn")`` uses it in its antialiased max-pool.
+    """
+    if x.ndim != 4:
+        raise ValueError(f"expected x of shape (n, h, w, c), got {tuple(x.shape)}")
+    if x.dtype != np.float32:
+        raise ValueError(f"the oneDNN max-pool is float32 only, got {x.dtype}")
+    _check_cpu()
+    return _max_pool3(x)
 
 
 class OneDNNConv(fastconv.FastConv):

@@ -144,14 +144,18 @@ def _max_pool3_jvp(primals, tangents):
     return y, dy
 
 
-def antialiased_max_pool(x: Float[Array, "b h w c"]) -> Float[Array, "b h//2 w//2 c"]:
+def antialiased_max_pool(
+    x: Float[Array, "b h w c"], dense_max=None
+) -> Float[Array, "b h//2 w//2 c"]:
     """Pano3D's ``AntialiasedMaxPool2d(kernel_size=3)``: dense max, reflect pad, blur, stride 2.
 
     The depthwise [1,2,1]⊗[1,2,1]/16 filter is separable, so it is applied as two
     strided 1-D passes (elementwise work only) instead of a grouped convolution;
-    the result equals torch's 3×3 grouped conv up to float rounding.
+    the result equals torch's 3×3 grouped conv up to float rounding. ``dense_max``
+    replaces the dense 3×3 max (default ``_max_pool3``; ``UNet(conv="onednn")`` passes
+    ``jpanocal.models.onednn.max_pool3``, same values and tie rule).
     """
-    pooled = _max_pool3(x)
+    pooled = (dense_max or _max_pool3)(x)
     p = jnp.pad(pooled, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
     h, w = x.shape[1], x.shape[2]
     # Output row i covers padded rows 2i, 2i+1, 2i+2 (torch: kernel 3, stride 2).
@@ -209,12 +213,21 @@ class UNet(nn.Module):
     Attributes:
       features: encoder channels per level, shallow to deep (Pano3D: 32…512).
       bottleneck: bottleneck channels (Pano3D: 1024).
-      conv: ``"default"`` (``nn.Conv``) or ``"fast"`` (``jpanocal.models.fastconv.FastConv``,
-        a drop-in with the same parameters and gradients, whose weight gradient is a GEMM
-        at ≤ 64×128 pixels) for the 3×3 convs. Measured on the shared 2-core Xeon (jax
-        0.10.2, BENCHMARKS.md "UNet training on CPU"): ``"fast"`` is no faster than
-        ``"default"`` on the whole pano3d network at 256×512, and both remain slower than
-        torch (pano3d B=1 Adam step 2.95 s default vs 2.00 s torch channels_last).
+      conv: which implementation runs the convolutions; all three have the same
+        parameters and compute the same function (gradients within float32 summation
+        order, ``tests/test_fastconv.py``, ``tests/test_onednn.py``):
+
+        * ``"default"``: ``nn.Conv`` (XLA's convolutions; every backend);
+        * ``"fast"``: ``jpanocal.models.fastconv.FastConv`` for the 3×3 convs, whose
+          weight gradient is rewritten in XLA operations (banded above 64×128 pixels,
+          flat-shift GEMMs below);
+        * ``"onednn"``: ``jpanocal.models.onednn.OneDNNConv`` for every conv (3×3 and
+          1×1): forward, input and weight gradients as oneDNN custom calls. CPU only;
+          needs the ``onednn`` extra and a C++ compiler (built on first use).
+
+        Measured on the 2-core Xeon (jax 0.10.2, BENCHMARKS.md "UNet training on CPU"),
+        the pano3d B=4 256×512 Adam step relative to torch channels_last in the same
+        process: about 2.1 (default), 2.0–2.4 (fast) and about 1.0 (onednn).
       dtype: computation dtype (float32; float64 only to prove exact parity in tests).
 
     ``x`` is NHWC RGB in [0, 1], float, with ``h`` and ``w`` divisible by 32
@@ -234,13 +247,16 @@ class UNet(nn.Module):
         # conv="onednn" also runs the 1×1 convolutions in oneDNN; "fast" only rewrites the
         # 3×3 ones (its weight-gradient rewrite is for 3×3 kernels).
         conv1 = _conv_cls(self.conv) if self.conv == "onednn" else nn.Conv
+        dense_max = None
+        if self.conv == "onednn":  # its dense max-pool too (same values and tie rule)
+            from jpanocal.models.onednn import max_pool3 as dense_max
         x = x.astype(self.dtype)
         skips = []
         for f in self.features:
             for i in range(2):
                 x = Block(f, self.conv, self.dtype, name=f"enc{f}_{i}")(x, train)
             skips.append(x)
-            x = antialiased_max_pool(x)
+            x = antialiased_max_pool(x, dense_max)
         for i in range(2):
             x = Block(self.bottleneck, self.conv, self.dtype, name=f"bottleneck{i}")(x, train)
         for f, skip in zip(reversed(self.features), reversed(skips), strict=True):
