@@ -7,7 +7,9 @@ the table gives step time / forward time.
     PYTHONPATH=. flock /tmp/cpu.lock python experiments/bench_calibrate.py [--quick]
 
 ``--kdtree pykdtree scipy`` times the same compiled step under each kd-tree back end
-(``$JPANOCAL_KDTREE`` is read at every search), the repeats interleaved.
+(``$JPANOCAL_KDTREE`` is read at every search), the repeats interleaved. ``--conv default
+onednn`` times the step once per convolution implementation (``UNet.conv``; each its own
+compiled step).
 
 The bundled model is native at 64×128. At 128×256 it predicts valid (> 0) depth on
 ~65 % of the pixels, at 256×512 on ~16–33 %, so there its clouds are mostly masked and the
@@ -18,6 +20,7 @@ the fraction. ``experiments/bench_neighbors.py`` times the losses on full clouds
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import statistics
 import sys
@@ -75,6 +78,7 @@ def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False
                 "batch": batch,
                 "method": method,
                 "knn": knn + (f" ({tree})" if tree else ""),
+                "conv": model.conv,
                 "pose": "shared" if shared_pose else "per term",
                 "compile_s": compile_s,
                 "step_s": step_s,
@@ -108,6 +112,13 @@ def main(argv=None) -> int:
         choices=["pykdtree", "scipy"],
         help="time the step under each kd-tree back end (same compiled step, interleaved)",
     )
+    p.add_argument(
+        "--conv",
+        nargs="+",
+        default=None,
+        choices=["default", "fast", "onednn"],
+        help="time the step with each UNet convolution implementation (default: the model's)",
+    )
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
     args = p.parse_args(argv)
@@ -122,9 +133,11 @@ def main(argv=None) -> int:
     rows = []
     for size in args.sizes:
         h, w = (int(x) for x in size.split("x"))
-        for shared in (False, True) if args.shared_pose else (False,):
+        for shared, conv in itertools.product(
+            (False, True) if args.shared_pose else (False,), args.conv or (model.conv,)
+        ):
             for r in bench(
-                model,
+                model.clone(conv=conv),
                 variables,
                 h,
                 w,
@@ -138,14 +151,14 @@ def main(argv=None) -> int:
                 rows.append(r)
                 print(r, flush=True)
     print(
-        "| h×w | batch | method | knn | poses | compile [s] | step [s] | per image [s] "
+        "| h×w | batch | method | knn | poses | conv | compile [s] | step [s] | per image [s] "
         "| forward [s] | step/forward | coverage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['h']}×{r['w']} | {r['batch']} | {r['method']} | {r['knn']} | {r['pose']} "
-            f"| {r['compile_s']:.1f} | "
+            f"| {r['conv']} | {r['compile_s']:.1f} | "
             f"{r['step_s']:.2f} | {r['per_image_s']:.2f} | {r['forward_s']:.3f} | "
             f"{r['ratio_step_over_forward']:.1f} | {r['coverage']:.2f} |"
         )

@@ -18,7 +18,8 @@ Compile time (lower + compile of the jitted step) is reported separately.
     python experiments/bench_unet.py --quick                        # smoke run (~1 min)
     python experiments/bench_unet.py --impls jpanocal:onednn,torch:channels_last ...
     python experiments/bench_unet.py --impls jpanocal:default,jpanocal:default+xlapool ...
-                                   # "+xlapool": XLA's max-pool derivative (ablation)
+                                   # "+xlapool": XLA's max-pool derivative (ablation);
+                                   # "jpanocal:onednn+concurrent": no lock around oneDNN
 """
 
 from __future__ import annotations
@@ -59,21 +60,39 @@ def load() -> str:
 # ----------------------------------------------------------------------------- jpanocal
 def jax_impl(preset: str, variant: str, x_np: np.ndarray, t_np: np.ndarray):
     """``variant`` is the conv kind, optionally ``+xlapool``: the dense max-pool then uses
-    XLA's own derivative instead of the library's custom JVP (the ablation of that JVP)."""
+    XLA's own derivative instead of the library's custom JVP (the ablation of that JVP);
+    or ``onednn+concurrent``: the oneDNN extension's lock lifted (``onednn.set_serial``)."""
     import flax.linen as nn
 
     from jpanocal.models import unet
 
     conv, _, option = variant.partition("+")
-    if option not in ("", "xlapool"):
+    if option not in ("", "xlapool", "concurrent"):
         raise ValueError(f"unknown jpanocal variant option {option!r}")
+    if option == "concurrent" and conv != "onednn":
+        raise ValueError("+concurrent applies to jpanocal:onednn only")
     custom = unet._max_pool3
     if option == "xlapool":
         unet._max_pool3 = lambda x: nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
     try:
-        return _jax_impl(preset, conv, x_np, t_np)  # traced and compiled in here
+        fns = _jax_impl(preset, conv, x_np, t_np)  # traced and compiled in here
     finally:
         unet._max_pool3 = custom
+    if option == "concurrent":  # lift the extension's lock for this implementation's calls
+        from jpanocal.models import onednn
+
+        def unlocked(f):
+            def run():
+                onednn.set_serial(False)
+                try:
+                    return f()
+                finally:
+                    onednn.set_serial(True)
+
+            return run
+
+        fns = {k: unlocked(f) if callable(f) else f for k, f in fns.items()}
+    return fns
 
 
 def _jax_impl(preset: str, conv: str, x_np: np.ndarray, t_np: np.ndarray):

@@ -95,8 +95,8 @@ def main(argv=None) -> int:
         base = re.sub(r"\.\d+$", "", name)
         if name in groups:
             g = groups[name]
-        elif base.startswith("custom-call"):
-            g = "oneDNN custom calls (conv fwd, input-grad, weight-grad)"
+        elif base == "ffi_call":
+            g = "oneDNN custom calls (conv fwd / dX / dW, max-pool)"
         elif base in ("wrapped_reduce-window", "wrapped_iota", "wrapped_scatter"):
             g = "max-pool backward (reduce-window, iota, scatter)"
         elif "transpose" in base or base.startswith(("bitcast_copy", "wrapped_copy")):

@@ -4,8 +4,9 @@ pykdtree (its own vendored libgomp) and oneDNN (the system libgomp) each start a
 team. libgomp reads ``OMP_WAIT_POLICY`` once, when it loads. With the default (active)
 policy the team's workers spin after each parallel region, on the cores that XLA's own
 threads need next: measured on the 2-core Xeon, the losses' value_and_grad took 0.46 s
-that way and 0.37 s with PASSIVE (pykdtree), and the pano3d B=4 Adam step 5.76 s and
-5.40 s (oneDNN), BENCHMARKS.md. :func:`passive_wait` sets PASSIVE around one import or
+that way and 0.37 s with PASSIVE (pykdtree, BENCHMARKS.md), and the pano3d B=4 Adam step
+with ``conv="onednn"`` 5.76 s and 5.40 s (one ad-hoc comparison, docs/decisions.md).
+:func:`passive_wait` sets PASSIVE around one import or
 library load, unless the user chose a policy; OpenMP runtimes loaded later (torch's) do
 not see it.
 """
