@@ -178,7 +178,7 @@ def versions() -> dict[str, str]:
         "devices": str(jax.devices()),
         # Which exact kd-tree served method="kdtree"/"auto" (same neighbours up to ties).
         "kdtree": _kdtree_version(),
-        # The oneDNN behind conv="onednn", if it is installed and builds here.
+        # The oneDNN that ran conv="onednn" in this process (None if nothing used it).
         "onednn": _onednn_version(),
     }
 

@@ -231,11 +231,12 @@ def status() -> str:
 
 
 def version() -> str | None:
-    """``"oneDNN 3.2.0"`` when available, else None (for ``summary.json`` and benchmarks)."""
-    try:
-        return _library()[1].split(" (")[0]
-    except OneDNNUnavailable:
+    """``"oneDNN 3.2.0"`` once the extension is loaded in this process (a ``conv="onednn"``
+    model ran, or :func:`available` was called), else None. Never builds anything: it
+    reports the oneDNN that ran (``summary.json``, benchmarks)."""
+    if _library.cache_info().currsize == 0:
         return None
+    return _library()[1].split(" (")[0]
 
 
 def set_serial(on: bool) -> None:
