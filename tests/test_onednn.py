@@ -160,10 +160,11 @@ def test_module_has_nn_conv_parameters_and_values():
 
 @needs_onednn
 def test_unet_onednn_equals_default_forward_and_gradients():
-    """The whole small-preset UNet: predictions, parameter gradients (3×3 and 1×1 kernels,
-    biases, BN scale/bias) and the input gradient agree with nn.Conv's."""
+    """The whole UNet (tiny preset: the same layers as pano3d, fewer channels): predictions,
+    parameter gradients (3×3 and 1×1 kernels, biases, BN scale/bias) and the input gradient
+    agree with nn.Conv's and XLA's max-pool."""
     x = jax.random.uniform(jax.random.key(1), (2, 32, 64, 3))
-    models = {c: create_model("small", conv=c) for c in ("default", "onednn")}
+    models = {c: create_model("tiny", conv=c) for c in ("default", "onednn")}
     v = init_variables(models["default"], jax.random.key(0), 32, 64)
     # Randomised running statistics, so that BN is not the identity.
     v = {
@@ -264,3 +265,34 @@ def test_unet_onednn_without_onednn_raises_a_clear_error(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert "RAISED" in out.stdout and "jpanocal[onednn]" in out.stdout
+
+
+@needs_onednn
+def test_libgomp_starts_with_a_passive_wait_policy():
+    """libdnnl's OpenMP runtime initialises with OMP_WAIT_POLICY=PASSIVE when the user set
+    none (jpanocal._openmp), and the variable does not leak into the environment."""
+    code = textwrap.dedent(
+        """
+        import os
+        from jpanocal.models import onednn
+        assert onednn.available(), onednn.status()
+        print("LEAKED" if "OMP_WAIT_POLICY" in os.environ else "CLEAN")
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env.update(OMP_DISPLAY_ENV="VERBOSE", JAX_PLATFORMS="cpu")
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "CLEAN" in out.stdout
+    # libgomp prints its settings when it initialises; the first block is libdnnl's. It
+    # shows "OMP_WAIT_POLICY = 'PASSIVE'" also when the policy is unset; the spin count
+    # tells them apart (300000 unset, 0 passive).
+    first = out.stderr.split("OPENMP DISPLAY ENVIRONMENT END")[0]
+    assert "GOMP_SPINCOUNT = '0'" in first, first

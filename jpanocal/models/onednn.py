@@ -149,7 +149,10 @@ def _cache_dir() -> Path:
 
 
 def _dnnl_version(lib: Path) -> str:
-    handle = ctypes.CDLL(str(lib))
+    # The first load of libdnnl also loads (and initialises) the system libgomp: with a
+    # passive wait policy unless the user chose one (jpanocal._openmp).
+    with passive_wait():
+        handle = ctypes.CDLL(str(lib))
     handle.dnnl_version.restype = ctypes.POINTER(_DnnlVersion)
     v = handle.dnnl_version().contents
     return f"{v.major}.{v.minor}.{v.patch}"
@@ -198,8 +201,7 @@ def _library() -> tuple[ctypes.CDLL, str, str]:
     inc, lib = _find_onednn()
     so = _build(inc, lib)
     try:
-        # Loads libdnnl and, with it, the system libgomp (see jpanocal._openmp).
-        with passive_wait():
+        with passive_wait():  # in case libdnnl/libgomp were not loaded yet (_dnnl_version)
             ext = ctypes.CDLL(str(so))
     except OSError as err:
         raise OneDNNUnavailable(f"loading the oneDNN extension {so} failed: {err}") from err
