@@ -222,12 +222,14 @@ class UNet(nn.Module):
           weight gradient is rewritten in XLA operations (banded above 64×128 pixels,
           flat-shift GEMMs below);
         * ``"onednn"``: ``jpanocal.models.onednn.OneDNNConv`` for every conv (3×3 and
-          1×1): forward, input and weight gradients as oneDNN custom calls. CPU only;
-          needs the ``onednn`` extra and a C++ compiler (built on first use).
+          1×1), forward, input and weight gradients, and ``onednn.max_pool3`` for the
+          dense max-pool, as oneDNN custom calls. CPU and float32 only, reverse-mode
+          autodiff only; needs the ``onednn`` extra and a C++ compiler (built on first
+          use).
 
         Measured on the 2-core Xeon (jax 0.10.2, BENCHMARKS.md "UNet training on CPU"),
         the pano3d B=4 256×512 Adam step relative to torch channels_last in the same
-        process: about 2.1 (default), 2.0–2.4 (fast) and about 1.0 (onednn).
+        process: about 2.1 (default), 2.0–2.7 (fast) and 0.89–0.96 (onednn).
       dtype: computation dtype (float32; float64 only to prove exact parity in tests).
 
     ``x`` is NHWC RGB in [0, 1], float, with ``h`` and ``w`` divisible by 32
