@@ -227,7 +227,7 @@ def test_failed_build_is_reported_and_leaves_no_library(tmp_path, monkeypatch):
     monkeypatch.setenv("JPANOCAL_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("CXX", "false")  # a "compiler" that exits 1
     with pytest.raises(onednn.OneDNNUnavailable, match="building the oneDNN extension failed"):
-        onednn._build(inc, lib)
+        onednn._build(inc, lib, onednn._dnnl_version(lib))
     assert list((tmp_path / "onednn").iterdir()) == []
 
 
@@ -235,15 +235,31 @@ def test_failed_build_is_reported_and_leaves_no_library(tmp_path, monkeypatch):
 def test_build_is_cached(tmp_path, monkeypatch):
     inc, lib = onednn._find_onednn()
     monkeypatch.setenv("JPANOCAL_CACHE_DIR", str(tmp_path))
-    first = onednn._build(inc, lib)
+    first = onednn._build(inc, lib, onednn._dnnl_version(lib))
     mtime = first.stat().st_mtime_ns
-    assert onednn._build(inc, lib) == first and first.stat().st_mtime_ns == mtime
+    assert (
+        onednn._build(inc, lib, onednn._dnnl_version(lib)) == first
+        and first.stat().st_mtime_ns == mtime
+    )
+
+
+def _python(code: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    """Run ``code`` in a fresh interpreter (nothing loaded yet) with ``env``; must exit 0."""
+    out = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        env={**env, "JAX_PLATFORMS": "cpu"},
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    return out
 
 
 def test_unet_onednn_without_onednn_raises_a_clear_error(tmp_path):
     """In a fresh process with no oneDNN to be found, using the backend says why."""
-    code = textwrap.dedent(
-        """
+    code = """
         import jax, jax.numpy as jnp
         from jpanocal.models import onednn
         from jpanocal.models.unet import create_model
@@ -253,17 +269,7 @@ def test_unet_onednn_without_onednn_raises_a_clear_error(tmp_path):
         except onednn.OneDNNUnavailable as err:
             print("RAISED", err)
         """
-    )
-    env = {**os.environ, "JPANOCAL_ONEDNN_ROOT": str(tmp_path), "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        check=False,
-    )
-    assert out.returncode == 0, out.stderr
+    out = _python(code, {**os.environ, "JPANOCAL_ONEDNN_ROOT": str(tmp_path)})
     assert "RAISED" in out.stdout and "jpanocal[onednn]" in out.stdout
 
 
@@ -271,25 +277,14 @@ def test_unet_onednn_without_onednn_raises_a_clear_error(tmp_path):
 def test_libgomp_starts_with_a_passive_wait_policy():
     """libdnnl's OpenMP runtime initialises with OMP_WAIT_POLICY=PASSIVE when the user set
     none (jpanocal._openmp), and the variable does not leak into the environment."""
-    code = textwrap.dedent(
-        """
+    code = """
         import os
         from jpanocal.models import onednn
         assert onednn.available(), onednn.status()
         print("LEAKED" if "OMP_WAIT_POLICY" in os.environ else "CLEAN")
         """
-    )
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    env.update(OMP_DISPLAY_ENV="VERBOSE", JAX_PLATFORMS="cpu")
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        check=False,
-    )
-    assert out.returncode == 0, out.stderr
+    out = _python(code, {**env, "OMP_DISPLAY_ENV": "VERBOSE"})
     assert "CLEAN" in out.stdout
     # libgomp prints its settings when it initialises; the first block is libdnnl's. It
     # shows "OMP_WAIT_POLICY = 'PASSIVE'" also when the policy is unset; the spin count

@@ -64,26 +64,62 @@ dnnl::convolution_forward::primitive_desc fwd_pd(const Geometry& g) {
       user_scratchpad());
 }
 
+// A 64-byte aligned view of at least `size` bytes of `buf` (grown as needed, kept per thread).
+void* aligned(std::vector<char>& buf, size_t size) {
+  buf.resize(size + 64);
+  auto p = reinterpret_cast<std::uintptr_t>(buf.data());
+  return reinterpret_cast<void*>((p + 63) & ~std::uintptr_t(63));
+}
+
+// The kernel in XLA's HWIO layout and in the layout the primitive chose, with the reorder
+// between them (none when the two coincide).
+struct Weights {
+  memory::desc user, prim;
+  dnnl::reorder reorder;
+  bool differs = false;
+  Weights() = default;
+  Weights(const memory::dims& dims, const memory::desc& prim_desc, bool to_user)
+      : user(dims, dt::f32, tag::hwio), prim(prim_desc), differs(user != prim_desc) {
+    if (!differs) return;
+    reorder = to_user ? dnnl::reorder(dnnl::reorder::primitive_desc(engine(), prim, engine(), user))
+                      : dnnl::reorder(dnnl::reorder::primitive_desc(engine(), user, engine(), prim));
+  }
+  // HWIO `data` as the primitive's input (reordered into `buf` if needed).
+  memory input(dnnl::stream& s, void* data, std::vector<char>& buf) const {
+    memory u(user, engine(), data);
+    if (!differs) return u;
+    memory m(prim, engine(), aligned(buf, prim.get_size()));
+    reorder.execute(s, u, m);
+    return m;
+  }
+  // Where the primitive writes a kernel gradient; finish() moves it to HWIO `data`.
+  memory output(void* data, std::vector<char>& buf) const {
+    return differs ? memory(prim, engine(), aligned(buf, prim.get_size()))
+                   : memory(user, engine(), data);
+  }
+  void finish(dnnl::stream& s, memory& m, void* data) const {
+    if (!differs) return;
+    memory u(user, engine(), data);
+    reorder.execute(s, m, u);
+  }
+};
+
 struct Fwd {
   dnnl::convolution_forward::primitive_desc pd;
   dnnl::convolution_forward prim;
-  dnnl::reorder wei_reorder;  // hwio -> pd's weights layout (empty if equal)
-  bool reorder;
+  Weights wei;
   explicit Fwd(const Key& k) {
     Geometry g(k);
     pd = fwd_pd(g);
     prim = dnnl::convolution_forward(pd);
-    memory::desc user(g.wei, dt::f32, tag::hwio);
-    reorder = user != pd.weights_desc();
-    if (reorder) wei_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(engine(), user, engine(), pd.weights_desc()));
+    wei = Weights(g.wei, pd.weights_desc(), false);
   }
 };
 
 struct BwdData {
   dnnl::convolution_backward_data::primitive_desc pd;
   dnnl::convolution_backward_data prim;
-  dnnl::reorder wei_reorder;
-  bool reorder;
+  Weights wei;
   explicit BwdData(const Key& k) {
     Geometry g(k);
     auto hint = fwd_pd(g);
@@ -92,17 +128,14 @@ struct BwdData {
         memory::desc(g.wei, dt::f32, tag::any), memory::desc(g.dst, dt::f32, tag::nhwc),
         g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
     prim = dnnl::convolution_backward_data(pd);
-    memory::desc user(g.wei, dt::f32, tag::hwio);
-    reorder = user != pd.weights_desc();
-    if (reorder) wei_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(engine(), user, engine(), pd.weights_desc()));
+    wei = Weights(g.wei, pd.weights_desc(), false);
   }
 };
 
 struct BwdWeights {
   dnnl::convolution_backward_weights::primitive_desc pd;
   dnnl::convolution_backward_weights prim;
-  dnnl::reorder wei_reorder;  // pd's diff-weights layout -> hwio
-  bool reorder;
+  Weights wei;  // the primitive's diff-weights layout -> HWIO
   explicit BwdWeights(const Key& k) {
     Geometry g(k);
     auto hint = fwd_pd(g);
@@ -111,9 +144,7 @@ struct BwdWeights {
         memory::desc(g.wei, dt::f32, tag::any), memory::desc(g.dst, dt::f32, tag::nhwc),
         g.strides, g.pad_l, g.pad_r, hint, user_scratchpad());
     prim = dnnl::convolution_backward_weights(pd);
-    memory::desc user(g.wei, dt::f32, tag::hwio);
-    reorder = user != pd.diff_weights_desc();
-    if (reorder) wei_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(engine(), pd.diff_weights_desc(), engine(), user));
+    wei = Weights(g.wei, pd.diff_weights_desc(), true);
   }
 };
 
@@ -128,13 +159,6 @@ std::shared_ptr<T> cached(const K& k) {
   auto p = std::make_shared<T>(k);
   cache.emplace(k, p);
   return p;
-}
-
-// A 64-byte aligned view of at least `size` bytes of `buf` (grown as needed, kept per thread).
-void* aligned(std::vector<char>& buf, size_t size) {
-  buf.resize(size + 64);
-  auto p = reinterpret_cast<std::uintptr_t>(buf.data());
-  return reinterpret_cast<void*>((p + 63) & ~std::uintptr_t(63));
 }
 
 memory scratch_for(const dnnl::primitive_desc_base& pd, std::vector<char>& buf) {
@@ -181,17 +205,11 @@ ffi::Error ConvFwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Result
   Key k = make_key(x.dimensions(), wd[3], wd[0], wd[1], pt, pb, pl, pr);
   return guarded([&] {
     auto p = cached<Fwd>(k);
-    Geometry g(k);
     thread_local std::vector<char> sbuf, wbuf;
     dnnl::stream s(engine());
     memory src(p->pd.src_desc(), engine(), x.typed_data());
     memory dst(p->pd.dst_desc(), engine(), y->typed_data());
-    memory wu(memory::desc(g.wei, dt::f32, tag::hwio), engine(), w.typed_data());
-    memory wei = wu;
-    if (p->reorder) {
-      wei = memory(p->pd.weights_desc(), engine(), aligned(wbuf, p->pd.weights_desc().get_size()));
-      p->wei_reorder.execute(s, wu, wei);
-    }
+    memory wei = p->wei.input(s, w.typed_data(), wbuf);
     p->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_DST, dst},
                         {DNNL_ARG_SCRATCHPAD, scratch_for(p->pd, sbuf)}});
     s.wait();
@@ -208,17 +226,11 @@ ffi::Error ConvBwdData(ffi::Buffer<ffi::F32> g_, ffi::Buffer<ffi::F32> w,
   Key k = make_key(dx->dimensions(), wd[3], wd[0], wd[1], pt, pb, pl, pr);
   return guarded([&] {
     auto p = cached<BwdData>(k);
-    Geometry g(k);
     thread_local std::vector<char> sbuf, wbuf;
     dnnl::stream s(engine());
     memory ddst(p->pd.diff_dst_desc(), engine(), g_.typed_data());
     memory dsrc(p->pd.diff_src_desc(), engine(), dx->typed_data());
-    memory wu(memory::desc(g.wei, dt::f32, tag::hwio), engine(), w.typed_data());
-    memory wei = wu;
-    if (p->reorder) {
-      wei = memory(p->pd.weights_desc(), engine(), aligned(wbuf, p->pd.weights_desc().get_size()));
-      p->wei_reorder.execute(s, wu, wei);
-    }
+    memory wei = p->wei.input(s, w.typed_data(), wbuf);
     p->prim.execute(s, {{DNNL_ARG_DIFF_DST, ddst}, {DNNL_ARG_WEIGHTS, wei},
                         {DNNL_ARG_DIFF_SRC, dsrc}, {DNNL_ARG_SCRATCHPAD, scratch_for(p->pd, sbuf)}});
     s.wait();
@@ -235,20 +247,14 @@ ffi::Error ConvBwdWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g_,
   Key k = make_key(x.dimensions(), wd[3], wd[0], wd[1], pt, pb, pl, pr);
   return guarded([&] {
     auto p = cached<BwdWeights>(k);
-    Geometry g(k);
     thread_local std::vector<char> sbuf, wbuf;
     dnnl::stream s(engine());
     memory src(p->pd.src_desc(), engine(), x.typed_data());
     memory ddst(p->pd.diff_dst_desc(), engine(), g_.typed_data());
-    memory wu(memory::desc(g.wei, dt::f32, tag::hwio), engine(), dw->typed_data());
-    memory dwei = wu;
-    if (p->reorder) {
-      auto d = p->pd.diff_weights_desc();
-      dwei = memory(d, engine(), aligned(wbuf, d.get_size()));
-    }
+    memory dwei = p->wei.output(dw->typed_data(), wbuf);
     p->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, ddst},
                         {DNNL_ARG_DIFF_WEIGHTS, dwei}, {DNNL_ARG_SCRATCHPAD, scratch_for(p->pd, sbuf)}});
-    if (p->reorder) p->wei_reorder.execute(s, dwei, wu);
+    p->wei.finish(s, dwei, dw->typed_data());
     s.wait();
   });
 }

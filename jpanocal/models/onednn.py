@@ -55,7 +55,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -158,7 +158,7 @@ def _dnnl_version(lib: Path) -> str:
     return f"{v.major}.{v.minor}.{v.patch}"
 
 
-def _build(inc: Path, lib: Path) -> Path:
+def _build(inc: Path, lib: Path, dnnl_version: str) -> Path:
     cxx = _compiler()
     flags = ["-O2", "-std=c++17", "-shared", "-fPIC"]
     cmd_tail = [f"-I{jax.ffi.include_dir()}", f"-I{inc}", str(lib), f"-Wl,-rpath,{lib.parent}"]
@@ -169,7 +169,7 @@ def _build(inc: Path, lib: Path) -> Path:
         SOURCE.read_bytes(),
         " ".join([cxx, *flags, *cmd_tail]).encode(),
         jaxlib.__version__.encode(),
-        _dnnl_version(lib).encode(),
+        dnnl_version.encode(),
     ):
         key.update(part)
     out_dir = _cache_dir() / "onednn"
@@ -195,11 +195,19 @@ def _build(inc: Path, lib: Path) -> Path:
     return out
 
 
+class _Loaded(NamedTuple):
+    ext: ctypes.CDLL
+    version: str  # "oneDNN 3.2.0"
+    lib: Path  # libdnnl
+    so: Path  # the built extension
+
+
 @functools.cache
-def _library() -> tuple[ctypes.CDLL, str, str]:
+def _library() -> _Loaded:
     """Build (once per source/version), load and register the extension; cached per process."""
     inc, lib = _find_onednn()
-    so = _build(inc, lib)
+    dnnl_version = _dnnl_version(lib)
+    so = _build(inc, lib, dnnl_version)
     try:
         with passive_wait():  # in case libdnnl/libgomp were not loaded yet (_dnnl_version)
             ext = ctypes.CDLL(str(so))
@@ -211,7 +219,7 @@ def _library() -> tuple[ctypes.CDLL, str, str]:
         jax.ffi.register_ffi_target(
             target, jax.ffi.pycapsule(getattr(ext, _SYMBOLS[op])), platform="cpu"
         )
-    return ext, f"oneDNN {_dnnl_version(lib)} ({lib})", str(so)
+    return _Loaded(ext, f"oneDNN {dnnl_version}", lib, so)
 
 
 def available() -> bool:
@@ -226,10 +234,10 @@ def available() -> bool:
 def status() -> str:
     """One line: the oneDNN library and extension in use, or why they are unavailable."""
     try:
-        _, desc, so = _library()
+        loaded = _library()
     except OneDNNUnavailable as err:
         return f"unavailable: {err}"
-    return f"{desc}, extension {so}"
+    return f"{loaded.version} ({loaded.lib}), extension {loaded.so}"
 
 
 def version() -> str | None:
@@ -238,12 +246,12 @@ def version() -> str | None:
     reports the oneDNN that ran (``summary.json``, benchmarks)."""
     if _library.cache_info().currsize == 0:
         return None
-    return _library()[1].split(" (")[0]
+    return _library().version
 
 
 def set_serial(on: bool) -> None:
     """Serialise oneDNN executions across XLA threads (default True; see module docstring)."""
-    _library()[0].JpanocalSetSerial(ctypes.c_int(int(bool(on))))
+    _library().ext.JpanocalSetSerial(ctypes.c_int(int(bool(on))))
 
 
 def _check_cpu() -> None:
@@ -330,7 +338,7 @@ def conv2d(
 
 
 def _pool_workspace_bytes(shape: tuple[int, ...]) -> int:
-    n = int(_library()[0].JpanocalPoolWorkspaceBytes(*(int(d) for d in shape)))
+    n = int(_library().ext.JpanocalPoolWorkspaceBytes(*(int(d) for d in shape)))
     if n < 0:
         raise ValueError(f"oneDNN has no max-pool for input shape {shape}")
     return n
