@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 
+import beartype  # noqa: F401  (the hook's typechecker, named as a string below)
 import jaxtyping
 
 MODULES = [
