@@ -280,6 +280,14 @@ def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> 
     return path
 
 
+def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
+    """Labelled panoramas of a synthetic domain for the UDA baselines (t2net, crdoco,
+    feature-consistency): two rooms, four cameras each."""
+    from jpanocal.data import synthetic as syn
+
+    return syn.make_panoramas(domain, n_rooms=2, cameras_per_room=4, h=h, w=w, seed=seed + 7919)
+
+
 # ----------------------------------------------------------------------------
 # Jobs
 # ----------------------------------------------------------------------------
@@ -352,6 +360,8 @@ def run_calibrate(
     key = jax.random.key(seed)
     run = C.calibrate_online if mode == "online" else C.calibrate_offline
     kwargs = {} if mode == "online" else {"split_seed": seed}
+    if C.get_method(method).source:
+        kwargs["source"] = source_panoramas(config.source_domain, h, w, seed=seed)
     res = run(
         model, variables, pans, config, key=key, progress=progress, stop_after=steps, **kwargs
     )

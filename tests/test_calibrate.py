@@ -158,7 +158,7 @@ def terms(net, room, source):
     model, variables = net
     state = C.init_state(variables, CFG)
     batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
-    fn = jax.jit(lambda p, s, b, k: C._batch_terms(model, CFG, p, s, b, k))
+    fn = jax.jit(lambda p, s, b, k: C.batch_terms(model, CFG, p, s, b, k)[0])
     return fn(state.params, state, batch, jax.random.key(3))
 
 
@@ -180,18 +180,22 @@ def test_vmapped_panorama_loss_equals_python_loop(terms):
     assert np.all(np.asarray(values["chamfer"]) > 0) and np.all(np.asarray(values["normal"]) > 0)
 
 
-def test_masked_rmse_guards_empty_mask(maybe_jit):
+def test_rmse_terms_guard_empty_mask(maybe_jit):
+    # The RMSE terms (gt, t2net, crdoco, feature) share one loss: 0 with a 0 gradient
+    # on an empty mask, a finite gradient at zero error.
+    rmse = lambda a, b, m: C.TERMS["gt"].loss({"a": a, "b": b, "mask": m}, CFG.loss)["gt"]
     a = jnp.ones((4, 8))
-    f = maybe_jit(lambda a: C._masked_rmse(a, jnp.zeros((4, 8)), jnp.zeros((4, 8), bool)))
+    f = maybe_jit(lambda a: rmse(a, jnp.zeros((4, 8)), jnp.zeros((4, 8), bool)))
     assert float(f(a)) == 0.0
     g = jax.grad(f)(a)
     assert np.all(np.asarray(g) == 0)
     # Zero error everywhere: finite (zero) gradient instead of sqrt'(0) = inf.
-    g = jax.grad(lambda a: C._masked_rmse(a, a * 0 + 1.0, jnp.ones((4, 8), bool)))(a)
+    g = jax.grad(lambda a: rmse(a, a * 0 + 1.0, jnp.ones((4, 8), bool)))(a)
     assert np.all(np.isfinite(np.asarray(g)))
-    np.testing.assert_allclose(
-        float(C._masked_rmse(a, jnp.zeros((4, 8)), jnp.ones((4, 8), bool))), 1.0, rtol=1e-6
-    )
+    # rmse of (1 - 0) over half the pixels, the other half's error of 3 masked out.
+    b = jnp.zeros((4, 8)).at[:, 4:].set(-2.0)
+    m = jnp.zeros((4, 8), bool).at[:, :4].set(True)
+    np.testing.assert_allclose(float(rmse(a, b, m)), 1.0, rtol=1e-6)
 
 
 def test_adain_matches_style_statistics(maybe_jit):
@@ -213,7 +217,7 @@ def test_nan_batch_is_skipped(net, room):
     before = _copy(state.params)
     batch = C.make_batch(room, [0, 1], 2)
     batch["image"][1, 3, 5, 0] = np.nan
-    step = C._cached_step(model, CFG)
+    step = C.cached_step(model, CFG)
     state, metrics = step(state, batch, jax.random.key(0))
     assert not bool(metrics["finite"]) and int(state.skipped) == 1 and int(state.step) == 1
     for k, v in _flat(before).items():
@@ -225,12 +229,12 @@ def test_nan_batch_is_skipped(net, room):
 
 def test_collapse_warning_rule():
     h = lambda *cov: [{"step": i, "coverage": c} for i, c in enumerate(cov)]
-    assert C._collapse_warning([]) is None and C._collapse_warning(h(0.9)) is None
-    assert C._collapse_warning(h(1.0, 0.9, 0.51)) is None  # above half the first step's
-    msg = C._collapse_warning(h(1.0, 0.9, 0.4))
+    assert C.collapse_warning([]) is None and C.collapse_warning(h(0.9)) is None
+    assert C.collapse_warning(h(1.0, 0.9, 0.51)) is None  # above half the first step's
+    msg = C.collapse_warning(h(1.0, 0.9, 0.4))
     assert msg.startswith("step 2:") and "40%" in msg and "100%" in msg
-    assert C._collapse_warning(h(0.0, 0.0)) is None  # nothing valid to begin with
-    assert C._collapse_warning([{"step": 0, "loss": 1.0}] * 3) is None  # no coverage metric
+    assert C.collapse_warning(h(0.0, 0.0)) is None  # nothing valid to begin with
+    assert C.collapse_warning([{"step": 0, "loss": 1.0}] * 3) is None  # no coverage metric
 
 
 def test_collapse_is_warned_once(mini, room, caplog):
@@ -288,7 +292,7 @@ def test_skip_bad_filters_and_reports(room, caplog):
 def _fixed_loss(model, variables, batch):
     # The step reports the loss at the parameters it starts from: evaluate with it,
     # averaged over 6 fixed keys (each draws the Chamfer/normal poses, a noisy loss).
-    step = C._cached_step(model, CFG)
+    step = C.cached_step(model, CFG)
     losses = [
         float(step(C.init_state(variables, CFG), batch, jax.random.key(100 + k))[1]["loss"])
         for k in range(6)
@@ -356,7 +360,7 @@ def test_shared_pose_shares_one_view_and_matches_the_separate_losses(mini):
     cfg = C.CalibConfig(method="ours", loss=C.LossConfig(shared_pose=True))
     state = C.init_state(variables, cfg)
     batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
-    t = C._batch_terms(model, cfg, state.params, state, batch, jax.random.key(3))
+    t, _ = C.batch_terms(model, cfg, state.params, state, batch, jax.random.key(3))
     assert "chamfer+normal" in t and "chamfer" not in t and "normal" not in t
     one = jax.jit(lambda t_: C.panorama_loss(t_, cfg.loss))
     total, shared = jax.vmap(one)(t)  # under vmap and jit, as the step runs it

@@ -1,0 +1,116 @@
+"""Test-time calibration: configs, the method registry, the jitted optax step, the loops.
+
+One concern per module, in dependency order:
+
+* :mod:`~jpanocal.calibrate.config`: the frozen config tree, every default stated once;
+* :mod:`~jpanocal.calibrate.network`: inference-mode network calls;
+* :mod:`~jpanocal.calibrate.methods`: the loss terms (``TERMS``) and the methods built
+  from them (``METHODS``), the only name → behaviour maps; the paper's Eq. 1 is there;
+* :mod:`~jpanocal.calibrate.step`: the state, the optimizer and the jitted step factory;
+* :mod:`~jpanocal.calibrate.evaluate`: sharded prediction, per-image metrics, summaries;
+* :mod:`~jpanocal.calibrate.checkpoints`: saving and resuming a run;
+* :mod:`~jpanocal.calibrate.loops`: batches, splits, schedules, online and offline runs.
+
+Every public name is importable from ``jpanocal.calibrate`` itself.
+"""
+
+from jpanocal.calibrate.checkpoints import latest_checkpoint, restore_state, save_state
+from jpanocal.calibrate.config import (
+    CODE_THRESHOLDS,
+    LR_PRESETS,
+    MEAN_THRESHOLDS,
+    SIGMA,
+    SOURCE_THRESHOLDS_KEY,
+    WEIGHT_PRESETS,
+    AugConfig,
+    CalibConfig,
+    LossConfig,
+    OptimConfig,
+    resolve_stretch_thresholds,
+)
+from jpanocal.calibrate.evaluate import evaluate, image_metrics, predict_sharded, summarize
+from jpanocal.calibrate.loops import (
+    CalibResult,
+    calibrate_offline,
+    calibrate_online,
+    filter_panoramas,
+    make_batch,
+    offline_schedule,
+    split_rooms,
+)
+from jpanocal.calibrate.methods import (
+    METHODS,
+    TERMS,
+    Context,
+    Method,
+    Term,
+    adain,
+    get_method,
+    panorama_loss,
+    term_names,
+)
+from jpanocal.calibrate.network import make_predict
+from jpanocal.calibrate.step import (
+    COLLAPSE_RATIO,
+    CalibState,
+    batch_loss,
+    batch_terms,
+    cached_step,
+    collapse_warning,
+    init_state,
+    make_optimizer,
+    make_step,
+    resync_reference,
+    state_variables,
+    trainable_labels,
+)
+
+__all__ = [
+    "AugConfig",
+    "CODE_THRESHOLDS",
+    "COLLAPSE_RATIO",
+    "CalibConfig",
+    "CalibResult",
+    "CalibState",
+    "Context",
+    "LR_PRESETS",
+    "LossConfig",
+    "MEAN_THRESHOLDS",
+    "METHODS",
+    "Method",
+    "OptimConfig",
+    "SIGMA",
+    "SOURCE_THRESHOLDS_KEY",
+    "TERMS",
+    "Term",
+    "WEIGHT_PRESETS",
+    "adain",
+    "batch_loss",
+    "batch_terms",
+    "cached_step",
+    "calibrate_offline",
+    "calibrate_online",
+    "collapse_warning",
+    "evaluate",
+    "filter_panoramas",
+    "get_method",
+    "image_metrics",
+    "init_state",
+    "latest_checkpoint",
+    "make_batch",
+    "make_optimizer",
+    "make_predict",
+    "make_step",
+    "offline_schedule",
+    "panorama_loss",
+    "predict_sharded",
+    "resolve_stretch_thresholds",
+    "restore_state",
+    "resync_reference",
+    "save_state",
+    "split_rooms",
+    "state_variables",
+    "summarize",
+    "term_names",
+    "trainable_labels",
+]

@@ -1,0 +1,178 @@
+"""Calibration configs: one frozen dataclass per concern, every default stated once.
+
+:class:`CalibConfig` holds a :class:`LossConfig` (weights and the geometry of each
+term), an :class:`OptimConfig` (Adam with coupled L2 decay), an :class:`AugConfig`
+(random poses and the offline augmentation A(I, D̂)) and the run-level choices
+(method, offline split). The stretch trigger's default thresholds are
+:data:`CODE_THRESHOLDS`, from ``jpanocal.augment.LOG_THRESHOLDS`` (stated once there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jpanocal.augment import LOG_THRESHOLDS
+
+__all__ = [
+    "AugConfig",
+    "CODE_THRESHOLDS",
+    "CalibConfig",
+    "LR_PRESETS",
+    "LossConfig",
+    "MEAN_THRESHOLDS",
+    "OptimConfig",
+    "SIGMA",
+    "SOURCE_THRESHOLDS_KEY",
+    "WEIGHT_PRESETS",
+    "resolve_stretch_thresholds",
+]
+
+#: The original's trigger thresholds on ``mean(ln D̂)`` (e^0.1 ≈ 1.1 m, e^0.9 ≈ 2.5 m),
+#: tuned to a Matterport-trained network's depth range.
+CODE_THRESHOLDS: tuple[float, float] = LOG_THRESHOLDS
+#: The paper's trigger on ``mean(D̂)`` (m), for ``trigger="mean"``.
+MEAN_THRESHOLDS: tuple[float, float] = (1.0, 2.5)
+#: σ of the stretch loss (k = σ, σ² or their inverses) and of the augmentation's k range.
+SIGMA = 0.8
+
+WEIGHT_PRESETS = {
+    # The original adds 2·mean/B for Chamfer and normal and mean/B for stretch.
+    "code": {"stretch": 1.0, "chamfer": 2.0, "normal": 2.0},
+    "paper": {"stretch": 1.0, "chamfer": 1.0, "normal": 1.0},
+}
+LR_PRESETS = {"code": 1e-5, "paper": 1e-4}
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and the geometry of each term.
+
+    ``weights``: ``"code"`` (1, 2, 2 for stretch, Chamfer, normal: the original's
+    effective weights, the parity default) or ``"paper"`` (1, 1, 1). Baseline losses
+    have weight 1.
+    """
+
+    weights: str = "code"
+    gate: float = 0.5  # m², squared-distance gate of Chamfer and normal losses
+    normal_k: int = 15
+    knn_method: str = "auto"
+    # False (parity): Chamfer and normal terms each draw their own pose and warped
+    # view, as the original does. True: they share one, which saves a network pass
+    # on the warped view and one of the three neighbour searches per panorama.
+    shared_pose: bool = False
+    stretch_trigger: str = "log"
+    stretch_thresholds: tuple[float, float] = CODE_THRESHOLDS
+    stretch_sigma: float = SIGMA
+    stretch_delta: tuple[float, float] = MEAN_THRESHOLDS  # m, for stretch_trigger="mean"
+    mask_patches: tuple[int, int] = (4, 8)  # N_h × N_w patches of the mask baseline
+    mask_drop: float = 0.1
+    pseudo_rotations: int = 4  # K of the pseudo-label baseline
+
+    def weight(self, term: str) -> float:
+        if self.weights not in WEIGHT_PRESETS:
+            raise ValueError(f"expected weights in {sorted(WEIGHT_PRESETS)}, got {self.weights!r}")
+        return WEIGHT_PRESETS[self.weights].get(term, 1.0)
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam with coupled L2 weight decay, as torch ``Adam(weight_decay=…)``.
+
+    ``lr=None`` takes the preset: ``"code"`` 1e-5 (the original) or ``"paper"`` 1e-4.
+    """
+
+    lr_preset: str = "code"
+    lr: float | None = None
+    weight_decay: float = 1e-4
+    batch_size: int = 4
+    epochs: int = 1
+
+    @property
+    def learning_rate(self) -> float:
+        if self.lr is not None:
+            return float(self.lr)
+        if self.lr_preset not in LR_PRESETS:
+            raise ValueError(f"expected lr_preset in {sorted(LR_PRESETS)}, got {self.lr_preset!r}")
+        return LR_PRESETS[self.lr_preset]
+
+
+@dataclass(frozen=True)
+class AugConfig:
+    """Random poses of the Chamfer/normal terms and the offline augmentation A(I, D̂).
+
+    ``n_aug``: augmented copies per training panorama (offline; the supplement uses
+    20 for the 5% split and 10 for the 10% split). ``direction``: ``"code"`` (a large
+    scene is stretched larger still, the original's parity default) or ``"paper"``.
+    """
+
+    n_aug: int = 10
+    max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    yaw_range: tuple[float, float] = (0.0, 2 * math.pi)
+    sigma: float = SIGMA
+    delta: tuple[float, float] = MEAN_THRESHOLDS  # m, for trigger="mean"
+    trigger: str = "log"
+    thresholds: tuple[float, float] = CODE_THRESHOLDS
+    direction: str = "code"
+    warp_mode: str = "soft"
+
+
+#: Key of a model's ``meta.json`` holding its own source-domain thresholds.
+SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
+
+
+def resolve_stretch_thresholds(spec, meta: dict | None = None) -> tuple[float, float]:
+    """The stretch trigger's ``(low, high)`` thresholds on ``mean(ln D̂)`` from ``spec``.
+
+    * ``"code"``: the original's (0.1, 0.9);
+    * ``"source"``: the thresholds recorded in the model's ``meta`` under
+      :data:`SOURCE_THRESHOLDS_KEY`: the 5th and 95th percentiles of ``mean(ln D̂)``
+      of the model's own predictions on held-out *source* panoramas
+      (``experiments/stretch_trigger.py --write-meta``). A scene is then "large" or
+      "small" relative to what this network saw in training, not to Matterport rooms;
+    * ``"LO,HI"`` or a pair of numbers: explicit thresholds, ``LO < HI``.
+    """
+    if isinstance(spec, str):
+        if spec == "code":
+            return CODE_THRESHOLDS
+        if spec == "source":
+            got = (meta or {}).get(SOURCE_THRESHOLDS_KEY)
+            if got is None:
+                raise ValueError(
+                    "stretch thresholds 'source' need the model's meta key "
+                    f"{SOURCE_THRESHOLDS_KEY!r} (experiments/stretch_trigger.py --write-meta); "
+                    "this checkpoint has none"
+                )
+            spec = got
+        else:
+            try:
+                spec = [float(x) for x in spec.split(",")]
+            except ValueError:
+                spec = None
+            if spec is None or len(spec) != 2:
+                raise ValueError(
+                    "expected stretch thresholds 'code', 'source' or 'LO,HI' (two numbers)"
+                ) from None
+    lo, hi = (float(x) for x in spec)
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise ValueError(f"expected stretch thresholds LO < HI (finite), got ({lo}, {hi})")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class CalibConfig:
+    """Everything a calibration run needs; ``method`` names an entry of :data:`METHODS`."""
+
+    method: str = "ours"
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    aug: AugConfig = field(default_factory=AugConfig)
+    split: float = 0.1  # offline: fraction of each room used for training
+    skip_bad: bool = False
+    source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
+
+    def replace(self, **kwargs) -> CalibConfig:
+        return dataclasses.replace(self, **kwargs)

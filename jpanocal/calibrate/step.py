@@ -1,0 +1,313 @@
+"""The calibration state, the optimizer and the jitted step factory.
+
+One step (:func:`make_step`) runs the network on the whole batch (original and
+augmented views alike), builds each term's inputs (``methods.TERMS``), evaluates the
+per-panorama loss under ``jax.vmap``, averages it over the valid panoramas of the batch
+and applies one optax update. A step whose loss or gradients are non-finite is not
+applied and is counted in ``CalibState.skipped``.
+
+BatchNorm stays in inference mode (running statistics frozen, scale and bias trained),
+as in the original; only the ``bn-stats`` method runs it in train mode.
+
+:func:`make_step` is the library's jitted step factory (DESIGN.md §3 allows it): it
+returns ``jax.jit(step, donate_argnums=0)``, compiled once per shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax.core import unfreeze
+
+from jpanocal import augment
+from jpanocal.calibrate.config import CalibConfig
+from jpanocal.calibrate.methods import (
+    SYNTH_STREAM,
+    TERMS,
+    Context,
+    get_method,
+    panorama_loss,
+    term_names,
+)
+from jpanocal.calibrate.network import apply
+
+__all__ = [
+    "COLLAPSE_RATIO",
+    "CalibState",
+    "batch_loss",
+    "batch_terms",
+    "cached_step",
+    "collapse_warning",
+    "init_state",
+    "make_optimizer",
+    "make_step",
+    "resync_reference",
+    "state_variables",
+    "trainable_labels",
+]
+
+
+def _is_norm_affine(module: Any) -> bool:
+    # A normalisation layer's parameters are exactly {scale, bias}; a conv has a kernel.
+    return isinstance(module, dict) and set(module) == {"scale", "bias"}
+
+
+def trainable_labels(params: Any, trains: str) -> Any:
+    """A pytree of ``"train"``/``"freeze"`` labels with the structure of ``params``."""
+    if trains not in ("all", "bn-affine", "bn-stats"):
+        raise ValueError(f"expected trains in ('all', 'bn-affine', 'bn-stats'), got {trains!r}")
+
+    def label(tree, inside_bn=False):
+        if isinstance(tree, dict):
+            bn = inside_bn or _is_norm_affine(tree)
+            return {k: label(v, bn) for k, v in tree.items()}
+        if trains == "all" or (trains == "bn-affine" and inside_bn):
+            return "train"
+        return "freeze"
+
+    return label(params)
+
+
+def make_optimizer(config: CalibConfig) -> optax.GradientTransformation:
+    """Adam with coupled L2 decay (torch ``Adam(weight_decay=wd)``), masked to the trainables."""
+    method = get_method(config.method)
+    o = config.optim
+    base = optax.chain(optax.add_decayed_weights(o.weight_decay), optax.adam(o.learning_rate))
+    return optax.multi_transform(
+        {"train": base, "freeze": optax.set_to_zero()},
+        lambda params: trainable_labels(_as_dict(params), method.trains),
+    )
+
+
+def _as_dict(tree):
+    # flax may hand FrozenDicts around; the label function wants plain dicts.
+    return unfreeze(tree)
+
+
+# ----------------------------------------------------------------------------
+# State
+# ----------------------------------------------------------------------------
+
+
+def _copy(tree):
+    # Separate buffers: the step donates the state, so no two leaves may alias.
+    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
+
+
+class CalibState(NamedTuple):
+    """Everything a step changes; a pytree of arrays so the step can donate it.
+
+    ``ref_params``/``ref_batch_stats`` are the frozen reference network of the stretch
+    loss (re-synced per epoch). ``step`` counts steps attempted, ``skipped`` those not
+    applied because the loss or a gradient was non-finite.
+    """
+
+    params: Any
+    batch_stats: Any
+    ref_params: Any
+    ref_batch_stats: Any
+    opt_state: Any
+    step: jax.Array
+    skipped: jax.Array
+
+
+def init_state(variables: dict, config: CalibConfig) -> CalibState:
+    variables = _as_dict(variables)
+    params = variables["params"]
+    bs = variables.get("batch_stats", {})
+    params = _copy(params)
+    return CalibState(
+        params=params,
+        batch_stats=_copy(bs),
+        ref_params=_copy(params),  # separate buffers: the step donates the state
+        ref_batch_stats=_copy(bs),
+        opt_state=make_optimizer(config).init(params),
+        step=jnp.zeros((), jnp.int32),
+        skipped=jnp.zeros((), jnp.int32),
+    )
+
+
+def state_variables(state: CalibState) -> dict:
+    """The flax variables ``{"params", "batch_stats"}`` of the calibrated network."""
+    return {"params": state.params, "batch_stats": state.batch_stats}
+
+
+def resync_reference(state: CalibState) -> CalibState:
+    """Copy the current network into the frozen reference (once per epoch, as the original)."""
+    return state._replace(ref_params=_copy(state.params), ref_batch_stats=_copy(state.batch_stats))
+
+
+# ----------------------------------------------------------------------------
+# The step
+# ----------------------------------------------------------------------------
+
+
+def batch_terms(model, config: CalibConfig, params, state: CalibState, batch, key) -> dict:
+    """Run the network on the batch and build every term's inputs ``{name: {…(B, …)}}``."""
+    method = get_method(config.method)
+    ac = config.aug
+    images = batch["image"]
+    b = images.shape[0]
+    sample_keys = jax.random.split(key, b)
+    sg = jax.lax.stop_gradient
+
+    if "aug" in batch:
+        # Offline augmentation A(I, D̂), online with the current network (no gradient).
+        # Under lax.cond a batch without augmented views (online mode, ours-no-aug)
+        # skips the extra forward pass at run time while sharing the compiled step.
+        def synthesize(images):
+            d0 = sg(apply(model, params, state.batch_stats, images))
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, SYNTH_STREAM))(sample_keys)
+            synth = jax.vmap(
+                lambda k, im, d: augment.synthesize(
+                    k,
+                    im,
+                    d,
+                    sigma=ac.sigma,
+                    delta=ac.delta,
+                    trigger=ac.trigger,
+                    thresholds=ac.thresholds,
+                    direction=ac.direction,
+                    mode=ac.warp_mode,
+                    max_translation=ac.max_translation,
+                    yaw_range=ac.yaw_range,
+                )
+            )(keys, images, d0)
+            return sg(jnp.where(batch["aug"][:, None, None, None], synth, images))
+
+        images = jax.lax.cond(jnp.any(batch["aug"]), synthesize, lambda x: x, images)
+
+    ctx = Context(
+        model, config, params, state, batch, sample_keys, images, features=method.features
+    )
+    terms = {name: TERMS[name].inputs(ctx) for name in term_names(method, config.loss)}
+    return terms, ctx.pred
+
+
+def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key):
+    """Mean over the valid panoramas of :func:`panorama_loss`, vmapped over the batch."""
+    terms, pred = batch_terms(model, config, params, state, batch, key)
+    per, values = jax.vmap(lambda t: panorama_loss(t, config.loss))(terms)
+    valid = batch["valid"].astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(valid), 1.0)
+    # where, not multiply: a padded panorama must not leak a NaN into the mean.
+    mean = lambda x: jnp.sum(jnp.where(batch["valid"], x, 0.0)) / n
+    aux = {name: mean(v) for name, v in values.items()}
+    # Diagnostic, no gradient: the fraction of pixels with a valid (> 0, finite)
+    # prediction. The geometric losses vanish on an empty mask, so a network that
+    # learns to predict 0 lowers its loss to 0 (see collapse_warning).
+    cov = jnp.mean((jnp.isfinite(pred) & (pred > 0)).astype(jnp.float32), axis=(1, 2))
+    aux["coverage"] = jax.lax.stop_gradient(mean(cov))
+    aux["per_panorama"] = per
+    return mean(per), aux
+
+
+# A step whose coverage (batch_loss) falls below this fraction of the first step's
+# triggers the collapse warning.
+COLLAPSE_RATIO = 0.5
+
+
+def collapse_warning(history: list[dict], ratio: float = COLLAPSE_RATIO) -> str | None:
+    """A warning if the latest step's ``coverage`` fell below ``ratio`` × the first's.
+
+    The geometric losses are means over valid points, and zero on an empty mask: a
+    network driven to predict 0 depth (too high a learning rate, for example) reports
+    a falling loss while it collapses. Returns None when there is nothing to report.
+    Reads only the first and the latest entry, so calling it every step stays O(1).
+    """
+    if len(history) < 2:
+        return None
+    first, last = history[0].get("coverage"), history[-1].get("coverage")
+    if first is None or last is None or not first > 0 or last >= ratio * first:
+        return None
+    return (
+        f"step {history[-1].get('step', len(history) - 1)}: the network predicts valid "
+        f"(> 0) depth on {last:.0%} of the pixels, {first:.0%} at the first step; "
+        "calibration may be collapsing towards zero depth, where its losses vanish "
+        "(try a lower learning rate)"
+    )
+
+
+def make_step(model, config: CalibConfig) -> Callable:
+    """The jitted ``step(state, batch, key) -> (state, metrics)``; it donates ``state``.
+
+    ``batch`` is a dict of arrays with a leading batch axis ``B``: ``image (B, h, w, 3)``,
+    ``valid (B,)`` bool (False for padding), optionally ``depth (B, h, w)`` ground truth
+    (``gt`` method), ``aug (B,)`` bool (offline augmented views, synthesised inside the
+    step with the current network) and ``src_image``/``src_depth`` (UDA baselines).
+    ``metrics`` holds ``loss``, each term, ``finite``, the running ``skipped`` count and
+    ``coverage`` (the fraction of pixels with a valid prediction, for methods that
+    predict on the batch; see :func:`collapse_warning`).
+    """
+    method = get_method(config.method)
+    tx = make_optimizer(config)
+
+    def step(state: CalibState, batch, key):
+        if method.trains == "bn-stats":
+            # Schneider et al.: re-estimate the running statistics in train mode; no loss.
+            variables = {"params": state.params, "batch_stats": state.batch_stats}
+            valid = batch["valid"]
+            _, upd = model.apply(variables, batch["image"], train=True, mutable=["batch_stats"])
+            new_bs = upd["batch_stats"]
+            finite = jnp.all(
+                jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(new_bs)])
+            )
+            finite = finite & jnp.any(valid)
+            bs = jax.tree_util.tree_map(
+                lambda n, o: jnp.where(finite, n, o), new_bs, state.batch_stats
+            )
+            new = state._replace(
+                batch_stats=bs,
+                step=state.step + 1,
+                skipped=state.skipped + (~finite).astype(jnp.int32),
+            )
+            return new, {
+                "loss": jnp.zeros((), jnp.float32),
+                "finite": finite,
+                "skipped": new.skipped,
+            }
+
+        def loss_fn(params):
+            return batch_loss(model, config, params, state, batch, key)
+
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        finite = jnp.isfinite(loss) & jnp.all(
+            jnp.asarray([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
+        )
+        keep = lambda n, o: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), n, o)
+        new = state._replace(
+            params=keep(params, state.params),
+            opt_state=keep(opt_state, state.opt_state),
+            step=state.step + 1,
+            skipped=state.skipped + (~finite).astype(jnp.int32),
+        )
+        metrics = {k: v for k, v in aux.items() if k != "per_panorama"}
+        metrics.update(loss=loss, finite=finite, skipped=new.skipped)
+        return new, metrics
+
+    return jax.jit(step, donate_argnums=0)
+
+
+def cached_step(model, config: CalibConfig) -> Callable:
+    """The compiled :func:`make_step` of ``(model, config)``, shared across runs."""
+    # Fields that never enter the step (the split, n_aug, skip_bad) are normalised away
+    # so that, e.g., the 5% and 10% offline runs and the online run share one compile.
+    step_config = config.replace(
+        split=0.1, skip_bad=False, aug=dataclasses.replace(config.aug, n_aug=0)
+    )
+    return _step_for(model, step_config)
+
+
+@functools.lru_cache(maxsize=32)
+def _step_for(model, config: CalibConfig) -> Callable:
+    # Models and configs are hashable (frozen dataclasses), so repeated runs with the
+    # same pair reuse one compiled step instead of tracing a fresh closure each time.
+    return make_step(model, config)
