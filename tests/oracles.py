@@ -6,6 +6,8 @@ from scratch, so a bug in ``jpanocal.equirect`` cannot hide in its own reference
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -83,48 +85,73 @@ def project(points: np.ndarray, h: int, w: int):
     return row, col, rng
 
 
-def soft_splat(image, depth, R, t, *, wrap=False, max_depth=20.0, thresh=1e-3):
-    """Float64 NumPy forward bilinear splat (the original's ``render``), vectorised with
-    ``np.add.at``. Returns ``(image (h, w, C), range (h, w), mask (h, w))``.
+def _splat_column(azimuth: float, w: int, wrap: bool) -> float:
+    """Continuous column of an azimuth (pixel centres at integers).
 
-    Each valid source (depth > 0) at ``p = depth · ray`` lands at ``p @ Rᵀ + t`` and
-    splats to floor/floor+1 of its (row, col); a corner keeps bilinear weight ≥ thresh,
-    times ``exp(−2 d / max_depth)``. Without ``wrap``, columns live in [−0.5, w − 0.5)
-    and corners outside the image are dropped. Holes (total ≤ thresh) are 0 / False.
+    ``atan2`` returns azimuths in (−π, π], and ``a = π − 2π(c + 0.5)/w`` maps that
+    interval onto columns [−0.5, w − 0.5) without any wrapping: the half column
+    left of column 0 (a just below π) comes out in [−0.5, 0), not near w. That is
+    the original's column range (no wrap at the seam). With ``wrap`` the column is
+    reduced mod w into [0, w), the convention of DESIGN.md §3.
+    """
+    col = (math.pi - azimuth) * w / (2.0 * math.pi) - 0.5
+    return col % w if wrap else col
+
+
+def soft_splat(image, depth, R, t, *, wrap=False, max_depth=20.0, thresh=1e-3):
+    """Float64 forward bilinear splat (the original's ``render``), one source at a time.
+
+    Written from DESIGN.md §4, not from ``jpanocal.warp``: a plain Python loop over
+    the source pixels. A source pixel is valid when its depth is finite and > 0. Its
+    point ``p = depth · ray`` (frame of :func:`rays`) lands at ``q = R p + t`` (that
+    is ``p @ Rᵀ + t``) and is projected to a continuous ``(row, col)``. Each of the
+    four target pixels at floor/floor+1 of ``row`` and ``col`` gets the bilinear
+    weight ``(1 − |row − r|)(1 − |col − c|)``; a corner whose bilinear weight is
+    below ``thresh`` is dropped, the rest are multiplied by ``exp(−2 d / max_depth)``
+    with ``d`` the source depth. Colour, the new-view range ``‖q‖`` and the weight
+    accumulate per target; the output is the weighted average, and targets whose
+    total weight is ≤ ``thresh`` are holes (0, False). Rows never wrap (corners
+    outside [0, h) are dropped). Columns: see :func:`_splat_column`; without
+    ``wrap`` corners outside [0, w) are dropped, with it their column is taken mod w.
+
+    Returns ``(image (h, w, C), range (h, w), mask (h, w))``.
     """
     image = np.asarray(image, np.float64)
     depth = np.asarray(depth, np.float64)
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t, np.float64)
     h, w, c = image.shape
-    valid = np.isfinite(depth) & (depth > 0)
-    d = np.where(valid, depth, 0.0)
-    pts = d[..., None] * rays(h, w)
-    q = pts.reshape(-1, 3) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
-    row, col, rng = project(q, h, w)
-    if not wrap:
-        col = np.where(col >= w - 0.5, col - w, col)
-    r0, c0 = np.floor(row), np.floor(col)
-    fr, fc = row - r0, col - c0
-    dw = np.exp(-2.0 * d.reshape(-1) / max_depth) * valid.reshape(-1)
-    vals = np.concatenate([image.reshape(-1, c), rng[:, None], np.ones((h * w, 1))], axis=1)
-    acc = np.zeros((h, w, c + 2))
-    for dr, dc, wgt in [
-        (0, 0, (1 - fr) * (1 - fc)),
-        (0, 1, (1 - fr) * fc),
-        (1, 0, fr * (1 - fc)),
-        (1, 1, fr * fc),
-    ]:
-        rr = (r0 + dr).astype(int)
-        cc = (c0 + dc).astype(int)
-        ok = (rr >= 0) & (rr < h) & (wgt >= thresh)
-        if wrap:
-            cc = np.mod(cc, w)
-        else:
-            ok &= (cc >= 0) & (cc < w)
-        np.add.at(acc, (rr[ok], cc[ok]), (wgt * dw)[ok, None] * vals[ok])
-    total = acc[..., -1]
+    ray = rays(h, w)
+    colour = np.zeros((h, w, c))
+    rng_sum = np.zeros((h, w))
+    total = np.zeros((h, w))
+    for r in range(h):
+        for cc in range(w):
+            d = float(depth[r, cc])
+            if not (math.isfinite(d) and d > 0):
+                continue
+            x, y, z = R @ (d * ray[r, cc]) + t
+            dist = math.sqrt(x * x + y * y + z * z)
+            row = (math.pi / 2 - math.atan2(z, math.hypot(x, y))) * h / math.pi - 0.5
+            col = _splat_column(math.atan2(y, x), w, wrap)
+            depth_weight = math.exp(-2.0 * d / max_depth)
+            r0, c0 = math.floor(row), math.floor(col)
+            for tr in (r0, r0 + 1):
+                for tc in (c0, c0 + 1):
+                    bil = (1.0 - abs(row - tr)) * (1.0 - abs(col - tc))
+                    if bil < thresh or not 0 <= tr < h:
+                        continue
+                    if not wrap and not 0 <= tc < w:
+                        continue
+                    pix = (tr, tc % w)
+                    wgt = bil * depth_weight
+                    colour[pix] += wgt * image[r, cc]
+                    rng_sum[pix] += wgt * dist
+                    total[pix] += wgt
     mask = total > thresh
-    out = np.where(mask[..., None], acc[..., :-1] / np.where(mask, total, 1.0)[..., None], 0.0)
-    return out[..., :c], out[..., c], mask
+    safe = np.where(mask, total, 1.0)
+    out = np.where(mask[..., None], colour / safe[..., None], 0.0)
+    return out, np.where(mask, rng_sum / safe, 0.0), mask
 
 
 def depth_metrics(pred, gt, mask=None, min_depth=0.1, max_depth=10.0, quirk=False) -> dict:

@@ -43,6 +43,7 @@ def test_stretched_box_is_the_box_stretched(k, maybe_jit):
     pts = np.asarray(eq.backproject(jnp.asarray(out)))[2:-2]
     lo, hi = LO * [k, k, 1], HI * [k, k, 1]
     gap = np.minimum(np.abs(pts - lo), np.abs(pts - hi)).min(axis=-1)
+    # the same resampling error measured as a distance to the walls (observed ~3e-4)
     assert np.median(gap) < 2e-3 * np.median(ref)
 
 
@@ -52,12 +53,17 @@ def test_parity_mode_is_the_original_and_worse_on_the_box():
     img = np.random.default_rng(0).random((h, w, 3))
     for k in (0.64, 1.5625):
         out = stretch.stretch_image(jnp.asarray(img, jnp.float32), k, parity=True)
+        # float32 source rows (values up to 32, ulp 3.8e-6, plus float32 trig) are off
+        # by a few 1e-6 px, and the random image changes by up to 1 per row
+        # (observed 2.4e-6)
         np.testing.assert_allclose(out, oracles.pano_stretch_original(img, k), atol=2e-5)
         dep = stretch.stretch_depth(jnp.asarray(d, jnp.float32), k, parity=True)
         ref = (
             oracles.pano_stretch_original(d, k)
             * oracles.stretch_range_factor_original(h, k)[:, None]
         )
+        # the same row error times the box depth's slope (up to ~10% per row near the
+        # box's edges), plus the float32 factor (observed 4e-7)
         np.testing.assert_allclose(dep, ref, rtol=2e-5)
         # the end-point angles and the row wrap cost accuracy against the analytic box
         err_parity = np.median(np.abs(np.asarray(dep) - box(h, w, k)) / box(h, w, k))
@@ -101,8 +107,12 @@ def test_stretch_then_inverse_returns_input(k, maybe_jit):
 def test_identity_and_columns_untouched():
     h, w = 16, 32
     img = np.random.default_rng(1).random((h, w, 2)).astype(np.float32)
+    # k = 1 reads rows atan2(sin θ, cos θ)·h/π − 0.5, the identity up to float32 trig
+    # rounding (~1e-6 px); the random image changes by up to 1 per row (observed 9e-7)
     np.testing.assert_allclose(stretch.stretch_image(img, 1.0), img, atol=1e-5)
     cols = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :, None], (h, w, 1))
+    # constant down each column: only the rounding of c(1 − f) + c f, values up to 31
+    # (1e-5 absolute is 3e-7 relative; observed exact)
     np.testing.assert_allclose(stretch.stretch_image(cols, 1.7), cols, atol=1e-5)
 
 
@@ -137,7 +147,9 @@ def test_traced_k_inside_jit():
         return stretch.stretch_depth(d, k), k
 
     out, k = f(jax.random.key(3), d)
-    np.testing.assert_allclose(out, stretch.stretch_depth(d, float(k)), rtol=1e-5)
+    # the same k; jit fuses the trig and the lerp differently from the eager
+    # primitives, a few ulp (observed 2.3e-7)
+    np.testing.assert_allclose(out, stretch.stretch_depth(d, float(k)), rtol=2e-6)
 
 
 def test_gradients_finite_at_poles():
@@ -165,6 +177,54 @@ def test_invalid_depth_never_propagates():
     np.testing.assert_array_equal(out[~touched], clean[~touched])
     # an invalid pixel comes out invalid (0), not blended into a half value
     assert (out[:, 3] == 0).any()
+
+
+def renormalised_stretch(depth, k):
+    """Float64 expectation of ``stretch_depth`` (non-parity) from its definition, with
+    SciPy: output row r (colatitude θ' = π(r + 0.5)/h) reads input colatitude
+    θ = atan2(sin θ'/k, cos θ'), i.e. row θ h/π − 0.5, bilinearly with rows clamped
+    (``mode='nearest'``). The valid-masked depth and the mask are resampled alike;
+    where the mask's share ``den`` is > 0.5 the value is the renormalised ``num / den``
+    times ``1 / sqrt(sin²θ'/k² + cos²θ')``, elsewhere 0. Returns ``(value, den)``."""
+    from scipy.ndimage import map_coordinates
+
+    depth = np.asarray(depth, np.float64)
+    h, w = depth.shape
+    ok = np.isfinite(depth) & (depth > 0)
+    th_out = np.pi * (np.arange(h) + 0.5) / h
+    src = np.arctan2(np.sin(th_out) / k, np.cos(th_out)) * h / np.pi - 0.5
+    rr, cc = np.meshgrid(src, np.arange(w, dtype=np.float64), indexing="ij")
+    num = map_coordinates(np.where(ok, depth, 0.0), [rr, cc], order=1, mode="nearest")
+    den = map_coordinates(ok.astype(np.float64), [rr, cc], order=1, mode="nearest")
+    factor = 1.0 / np.sqrt(np.sin(th_out) ** 2 / k**2 + np.cos(th_out) ** 2)
+    valid = den > 0.5
+    return np.where(valid, num / np.where(valid, den, 1.0) * factor[:, None], 0.0), den
+
+
+@pytest.mark.parametrize("k", [0.45, 1.5625])
+def test_invalid_neighbours_are_renormalised_away(k, maybe_jit):
+    """With 20% invalid pixels (0, −1, NaN, Inf) scattered over a smooth field, every
+    output pixel equals the float64 renormalised interpolation over its valid
+    neighbours, and is valid exactly where they carry > 1/2 of the weight.
+
+    Planted-bug check: in ``stretch.stretch_depth``, ``value = num`` instead of
+    ``value = num / jnp.where(ok, den, 1.0)`` (no renormalisation) makes this fail.
+    """
+    h, w = 64, 128
+    rng = np.random.default_rng(5)
+    d = smooth_field(h, w)
+    bad = rng.random((h, w)) < 0.2
+    d[bad] = rng.choice([0.0, -1.0, np.nan, np.inf], size=int(bad.sum()))
+    out = np.asarray(maybe_jit(stretch.stretch_depth)(jnp.asarray(d, jnp.float32), k))
+    ref, den = renormalised_stretch(d, k)
+    # the test exercises renormalisation: many valid outputs have an invalid neighbour
+    assert ((den > 0.5) & (den < 0.99)).sum() > 500
+    # float32 source rows could flip den across 1/2 where it is within a hair of it
+    clear = np.abs(den - 0.5) > 1e-3
+    np.testing.assert_array_equal((out > 0)[clear], (ref > 0)[clear])
+    # a few ulp of the float32 source row times the field's slope, and the float32
+    # factor (observed 3e-7); without renormalisation the error is 1 − den, up to 1/2
+    np.testing.assert_allclose(out[clear], ref[clear], rtol=2e-6)
 
 
 def test_vmap_equals_loop():
