@@ -14,6 +14,7 @@ import pytest
 
 import oracles
 from jpanocal.models import fastconv
+from jpanocal.models.convbase import normalise_padding
 from jpanocal.models.fastconv import FastConv, conv2d, weight_grad
 
 # float32 GEMM vs. float32 XLA convolution: different summation orders over up to 16k
@@ -84,7 +85,7 @@ def test_gradients_equal_default_path(ks, padding, use_bias, maybe_jit):
 @pytest.mark.parametrize("ks,padding", CASES)
 def test_weight_grad_matches_float64_definition(ks, padding, fn):
     x = _data((2, 16, 24, 3), seed=2)
-    pads = fastconv._normalise_padding(padding, ks)
+    pads = normalise_padding(padding, ks)
     ho = 16 + sum(pads[0]) - ks[0] + 1
     wo = 24 + sum(pads[1]) - ks[1] + 1
     g = _data((2, ho, wo, 4), seed=3)
@@ -219,7 +220,7 @@ def test_both_weight_grad_branches_equal_default_path(hw):
 def test_banded_weight_grad_any_band_height(ks, padding, rows):
     """Bands that do not divide the output height (a short last band) and one-band cases."""
     x = _data((2, 17, 24, 3), seed=4)
-    pads = fastconv._normalise_padding(padding, ks)
+    pads = normalise_padding(padding, ks)
     ho = 17 + sum(pads[0]) - ks[0] + 1
     wo = 24 + sum(pads[1]) - ks[1] + 1
     g = _data((2, ho, wo, 4), seed=5)

@@ -46,9 +46,9 @@ def _rel(a, b) -> float:
 
 
 def _pads(padding, ks):
-    from jpanocal.models.fastconv import _normalise_padding
+    from jpanocal.models.convbase import normalise_padding
 
-    return _normalise_padding(padding, ks)
+    return normalise_padding(padding, ks)
 
 
 def _conv_oracle(x, w, pads):

@@ -28,20 +28,16 @@ summation order (``tests/test_fastconv.py`` checks 1e-5 relative, both branches)
 initialisers and the same call convention, so checkpoints and the torch weight bridge are
 unaffected by the choice.
 
-**Status (measured, BENCHMARKS.md "UNet training on CPU", 2-core Xeon, jax 0.10.2).**
-In jax 0.10.2 XLA:CPU already runs every convolution as a YNNPACK fusion (``ynn_fusion``).
-Before the banded weight gradient, a per-op profile of one pano3d B=1 256×512
-forward+backward (``experiments/profile_unet.py``) attributed ~43 % of the thunk time to
-weight-gradient convolutions. With it (``conv="fast"``) they are 16 % (B=1) and 20 % (B=4);
-the largest group is now the forward and input-gradient convolutions (37–39 %), then
-transposes/copies, pad/slice/concatenate and the max-pool backward (9–14 % each). The
-whole Adam step is 1.2–1.26× faster than ``conv="default"`` in the same process, and still
-1.4× (B=1) to 2.0× (B=4) torch channels_last's. ``conv="default"`` remains the default
-(the bundled model and the parity tests use it; the forward pass is identical).
-
-Superseded for speed by ``conv="onednn"`` (``jpanocal.models.onednn``: the convolutions
-as oneDNN custom calls), which reaches torch's step time; ``conv="fast"`` remains the
-pure-XLA option.
+**Status (measured, BENCHMARKS.md "UNet training on CPU" and docs/bench-history.md,
+2-core Xeon, jax 0.10.2).** In the banded-weight-gradient run, ``conv="fast"`` made the
+pano3d Adam step 1.2–1.26× faster than ``conv="default"`` *in the same process*. The
+latest runs do not confirm it at pano3d B = 4: 2.66× torch channels_last for ``fast``
+(12:36 UTC run) against 2.11× for ``default`` (07:39 UTC run, another process), so which
+of the two is faster there is open until both run in one process again. ``conv="onednn"``
+(``jpanocal.models.onednn``) reaches torch's step time (0.96×) and is the fast path on
+x86-64 Linux; ``fast`` stays as the pure-XLA option where oneDNN's wheels do not exist
+(docs/decisions.md). ``conv="default"`` remains the default (the bundled model and the
+parity tests use it; the forward pass is identical).
 
 ``configure_cpu()`` is an explicit opt-in for XLA:CPU flags; nothing is set at import, and
 the default flag list is empty: ``--xla_cpu_use_xnnpack=true`` did not help (whole-network
@@ -56,11 +52,12 @@ from collections.abc import Sequence
 from functools import partial
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
+
+from jpanocal.models.convbase import Conv2D, Pads, normalise_padding
 
 __all__ = [
     "CPU_XLA_FLAGS",
@@ -82,7 +79,6 @@ _DIMS = ("NHWC", "HWIO", "NHWC")
 _CHUNK_ROWS = 4096
 _MAX_CHUNKS = 64
 
-Pads = tuple[tuple[int, int], tuple[int, int]]
 
 #: Output pixels per sample (``ho·wo``) up to which the backward pass uses the flat-shift
 #: GEMM weight gradient (:func:`weight_grad_flat`); above it, XLA's own. Layer timings on the
@@ -173,14 +169,19 @@ def weight_grad_flat(
 
 
 #: Pixels (batch × rows × width) per band of :func:`weight_grad_banded`. Layer sweeps on
-#: the 2-core Xeon (jax 0.10.2, BENCHMARKS.md "Banded weight gradient"): 1–4 k pixels per
+#: the 2-core Xeon (jax 0.10.2, docs/bench-history.md "Banded weight gradient"): 1–4 k pixels per
 #: band were the fastest at every level of the Pano3D UNet; 16 k and more fall back towards
 #: XLA's single huge-kernel convolution.
-BAND_PIXELS = int(os.environ.get("JPANOCAL_BAND_PIXELS", 4096))
+#: ``$JPANOCAL_BAND_PIXELS`` overrides it for experiments, read at trace time.
+BAND_PIXELS = 4096
 
 
-def band_rows(n: int, ho: int, wo: int, band_pixels: int = BAND_PIXELS) -> int:
-    """Output rows per band: the largest power of two ``≤ band_pixels / (n·wo)``, at least 1."""
+def band_rows(n: int, ho: int, wo: int, band_pixels: int | None = None) -> int:
+    """Output rows per band: the largest power of two ``≤ band_pixels / (n·wo)``, at least 1.
+
+    ``band_pixels`` defaults to ``$JPANOCAL_BAND_PIXELS`` or :data:`BAND_PIXELS`."""
+    if band_pixels is None:
+        band_pixels = int(os.environ.get("JPANOCAL_BAND_PIXELS", BAND_PIXELS))
     rows = 1
     while rows * 2 * n * wo <= band_pixels and rows * 2 <= ho:
         rows *= 2
@@ -239,9 +240,10 @@ def _conv2d_bwd(pads, res, g):
     _, vjp_x = jax.vjp(lambda x_: _conv(x_, kernel, pads), x)
     (dx,) = vjp_x(g)
     ho, wo = g.shape[1], g.shape[2]
-    if _WGRAD == "flat" or (_WGRAD == "auto" and ho * wo <= GEMM_MAX_PIXELS):
+    mode = _wgrad_mode()
+    if mode == "flat" or (mode == "auto" and ho * wo <= GEMM_MAX_PIXELS):
         dw = weight_grad_flat(x, g, kernel.shape[:2], pads)
-    elif _WGRAD == "xla":
+    elif mode == "xla":
         _, vjp_k = jax.vjp(lambda k_: _conv(x, k_, pads), kernel)
         (dw,) = vjp_k(g)
     else:
@@ -249,32 +251,14 @@ def _conv2d_bwd(pads, res, g):
     return dx, dw.astype(kernel.dtype)
 
 
-# Which weight gradient the backward pass uses: "auto" (flat-shift GEMMs up to
-# GEMM_MAX_PIXELS output pixels, bands above), or one of "banded", "flat", "xla" for
-# experiments (experiments/bench_unet.py --wgrad). Read at trace time.
-_WGRAD = os.environ.get("JPANOCAL_WGRAD", "auto")
+def _wgrad_mode() -> str:
+    # Which weight gradient the backward pass uses: "auto" (flat-shift GEMMs up to
+    # GEMM_MAX_PIXELS output pixels, bands above), or one of "banded", "flat", "xla" for
+    # experiments (experiments/bench_unet.py --wgrad). Read at trace time, never at import.
+    return os.environ.get("JPANOCAL_WGRAD", "auto")
 
 
 _conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
-
-
-def _normalise_padding(padding: Any, kernel_size: tuple[int, int]) -> Pads:
-    if isinstance(padding, str):
-        if padding.upper() == "VALID":
-            return ((0, 0), (0, 0))
-        if padding.upper() == "SAME":
-            return tuple(((k - 1) // 2, k - 1 - (k - 1) // 2) for k in kernel_size)  # type: ignore[return-value]
-        raise ValueError(f"expected padding 'SAME', 'VALID', an int or pairs, got {padding!r}")
-    if isinstance(padding, int):
-        padding = ((padding, padding), (padding, padding))
-    pairs = tuple(
-        tuple(int(v) for v in p) if isinstance(p, Sequence) else (int(p), int(p)) for p in padding
-    )
-    if len(pairs) != 2 or any(len(p) != 2 for p in pairs):
-        raise ValueError(f"expected padding as two (low, high) pairs, got {padding!r}")
-    if any(v < 0 for p in pairs for v in p):
-        raise ValueError(f"expected non-negative padding, got {padding!r}")
-    return pairs  # type: ignore[return-value]
 
 
 def conv2d(
@@ -300,51 +284,18 @@ def conv2d(
         raise ValueError(
             f"expected kernel of shape (kh, kw, {x.shape[-1]}, co), got {tuple(kernel.shape)}"
         )
-    pads = _normalise_padding(padding, tuple(kernel.shape[:2]))
+    pads = normalise_padding(padding, tuple(kernel.shape[:2]))
     return _conv2d(x, kernel, pads)
 
 
-class FastConv(nn.Module):
-    """``nn.Conv`` (stride 1, no dilation, no groups) with the im2col weight gradient.
+class FastConv(Conv2D):
+    """``nn.Conv`` (stride 1, no dilation, no groups) with the fast weight gradient.
 
     Same parameters (``kernel`` (kh, kw, ci, features) HWIO, ``bias`` (features,)), same
     default initialisers, same call: ``x (..., h, w, ci) -> (..., ho, wo, features)``.
     """
 
-    features: int
-    kernel_size: Sequence[int] = (3, 3)
-    padding: Any = "SAME"
-    use_bias: bool = True
-    dtype: Any = None
-    param_dtype: Any = jnp.float32
-    kernel_init: Any = nn.initializers.lecun_normal()
-    bias_init: Any = nn.initializers.zeros_init()
-
-    @nn.compact
-    def __call__(self, x: Float[Array, "... h w ci"]) -> Float[Array, "... ho wo co"]:
-        if x.ndim < 3:
-            raise ValueError(f"expected x of shape (..., h, w, ci), got {tuple(x.shape)}")
-        ks = tuple(int(k) for k in self.kernel_size)
-        if len(ks) != 2:
-            raise ValueError(f"expected a 2-d kernel_size, got {self.kernel_size!r}")
-        kernel = self.param(
-            "kernel", self.kernel_init, (*ks, x.shape[-1], self.features), self.param_dtype
-        )
-        bias = (
-            self.param("bias", self.bias_init, (self.features,), self.param_dtype)
-            if self.use_bias
-            else None
-        )
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        lead = x.shape[:-3]
-        y = self._conv2d(x.reshape((-1, *x.shape[-3:])), kernel, self.padding)
-        y = y.reshape((*lead, *y.shape[1:]))
-        if bias is not None:
-            y = y + bias.reshape((1,) * (y.ndim - 1) + (-1,))
-        return y
-
     def _conv2d(self, x, kernel, padding):
-        # The convolution itself; jpanocal.models.onednn.OneDNNConv overrides it.
         return conv2d(x, kernel, padding=padding)
 
 

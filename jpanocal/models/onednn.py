@@ -63,7 +63,7 @@ from jax import lax
 from jaxtyping import Array, Float
 
 from jpanocal._openmp import passive_wait
-from jpanocal.models import fastconv
+from jpanocal.models.convbase import Conv2D, Pads, normalise_padding
 
 __all__ = [
     "OneDNNConv",
@@ -262,24 +262,24 @@ def _check_cpu() -> None:
         )
 
 
-def _attrs(pads: fastconv.Pads) -> dict[str, Any]:
+def _attrs(pads: Pads) -> dict[str, Any]:
     (pt, pb), (pl, pr) = pads
     return {"pt": np.int64(pt), "pb": np.int64(pb), "pl": np.int64(pl), "pr": np.int64(pr)}
 
 
-def _call(op: str, shape: tuple[int, ...], a: Array, b: Array, pads: fastconv.Pads) -> Array:
+def _call(op: str, shape: tuple[int, ...], a: Array, b: Array, pads: Pads) -> Array:
     _library()
     out = jax.ShapeDtypeStruct(shape, a.dtype)
     return jax.ffi.ffi_call(_TARGETS[op], out, vmap_method="sequential")(a, b, **_attrs(pads))
 
 
-def _out_hw(x_shape, k_shape, pads: fastconv.Pads) -> tuple[int, int]:
+def _out_hw(x_shape, k_shape, pads: Pads) -> tuple[int, int]:
     (pt, pb), (pl, pr) = pads
     return x_shape[1] + pt + pb - k_shape[0] + 1, x_shape[2] + pl + pr - k_shape[1] + 1
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _conv2d(x: Array, kernel: Array, pads: fastconv.Pads) -> Array:
+def _conv2d(x: Array, kernel: Array, pads: Pads) -> Array:
     ho, wo = _out_hw(x.shape, kernel.shape, pads)
     return _call("fwd", (x.shape[0], ho, wo, kernel.shape[3]), x, kernel, pads)
 
@@ -323,7 +323,7 @@ def conv2d(
             "use conv='default' for other dtypes"
         )
     _check_cpu()
-    pads = fastconv._normalise_padding(padding, tuple(kernel.shape[:2]))
+    pads = normalise_padding(padding, tuple(kernel.shape[:2]))
     ho, wo = _out_hw(x.shape, kernel.shape, pads)
     if ho < 1 or wo < 1:
         raise ValueError(
@@ -383,10 +383,10 @@ def max_pool3(x: Float[Array, "n h w c"]) -> Float[Array, "n h w c"]:
     return _max_pool3(x)
 
 
-class OneDNNConv(fastconv.FastConv):
+class OneDNNConv(Conv2D):
     """``nn.Conv`` (stride 1, no dilation, no groups) whose convolutions run in oneDNN.
 
-    Same parameters, initialisers and call as :class:`jpanocal.models.fastconv.FastConv`.
+    Same parameters, initialisers and call as ``nn.Conv`` (:class:`convbase.Conv2D`).
     """
 
     def _conv2d(self, x, kernel, padding):
