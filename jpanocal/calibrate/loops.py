@@ -33,6 +33,7 @@ from jpanocal.calibrate.step import (
     resync_reference,
     state_variables,
 )
+from jpanocal.data.io import split_cameras
 
 log = logging.getLogger("jpanocal.calibrate")
 
@@ -121,27 +122,29 @@ def _depth_or_zeros(p):
 def split_rooms(
     panoramas: Sequence, fraction: float, *, seed: int = 0
 ) -> tuple[list[int], list[int]]:
-    """Per-room split: ``ceil``-free ``max(1, round(fraction · n_room))`` training panoramas per room.
+    """Per-room split of ``panoramas`` into (train indices, held-out indices).
 
-    Returns (train indices, held-out indices). A room with a single panorama
-    contributes it to training only.
+    The one split rule of the project, ``jpanocal.data.io.split_cameras``: rooms keyed by
+    ``(meta["area"], room)``, ``max(1, round(fraction · n))`` training cameras per room,
+    always leaving a held-out camera in a room of two or more, deterministic in ``seed``
+    and independent of the input order. A room with a single panorama trains on it.
     """
     if not 0 < fraction < 1:
         raise ValueError(f"expected split fraction in (0, 1), got {fraction}")
-    rooms: dict[Any, list[int]] = {}
-    for i, p in enumerate(panoramas):
-        # Keyed by (area, room): Stanford2D3D reuses room names across areas.
-        area = (getattr(p, "meta", None) or {}).get("area", "")
-        rooms.setdefault(f"{area}/{getattr(p, 'room', 0)}", []).append(i)
-    rng = np.random.default_rng(seed)
-    train, test = [], []
-    for room in sorted(rooms, key=str):
-        ids = list(rooms[room])
-        rng.shuffle(ids)
-        k = max(1, int(round(fraction * len(ids))))
-        train += sorted(ids[:k])
-        test += sorted(ids[k:])
-    return train, test
+    items = [
+        _Item(i, getattr(p, "room", 0), getattr(p, "camera_id", str(i)), getattr(p, "meta", {}))
+        for i, p in enumerate(panoramas)
+    ]
+    train, test = split_cameras(items, fraction, seed=seed)
+    return [it.index for it in train], [it.index for it in test]
+
+
+class _Item(NamedTuple):
+    # What split_cameras reads of a panorama, plus its position in the input.
+    index: int
+    room: Any
+    camera_id: Any
+    meta: dict
 
 
 class CalibResult(NamedTuple):
