@@ -128,31 +128,61 @@ def soft_splat(image, depth, R, t, *, wrap=False, max_depth=20.0, thresh=1e-3):
 
 
 def depth_metrics(pred, gt, mask=None, min_depth=0.1, max_depth=10.0, quirk=False) -> dict:
-    """Float64 NumPy depth metrics of one image, as the original computes them."""
+    """Float64 depth metrics of one image, a per-pixel loop over DESIGN.md §4's definition.
+
+    Written from the definition, not from ``jpanocal.metrics``: a pixel is scored when
+    its gt is finite and > 0, its prediction finite, and ``mask`` (if given) is True.
+    Each scored pixel is handled on its own with Python floats: the prediction is
+    floored at ``min_depth``; the gt is floored at ``min_depth`` and capped at
+    ``max_depth`` (with ``quirk``, the original's: gt := ``max_depth`` where the
+    floored prediction exceeds ``max_depth``). Every metric is then a plain mean over
+    the scored pixels of its per-pixel term (RMSEs: the root of that mean). NaN
+    metrics and ``count = 0`` when no pixel is scored.
+    """
+    import math
+
     pred = np.asarray(pred, np.float64)
     gt = np.asarray(gt, np.float64)
-    valid = np.isfinite(gt) & (gt > 0) & np.isfinite(pred)
-    if mask is not None:
-        valid &= mask
-    g = gt[valid].copy()
-    p = pred[valid].copy()
-    g[g < min_depth] = min_depth
-    p[p < min_depth] = min_depth
-    g[g > max_depth] = max_depth
-    if quirk:
-        g[p > max_depth] = max_depth
-    thr = np.maximum(g / p, p / g)
+    keep = (
+        np.ones(gt.shape, bool)
+        if mask is None
+        else np.broadcast_to(np.asarray(mask, bool), gt.shape)
+    )
+    terms: dict[str, list[float]] = {
+        k: []
+        for k in ("mae", "abs_rel", "sq_rel", "rmse", "rmse_log10", "rmse_log", "d1", "d2", "d3")
+    }
+    pixels = zip(gt.ravel().tolist(), pred.ravel().tolist(), keep.ravel().tolist(), strict=True)
+    for g, p, m in pixels:
+        if not (m and math.isfinite(g) and g > 0 and math.isfinite(p)):
+            continue
+        p = max(p, min_depth)
+        g = min(max(g, min_depth), max_depth)
+        if quirk and p > max_depth:
+            g = max_depth
+        ratio = max(g / p, p / g)
+        terms["mae"].append(abs(g - p))
+        terms["abs_rel"].append(abs(g - p) / g)
+        terms["sq_rel"].append((g - p) ** 2 / g)
+        terms["rmse"].append((g - p) ** 2)
+        terms["rmse_log10"].append((math.log10(g) - math.log10(p)) ** 2)
+        terms["rmse_log"].append((math.log(g) - math.log(p)) ** 2)
+        terms["d1"].append(float(ratio < 1.25))
+        terms["d2"].append(float(ratio < 1.25**2))
+        terms["d3"].append(float(ratio < 1.25**3))
+    n = len(terms["mae"])
+    mean = {k: (math.fsum(v) / n if n else float("nan")) for k, v in terms.items()}
     return {
-        "mae": np.mean(np.abs(g - p)),
-        "abs_rel": np.mean(np.abs(g - p) / g),
-        "sq_rel": np.mean((g - p) ** 2 / g),
-        "rmse": np.sqrt(np.mean((g - p) ** 2)),
-        "rmse_log10": np.sqrt(np.mean((np.log10(g) - np.log10(p)) ** 2)),
-        "rmse_log": np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
-        "delta1": np.mean(thr < 1.25),
-        "delta2": np.mean(thr < 1.25**2),
-        "delta3": np.mean(thr < 1.25**3),
-        "count": int(valid.sum()),
+        "mae": mean["mae"],
+        "abs_rel": mean["abs_rel"],
+        "sq_rel": mean["sq_rel"],
+        "rmse": math.sqrt(mean["rmse"]),
+        "rmse_log10": math.sqrt(mean["rmse_log10"]),
+        "rmse_log": math.sqrt(mean["rmse_log"]),
+        "delta1": mean["d1"],
+        "delta2": mean["d2"],
+        "delta3": mean["d3"],
+        "count": n,
     }
 
 

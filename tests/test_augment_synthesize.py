@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jpanocal import augment, stretch, warp
+import oracles
+from jpanocal import augment
 
 H, W = 32, 64
 # compiled once per static configuration and shared by the tests below
@@ -47,40 +48,168 @@ def test_scene_scale_ignores_invalid_and_empty():
     assert tuple(map(bool, augment.scene_scale(empty))) == (False, False)
 
 
+# ----------------------------------------------------------------------------
+# A(I, D̂) by its properties. The "image" of a box room holds, in its three
+# channels, the source-frame point (x, y, z) that each pixel sees: whatever pixel of
+# the output it lands in, the output then says which scene point it shows there, and
+# that point can be checked against the analytic geometry (tests/oracles.box_depth)
+# without re-running stretch_image or warp.
+# ----------------------------------------------------------------------------
+
+MEDIUM = ((-2.0, -1.6, -1.3), (2.4, 1.8, 1.5))  # mean ln D = 0.62: neither large nor small
+LARGE = ((-4.5, -4.0, -1.6), (4.0, 5.0, 2.6))  # mean ln D = 1.13 > 0.9
+SMALL = ((-0.7, -0.6, -0.5), (0.6, 0.8, 0.7))  # mean ln D = -0.32 < 0.1
+RAYS = oracles.rays(H, W)
+
+
+def box_room(box):
+    """``(points as an image (H, W, 3), depth (H, W))`` float32 of the box seen from 0."""
+    d = oracles.box_depth(RAYS, *box)
+    return jnp.asarray(d[..., None] * RAYS, jnp.float32), jnp.asarray(d, jnp.float32)
+
+
 @pytest.mark.parametrize(
-    "value,direction,lo,hi",
-    [
-        (3.0, "code", 1.953125, 2.44140625),
-        (0.8, "code", 0.4096, 0.512),
-        (3.0, "paper", 0.64, 0.8),
-        (0.8, "paper", 1.25, 1.5625),
-    ],
+    "box,mode",
+    [(MEDIUM, "soft"), (MEDIUM, "zbuffer"), (LARGE, "soft"), (SMALL, "soft")],
+    ids=["medium-soft", "medium-zbuffer", "large", "small"],  # mode only matters to a warp
 )
-def test_stretch_branches(value, direction, lo, hi):
-    img, d = scene(value)
+def test_identity_returns_its_input(box, mode):
+    """The identity pose (medium scene: a warp) and k = 1 (σ = 1, so both ends of each
+    k range are 1: large and small scenes, a stretch) give the input back."""
+    img = jnp.asarray(np.random.default_rng(3).random((H, W, 3)), jnp.float32)
+    _, d = box_room(box)
+    # the branch under test: a warp for the medium room, a stretch otherwise
+    assert bool(augment.synthesis_params(jax.random.key(0), d).stretched) == (box is not MEDIUM)
+    out = augment.synthesize(
+        jax.random.key(0),
+        img,
+        d,
+        sigma=1.0,
+        mode=mode,
+        max_translation=(0.0, 0.0, 0.0),
+        yaw_range=(0.0, 0.0),
+    )
+    if box is MEDIUM:
+        # Every pixel lands on its own centre up to float32 rounding of the projection
+        # (the other corners' weights, ≤ 1e-6, are under the 1e-3 drop threshold): the
+        # input back to float32 rounding of the weight normalisation.
+        np.testing.assert_allclose(out, img, rtol=1e-6, atol=1e-7)
+    else:
+        # Output row r reads input row r ± ~2e-6 (float32 rounding of atan2 and of the
+        # row ↔ angle maps at 32 rows), so up to ~2e-6 of a neighbour row blends in:
+        # |Δ| ≤ 2e-6 on values in [0, 1] (measured 1.7e-6). A k off 1 by 1e-3 moves rows
+        # by ~5e-3 and fails this.
+        np.testing.assert_allclose(out, img, rtol=0, atol=3e-6)
+
+
+def _warp_errors(out, R, t, box):
+    """Per covered output pixel: relative error of the range from the new camera and
+    the coverage. The new camera sits at ``c = −Rᵀt`` in the source frame, its pixel
+    ray ``d`` points along ``Rᵀd`` there, so the analytic range is the box's exit
+    distance from ``c`` along ``Rᵀd``; the rendered range is ``‖X Rᵀ + t‖`` of the
+    source point ``X`` the pixel shows."""
+    out = np.asarray(out, np.float64)
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t, np.float64)
+    analytic = oracles.box_depth(RAYS @ R, *box, origin=-R.T @ t)
+    covered = np.abs(out).sum(-1) > 0  # holes are black; no box point is the origin
+    got = np.linalg.norm(out @ R.T + t, axis=-1)
+    return (np.abs(got - analytic) / analytic)[covered], covered.mean()
+
+
+@pytest.mark.parametrize("mode", ["soft", "zbuffer"])
+def test_medium_scene_is_the_box_seen_from_the_new_pose(mode):
+    """A medium box room, warped: each output pixel shows the box point that the new
+    camera sees along its ray (analytic ray–box depth from the new position)."""
+    img, d = box_room(MEDIUM)
+    key = jax.random.key(2)  # t ≈ (0.33, −0.32, 0.50): a clearly moved camera
+    p = augment.synthesis_params(key, d)  # the pose synthesize uses with this key
+    assert not bool(p.stretched) and float(p.k) == 1.0
+    assert np.abs(np.asarray(p.t)).max() <= 0.5 and np.linalg.norm(p.t) > 0.5
+    out = jsynth(key, img, d, mode=mode)
+    rel, coverage = _warp_errors(out, p.R, p.t, MEDIUM)
+    # Splatting forward leaves few holes in a convex room (no occlusion) at 32 × 64.
+    assert coverage > 0.9
+    # A rendered pixel is a blend of the source points splatted within one pixel of it
+    # (~0.1 rad at 32 rows): on a wall that point lies on the wall but off the pixel's
+    # ray, a range error growing with the incidence angle, and at the box's creases the
+    # blend cuts the corner. Measured: median 0.3–0.5 %, 95th percentile 2–3.4 %, max 8 %.
+    assert np.median(rel) < 0.01
+    assert np.percentile(rel, 95) < 0.05
+    assert rel.max() < 0.12
+    # The check has teeth: the source camera's own depth (no motion) is 33 % off here,
+    # and so is the original's pose convention (p − t) Rᵀ read as ours.
+    stay, _ = _warp_errors(out, np.eye(3), np.zeros(3), MEDIUM)
+    assert np.median(stay) > 0.1
+    R = np.asarray(p.R, np.float64)
+    other, _ = _warp_errors(out, R, -R @ np.asarray(p.t, np.float64), MEDIUM)
+    assert np.median(other) > 0.1
+
+
+def _measured_k(out):
+    """The k that the output shows, from its pixels alone: a pixel at colatitude θ'
+    shows a point at colatitude θ with tan θ' = k tan θ (same azimuth). Median over
+    the rows off the horizon (|ray z| > 0.3, where the ratio is well conditioned) and
+    off the clamped outermost rows."""
+    q = np.asarray(out, np.float64)[1:-1]
+    r = RAYS[1:-1]
+    tan_out = np.linalg.norm(r[..., :2], axis=-1) / r[..., 2]
+    tan_in = np.linalg.norm(q[..., :2], axis=-1) / q[..., 2]
+    return float(np.median((tan_out / tan_in)[np.abs(r[..., 2]) > 0.3]))
+
+
+@pytest.mark.parametrize(
+    "box,direction,lo,hi",
+    [
+        (LARGE, "code", 1.953125, 2.44140625),  # 1.25³ … 1.25⁴ (DESIGN.md §4, parity)
+        (SMALL, "code", 0.4096, 0.512),  # 0.8⁴ … 0.8³
+        (LARGE, "paper", 0.64, 0.8),  # σ² … σ (Sec. 3.2)
+        (SMALL, "paper", 1.25, 1.5625),  # 1/σ … 1/σ²
+    ],
+    ids=["large-code", "small-code", "large-paper", "small-paper"],
+)
+def test_stretch_k_ranges(box, direction, lo, hi):
+    """The k of a stretched scene lies in DESIGN.md §4's range, measured on the output."""
+    img, d = box_room(box)
+    keys = jax.random.split(jax.random.key(11), 16)
+    ks = np.asarray(jax.vmap(lambda k: augment.synthesis_params(k, d, direction=direction).k)(keys))
+    assert bool(augment.synthesis_params(keys[0], d, direction=direction).stretched)
+    # k = lo + u (hi − lo) in float32: rounding of lo and hi themselves (~1e-7)
+    assert ks.min() >= lo * (1 - 1e-6) and ks.max() <= hi * (1 + 1e-6)
+    assert ks.max() - ks.min() > 0.5 * (hi - lo)  # 16 uniform draws spread over the range
+    for key, k in zip(keys[:3], ks[:3], strict=True):
+        measured = _measured_k(jsynth(key, img, d, direction=direction))
+        # Bilinear interpolation between two rows returns a point on the chord between
+        # them, at a colatitude slightly off the exact one: a bias of about −0.3 % at 32
+        # rows (measured 0.03–0.3 %), so the measured k pins synthesize's k to 0.5 %.
+        assert measured == pytest.approx(k, rel=0.005)
+        assert lo * 0.995 <= measured <= hi * 1.005
+
+
+@pytest.mark.parametrize("box", [LARGE, SMALL], ids=["large", "small"])
+def test_stretched_scene_is_the_box_scaled_by_k_in_x_and_y(box):
+    """A stretched scene backprojects to the input points scaled by k in x and y: each
+    output pixel shows an input point q whose stretched position (k qx, k qy, qz) lies
+    on that pixel's ray, at the analytic range of the box scaled by (k, k, 1)."""
+    img, d = box_room(box)
     for seed in range(3):
         key = jax.random.key(seed)
-        p = augment.synthesis_params(key, d, direction=direction)
-        assert bool(p.stretched)
-        assert lo - 1e-6 <= float(p.k) <= hi + 1e-6
-        # jit vs eager: float32 reassociation, ~2e-6
-        out = jsynth(key, img, d, direction=direction)
-        np.testing.assert_allclose(out, stretch.stretch_image(img, p.k), atol=1e-5)
-
-
-def test_medium_scene_is_warped(maybe_jit):
-    img, d = scene(2.0)
-    key = jax.random.key(7)
-    p = augment.synthesis_params(key, d)
-    assert not bool(p.stretched) and float(p.k) == 1.0
-    assert np.abs(np.asarray(p.t)).max() <= 0.5
-    for mode in ("soft", "zbuffer"):
-        out = maybe_jit(lambda k, i, d, mode=mode: augment.synthesize(k, i, d, mode=mode))(
-            key, img, d
-        )
-        ref = warp.warp(img, d, p.R, p.t, mode=mode).image
-        # jit vs eager reassociate the float32 projection: ~6e-5 on a few pixels
-        np.testing.assert_allclose(out, ref, atol=2e-4)
+        k = float(augment.synthesis_params(key, d).k)
+        q = np.asarray(jsynth(key, img, d), np.float64)
+        scale = np.asarray([k, k, 1.0])
+        analytic = oracles.box_depth(RAYS, np.multiply(box[0], scale), np.multiply(box[1], scale))
+        err = np.linalg.norm(q * scale - analytic[..., None] * RAYS, axis=-1) / analytic
+        # Rows 0 and h − 1: for k > 1 they read past the outermost input pixel centre and
+        # are clamped to it (rows clamp, DESIGN.md §4), so they show the polar pixel's
+        # point at its own colatitude. Left out.
+        err = err[1:-1]
+        # Bilinear interpolation of the points along a column: on a face it returns a
+        # point on the chord, off the ray by second order in the row spacing (measured
+        # median ≤ 0.15 %, 90th percentile ≤ 0.6 %); across a crease between two faces
+        # the chord cuts the corner (measured max 7 %). A k 3 % off gives a median ≥ 1 %.
+        assert np.median(err) < 0.003
+        assert np.percentile(err, 90) < 0.015
+        assert err.max() < 0.1
 
 
 def test_vmapped_mixed_batch_equals_per_sample_calls():

@@ -396,3 +396,26 @@ def test_bundled_model_records_source_thresholds():
     # Within the band of the source domain's mean depths (1.3–2.3 m: ln 0.26–0.83) give
     # or take the model's error, and wider than a point.
     assert -0.2 < lo < hi < 1.2 and hi - lo > 0.1
+
+
+def test_split_rooms_keys_rooms_by_area_and_name():
+    """Two areas with the same room name are two rooms (Stanford2D3D reuses names).
+
+    office_1 has 3 panoramas in area_1 and 1 in area_2; fraction 0.5 gives
+    max(1, round(1.5)) = 2 training panoramas of 3 in area_1 and the lone one of area_2:
+    3 train, 1 held out (from area_1). Keyed by name alone they would be one room of 4:
+    round(2.0) = 2 and 2.
+
+    Planted-bug check: dropping the area from the room key in ``calibrate.split_rooms``
+    (``f"/{getattr(p, 'room', 0)}"``) makes this 2 train, 2 held out. Verified to fail,
+    then to pass once reverted.
+    """
+    from jpanocal.data.io import Panorama as P
+
+    areas = ["area_1", "area_1", "area_1", "area_2"]
+    pans = [P(None, None, "office_1", i, {"area": a}) for i, a in enumerate(areas)]
+    for seed in range(3):
+        train, test = C.split_rooms(pans, 0.5, seed=seed)
+        assert sorted(train + test) == [0, 1, 2, 3]
+        assert 3 in train and len(train) == 3
+        assert len(test) == 1 and areas[test[0]] == "area_1"

@@ -119,6 +119,8 @@ def test_stanford_resizes_rgb_by_area_and_depth_by_nearest(stanford):
     pano = ds.load(0)
     rgb, raw = files[pano.camera_id]
     ref = resize(rgb.astype(np.float64) / 255, (4, 8, 3), order=1, anti_aliasing=True)
+    # The loader runs the same skimage resize and returns float32: rounding of values in
+    # [0, 1] (≤ 6e-8), plus its /255 scaling if done in float32
     np.testing.assert_allclose(pano.image, ref, atol=1e-6)
     full = np.where(raw == 65535, 0, raw / 512)
     np.testing.assert_allclose(pano.depth, full[1::2, 1::2], rtol=1e-7)  # pixel-centre nearest
@@ -156,6 +158,30 @@ def test_split_cameras_is_per_room_and_deterministic():
     assert len(io.split_cameras(two, 0.5)[0]) == 2
     with pytest.raises(ValueError, match="fraction"):
         io.split_cameras(entries, 1.5)
+
+
+def test_split_cameras_keys_rooms_by_area_and_name():
+    """Two areas with the same room name are two rooms (Stanford2D3D reuses names).
+
+    office_1 has 3 cameras in area_1 and 1 in area_2; fraction 0.5 per room gives
+    round(1.5) = 2 training cameras of 3 in area_1 (one left for testing) and the lone
+    camera of area_2 (a single-camera room is training only): 3 train, 1 test, the test
+    camera from area_1. Keyed by name alone they would be one room of 4: 2 and 2.
+
+    Planted-bug check: dropping the area from the room key in ``io._room_key``
+    (``f"/{item.room}"``) makes this 2 train, 2 test. Verified to fail, then to pass
+    once reverted.
+    """
+    entries = [io.Entry(f"a1-{i}", "office_1", {}, {"area": "area_1"}) for i in range(3)]
+    entries.append(io.Entry("a2-0", "office_1", {}, {"area": "area_2"}))
+    for seed in range(3):
+        train, test = io.split_cameras(entries, 0.5, seed=seed)
+        assert sorted(e.meta["area"] for e in train) == ["area_1", "area_1", "area_2"]
+        assert [e.meta["area"] for e in test] == ["area_1"]
+    # Panoramas (anything with .room, .camera_id and .meta) are keyed the same way.
+    pans = [io.Panorama(None, None, e.room, e.camera_id, e.meta) for e in entries]
+    train, test = io.split_cameras(pans, 0.5)
+    assert len(train) == 3 and [p.meta["area"] for p in test] == ["area_1"]
 
 
 # ---------------------------------------------------------------- bad input
@@ -377,6 +403,8 @@ def test_omniscenes_renders_depth_from_the_room_cloud(tmp_path):
         np.testing.assert_array_equal(
             pano.depth, depth_from_pointcloud(cloud, np.eye(3), -c, 16, 32)
         )
+        # The file holds 6 decimals: each coordinate within 5e-7 m of the exact cloud,
+        # each range within ~1e-6 m; float32 depth rounds ranges of ~3 m at 2.4e-7 m.
         np.testing.assert_allclose(
             pano.depth, depth_from_pointcloud(pts, np.eye(3), -c, 16, 32), atol=1e-5
         )

@@ -48,6 +48,10 @@ def test_combined_gradients_equal_separate(method):
     got = total(_combined)(SRC, TGT)
     for g, w in zip(got, want, strict=True):
         assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(w)).max() > 0
+        # The two programs reach the same gradient by different float32 paths (the
+        # combined one differentiates d1 from the gathered offsets and shares one gather,
+        # the separate ones recompute distances in knn): per-entry rounding ~1e-6
+        # relative, amplified where contributions of both losses cancel (atol).
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-7)
 
 

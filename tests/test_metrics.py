@@ -1,4 +1,4 @@
-"""Depth metrics against the float64 NumPy oracle; dataset pooling."""
+"""Depth metrics against hand-computed values and the float64 per-pixel oracle; pooling."""
 
 from __future__ import annotations
 
@@ -23,6 +23,66 @@ def maps(seed=0):
     return pred.astype(np.float32), gt.astype(np.float32)
 
 
+def test_hand_computed_example(maybe_jit):
+    """Every metric of a 2×4 example, written out by hand (DESIGN.md §4 definitions).
+
+    Scored pixels (gt > 0), as (gt, pred) → after the floor 0.1 / cap 10 → g − p, ratio:
+      A (2.5, 1.5)             → (2.5, 1.5)  g − p =  1.0  ratio 5/3 = 1.667
+      B (12, 9): gt over cap   → (10, 9)     g − p =  1.0  ratio 10/9 = 1.111
+      C (1, 0.05): pred floor  → (1, 0.1)    g − p =  0.9  ratio 10
+      E (4, 4)                 → (4, 4)      g − p =  0.0  ratio 1
+      F (1, 1.5)               → (1, 1.5)    g − p = −0.5  ratio 1.5
+    The three gt = 0 pixels (preds 3, 50, −1) are not scored: count = 5.
+    """
+    gt = np.asarray([[2.5, 12.0, 1.0, 0.0], [4.0, 1.0, 0.0, 0.0]], np.float32)
+    pred = np.asarray([[1.5, 9.0, 0.05, 3.0], [4.0, 1.5, 50.0, -1.0]], np.float32)
+    want = {
+        "mae": 0.68,  # (1 + 1 + 0.9 + 0 + 0.5) / 5 = 3.4 / 5
+        "abs_rel": 0.38,  # (1/2.5 + 1/10 + 0.9/1 + 0 + 0.5/1) / 5 = (0.4 + 0.1 + 0.9 + 0.5) / 5
+        "sq_rel": 0.312,  # (1/2.5 + 1/10 + 0.81/1 + 0 + 0.25/1) / 5 = 1.56 / 5
+        "rmse": 0.7823042886243179,  # sqrt((1 + 1 + 0.81 + 0 + 0.25) / 5) = sqrt(0.612)
+        # sqrt((log10(5/3)² + log10(10/9)² + log10(10)² + 0 + log10(1.5)²) / 5)
+        #   = sqrt((0.0492169 + 0.0020937 + 1 + 0 + 0.0310081) / 5) = sqrt(1.0823187 / 5)
+        "rmse_log10": 0.46525664899377117,
+        # sqrt((ln(5/3)² + ln(10/9)² + ln(10)² + 0 + ln(1.5)²) / 5)
+        #   = sqrt((0.2609428 + 0.0111008 + 5.3018981 + 0 + 0.1644020) / 5) = sqrt(5.7383437 / 5)
+        "rmse_log": 1.0712930243894208,
+        "delta1": 0.4,  # ratio < 1.25: B, E
+        "delta2": 0.6,  # ratio < 1.5625: B, E, F
+        "delta3": 0.8,  # ratio < 1.953125: A, B, E, F (not C)
+    }
+    out = maybe_jit(metrics.depth_metrics)(pred, gt)
+    assert int(out["count"]) == 5
+    for k in metrics.METRICS:
+        # A handful of float32 operations on 5 pixels: float32 rounding (the 0.1 m floor
+        # is float32(0.1), 1.5e-9 off, far inside it).
+        np.testing.assert_allclose(float(out[k]), want[k], rtol=1e-6, err_msg=k)
+    ref = oracles.depth_metrics(pred, gt)  # the oracle agrees with the hand values in float64
+    assert ref["count"] == 5
+    for k in metrics.METRICS:
+        # the inputs are exact in float32 (0.05 is floored away): float64 rounding only
+        np.testing.assert_allclose(ref[k], want[k], rtol=1e-12, err_msg=k)
+
+
+def test_hand_computed_quirk():
+    """gt (5, 0), pred (11, 1): only the first pixel is scored. By default gt stays 5:
+    mae = |5 − 11| = 6, abs_rel = 6/5 = 1.2, rmse = 6, δ1 = 0 (ratio 2.2). With the
+    original's quirk gt := 10 where pred > 10: mae = 1, abs_rel = 0.1, ratio 1.1 → δ1 = 1."""
+    gt = np.asarray([[5.0, 0.0]], np.float32)
+    pred = np.asarray([[11.0, 1.0]], np.float32)
+    a = metrics.depth_metrics(pred, gt)
+    b = metrics.depth_metrics(pred, gt, gt_cap_where_pred_exceeds=True)
+    # one pixel, float32 rounding only
+    for out, (mae, abs_rel, d1) in ((a, (6.0, 1.2, 0.0)), (b, (1.0, 0.1, 1.0))):
+        assert int(out["count"]) == 1
+        np.testing.assert_allclose(float(out["mae"]), mae, rtol=1e-6)
+        np.testing.assert_allclose(float(out["rmse"]), mae, rtol=1e-6)
+        np.testing.assert_allclose(float(out["abs_rel"]), abs_rel, rtol=1e-6)
+        assert float(out["delta1"]) == d1
+    ref = oracles.depth_metrics(pred, gt, quirk=True)
+    np.testing.assert_allclose(ref["mae"], 1.0, rtol=1e-12)
+
+
 @pytest.mark.parametrize("quirk", [False, True])
 @pytest.mark.parametrize("use_mask", [False, True])
 def test_matches_oracle(quirk, use_mask, maybe_jit):
@@ -35,6 +95,7 @@ def test_matches_oracle(quirk, use_mask, maybe_jit):
     ref = oracles.depth_metrics(pred, gt, mask=mask, quirk=quirk)
     assert int(out["count"]) == ref["count"]
     for k in metrics.METRICS:
+        # float32 sums over ~1,800 pixels against float64 (fsum): accumulation error
         np.testing.assert_allclose(float(out[k]), ref[k], rtol=2e-5, err_msg=k)
 
 
@@ -50,7 +111,7 @@ def test_perfect_prediction():
     gt = np.where(gt > 0, np.clip(gt, 0.1, 10.0), 0.0)  # inside the floor and the cap
     out = metrics.depth_metrics(gt, gt)
     for k in ("mae", "abs_rel", "sq_rel", "rmse", "rmse_log10", "rmse_log"):
-        assert float(out[k]) == pytest.approx(0.0, abs=1e-6)
+        assert float(out[k]) == 0.0  # g and p are the same float32 numbers: exact zeros
     for k in ("delta1", "delta2", "delta3"):
         assert float(out[k]) == 1.0
 
@@ -69,6 +130,7 @@ def test_nonfinite_prediction_is_excluded():
         == ref["count"]
         == int((gt > 0).sum()) - int((gt[[5, 6], [5, 6]] > 0).sum())
     )
+    # float32 accumulation over ~1,800 pixels, as in test_matches_oracle
     np.testing.assert_allclose(float(out["rmse"]), ref["rmse"], rtol=2e-5)
 
 
@@ -96,6 +158,8 @@ def test_aggregate_pooling():
     by_pixel = metrics.aggregate(items, pooling="pixel")
     # pixel pooling == the metric of all valid pixels of the dataset at once
     ref = oracles.depth_metrics(np.concatenate(preds), np.concatenate(gts))
+    # The per-image metrics are float32 sums over ~1,800 pixels (accumulation error);
+    # the pooling itself is float64.
     for k in metrics.METRICS:
         np.testing.assert_allclose(by_pixel[k], ref[k], rtol=1e-5, err_msg=k)
         np.testing.assert_allclose(
@@ -104,6 +168,7 @@ def test_aggregate_pooling():
             rtol=1e-5,
         )
     assert by_pixel["count"] == ref["count"]
+    # not a tolerance: the two poolings differ by far more than rounding
     assert by_image["rmse"] != pytest.approx(by_pixel["rmse"], rel=1e-4)
 
 
