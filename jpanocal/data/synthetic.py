@@ -29,6 +29,7 @@ to disk in the Stanford2D3D layout. Everything is deterministic given a seed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from collections.abc import Sequence
@@ -504,8 +505,12 @@ def render(
     return image.astype(jnp.float32), depth
 
 
-_render_jit = jax.jit(render, static_argnames=("h", "w", "samples"))
-_render_depth_jit = jax.jit(render_depth, static_argnames=("h", "w"))
+@functools.cache
+def _compiled(which: str):
+    # The host-side generators' jitted renderers, built on first use (never at import).
+    if which == "render":
+        return jax.jit(render, static_argnames=("h", "w", "samples"))
+    return jax.jit(render_depth, static_argnames=("h", "w"))
 
 
 def _one_camera(spec: RoomSpec, camera_index: int) -> RoomSpec:
@@ -525,12 +530,12 @@ def _one_camera(spec: RoomSpec, camera_index: int) -> RoomSpec:
 
 def render_jit(spec: RoomSpec, camera_index: int, *, h: int, w: int, samples: int = 4):
     """The caller-side jit of :func:`render` used by :func:`make_panoramas` (host arrays in)."""
-    return _render_jit(_one_camera(spec, camera_index), 0, h=h, w=w, samples=samples)
+    return _compiled("render")(_one_camera(spec, camera_index), 0, h=h, w=w, samples=samples)
 
 
 def render_depth_jit(spec: RoomSpec, camera_index: int, *, h: int, w: int):
     """The caller-side jit of :func:`render_depth`, used by :func:`sample_room`'s band check."""
-    return _render_depth_jit(_one_camera(spec, camera_index), 0, h=h, w=w)
+    return _compiled("depth")(_one_camera(spec, camera_index), 0, h=h, w=w)
 
 
 # ----------------------------------------------------------------------------
