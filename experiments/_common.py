@@ -9,15 +9,14 @@ CSV and a PNG to ``experiments/results/<name>/``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+from _machine import cpu_model  # noqa: F401  (re-exported for the experiments)
 
 from jpanocal import calibrate as C
 from jpanocal import pipeline
@@ -59,7 +58,12 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=128)
     p.add_argument("--rooms", type=int, default=2)
     p.add_argument("--cameras", type=int, default=8)
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam lr (the paper's 1e-4)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=C.LR_PRESETS["paper"],
+        help="Adam lr; the experiments use the paper's preset (the library's default is the code's)",
+    )
     p.add_argument("--domains", nargs="+", default=None)
     p.add_argument("--methods", nargs="+", default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -71,16 +75,6 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="smoke run: 2 domains, 2 methods, tiny")
     p.add_argument("--out", type=Path, default=RESULTS / name)
     return p
-
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def environment() -> dict:
@@ -102,46 +96,35 @@ def domains_of(args) -> list[str]:
 def panoramas(args, domain: str) -> list:
     if args.quick:
         args.rooms, args.cameras = min(args.rooms, 1), min(args.cameras, 4)
-    return pipeline.load_panoramas(
-        synthetic=None if args.data else domain,
+    data = pipeline.DataConfig(
+        synthetic=domain,
         data=args.data,
         fmt=args.format,
         h=args.height,
         w=args.width,
-        n_rooms=args.rooms,
+        rooms=args.rooms,
         cameras=args.cameras,
         seed=args.seed + 1000 * (TARGETS.index(domain) if domain in TARGETS else 0),
-        progress=False,
     )
+    return pipeline.load_panoramas(data, progress=False)
 
 
 def config(args, method: str, **kw) -> C.CalibConfig:
-    spec = getattr(args, "stretch_thresholds", "code")
-    meta = pipeline.load_model(args.checkpoint)[2] if spec == "source" else None
-    thr = C.resolve_stretch_thresholds(spec, meta)
-    aug = kw.pop("aug", C.AugConfig())
-    return C.CalibConfig(
-        method=method,
-        optim=C.OptimConfig(lr=args.lr),
-        loss=C.LossConfig(stretch_thresholds=thr),
-        aug=dataclasses.replace(aug, thresholds=thr),
-        **kw,
+    """The experiments' CalibConfig: the paper's lr, thresholds resolved as the CLI does."""
+    job = pipeline.JobConfig(
+        checkpoint=args.checkpoint, stretch_thresholds=getattr(args, "stretch_thresholds", "code")
     )
+    meta = pipeline.load_model(args.checkpoint)[2] if job.stretch_thresholds == "source" else None
+    calib = C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), **kw)
+    return pipeline.calibration_config(job, calib, meta)
 
 
 def source_set(args, *, n_rooms: int = 2, cameras: int = 4, seed: int = 4242) -> list:
     """Source-domain panoramas; by default the UDA baselines' labelled set (fixed)."""
-    return pipeline.load_panoramas(
-        synthetic="source",
-        data=None,
-        fmt=None,
-        h=args.height,
-        w=args.width,
-        n_rooms=n_rooms,
-        cameras=cameras,
-        seed=seed,
-        progress=False,
+    data = pipeline.DataConfig(
+        synthetic="source", h=args.height, w=args.width, rooms=n_rooms, cameras=cameras, seed=seed
     )
+    return pipeline.load_panoramas(data, progress=False)
 
 
 def timed(fn, *a, **kw):

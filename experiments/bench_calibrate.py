@@ -35,9 +35,8 @@ from jpanocal import pipeline
 
 def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False, trees=(None,)):
     """Rows of timings, one per kd-tree back end in ``trees`` (None: as configured)."""
-    pans = pipeline.load_panoramas(
-        synthetic="large", data=None, fmt=None, h=h, w=w, n_rooms=1, cameras=batch, progress=False
-    )
+    data = pipeline.DataConfig(synthetic="large", h=h, w=w, rooms=1, cameras=batch)
+    pans = pipeline.load_panoramas(data, progress=False)
     cfg = C.CalibConfig(
         method=method,
         loss=C.LossConfig(knn_method=knn, shared_pose=shared_pose),

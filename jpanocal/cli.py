@@ -28,49 +28,58 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _data_config(args: argparse.Namespace):
+    from jpanocal import pipeline
+
+    return pipeline.DataConfig(
+        synthetic=args.synthetic,
+        data=args.data,
+        fmt=args.format,
+        h=args.height,
+        w=args.width,
+        rooms=args.rooms,
+        cameras=args.cameras,
+        seed=args.seed,
+        skip_bad=args.skip_bad,
+    )
+
+
+def calibrate_configs(args: argparse.Namespace):
+    """The flags of ``jpanocal calibrate`` as ``(JobConfig, CalibConfig, DataConfig)``:
+    the one place where flags become configs."""
+    from jpanocal import calibrate as C
+    from jpanocal import pipeline
+
+    job = pipeline.JobConfig(
+        checkpoint=args.checkpoint,
+        mode=args.mode,
+        steps=args.steps,
+        seed=args.seed,
+        stretch_thresholds=args.stretch_thresholds,
+        conv=args.conv,
+    )
+    n_aug = args.n_aug if args.n_aug is not None else C.supplement_n_aug(args.split)
+    calib = C.CalibConfig(
+        method=args.method,
+        split=args.split,
+        skip_bad=args.skip_bad,
+        loss=C.LossConfig(shared_pose=args.shared_pose),
+        optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
+        aug=C.AugConfig(n_aug=n_aug),
+    )
+    return job, calib, _data_config(args)
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from jpanocal import pipeline
 
     if args.command == "evaluate":
         pipeline.run_evaluate(
-            checkpoints=args.checkpoint,
-            out=args.out,
-            synthetic=args.synthetic,
-            data=args.data,
-            fmt=args.format,
-            h=args.height,
-            w=args.width,
-            rooms=args.rooms,
-            cameras=args.cameras,
-            seed=args.seed,
-            batch_size=args.batch_size,
-            skip_bad=args.skip_bad,
+            args.checkpoint, data=_data_config(args), out=args.out, batch_size=args.batch_size
         )
         return 0
-    pipeline.run_calibrate(
-        out=args.out,
-        checkpoint=args.checkpoint,
-        synthetic=args.synthetic,
-        data=args.data,
-        fmt=args.format,
-        method=args.method,
-        mode=args.mode,
-        split=args.split,
-        n_aug=args.n_aug,
-        steps=args.steps,
-        seed=args.seed,
-        skip_bad=args.skip_bad,
-        h=args.height,
-        w=args.width,
-        rooms=args.rooms,
-        cameras=args.cameras,
-        lr=args.lr,
-        batch_size=args.batch_size,
-        epochs=args.epochs,
-        stretch_thresholds=args.stretch_thresholds,
-        shared_pose=args.shared_pose,
-        conv=args.conv,
-    )
+    job, calib, data = calibrate_configs(args)
+    pipeline.run_calibrate(job=job, calib=calib, data=data, out=args.out)
     return 0
 
 
@@ -120,51 +129,74 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
     p.set_defaults(func=_cmd_demo)
+    from jpanocal import calibrate as C
+    from jpanocal import pipeline
+
+    data, job, calib = pipeline.DataConfig(), pipeline.JobConfig(), C.CalibConfig()
     for name in ("calibrate", "evaluate"):
         ev = name == "evaluate"
         p = sub.add_parser(
-            name, help="depth metrics of checkpoints" if ev else "test-time calibration"
+            name,
+            help="depth metrics of checkpoints" if ev else "test-time calibration",
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         )
-        p.add_argument("--synthetic", default="small", help="built-in synthetic target domain")
-        p.add_argument("--data", default=None, help="dataset folder (instead of --synthetic)")
-        p.add_argument("--format", default="folder", help="stanford | omniscenes | folder")
+        p.add_argument("--synthetic", default=data.synthetic, help="built-in synthetic domain")
+        p.add_argument("--data", default=data.data, help="dataset folder (instead of --synthetic)")
+        p.add_argument("--format", default=data.fmt, help="stanford | omniscenes | folder")
         p.add_argument(
             "--checkpoint",
-            default=["synthetic-small"] if ev else "synthetic-small",
+            default=[job.checkpoint] if ev else job.checkpoint,
             nargs="+" if ev else None,
             help="bundled model name or checkpoint folder",
         )
-        p.add_argument("--out", default=None if ev else "out/calibrate", type=Path)
-        p.add_argument("--height", type=int, default=64)
-        p.add_argument("--width", type=int, default=128)
-        p.add_argument("--rooms", type=int, default=2, help="synthetic rooms")
-        p.add_argument("--cameras", type=int, default=4, help="synthetic cameras per room")
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--batch-size", type=int, default=8 if ev else 4)
+        p.add_argument(
+            "--out", default=None if ev else "out/calibrate", type=Path, help="output folder"
+        )
+        p.add_argument("--height", type=int, default=data.h, help="panorama height")
+        p.add_argument("--width", type=int, default=data.w, help="panorama width")
+        p.add_argument("--rooms", type=int, default=data.rooms, help="synthetic rooms")
+        p.add_argument(
+            "--cameras", type=int, default=data.cameras, help="synthetic cameras per room"
+        )
+        p.add_argument("--seed", type=int, default=data.seed, help="world, keys and split seed")
+        p.add_argument(
+            "--batch-size",
+            type=int,
+            default=8 if ev else calib.optim.batch_size,
+            help="panoramas per step" + (" (evaluation)" if ev else ""),
+        )
         p.add_argument("--skip-bad", action="store_true", help="log and skip unreadable images")
         if not ev:
-            p.add_argument("--method", default="ours")
-            p.add_argument("--mode", default="offline", help="online | offline")
+            p.add_argument("--method", default=calib.method, help="a name of calibrate.METHODS")
+            p.add_argument("--mode", default=job.mode, help="online | offline")
             p.add_argument(
-                "--split", type=float, default=0.05, help="offline: training fraction per room"
+                "--split",
+                type=float,
+                default=calib.split,
+                help="offline: training fraction per room",
             )
             p.add_argument(
                 "--n-aug",
                 type=int,
                 default=None,
-                help="offline: augmented copies (20 at 5%%, else 10)",
+                help="offline: augmented copies (None: the supplement's, 20 at 5%%, else 10)",
             )
-            p.add_argument("--steps", type=int, default=None, help="stop after this many steps")
-            p.add_argument("--epochs", type=int, default=1)
+            p.add_argument(
+                "--steps", type=int, default=job.steps, help="stop after this many steps"
+            )
+            p.add_argument(
+                "--epochs", type=int, default=calib.optim.epochs, help="passes over the data"
+            )
             p.add_argument(
                 "--lr",
                 type=float,
-                default=None,
-                help="Adam learning rate (default 1e-5, the code's)",
+                default=calib.optim.lr,
+                help=f"Adam learning rate (None: the {calib.optim.lr_preset!r} preset, "
+                f"{calib.optim.learning_rate:g})",
             )
             p.add_argument(
                 "--stretch-thresholds",
-                default="code",
+                default=job.stretch_thresholds,
                 help="stretch trigger on mean(ln D): code (0.1,0.9), source (the model's "
                 "own source-domain 5-95%% range, from its meta.json) or LO,HI",
             )
@@ -175,9 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
             )
             p.add_argument(
                 "--conv",
-                default=None,
+                default=job.conv,
                 choices=("default", "fast", "onednn"),
-                help="convolution implementation (default: the checkpoint's); onednn runs "
+                help="convolution implementation (None: the checkpoint's); onednn runs "
                 "them in oneDNN on CPU (pip install 'jpanocal[onednn]')",
             )
         p.set_defaults(func=_cmd_calibrate)

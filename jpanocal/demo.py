@@ -7,7 +7,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from jpanocal import equirect
+from jpanocal import equirect, poses, stretch, warp
 
 
 def box_room_depth(h: int, w: int, lo=(-2.0, -1.5, -1.2), hi=(3.0, 2.5, 1.4)) -> jnp.ndarray:
@@ -40,15 +40,10 @@ def geometry_demo(out: Path, *, h: int = 128, w: int = 256) -> Path:
     depth = box_room_depth(h, w)
     image = box_room_image(depth)
     panels = [("RGB", np.asarray(image)), ("depth [m]", np.asarray(depth))]
-    try:  # the stretch and warp panels appear once those layers exist
-        from jpanocal import poses, stretch, warp
-
-        panels.append(("stretch k=1.5625", np.asarray(stretch.stretch_image(image, 1.5625))))
-        R = poses.rotation_from_ypr(0.6)
-        res = warp.warp(image, depth, R, jnp.asarray([0.4, -0.3, 0.1]), mode="zbuffer")
-        panels.append(("warp (zbuffer)", np.asarray(res.image)))
-    except ImportError:
-        pass
+    panels.append(("stretch k=1.5625", np.asarray(stretch.stretch_image(image, 1.5625))))
+    R = poses.rotation_from_ypr(0.6)
+    res = warp.warp(image, depth, R, jnp.asarray([0.4, -0.3, 0.1]), mode="zbuffer")
+    panels.append(("warp (zbuffer)", np.asarray(res.image)))
     fig, axes = plt.subplots(len(panels), 1, figsize=(6, 3 * len(panels)))
     for ax, (title, img) in zip(np.atleast_1d(axes), panels, strict=True):
         ax.imshow(img, cmap="turbo" if img.ndim == 2 else None)

@@ -1,6 +1,6 @@
 """Exact k-nearest neighbours between two point clouds (DESIGN.md §5).
 
-:func:`knn` is the hot path of the geometric losses (paper §3.1, Eq. 3–4): three
+:func:`knn` is the hot path of the geometric losses (paper §3.1, Eq. 5–6): three
 131,072 × 131,072 searches per image per step. Two exact back ends share one
 contract:
 

@@ -1,4 +1,4 @@
-"""Surface normals of point clouds (paper §3.1, the point-to-plane loss, Eq. 4).
+"""Surface normals of point clouds (paper §3.1, the point-to-plane loss, Eq. 6).
 
 :func:`estimate_normals` is the PCA estimate the PyTorch original uses through
 PyTorch3D's ``estimate_pointcloud_normals(neighborhood_size=15)``: the covariance of

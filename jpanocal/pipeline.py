@@ -16,6 +16,7 @@ import logging
 import platform
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +24,10 @@ import jax
 import numpy as np
 
 from jpanocal import calibrate as C
+from jpanocal.data import LOADERS as FORMATS
 
 log = logging.getLogger("jpanocal.pipeline")
 
-FORMATS = ("stanford", "omniscenes", "folder")
 SHOWN = ("mae", "abs_rel", "rmse", "sq_rel", "delta1")
 
 
@@ -40,45 +41,70 @@ def check_resolution(h: int, w: int) -> None:
         raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
 
 
-def load_panoramas(
-    *,
-    synthetic: str | None,
-    data: str | None,
-    fmt: str | None,
-    h: int,
-    w: int,
-    n_rooms: int = 2,
-    cameras: int = 4,
-    seed: int = 0,
-    skip_bad: bool = False,
-    progress: bool = True,
-) -> list:
-    """Panoramas of a synthetic domain, or read from ``data`` in layout ``fmt``."""
-    check_resolution(h, w)
-    if data is not None:
-        path = Path(data)
+@dataclass(frozen=True)
+class DataConfig:
+    """Where a job's panoramas come from: a built-in synthetic domain or a folder."""
+
+    synthetic: str = "small"  # built-in synthetic target domain (used when data is None)
+    data: str | None = None  # dataset folder, read in layout `fmt` (instead of synthetic)
+    fmt: str = "folder"  # layout of `data`: stanford | omniscenes | folder
+    h: int = 64  # panorama height in pixels (width w = 2h)
+    w: int = 128
+    rooms: int = 2  # synthetic rooms
+    cameras: int = 4  # synthetic cameras per room
+    seed: int = 0  # synthetic world seed
+    skip_bad: bool = False  # log and skip unreadable or unusable panoramas
+
+    def replace(self, **kwargs) -> DataConfig:
+        return dataclasses.replace(self, **kwargs)
+
+    @property
+    def label(self) -> str:
+        return self.data or f"synthetic:{self.synthetic}"
+
+
+@dataclass(frozen=True)
+class JobConfig:
+    """The run-level choices of ``jpanocal calibrate`` beside its :class:`CalibConfig`."""
+
+    checkpoint: str = "synthetic-small"  # bundled model name or checkpoint folder
+    mode: str = "offline"  # online | offline
+    steps: int | None = None  # stop after this many steps (None: the whole schedule)
+    seed: int = 0  # training keys and the offline split
+    stretch_thresholds: str = "code"  # code | source | LO,HI (resolve_stretch_thresholds)
+    conv: str | None = None  # default | fast | onednn (None: the checkpoint's)
+
+
+def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
+    """Panoramas of a synthetic domain, or read from ``data.data`` in layout ``data.fmt``
+    (through ``jpanocal.data.open_dataset``, the one dataset opener)."""
+    check_resolution(data.h, data.w)
+    if data.data is not None:
+        path = Path(data.data)
         if not path.exists():
             raise FileNotFoundError(f"no such dataset folder: {path}")
-        if fmt not in FORMATS:
-            raise ValueError(f"expected --format in {FORMATS}, got {fmt!r}")
-        from jpanocal.data import folder, omniscenes, stanford
+        if data.fmt not in FORMATS:
+            raise ValueError(f"expected --format in {FORMATS}, got {data.fmt!r}")
+        from jpanocal.data import open_dataset
 
-        cls = {
-            "stanford": stanford.StanfordDataset,
-            "omniscenes": omniscenes.OmniScenesDataset,
-            "folder": folder.FolderDataset,
-        }[fmt]
-        ds = cls(path, h, w, skip_bad=skip_bad, progress=progress)
+        ds = open_dataset(data.fmt, path, data.h, data.w, skip_bad=data.skip_bad, progress=progress)
         pans = list(ds)
         if not pans:
-            raise ValueError(f"no panoramas found in {path} (format {fmt})")
+            raise ValueError(f"no panoramas found in {path} (format {data.fmt})")
         return pans
     from jpanocal.data import synthetic as syn
 
-    if synthetic not in syn.DOMAINS:
-        raise ValueError(f"unknown domain {synthetic!r}; expected one of {', '.join(syn.DOMAINS)}")
+    if data.synthetic not in syn.DOMAINS:
+        raise ValueError(
+            f"unknown domain {data.synthetic!r}; expected one of {', '.join(syn.DOMAINS)}"
+        )
     return syn.make_panoramas(
-        synthetic, n_rooms=n_rooms, cameras_per_room=cameras, h=h, w=w, seed=seed
+        data.synthetic,
+        n_rooms=data.rooms,
+        cameras_per_room=data.cameras,
+        h=data.h,
+        w=data.w,
+        seed=data.seed,
     )
 
 
@@ -293,79 +319,54 @@ def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
 # ----------------------------------------------------------------------------
 
 
+def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) -> C.CalibConfig:
+    """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
+    model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint)."""
+    thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta)
+    return calib.replace(
+        loss=dataclasses.replace(calib.loss, stretch_thresholds=thr),
+        aug=dataclasses.replace(calib.aug, thresholds=thr),
+    )
+
+
 def run_calibrate(
     *,
+    job: JobConfig = JobConfig(),
+    calib: C.CalibConfig = C.CalibConfig(),
+    data: DataConfig = DataConfig(),
     out: Path,
-    checkpoint: str = "synthetic-small",
-    synthetic: str | None = "small",
-    data: str | None = None,
-    fmt: str | None = None,
-    method: str = "ours",
-    mode: str = "offline",
-    split: float = 0.05,
-    n_aug: int | None = None,
-    steps: int | None = None,
-    seed: int = 0,
-    skip_bad: bool = False,
-    h: int = 64,
-    w: int = 128,
-    rooms: int = 2,
-    cameras: int = 4,
-    lr: float | None = None,
-    batch_size: int = 4,
-    epochs: int = 1,
-    stretch_thresholds: str = "code",
-    shared_pose: bool = False,
-    conv: str | None = None,
     progress: bool = True,
     printer=print,
 ) -> dict:
     """Calibrate, evaluate before and after, write every output; returns the summary dict.
 
-    ``conv`` overrides the checkpoint's convolution implementation (:func:`load_model`)."""
+    ``job.conv`` overrides the checkpoint's convolution implementation (:func:`load_model`);
+    ``calib.skip_bad`` and ``data.skip_bad`` are one switch (``data``'s wins)."""
     t0 = time.perf_counter()
+    method = calib.method
     C.get_method(method)
-    if mode not in ("online", "offline"):
-        raise ValueError(f"expected --mode online or offline, got {mode!r}")
+    if job.mode not in ("online", "offline"):
+        raise ValueError(f"expected --mode online or offline, got {job.mode!r}")
+    h, w = data.h, data.w
     check_resolution(h, w)
     out = Path(out)
-    model, variables, meta = load_model(checkpoint, conv=conv)
+    model, variables, meta = load_model(job.checkpoint, conv=job.conv)
     check_compatible(model, variables, h, w)
-    thresholds = C.resolve_stretch_thresholds(stretch_thresholds, meta)
-    pans = load_panoramas(
-        synthetic=None if data else synthetic,
-        data=data,
-        fmt=fmt,
-        h=h,
-        w=w,
-        n_rooms=rooms,
-        cameras=cameras,
-        seed=seed,
-        skip_bad=skip_bad,
-        progress=progress,
-    )
+    config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
+    pans = load_panoramas(data, progress=progress)
     n_loaded = len(pans)
-    pans = C.filter_panoramas(pans, skip_bad=skip_bad)
+    pans = C.filter_panoramas(pans, skip_bad=data.skip_bad)
     t_load = time.perf_counter() - t0
-    if n_aug is None:
-        n_aug = 20 if split <= 0.05 else 10  # the supplement's N_aug per split
-    config = C.CalibConfig(
-        method=method,
-        split=split,
-        skip_bad=skip_bad,
-        loss=C.LossConfig(stretch_thresholds=thresholds, shared_pose=shared_pose),
-        optim=C.OptimConfig(lr=lr, batch_size=batch_size, epochs=epochs),
-        aug=C.AugConfig(n_aug=n_aug, thresholds=thresholds),
-    )
-    key = jax.random.key(seed)
-    run = C.calibrate_online if mode == "online" else C.calibrate_offline
-    kwargs = {} if mode == "online" else {"split_seed": seed}
+    key = jax.random.key(job.seed)
+    run = C.calibrate_online if job.mode == "online" else C.calibrate_offline
+    kwargs = {} if job.mode == "online" else {"split_seed": job.seed}
     if C.get_method(method).source:
-        kwargs["source"] = source_panoramas(config.source_domain, h, w, seed=seed)
+        kwargs["source"] = source_panoramas(config.source_domain, h, w, seed=job.seed)
     res = run(
-        model, variables, pans, config, key=key, progress=progress, stop_after=steps, **kwargs
+        model, variables, pans, config, key=key, progress=progress, stop_after=job.steps, **kwargs
     )
     eval_pans = [pans[i] for i in res.eval_indices]
+    batch_size = config.optim.batch_size
     before_rows, before_pred = C.evaluate(model, variables, eval_pans, batch_size=batch_size)
     _, after_pred = C.evaluate(model, res.variables, eval_pans, batch_size=batch_size)
 
@@ -389,10 +390,12 @@ def run_calibrate(
     before_after_figure(out / "before_after.png", eval_pans, before_pred, after_pred)
     summary = {
         "config": dataclasses.asdict(config),
-        "mode": mode,
-        "checkpoint_in": checkpoint,
+        "job": dataclasses.asdict(job),
+        "data_config": dataclasses.asdict(data),
+        "mode": job.mode,
+        "checkpoint_in": job.checkpoint,
         "checkpoint_out": str(ck),
-        "data": data or f"synthetic:{synthetic}",
+        "data": data.label,
         "resolution": [h, w],
         "conv": model.conv,
         "n_panoramas": len(pans),
@@ -408,7 +411,7 @@ def run_calibrate(
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     printer(
-        f"{method} ({mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas, "
+        f"{method} ({job.mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas, "
         f"{res.steps} steps ({res.skipped} skipped)"
     )
     printer(table({"before": means["before"], "after": means["after"]}))
@@ -417,41 +420,23 @@ def run_calibrate(
 
 
 def run_evaluate(
-    *,
     checkpoints: Sequence[str],
+    *,
+    data: DataConfig = DataConfig(),
     out: Path | None,
-    synthetic: str | None = "small",
-    data: str | None = None,
-    fmt: str | None = None,
-    h: int = 64,
-    w: int = 128,
-    rooms: int = 2,
-    cameras: int = 4,
-    seed: int = 0,
     batch_size: int = 8,
-    skip_bad: bool = False,
     progress: bool = True,
     printer=print,
 ) -> dict:
     """Evaluate each checkpoint over one dataset, data-parallel over ``jax.devices()``."""
-    check_resolution(h, w)
+    check_resolution(data.h, data.w)
     loaded = []
     for spec in checkpoints:
         model, variables, _ = load_model(spec)
-        check_compatible(model, variables, h, w)
+        check_compatible(model, variables, data.h, data.w)
         loaded.append((spec, model, variables))
-    pans = load_panoramas(
-        synthetic=None if data else synthetic,
-        data=data,
-        fmt=fmt,
-        h=h,
-        w=w,
-        n_rooms=rooms,
-        cameras=cameras,
-        seed=seed,
-        skip_bad=skip_bad,
-        progress=progress,
-    )
+    pans = load_panoramas(data, progress=progress)
+    skip_bad = data.skip_bad
     pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]
     if not pans:
         raise ValueError("no panoramas with ground-truth depth to evaluate")

@@ -19,6 +19,7 @@ from jpanocal.calibrate.config import (
     CODE_THRESHOLDS,
     LR_PRESETS,
     MEAN_THRESHOLDS,
+    OFFLINE_SPLIT,
     SIGMA,
     SOURCE_THRESHOLDS_KEY,
     WEIGHT_PRESETS,
@@ -27,6 +28,7 @@ from jpanocal.calibrate.config import (
     LossConfig,
     OptimConfig,
     resolve_stretch_thresholds,
+    supplement_n_aug,
 )
 from jpanocal.calibrate.evaluate import evaluate, image_metrics, predict_sharded, summarize
 from jpanocal.calibrate.loops import (
@@ -76,6 +78,7 @@ __all__ = [
     "LR_PRESETS",
     "LossConfig",
     "MEAN_THRESHOLDS",
+    "OFFLINE_SPLIT",
     "METHODS",
     "Method",
     "OptimConfig",
@@ -111,6 +114,7 @@ __all__ = [
     "split_rooms",
     "state_variables",
     "summarize",
+    "supplement_n_aug",
     "term_names",
     "trainable_labels",
 ]

@@ -24,11 +24,13 @@ __all__ = [
     "LR_PRESETS",
     "LossConfig",
     "MEAN_THRESHOLDS",
+    "OFFLINE_SPLIT",
     "OptimConfig",
     "SIGMA",
     "SOURCE_THRESHOLDS_KEY",
     "WEIGHT_PRESETS",
     "resolve_stretch_thresholds",
+    "supplement_n_aug",
 ]
 
 #: The original's trigger thresholds on ``mean(ln D̂)`` (e^0.1 ≈ 1.1 m, e^0.9 ≈ 2.5 m),
@@ -38,6 +40,15 @@ CODE_THRESHOLDS: tuple[float, float] = LOG_THRESHOLDS
 MEAN_THRESHOLDS: tuple[float, float] = (1.0, 2.5)
 #: σ of the stretch loss (k = σ, σ² or their inverses) and of the augmentation's k range.
 SIGMA = 0.8
+
+#: Offline mode's default training fraction per room (the supplement's 5 % split).
+OFFLINE_SPLIT = 0.05
+
+
+def supplement_n_aug(split: float) -> int:
+    """The supplement's N_aug for an offline split: 20 at 5 % (or less), 10 above."""
+    return 20 if split <= 0.05 else 10
+
 
 WEIGHT_PRESETS = {
     # The original adds 2·mean/B for Chamfer and normal and mean/B for stretch.
@@ -109,7 +120,7 @@ class AugConfig:
     scene is stretched larger still, the original's parity default) or ``"paper"``.
     """
 
-    n_aug: int = 10
+    n_aug: int = supplement_n_aug(OFFLINE_SPLIT)  # augmented copies per training panorama
     max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5)
     yaw_range: tuple[float, float] = (0.0, 2 * math.pi)
     sigma: float = SIGMA
@@ -170,7 +181,7 @@ class CalibConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     aug: AugConfig = field(default_factory=AugConfig)
-    split: float = 0.1  # offline: fraction of each room used for training
+    split: float = OFFLINE_SPLIT  # offline: fraction of each room used for training
     skip_bad: bool = False
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
 

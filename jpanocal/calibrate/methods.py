@@ -18,9 +18,10 @@ The paper's total loss (Eq. 1) for one panorama ``I`` with prediction ``D̂ = F(
 
     L = λ_s · L_stretch + λ_c · L_chamfer + λ_n · L_normal
 
-* ``L_stretch`` (Eq. 2–3): RMSE between ``D̂`` and the frozen reference network's
-  predictions on the stretched images, un-stretched and range-corrected; it only fires
-  on large or small scenes (``losses.stretch_factors``, per image).
+* ``L_stretch`` (Eq. 4, with S_img and S_dpt of Eq. 2–3): RMSE between ``D̂`` and the
+  frozen reference network's predictions on the stretched images, un-stretched and
+  range-corrected; it only fires on large or small scenes (``losses.stretch_factors``,
+  per image).
 * ``L_chamfer`` (Eq. 5): one-way Chamfer distance between ``transform(B(D̂), R, t)`` and
   ``B(F(W(I, D̂; R, t)))``, gated at 0.5 m², with its own random pose.
 * ``L_normal`` (Eq. 6): point-to-plane distance between the same kind of pair, with a

@@ -69,13 +69,8 @@ def _conv_cls(conv: str):
     if conv == "default":
         return nn.Conv
     if conv == "fast":
-        try:
-            from jpanocal.models.fastconv import FastConv
-        except ImportError as err:  # the fast path is an optional add-on module
-            raise ValueError(
-                "conv='fast' needs jpanocal.models.fastconv, which is not available: "
-                f"{err}; use conv='default'"
-            ) from err
+        from jpanocal.models.fastconv import FastConv
+
         return FastConv
     if conv == "onednn":
         from jpanocal.models.onednn import OneDNNConv
