@@ -10,9 +10,11 @@ import sys
 from pathlib import Path
 
 import _standins
+import numpy as np
 import pytest
 
-from jpanocal import cli
+from jpanocal import calibrate as C
+from jpanocal import cli, pipeline
 from jpanocal.models import checkpoint, onednn
 
 H, W = 32, 64
@@ -89,6 +91,37 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert (out / "before_after.png").stat().st_size > 1000
     ck = checkpoint.restore_checkpoint(out / "checkpoint")
     assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "small"
+
+    # Content. One row per panorama of the stream, in order, every metric a finite float.
+    pans = pipeline.load_panoramas(
+        synthetic="large", data=None, fmt=None, h=H, w=W, n_rooms=1, cameras=4, seed=0
+    )
+    assert [int(r["index"]) for r in rows] == list(range(len(pans))) == summary["eval_indices"]
+    assert [(r["room"], r["camera_id"]) for r in rows] == [(p.room, p.camera_id) for p in pans]
+    keys = [k for k in rows[0] if k not in ("index", "room", "camera_id")]
+    cols = {k: np.asarray([float(r[k]) for r in rows]) for k in keys}
+    assert all(np.all(np.isfinite(v)) for v in cols.values())
+    # summary.json's means are the metrics.csv columns' means (CSV floats round-trip
+    # exactly through repr; the means are the same float64 sums).
+    for when, means in summary["metrics"].items():
+        assert set(means) == {k[len(when) + 1 :] for k in cols if k.startswith(when + "_")}
+        for k, m in means.items():
+            assert m == pytest.approx(float(np.mean(cols[f"{when}_{k}"])), rel=1e-12), (when, k)
+    # The checkpoints reproduce the rows: the input one "before", the written one "after"
+    # (the same evaluation program on the same float32 weights: equal up to rounding).
+    for when, spec in (("before", small_ckpt), ("after", str(out / "checkpoint"))):
+        model, variables, _ = pipeline.load_model(spec)
+        per, _ = C.evaluate(model, variables, pans, batch_size=2)
+        for k in ("mae", "abs_rel", "rmse", "delta1"):
+            np.testing.assert_allclose([r[k] for r in per], cols[f"{when}_{k}"], rtol=1e-6)
+    # Online protocol: each batch of 2 is scored before its step, so the first batch's
+    # online metrics are the input network's and the second's (after one step) are not.
+    # (The online predictor and the sharded evaluator are two XLA programs: equal up to
+    # float32 summation order, 1e-5 relative allows for that and is far below a step's
+    # effect.)
+    np.testing.assert_allclose(cols["online_mae"][:2], cols["before_mae"][:2], rtol=1e-5)
+    assert np.all(np.abs(cols["online_mae"][2:] - cols["before_mae"][2:]) > 1e-6)
+    assert not np.allclose(cols["after_mae"], cols["before_mae"], rtol=1e-6)
 
 
 def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, capsys):
