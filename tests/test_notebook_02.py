@@ -6,9 +6,9 @@ import re
 
 import jax.numpy as jnp
 import numpy as np
-from notebook_probe import floats_after, png_size
 
 from jpanocal import demo, equirect, losses, poses, warp
+from notebook_probe import floats_after, png_size
 from notebook_runner import run_notebook
 
 

@@ -7,11 +7,11 @@ import re
 
 import numpy as np
 import pytest
-from notebook_probe import png_size, run_with_probe
 
 from jpanocal import calibrate as C
 from jpanocal import metrics, models
 from jpanocal.data import synthetic
+from notebook_probe import png_size, run_with_probe
 
 # What the notebook computed, read from its kernel after its own cells have run.
 PROBE = """

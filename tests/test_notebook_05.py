@@ -7,11 +7,11 @@ import re
 
 import numpy as np
 import pytest
-from notebook_probe import png_size, run_with_probe
 
 from jpanocal import calibrate as C
 from jpanocal import models
 from jpanocal.data import synthetic
+from notebook_probe import png_size, run_with_probe
 
 # After the loop, ``stream``, ``before`` and ``res`` are those of the last domain and
 # method ("small", "flip"); ``mae`` holds the whole table at full precision.
