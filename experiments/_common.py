@@ -20,20 +20,11 @@ from _machine import cpu_model  # noqa: F401  (re-exported for the experiments)
 
 from jpanocal import calibrate as C
 from jpanocal import pipeline
+from jpanocal.data import synthetic
 
 RESULTS = Path(__file__).resolve().parent / "results"
-TARGETS = (
-    "dataset",
-    "low_light",
-    "white_balance",
-    "gamma",
-    "speckle",
-    "gaussian",
-    "salt_pepper",
-    "large",
-    "small",
-    "rotation",
-)
+#: The paper's ten target domains (the synthetic world's, without the source).
+TARGETS = tuple(d for d in synthetic.DOMAINS if d != synthetic.SOURCE)
 # The test-time baselines of Figure 6, then the UDA ones (which also see source data).
 BASELINES = (
     "tent",

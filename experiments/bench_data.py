@@ -11,24 +11,13 @@ sort-then-overwrite projection for ``depth_from_pointcloud``.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import tempfile
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from _machine import cpu_model
 
 
 def _median(fn, repeats: int) -> float:
@@ -190,7 +179,7 @@ def main() -> None:
     bench_loader(rows, args.quick)
     bench_pointcloud(rows, args.quick)
     print(
-        f"device: {jax.devices()[0].platform} ({_cpu()}), jax {jax.__version__}, {jax.device_count()} device(s)"
+        f"device: {jax.devices()[0].platform} ({cpu_model()}), jax {jax.__version__}, {jax.device_count()} device(s)"
     )
     print()
     print("| what | size | median | compile | ratio vs baseline |")

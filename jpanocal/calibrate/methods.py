@@ -231,9 +231,10 @@ def _clouds(x):
     return src, src_mask, tgt, tgt_valid & x["warp_mask"].reshape(-1)
 
 
-def _chamfer_loss(x, config):
+def _geometric(fn, x, config, **kw):
+    # One panorama's clouds through a geometric loss, with the config's gate and search.
     src, src_mask, tgt, tgt_mask = _clouds(x)
-    value = losses.chamfer_loss(
+    return fn(
         src,
         x["R"],
         x["t"],
@@ -242,42 +243,23 @@ def _chamfer_loss(x, config):
         src_mask=src_mask,
         gate=config.gate,
         knn_method=config.knn_method,
+        **kw,
     )
-    return {"chamfer": value}
+
+
+def _chamfer_loss(x, config):
+    return {"chamfer": _geometric(losses.chamfer_loss, x, config)}
 
 
 def _normal_loss(x, config):
-    src, src_mask, tgt, tgt_mask = _clouds(x)
-    value = losses.normal_loss(
-        src,
-        x["R"],
-        x["t"],
-        tgt,
-        tgt_mask,
-        src_mask=src_mask,
-        k=config.normal_k,
-        gate=config.gate,
-        knn_method=config.knn_method,
-    )
-    return {"normal": value}
+    return {"normal": _geometric(losses.normal_loss, x, config, k=config.normal_k)}
 
 
 def _chamfer_and_normal_loss(x, config):
     # Both terms match the same transformed cloud against the same target: one shared
     # k-NN search serves both (losses.chamfer_and_normal_loss), two searches per
     # panorama instead of three. Equal up to the order of exactly tied neighbours.
-    src, src_mask, tgt, tgt_mask = _clouds(x)
-    chamfer, normal = losses.chamfer_and_normal_loss(
-        src,
-        x["R"],
-        x["t"],
-        tgt,
-        tgt_mask,
-        src_mask=src_mask,
-        k=config.normal_k,
-        gate=config.gate,
-        knn_method=config.knn_method,
-    )
+    chamfer, normal = _geometric(losses.chamfer_and_normal_loss, x, config, k=config.normal_k)
     return {"chamfer": chamfer, "normal": normal}
 
 
