@@ -14,6 +14,7 @@ from jpanocal import cli, poses
 from jpanocal.data import synthetic as S
 from jpanocal.data.io import split_cameras
 from jpanocal.data.stanford import StanfordDataset
+from jpanocal.data.synthetic import sampling
 from oracles import box_depth, box_entry_depth, rays
 
 H, W = 32, 64
@@ -146,7 +147,7 @@ def test_domain_geometry_hits_its_band_without_much_rejection(domain):
     rng = np.random.default_rng(7)
     ok = []
     for _ in range(20):
-        m = S._mean_depths(S._sample_once(rng, domain, 2))
+        m = sampling._mean_depths(sampling._sample_once(rng, domain, 2))
         ok.append(bool(np.all((m > lo) & (m < hi))))
     assert np.mean(ok) >= 0.75
 
