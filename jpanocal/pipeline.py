@@ -155,6 +155,19 @@ def model_from_config(config: dict):
     return unet.create_model(config.get("preset") or "pano3d", **kw)
 
 
+def save_calibrated(out: Path, model, res, meta: dict) -> str | dict[str, str]:
+    """Write the calibrated network: ``out/checkpoint`` when one network was calibrated;
+    ``out/checkpoints/<room>`` per room when offline mode adapted rooms separately.
+    Returns the path, or ``{room: path}``."""
+    if res.variables is not None:
+        return str(save_model(out / "checkpoint", model, res.variables, meta))
+    paths = {}
+    for room, variables in res.room_variables.items():
+        path = out / "checkpoints" / C.room_folder(room)
+        paths[room] = str(save_model(path, model, variables, meta))
+    return paths
+
+
 def save_model(path: Path, model, variables, meta: dict) -> Path:
     """The calibrated network as an orbax checkpoint (float32; ``meta`` in its manifest)."""
     from jpanocal.models import checkpoint
@@ -368,7 +381,7 @@ def run_calibrate(
     eval_pans = [pans[i] for i in res.eval_indices]
     batch_size = config.optim.batch_size
     before_rows, before_pred = C.evaluate(model, variables, eval_pans, batch_size=batch_size)
-    _, after_pred = C.evaluate(model, res.variables, eval_pans, batch_size=batch_size)
+    after_pred = res.after_predictions
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -384,9 +397,7 @@ def run_calibrate(
     means = {"before": C.summarize(before_rows), "after": C.summarize(res.after)}
     if res.online:
         means["online"] = C.summarize(res.online)
-    ck = save_model(
-        out / "checkpoint", model, res.variables, {**dict(meta or {}), "calibrated": method}
-    )
+    ck = save_calibrated(out, model, res, {**dict(meta or {}), "calibrated": method})
     before_after_figure(out / "before_after.png", eval_pans, before_pred, after_pred)
     summary = {
         "config": dataclasses.asdict(config),
@@ -394,7 +405,7 @@ def run_calibrate(
         "data_config": dataclasses.asdict(data),
         "mode": job.mode,
         "checkpoint_in": job.checkpoint,
-        "checkpoint_out": str(ck),
+        "checkpoint_out": ck,
         "data": data.label,
         "resolution": [h, w],
         "conv": model.conv,
@@ -415,7 +426,8 @@ def run_calibrate(
         f"{res.steps} steps ({res.skipped} skipped)"
     )
     printer(table({"before": means["before"], "after": means["after"]}))
-    printer(f"wrote {out}/metrics.csv, summary.json, checkpoint/, before_after.png")
+    ckpts = "checkpoint/" if isinstance(ck, str) else f"checkpoints/ ({len(ck)} rooms)"
+    printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png")
     return summary
 
 

@@ -206,12 +206,38 @@ def test_offline_splits_every_room(mini):
         assert sum(pans[i].room == r for i in held) == 3
     # 2 training panoramas × (1 + 1 augmented) = 4 entries: 2 steps of 2.
     assert res.steps == 2 and res.skipped == 0
-    assert (train, held) == C.split_rooms(pans, MINI_CFG.split, seed=0)
-    # ``after`` scores exactly the held-out cameras, in order, with the final network.
-    rows, _ = C.evaluate(model, res.variables, [pans[i] for i in held], batch_size=2)
-    assert len(res.after) == len(held)
-    for r, a in zip(rows, res.after, strict=True):
-        assert r["mae"] == a["mae"]
+    assert sorted(train) == sorted(C.split_rooms(pans, MINI_CFG.split, seed=0)[0])
+    # ``after`` scores exactly the held-out cameras, in order, each with its room's
+    # network (rooms are adapted separately, from the same start).
+    assert res.variables is None and set(res.room_variables) == {f"/{r}" for r in rooms}
+    assert len(res.after) == len(held) == len(res.after_predictions)
+    for i, a in zip(held, res.after, strict=True):
+        v = res.room_variables[f"/{pans[i].room}"]
+        (row,), _ = C.evaluate(model, v, [pans[i]], batch_size=2)
+        assert row["mae"] == pytest.approx(a["mae"], rel=1e-6)  # batch of 1 vs 2: XLA order
+
+
+def test_offline_rooms_are_adapted_separately(mini):
+    """``rooms="separate"`` (the paper's protocol): two rooms calibrated in one call end
+    exactly as each calibrated alone, from the same weights and key; ``"pooled"`` trains
+    one network on both rooms' training panoramas."""
+    model, variables = mini
+    pans = synthetic.make_panoramas("large", n_rooms=2, cameras_per_room=4, h=H, w=W, seed=2)
+    kw = dict(key=jax.random.key(5), progress=False)
+    both = C.calibrate_offline(model, variables, pans, MINI_CFG, **kw)
+    for room in sorted({p.room for p in pans}):
+        idx = [i for i, p in enumerate(pans) if p.room == room]
+        alone = C.calibrate_offline(model, variables, [pans[i] for i in idx], MINI_CFG, **kw)
+        _assert_same(both.room_variables[f"/{room}"], alone.variables)
+        mine = [j for j, i in enumerate(both.eval_indices) if i in idx]
+        assert [both.eval_indices[j] for j in mine] == [idx[i] for i in alone.eval_indices]
+        assert [both.after[j] for j in mine] == alone.after
+        assert _changed(alone.variables, variables)  # it trained
+    pooled = C.calibrate_offline(model, variables, pans, MINI_CFG.replace(rooms="pooled"), **kw)
+    assert pooled.room_variables == {} and pooled.variables is not None
+    assert pooled.steps == both.steps == 2  # 2 × (1 + 1 augmented) entries, batch 2
+    assert sorted(pooled.train_indices) == sorted(both.train_indices)
+    assert _changed(pooled.variables, both.room_variables[f"/{pans[0].room}"])
 
 
 # ----------------------------------------------------------------------------- (e)

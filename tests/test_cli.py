@@ -93,9 +93,8 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "small"
 
     # Content. One row per panorama of the stream, in order, every metric a finite float.
-    pans = pipeline.load_panoramas(
-        synthetic="large", data=None, fmt=None, h=H, w=W, n_rooms=1, cameras=4, seed=0
-    )
+    data = pipeline.DataConfig(synthetic="large", h=H, w=W, rooms=1, cameras=4, seed=0)
+    pans = pipeline.load_panoramas(data)
     assert [int(r["index"]) for r in rows] == list(range(len(pans))) == summary["eval_indices"]
     assert [(r["room"], r["camera_id"]) for r in rows] == [(p.room, p.camera_id) for p in pans]
     keys = [k for k in rows[0] if k not in ("index", "room", "camera_id")]
@@ -103,9 +102,15 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert all(np.all(np.isfinite(v)) for v in cols.values())
     # summary.json's means are the metrics.csv columns' means (CSV floats round-trip
     # exactly through repr; the means are the same float64 sums).
+    # (metrics.aggregate: ``count`` is the pooled pixel count, ``images`` the images with
+    # valid pixels; every image here has some.)
     for when, means in summary["metrics"].items():
-        assert set(means) == {k[len(when) + 1 :] for k in cols if k.startswith(when + "_")}
-        for k, m in means.items():
+        columns = {k[len(when) + 1 :] for k in cols if k.startswith(when + "_")}
+        assert set(means) == columns | {"images"}
+        assert means["images"] == len(rows)
+        assert means["count"] == float(np.sum(cols[f"{when}_count"]))
+        for k in columns - {"count"}:
+            m = means[k]
             assert m == pytest.approx(float(np.mean(cols[f"{when}_{k}"])), rel=1e-12), (when, k)
     # The checkpoints reproduce the rows: the input one "before", the written one "after"
     # (the same evaluation program on the same float32 weights: equal up to rounding).

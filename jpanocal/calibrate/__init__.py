@@ -38,6 +38,7 @@ from jpanocal.calibrate.loops import (
     filter_panoramas,
     make_batch,
     offline_schedule,
+    room_folder,
     split_rooms,
 )
 from jpanocal.calibrate.methods import (
@@ -109,6 +110,7 @@ __all__ = [
     "predict_sharded",
     "resolve_stretch_thresholds",
     "restore_state",
+    "room_folder",
     "resync_reference",
     "save_state",
     "split_rooms",

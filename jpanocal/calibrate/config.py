@@ -82,10 +82,20 @@ class LossConfig:
     mask_patches: tuple[int, int] = (4, 8)  # N_h × N_w patches of the mask baseline
     mask_drop: float = 0.1
     pseudo_rotations: int = 4  # K of the pseudo-label baseline
+    # Which cloud of the Chamfer and normal terms carries gradient: "both" (parity: the
+    # original view's B(D̂) and the warped view's B(D_warp)), "warped" (B(D̂) is a
+    # stop-gradient target; only the prediction on the warped view learns) or "original".
+    geometry_grad: str = "both"
+    # Weight of the scale anchor term (methods.TERMS["anchor"]): the squared difference of
+    # mean ln D̂ from the frozen reference network's, on panoramas where the stretch loss
+    # is silent, so that only the stretch loss moves the global scale. 0: off (parity).
+    scale_anchor: float = 0.0
 
     def weight(self, term: str) -> float:
         if self.weights not in WEIGHT_PRESETS:
             raise ValueError(f"expected weights in {sorted(WEIGHT_PRESETS)}, got {self.weights!r}")
+        if term == "anchor":
+            return self.scale_anchor
         return WEIGHT_PRESETS[self.weights].get(term, 1.0)
 
 
@@ -182,6 +192,9 @@ class CalibConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     aug: AugConfig = field(default_factory=AugConfig)
     split: float = OFFLINE_SPLIT  # offline: fraction of each room used for training
+    # offline: "separate" adapts each room on its own from the given (source) weights, as
+    # the paper does; "pooled" trains one network on every room's training panoramas.
+    rooms: str = "separate"
     skip_bad: bool = False
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
 

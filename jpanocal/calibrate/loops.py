@@ -12,8 +12,10 @@ same parameters as an uninterrupted one.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -33,7 +35,7 @@ from jpanocal.calibrate.step import (
     resync_reference,
     state_variables,
 )
-from jpanocal.data.io import split_cameras
+from jpanocal.data.io import room_key, split_cameras
 
 log = logging.getLogger("jpanocal.calibrate")
 
@@ -44,6 +46,7 @@ __all__ = [
     "filter_panoramas",
     "make_batch",
     "offline_schedule",
+    "room_folder",
     "split_rooms",
 ]
 
@@ -150,13 +153,17 @@ class _Item(NamedTuple):
 class CalibResult(NamedTuple):
     """What a run returns.
 
-    ``variables``: the calibrated flax variables. ``online``: per-image metrics recorded
-    while streaming (predict, then step), in stream order (online mode). ``after``:
-    per-image metrics of the final network on the evaluation images. ``history``: one
-    dict of floats per step. ``eval_indices``: which input panoramas were evaluated.
+    ``variables``: the calibrated flax variables, or None when offline mode adapted
+    several rooms separately (then ``room_variables`` maps each room key,
+    ``data.io.room_key``, to its own). ``online``: per-image metrics recorded while
+    streaming (predict, then step), in stream order (online mode). ``after``: per-image
+    metrics of the final network(s) on the evaluation images, in ``eval_indices`` order,
+    and ``after_predictions`` their depth maps ``(n, h, w)``. ``history``: one dict per
+    step (offline per-room runs add the ``room``). ``eval_indices``/``train_indices``:
+    which input panoramas were evaluated / trained on.
     """
 
-    variables: dict
+    variables: dict | None
     online: list[dict]
     after: list[dict]
     history: list[dict]
@@ -165,6 +172,8 @@ class CalibResult(NamedTuple):
     timings: dict
     eval_indices: list[int]
     train_indices: list[int]
+    room_variables: dict = {}
+    after_predictions: np.ndarray | None = None
 
 
 def _check_source(method, source) -> list | None:
@@ -333,7 +342,7 @@ def calibrate_online(
         before_step=before_step,
     )
     final = state_variables(state)
-    after, _ = evaluate(model, final, stream, batch_size=b, progress=progress)
+    after, after_pred = evaluate(model, final, stream, batch_size=b, progress=progress)
     timings["total_s"] = time.perf_counter() - t_start
     return CalibResult(
         variables=final,
@@ -345,6 +354,7 @@ def calibrate_online(
         timings=timings,
         eval_indices=list(range(len(stream))),
         train_indices=list(range(len(stream))),
+        after_predictions=after_pred,
     )
 
 
@@ -389,14 +399,102 @@ def calibrate_offline(
     current network, as the original); the held-out rest is evaluated afterwards
     (``after``). Methods with ``augment=False`` (``ours-no-aug``) train on the
     originals only.
+
+    ``config.rooms="separate"`` (default, the paper's protocol): every room is adapted
+    on its own, starting from ``variables``, with the key ``fold_in(key, crc32(room))``
+    and, with several rooms, checkpoints under ``checkpoint_dir/<room>``; so a room calibrated in one call
+    with others ends exactly as when calibrated alone. ``stop_after`` counts steps per
+    room. ``"pooled"``: one network trained on every room's training panoramas.
     """
     t_start = time.perf_counter()
     panoramas = filter_panoramas(panoramas, skip_bad=config.skip_bad)
     if not panoramas:
         raise ValueError("expected at least one usable panorama")
+    if config.rooms not in ("separate", "pooled"):
+        raise ValueError(f"expected rooms 'separate' or 'pooled', got {config.rooms!r}")
+    run = functools.partial(
+        _offline_run,
+        model,
+        variables,
+        config=config,
+        progress=progress,
+        source=_check_source(get_method(config.method), source),
+        split_seed=split_seed,
+        checkpoint_every=checkpoint_every,
+        resume=resume,
+        stop_after=stop_after,
+    )
+    if config.rooms == "pooled":
+        res = run(panoramas, key=key, checkpoint_dir=checkpoint_dir, desc="")
+        return res._replace(timings={**res.timings, "total_s": time.perf_counter() - t_start})
+    groups: dict[str, list[int]] = {}
+    for i, p in enumerate(panoramas):
+        groups.setdefault(room_key(p), []).append(i)
+    parts = []
+    for room in sorted(groups):
+        idx = groups[room]
+        ck = checkpoint_dir
+        if ck is not None and len(groups) > 1:
+            ck = Path(ck) / room_folder(room)
+        rkey = jax.random.fold_in(key, zlib.crc32(room.encode()) % 2**31)
+        res = run([panoramas[i] for i in idx], key=rkey, checkpoint_dir=ck, desc=f" {room}")
+        parts.append((room, idx, res))
+    return _merge_rooms(parts, time.perf_counter() - t_start)
+
+
+def room_folder(room: str) -> str:
+    """A folder name for a room key (``"area_1/office_3"`` → ``"area_1_office_3"``)."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in room).strip("_") or "room"
+
+
+def _merge_rooms(parts, total_s: float) -> CalibResult:
+    """One :class:`CalibResult` from per-room results, indices mapped back to the input."""
+    glob = lambda idx, local: [idx[j] for j in local]
+    history = [{**h, "room": room} for room, _, r in parts for h in r.history]
+    preds = [r.after_predictions for _, _, r in parts if len(r.after)]
+    steps = [r.timings.get("step_s_median") for _, _, r in parts]
+    steps = [s for s in steps if s is not None]
+    timings = {
+        "first_step_s (compile + run)": parts[0][2].timings["first_step_s (compile + run)"],
+        "step_s_median": float(np.median(steps)) if steps else None,
+        "steps_timed": sum(r.timings["steps_timed"] for _, _, r in parts),
+        "rooms": len(parts),
+        "total_s": total_s,
+    }
+    return CalibResult(
+        variables=parts[0][2].variables if len(parts) == 1 else None,
+        online=[],
+        after=[row for _, _, r in parts for row in r.after],
+        history=history,
+        skipped=sum(r.skipped for _, _, r in parts),
+        steps=sum(r.steps for _, _, r in parts),
+        timings=timings,
+        eval_indices=[i for _, idx, r in parts for i in glob(idx, r.eval_indices)],
+        train_indices=[i for _, idx, r in parts for i in glob(idx, r.train_indices)],
+        room_variables={room: r.variables for room, _, r in parts},
+        after_predictions=np.concatenate(preds) if preds else None,
+    )
+
+
+def _offline_run(
+    model,
+    variables,
+    panoramas,
+    *,
+    config,
+    key,
+    progress,
+    source,
+    split_seed,
+    checkpoint_dir,
+    checkpoint_every,
+    resume,
+    stop_after,
+    desc,
+) -> CalibResult:
+    """One offline run: one network, trained on the split of ``panoramas``."""
     method = get_method(config.method)
     train, test = split_rooms(panoramas, config.split, seed=split_seed)
-    src = _check_source(method, source)
     n_aug = config.aug.n_aug if method.augment else 0
     schedule = offline_schedule(
         train,
@@ -413,9 +511,9 @@ def calibrate_offline(
         schedule,
         panoramas,
         key=key,
-        source=src,
+        source=source,
         progress=progress,
-        desc=f"calibrate offline ({config.method})",
+        desc=f"calibrate offline ({config.method}){desc}",
         checkpoint_dir=checkpoint_dir,
         checkpoint_every=checkpoint_every,
         resume=resume,
@@ -423,8 +521,9 @@ def calibrate_offline(
     )
     final = state_variables(state)
     held = [panoramas[i] for i in test]
-    after, _ = evaluate(model, final, held, batch_size=config.optim.batch_size, progress=progress)
-    timings["total_s"] = time.perf_counter() - t_start
+    after, preds = evaluate(
+        model, final, held, batch_size=config.optim.batch_size, progress=progress
+    )
     return CalibResult(
         variables=final,
         online=[],
@@ -435,4 +534,5 @@ def calibrate_offline(
         timings=timings,
         eval_indices=test,
         train_indices=train,
+        after_predictions=preds,
     )

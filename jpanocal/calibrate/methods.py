@@ -94,8 +94,11 @@ class Context:
     network pass that several terms share (one pass, one gradient path).
     """
 
-    def __init__(self, model, config, params, state, batch, sample_keys, images, *, features):
+    def __init__(
+        self, model, config, params, state, batch, sample_keys, images, *, features, terms=()
+    ):
         self.model, self.config, self.params, self.state = model, config, params, state
+        self.terms = tuple(terms)  # the names of the terms this step evaluates
         self.batch, self.images, self.features = batch, images, features
         self._sample_keys = sample_keys
         self._memo: dict[str, object] = {}
@@ -210,19 +213,55 @@ def _stretch_loss(x, config):
     return {"stretch": losses.stretch_loss(x["pred"], x["ref"], x["ks"], active=x["active"])}
 
 
+GEOMETRY_GRADS = ("both", "warped", "original")
+
+
 def _geometric_inputs(stream: int) -> Callable[[Context], dict]:
     # Each geometric term draws its own pose and warped view, as in the original.
     def inputs(ctx: Context) -> dict:
         R, t, res = ctx.warped(stream)
+        grad = ctx.config.loss.geometry_grad
+        if grad not in GEOMETRY_GRADS:
+            raise ValueError(f"expected geometry_grad in {GEOMETRY_GRADS}, got {grad!r}")
+        warp_pred = ctx.net(_sg(res.image))
         return {
-            "pred": ctx.pred,
-            "warp_pred": ctx.net(_sg(res.image)),
+            # LossConfig.geometry_grad: which of the two clouds the terms may move.
+            "pred": ctx.pred_sg if grad == "warped" else ctx.pred,
+            "warp_pred": _sg(warp_pred) if grad == "original" else warp_pred,
             "warp_mask": res.mask,
             "R": R,
             "t": t,
         }
 
     return inputs
+
+
+def _anchor_inputs(ctx: Context) -> dict:
+    lc = ctx.config.loss
+    ref = _sg(ctx.reference(ctx.images))
+    # Silent where the stretch loss speaks: there the scale is the stretch loss's to set.
+    _, stretch_on = jax.vmap(
+        lambda d: losses.stretch_factors(
+            d,
+            trigger=lc.stretch_trigger,
+            thresholds=lc.stretch_thresholds,
+            delta=lc.stretch_delta,
+            sigma=lc.stretch_sigma,
+        )
+    )(ctx.pred_sg)
+    has_stretch = "stretch" in ctx.terms
+    active = ~stretch_on if has_stretch else jnp.ones_like(stretch_on)
+    return {"pred": ctx.pred, "ref": ref, "active": active}
+
+
+def _anchor_loss(x, config):
+    """``(mean ln D̂ − mean ln D̂_ref)²`` over the pixels valid in both, 0 when inactive."""
+    d, ok = equirect.valid_depth(x["pred"])
+    r, ok_r = equirect.valid_depth(x["ref"])
+    both = ok & ok_r
+    level = losses.masked_mean(jnp.log(jnp.where(both, d, 1.0)), both)
+    ref_level = losses.masked_mean(jnp.log(jnp.where(both, r, 1.0)), both)
+    return {"anchor": jnp.where(x["active"], jnp.square(level - ref_level), 0.0)}
 
 
 def _clouds(x):
@@ -420,6 +459,8 @@ TERMS: dict[str, Term] = {
         Term("crdoco", _crdoco_inputs, _rmse_loss("crdoco"), source=True),
         Term("feature", _feature_inputs, _rmse_loss("feature"), features=True, source=True),
         Term("gt", _gt_inputs, _rmse_loss("gt"), depth=True),
+        # LossConfig.scale_anchor > 0 adds it to any method (term_names).
+        Term("anchor", _anchor_inputs, _anchor_loss),
     ]
 }
 
@@ -528,8 +569,11 @@ def get_method(name: str) -> Method:
 
 def term_names(method: Method, config: LossConfig) -> tuple[str, ...]:
     """The terms one step evaluates: the method's, with ``chamfer`` and ``normal``
-    merged into ``chamfer+normal`` under ``config.shared_pose``."""
+    merged into ``chamfer+normal`` under ``config.shared_pose``, and ``anchor`` added
+    when ``config.scale_anchor > 0``."""
     names = method.terms
     if config.shared_pose and "chamfer" in names and "normal" in names:
         names = tuple("chamfer+normal" if n == "chamfer" else n for n in names if n != "normal")
+    if config.scale_anchor > 0 and names and "anchor" not in names:
+        names = (*names, "anchor")
     return names

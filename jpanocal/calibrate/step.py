@@ -183,10 +183,19 @@ def batch_terms(model, config: CalibConfig, params, state: CalibState, batch, ke
 
         images = jax.lax.cond(jnp.any(batch["aug"]), synthesize, lambda x: x, images)
 
+    names = term_names(method, config.loss)
     ctx = Context(
-        model, config, params, state, batch, sample_keys, images, features=method.features
+        model,
+        config,
+        params,
+        state,
+        batch,
+        sample_keys,
+        images,
+        features=method.features,
+        terms=names,
     )
-    terms = {name: TERMS[name].inputs(ctx) for name in term_names(method, config.loss)}
+    terms = {name: TERMS[name].inputs(ctx) for name in names}
     return terms, ctx.pred
 
 
@@ -298,10 +307,10 @@ def make_step(model, config: CalibConfig) -> Callable:
 
 def cached_step(model, config: CalibConfig) -> Callable:
     """The compiled :func:`make_step` of ``(model, config)``, shared across runs."""
-    # Fields that never enter the step (the split, n_aug, skip_bad) are normalised away
+    # Fields that never enter the step (the split, rooms, n_aug, skip_bad) are normalised away
     # so that, e.g., the 5% and 10% offline runs and the online run share one compile.
     step_config = config.replace(
-        split=0.1, skip_bad=False, aug=dataclasses.replace(config.aug, n_aug=0)
+        split=0.1, rooms="separate", skip_bad=False, aug=dataclasses.replace(config.aug, n_aug=0)
     )
     return _step_for(model, step_config)
 

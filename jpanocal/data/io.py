@@ -30,6 +30,7 @@ __all__ = [
     "Panorama",
     "SkipCounter",
     "batched",
+    "room_key",
     "split_cameras",
     "read_depth_png",
     "read_depth_npy",
@@ -270,9 +271,11 @@ class FileDataset:
         return out
 
 
-def _room_key(item) -> str:
+def room_key(item) -> str:
+    """``"area/room"`` of a panorama or entry: the unit of per-room splits and offline
+    adaptation (Stanford2D3D reuses room names across areas, so the area is part of it)."""
     meta = getattr(item, "meta", {}) or {}
-    return f"{meta.get('area', '')}/{item.room}"
+    return f"{meta.get('area', '')}/{getattr(item, 'room', '')}"
 
 
 def split_cameras(panoramas_or_index, fraction: float, seed: int = 0) -> tuple[list, list]:
@@ -294,7 +297,7 @@ def split_cameras(panoramas_or_index, fraction: float, seed: int = 0) -> tuple[l
         raise ValueError(f"expected fraction in [0, 1], got {fraction!r}")
     rooms: dict[str, list[int]] = {}
     for i, item in enumerate(items):
-        rooms.setdefault(_room_key(item), []).append(i)
+        rooms.setdefault(room_key(item), []).append(i)
     train_idx: set[int] = set()
     for key, idx in rooms.items():
         idx = sorted(idx, key=lambda i: items[i].camera_id)
