@@ -15,7 +15,7 @@ valid elements, not a sum.
 Parity defaults (DESIGN.md §4): Chamfer is one-way, squared distances kept where
 ``< gate = 0.5 m²`` and averaged; the normal loss averages ``|n_p · (q_j − p)|`` over
 the 15 nearest target points of every kept source point; the stretch loss triggers on
-``mean(ln D̂)`` with thresholds (0.1, 0.9).
+``mean(ln D̂)`` with thresholds :data:`jpanocal.stretch.LOG_THRESHOLDS` (0.1, 0.9).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jpanocal import _validate as v
-from jpanocal import neighbors, normals, poses
+from jpanocal import neighbors, normals, poses, stretch
 
 __all__ = [
     "chamfer_and_normal_loss",
@@ -91,6 +91,12 @@ def _mask(name, mask, n, layout):
 
 def _check_gate(gate):
     v.check_positive("gate", gate)
+
+
+def _check_k(k):
+    # The neighbour count: a Python or NumPy int ≥ 1, never a bool (True is an int).
+    if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
+        raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
 
 
 def _ok(points, mask):
@@ -214,8 +220,7 @@ def normal_terms(
     ``q_j`` and the normals.
     """
     moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
-    if not isinstance(k, int | np.integer) or k < 1:
-        raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
+    _check_k(k)
     d, idx = neighbors.knn(moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
     return _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method)
 
@@ -291,8 +296,7 @@ def chamfer_and_normal_loss(
     """
     moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
     n, m = moved.shape[0], tgt.shape[0]
-    if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
-        raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
+    _check_k(k)
     if k > m:
         raise ValueError(f"expected k ≤ m = {m} reference points, got k = {k}")
     if k > n:
@@ -321,12 +325,13 @@ def stretch_factors(
     depth: Float[ArrayLike, "h w"],
     *,
     trigger: str = "log",
-    thresholds: tuple[float, float] = (0.1, 0.9),
-    delta: tuple[float, float] = (1.0, 2.5),
+    thresholds: tuple[float, float] = stretch.LOG_THRESHOLDS,
+    delta: tuple[float, float] = stretch.MEAN_THRESHOLDS,
     sigma: float = 0.8,
 ) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
     """The stretch factors ``ks (2,)`` for a prediction ``depth`` and whether the loss is on.
 
+    The trigger is :func:`jpanocal.stretch.scene_scale` (shared with the augmentation):
     ``trigger="log"`` (parity: the original) compares ``mean(ln D̂)`` over valid pixels
     with ``thresholds``; ``"mean"`` (the paper) compares ``mean(D̂)`` with ``delta`` (m).
     Above the upper threshold the scene is large and ``ks = (σ, σ²)`` (shrink it,
@@ -334,21 +339,11 @@ def stretch_factors(
     1.5625); in between (or with no valid pixel) ``active`` is False and ``ks = (1, 1)``.
     """
     v.check_depth("depth", depth)
-    if trigger not in ("log", "mean"):
-        raise ValueError(f"expected trigger in ('log', 'mean'), got {trigger!r}")
     if not 0 < sigma < 1:
         raise ValueError(f"expected 0 < sigma < 1, got {sigma!r}")
-    from jpanocal import equirect
-
-    d, ok = equirect.valid_depth(depth)
-    d = lax.stop_gradient(d)  # a trigger, not a loss term
-    if trigger == "log":
-        stat, (lo, hi) = masked_mean(jnp.log(jnp.where(ok, d, 1.0)), ok), thresholds
-    else:
-        stat, (lo, hi) = masked_mean(d, ok), delta
-    any_ok = jnp.any(ok)
-    large = any_ok & (stat > hi)
-    small = any_ok & (stat < lo)
+    d = lax.stop_gradient(jnp.asarray(depth))  # a trigger, not a loss term
+    # scene_scale checks the trigger name.
+    large, small = stretch.scene_scale(d, trigger=trigger, thresholds=thresholds, delta=delta)
     ks = jnp.where(
         large,
         jnp.asarray([sigma, sigma**2], jnp.float32),
@@ -358,8 +353,6 @@ def stretch_factors(
 
 
 def _default_unstretch(pred, k):
-    from jpanocal import stretch
-
     return stretch.stretch_depth(pred, 1.0 / k)
 
 

@@ -36,17 +36,37 @@ Invalid depth (0, negative, NaN, ±Inf) is never blended into valid depth: the d
 map is resampled with weights renormalised over the valid neighbours, and an output
 pixel is valid (non-zero) only when valid neighbours carry more than half of its
 interpolation weight. Its value is then the renormalised interpolation of the valid ones.
+
+:func:`scene_scale` is the trigger that decides whether a scene is stretched at all
+(large or small, Eq. 2 and Eq. 7), with its thresholds :data:`LOG_THRESHOLDS` and
+:data:`MEAN_THRESHOLDS`. It is defined here, once, because both the stretch loss
+(:func:`jpanocal.losses.stretch_factors`) and the augmentation
+(:func:`jpanocal.augment.synthesize`) use it, and this module sits below both.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jpanocal import _validate as v
 from jpanocal import equirect
 
-__all__ = ["source_rows", "range_factor", "stretch_image", "stretch_depth"]
+__all__ = [
+    "LOG_THRESHOLDS",
+    "MEAN_THRESHOLDS",
+    "range_factor",
+    "scene_scale",
+    "source_rows",
+    "stretch_depth",
+    "stretch_image",
+]
+
+#: The original's bounds on ``mean(ln D̂)`` for small / large scenes (DESIGN.md §4):
+#: geometric-mean depth below e^0.1 ≈ 1.105 m or above e^0.9 ≈ 2.460 m.
+LOG_THRESHOLDS: tuple[float, float] = (0.1, 0.9)
+#: The paper's bounds δ on ``mean(D̂)`` (m) for small / large scenes, ``trigger="mean"``.
+MEAN_THRESHOLDS: tuple[float, float] = (1.0, 2.5)
 
 
 def _check_k(k) -> jnp.ndarray:
@@ -154,3 +174,38 @@ def stretch_depth(
     ok = den > 0.5
     value = num / jnp.where(ok, den, 1.0)
     return jnp.where(ok, value * range_factor(h, k, parity=parity)[:, None], 0.0)
+
+
+def scene_scale(
+    depth: Float[ArrayLike, "h w"],
+    *,
+    trigger: str = "log",
+    thresholds: tuple[float, float] = LOG_THRESHOLDS,
+    delta: tuple[float, float] = MEAN_THRESHOLDS,
+) -> tuple[Bool[Array, ""], Bool[Array, ""]]:
+    """Is the scene large, is it small? The trigger of Eq. 2 (stretch loss) and Eq. 7.
+
+    ``trigger="log"`` (parity, the code): ``m = mean(ln D̂)`` over valid pixels;
+    large if ``m > thresholds[1]``, small if ``m < thresholds[0]`` (0.1 / 0.9, i.e.
+    geometric-mean depth below 1.105 m or above 2.460 m).
+    ``trigger="mean"`` (the paper's text): ``m = avg(D̂)``; large if ``m > delta[1]``,
+    small if ``m < delta[0]``.
+
+    Valid pixels have depth > 0 and finite (the original averages over the pixels
+    whose *image* is not black; for a network prediction, which is positive, the two
+    differ only at black pixels). A map without valid pixels is neither large nor
+    small (a medium scene). Returns two bool scalars; no gradient is meaningful here
+    (callers that trace a gradient stop it on ``depth``).
+    """
+    v.check_depth("depth", depth)
+    if trigger not in ("log", "mean"):
+        raise ValueError(f"expected trigger in ('log', 'mean'), got {trigger!r}")
+    d, mask = equirect.valid_depth(jnp.asarray(depth, jnp.float32))
+    if trigger == "log":
+        values, (lo, hi) = jnp.log(jnp.where(mask, d, 1.0)), thresholds
+    else:
+        values, (lo, hi) = d, delta
+    count = jnp.sum(mask)
+    m = jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(count, 1).astype(jnp.float32)
+    some = count > 0
+    return some & (m > hi), some & (m < lo)

@@ -23,6 +23,7 @@ MODULES = [
     "jpanocal.losses",
     "jpanocal.metrics",
     "jpanocal.augment",
+    "jpanocal.shifts",
     "jpanocal.data.synthetic",
     "jpanocal.models.unet",
     "jpanocal.models.fastconv",
@@ -81,6 +82,8 @@ def smoke_stretch():
     stretch.stretch_image(np.asarray(IMAGE), 1.25)
     stretch.stretch_depth(DEPTH, jnp.float32(0.64), parity=True)
     jax.jit(stretch.stretch_depth)(np.asarray(DEPTH), jnp.float32(1.3))
+    stretch.scene_scale(DEPTH)
+    stretch.scene_scale(np.asarray(DEPTH), trigger="mean", delta=(1.0, 2.5))
 
 
 def smoke_warp():
@@ -122,14 +125,20 @@ def smoke_augment():
     augment.scene_scale(np.asarray(DEPTH), trigger="mean")
     augment.synthesis_params(key, DEPTH)
     jax.jit(augment.synthesize)(key, IMAGE, DEPTH)
-    augment.low_light(IMAGE)
-    augment.white_balance(np.asarray(IMAGE))
-    augment.gamma(IMAGE)
-    for fn in (augment.speckle, augment.gaussian, augment.salt_pepper):
+
+
+def smoke_shifts():
+    from jpanocal import shifts
+
+    key = jax.random.key(0)
+    shifts.low_light(IMAGE)
+    shifts.white_balance(np.asarray(IMAGE))
+    shifts.gamma(IMAGE)
+    for fn in (shifts.speckle, shifts.gaussian, shifts.salt_pepper):
         fn(key, IMAGE)
         fn(key, IMAGE, backend="jax")
     for domain in ("source", "low_light", "salt_pepper", "rotation"):
-        augment.apply_shift(key, IMAGE, domain)
+        shifts.apply_shift(key, IMAGE, domain)
 
 
 def smoke_neighbors():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -409,6 +411,25 @@ def test_bad_input():
         losses.stretch_loss(D, D, jnp.ones(1))
     with pytest.raises(ValueError, match="shifts"):
         losses.pseudo_label_loss(D, jnp.stack([D] * 4), jnp.arange(4.0))
+
+
+#: The public losses that take the neighbour count ``k``.
+K_LOSSES = sorted(
+    name for name in losses.__all__ if "k" in inspect.signature(getattr(losses, name)).parameters
+)
+
+
+def test_k_losses_are_the_three_point_to_plane_ones():
+    assert K_LOSSES == ["chamfer_and_normal_loss", "normal_loss", "normal_terms"]
+
+
+@pytest.mark.parametrize("name", K_LOSSES)
+@pytest.mark.parametrize("k", [True, False, 0, 2.0])
+def test_k_rejects_bools_and_non_ints(name, k):
+    # True is an int in Python; as a neighbour count it is a mistake, so every loss
+    # that takes k rejects it, as the k-NN search does.
+    with pytest.raises(ValueError, match="expected k to be an int"):
+        getattr(losses, name)(SRC, R, T, TGT, TMASK, k=k)
 
 
 def test_normal_loss_gradient_finite_on_a_collapsed_prediction():

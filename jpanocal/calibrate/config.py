@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jpanocal.augment import LOG_THRESHOLDS
+from jpanocal.stretch import LOG_THRESHOLDS
 
 __all__ = [
     "AugConfig",
