@@ -32,7 +32,7 @@ CELLS = [
     new_markdown_cell(
         "## Gallery: one room per domain\n\n"
         "Photometric domains render source-domain rooms and then apply the shift of "
-        "`jpanocal.augment` (low light ×0.75, white balance diag(0.7, 0.9, 0.8), gamma `I**1.5`, "
+        "`jpanocal.shifts` (low light ×0.75, white balance diag(0.7, 0.9, 0.8), gamma `I**1.5`, "
         "speckle/Gaussian/salt-and-pepper noise via scikit-image). Geometric domains change the room: "
         "`dataset` (other textures and furniture), `large` (hallways, auditoriums, lobbies), `small` "
         "(WC, pantry, storage, copy room), `rotation` (yaw U(−π, π), pitch and roll U(−π/8, π/8))."

@@ -18,11 +18,6 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from jpanocal import _validate as v
 from jpanocal import poses, stretch, warp
 
-# TEMPORARY re-export for jpanocal/data/synthetic.py, which still calls
-# ``augment.apply_shift`` while it is being split by another change. The shifts moved
-# to jpanocal.shifts; remove this import once synthetic.py imports from there.
-from jpanocal.shifts import apply_shift  # noqa: F401
-
 # The scene-scale trigger and its thresholds are defined once, in jpanocal.stretch
 # (below both this module and jpanocal.losses); re-exported here as augment's API.
 from jpanocal.stretch import LOG_THRESHOLDS, MEAN_THRESHOLDS, scene_scale

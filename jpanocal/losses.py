@@ -78,14 +78,14 @@ def safe_rmse(sq_err: Float[ArrayLike, "*s"], mask: Bool[ArrayLike, "*s"]) -> Fl
 
 
 def _points(name, x, layout):
-    n = neighbors._check_points(name, x, layout)
+    n = neighbors.check_points(name, x, layout)
     return jnp.asarray(x, jnp.float32), n
 
 
 def _mask(name, mask, n, layout):
     if mask is None:
         return jnp.ones((n,), bool)
-    neighbors._check_mask(name, mask, n, layout)
+    neighbors.check_mask(name, mask, n, layout)
     return jnp.asarray(mask)
 
 
@@ -129,7 +129,7 @@ def _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate):
     return moved, src_ok, tgt, tgt_ok
 
 
-# ---------------------------------------------------------------- Chamfer (Eq. 3)
+# ---------------------------------------------------------------- Chamfer (Eq. 5)
 
 
 def chamfer_terms(
@@ -171,7 +171,7 @@ def chamfer_loss(
     knn_method: str = "auto",
     block_size: int | None = None,
 ) -> Float[Array, ""]:
-    """The Chamfer loss (Eq. 3): gated mean of :func:`chamfer_terms`.
+    """The Chamfer loss (Eq. 5): gated mean of :func:`chamfer_terms`.
 
     ``direction="one-way"`` (parity default) matches every transformed source point to
     the target cloud. ``"symmetric"`` adds the target-to-source term (the sum of the
@@ -194,7 +194,7 @@ def chamfer_loss(
     return loss
 
 
-# ---------------------------------------------------------------- point-to-plane (Eq. 4)
+# ---------------------------------------------------------------- point-to-plane (Eq. 6)
 
 
 def normal_terms(
@@ -229,7 +229,7 @@ def _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method):
     """Point-to-plane residuals from the ``k``-NN ``(d, idx)`` of ``moved`` in ``tgt``."""
     nrm = normals.estimate_normals(moved, k=idx.shape[1], mask=src_ok, knn_method=knn_method)
     valid = idx >= 0
-    diff = neighbors._offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)
+    diff = neighbors.offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)
     res = jnp.abs(_dot_xyz(nrm, diff))
     keep = (src_ok & (d[:, 0] < gate))[:, None] & valid
     return jnp.where(keep, res, 0.0), keep
@@ -253,7 +253,7 @@ def normal_loss(
     knn_method: str = "auto",
     block_size: int | None = None,
 ) -> Float[Array, ""]:
-    """The point-to-plane loss (Eq. 4): mean of :func:`normal_terms` over all kept ``(p, j)``."""
+    """The point-to-plane loss (Eq. 6): mean of :func:`normal_terms` over all kept ``(p, j)``."""
     return masked_mean(
         *normal_terms(
             src_points,
@@ -283,7 +283,7 @@ def chamfer_and_normal_loss(
     knn_method: str = "auto",
     block_size: int | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
-    """``(chamfer_loss, normal_loss)`` (Eq. 3 and 4, one-way) from one shared search.
+    """``(chamfer_loss, normal_loss)`` (Eq. 5 and 6, one-way) from one shared search.
 
     Equal to ``(chamfer_loss(...), normal_loss(...))`` with the same arguments (up to
     the order of exactly tied neighbours), but cheaper: both losses match the same
@@ -306,9 +306,9 @@ def chamfer_and_normal_loss(
         method=knn_method,
         block_size=block_size,
     )
-    nrm = normals._normals_from_neighbors(moved, self_idx, src_ok)
+    nrm = normals.normals_from_neighbors(moved, self_idx, src_ok)
     valid = idx >= 0
-    diff = neighbors._offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)  # one gather
+    diff = neighbors.offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)  # one gather
     d1 = sum(jnp.square(c[:, 0]) for c in diff)
     keep1 = src_ok & valid[:, 0] & (d1 < gate)
     chamfer = masked_mean(jnp.where(keep1, d1, 0.0), keep1)
@@ -318,7 +318,7 @@ def chamfer_and_normal_loss(
     return chamfer, normal
 
 
-# ---------------------------------------------------------------- stretch (Eq. 2)
+# ---------------------------------------------------------------- stretch (Eq. 4)
 
 
 def stretch_factors(
@@ -405,7 +405,7 @@ def stretch_loss(
     mask: Bool[ArrayLike, "h w"] | None = None,
     unstretch: Callable | None = None,
 ) -> Float[Array, ""]:
-    """The stretch loss (Eq. 2): per ``k`` the RMSE ``sqrt(mean((D̂ − T_k)²))``, averaged over ``k``.
+    """The stretch loss (Eq. 4): per ``k`` the RMSE ``sqrt(mean((D̂ − T_k)²))``, averaged over ``k``.
 
     Multiplied out by ``active`` with ``jnp.where`` (from :func:`stretch_factors`), so a
     vmapped batch may mix triggered and untriggered images; inactive gives 0, zero gradient.

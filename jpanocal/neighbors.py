@@ -108,14 +108,17 @@ def kdtree_backend() -> str:
     return want
 
 
-def _check_points(name: str, x, layout: str) -> int:
+def check_points(name: str, x, layout: str) -> int:
+    """The number of points of a float ``(n, 3)`` cloud ``x``; ``ValueError`` otherwise
+    (shared by the losses' and the normals' input checks)."""
     v.check_rank(name, x, 2, layout)
     v.check_last_dim(name, x, 3, layout)
     v.check_float(name, x)
     return int(np.shape(x)[0])
 
 
-def _check_mask(name: str, mask, n: int, layout: str) -> None:
+def check_mask(name: str, mask, n: int, layout: str) -> None:
+    """``ValueError`` unless ``mask`` is a bool array of shape ``(n,)``."""
     if np.shape(mask) != (n,):
         raise ValueError(f"expected {name} of shape {layout} = ({n},), got {np.shape(mask)}")
     if jnp.result_type(mask) != jnp.bool_:
@@ -137,7 +140,7 @@ def _gather_xyz(points, idx):
     return tuple(points[:, c][idx] for c in range(3))
 
 
-def _offsets_xyz(query, ref, idx):
+def offsets_xyz(query, ref, idx):
     """``ref[idx] − query[:, None]`` as three ``(n, k)`` arrays (x, y, z).
 
     Padding (``idx = −1``) reads ``ref[0]``: callers mask those entries.
@@ -299,8 +302,8 @@ def knn_indices_many(
         method = "kdtree" if jax.default_backend() == "cpu" else "blockwise"
     prepared = []
     for query, ref, ref_mask, k in searches:
-        n = _check_points("query", query, "(n, 3)")
-        m = _check_points("ref", ref, "(m, 3)")
+        n = check_points("query", query, "(n, 3)")
+        m = check_points("ref", ref, "(m, 3)")
         if not isinstance(k, int | np.integer) or isinstance(k, bool) or k < 1:
             raise ValueError(f"expected k to be an int ≥ 1, got {k!r}")
         if k > m:
@@ -309,7 +312,7 @@ def knn_indices_many(
         ref = jnp.asarray(ref, jnp.float32)
         if ref_mask is None:
             ref_mask = jnp.ones((m,), bool)
-        _check_mask("ref_mask", ref_mask, m, "(m,)")
+        check_mask("ref_mask", ref_mask, m, "(m,)")
         ref_ok = jnp.asarray(ref_mask) & jnp.all(jnp.isfinite(ref), axis=-1)
         q_ok = jnp.all(jnp.isfinite(query), axis=-1)
         # NaN rows are zeroed before the search (they are already excluded by the

@@ -191,14 +191,14 @@ def estimate_normals(
     points = jnp.asarray(points, jnp.float32)
     if mask is None:
         mask = jnp.ones((n,), bool)
-    neighbors._check_mask("mask", mask, n, "(n,)")
+    neighbors.check_mask("mask", mask, n, "(n,)")
     ok = jnp.asarray(mask) & jnp.all(jnp.isfinite(points), axis=-1)
     clean = jnp.where(ok[:, None], points, 0.0)
     _, idx = neighbors.knn(clean, clean, k, ref_mask=ok, method=knn_method)
-    return _normals_from_neighbors(clean, idx, ok)
+    return normals_from_neighbors(clean, idx, ok)
 
 
-def _normals_from_neighbors(points, idx, ok):
+def normals_from_neighbors(points, idx, ok):
     """PCA normals from neighbour indices ``(n, k)`` (−1 = padding) of ``points (n, 3)``."""
     k = idx.shape[1]
     nb_ok = idx >= 0
@@ -206,7 +206,7 @@ def _normals_from_neighbors(points, idx, ok):
     count = jnp.maximum(jnp.sum(w, axis=1), 1.0)  # (n,)
     # Centre on the point first: the covariance is translation invariant, and this
     # avoids the float32 cancellation of ‖x‖ ≫ neighbourhood size.
-    rel = [r * w for r in neighbors._offsets_xyz(points, points, idx)]
+    rel = [r * w for r in neighbors.offsets_xyz(points, points, idx)]
     diff = [(r - (jnp.sum(r, axis=1) / count)[:, None]) * w for r in rel]
     normal = smallest_eigenvector(_cov_from_xyz(*diff, count))
     nsg = lax.stop_gradient(normal)

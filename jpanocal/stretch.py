@@ -38,7 +38,7 @@ pixel is valid (non-zero) only when valid neighbours carry more than half of its
 interpolation weight. Its value is then the renormalised interpolation of the valid ones.
 
 :func:`scene_scale` is the trigger that decides whether a scene is stretched at all
-(large or small, Eq. 2 and Eq. 7), with its thresholds :data:`LOG_THRESHOLDS` and
+(large or small, Eq. 4 and Eq. 7), with its thresholds :data:`LOG_THRESHOLDS` and
 :data:`MEAN_THRESHOLDS`. It is defined here, once, because both the stretch loss
 (:func:`jpanocal.losses.stretch_factors`) and the augmentation
 (:func:`jpanocal.augment.synthesize`) use it, and this module sits below both.
@@ -183,7 +183,7 @@ def scene_scale(
     thresholds: tuple[float, float] = LOG_THRESHOLDS,
     delta: tuple[float, float] = MEAN_THRESHOLDS,
 ) -> tuple[Bool[Array, ""], Bool[Array, ""]]:
-    """Is the scene large, is it small? The trigger of Eq. 2 (stretch loss) and Eq. 7.
+    """Is the scene large, is it small? The trigger of Eq. 4 (stretch loss) and Eq. 7.
 
     ``trigger="log"`` (parity, the code): ``m = mean(ln D̂)`` over valid pixels;
     large if ``m > thresholds[1]``, small if ``m < thresholds[0]`` (0.1 / 0.9, i.e.

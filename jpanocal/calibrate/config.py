@@ -4,7 +4,7 @@
 term), an :class:`OptimConfig` (Adam with coupled L2 decay), an :class:`AugConfig`
 (random poses and the offline augmentation A(I, D̂)) and the run-level choices
 (method, offline split). The stretch trigger's default thresholds are
-:data:`CODE_THRESHOLDS`, from ``jpanocal.augment.LOG_THRESHOLDS`` (stated once there).
+:data:`CODE_THRESHOLDS` and :data:`MEAN_THRESHOLDS`, from ``jpanocal.stretch`` (stated once there).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jpanocal.stretch import LOG_THRESHOLDS
+from jpanocal.stretch import LOG_THRESHOLDS, MEAN_THRESHOLDS
 
 __all__ = [
     "AugConfig",
@@ -36,8 +36,6 @@ __all__ = [
 #: The original's trigger thresholds on ``mean(ln D̂)`` (e^0.1 ≈ 1.1 m, e^0.9 ≈ 2.5 m),
 #: tuned to a Matterport-trained network's depth range.
 CODE_THRESHOLDS: tuple[float, float] = LOG_THRESHOLDS
-#: The paper's trigger on ``mean(D̂)`` (m), for ``trigger="mean"``.
-MEAN_THRESHOLDS: tuple[float, float] = (1.0, 2.5)
 #: σ of the stretch loss (k = σ, σ² or their inverses) and of the augmentation's k range.
 SIGMA = 0.8
 

@@ -399,9 +399,9 @@ def sample_room(
 def _apply_shift(key, image, domain):
     if domain not in PHOTOMETRIC_DOMAINS:
         return image
-    from jpanocal import augment
+    from jpanocal import shifts
 
-    return augment.apply_shift(key, image, domain)
+    return shifts.apply_shift(key, image, domain)
 
 
 def make_panoramas(
@@ -419,7 +419,7 @@ def make_panoramas(
 
     Deterministic in ``seed``: room ``i`` is drawn from ``fold_in(key(seed), i)``, so the
     first rooms do not depend on ``n_rooms``. Photometric domains render source rooms
-    and apply :func:`jpanocal.augment.apply_shift` with a key derived from the room's.
+    and apply :func:`jpanocal.shifts.apply_shift` with a key derived from the room's.
     Rooms are named ``<roomtype>_<i>`` (Stanford2D3D style); camera ids are unique.
     """
     _check_domain(domain)
