@@ -1,0 +1,448 @@
+"""Paper tables with error bars: per-room offline adaptation, bootstrap CIs over rooms.
+
+Protocol. For each domain (the ten targets, plus ``source`` as a control) and each of
+N rooms of C cameras, the room is adapted *independently* from the source weights:
+one ``calibrate_offline`` call on that room's panoramas only, with the room's own seed
+(training keys and split), on the per-room split (``--split``, 10 % → one camera of
+ten, N_aug = ``supplement_n_aug(split)``), and scored on the room's held-out cameras.
+The unadapted model is scored on the same held-out cameras ("before"); every method
+is paired per room against that one "before".
+
+Statistics. Per room: the relative change of MAE ``after/before − 1`` (negative =
+better), the scale-free MAE (after per-image median scaling, ``_stats.scale_free_mae``)
+before and after, and the scale drift ``Δ mean ln D̂`` (``_stats.scale_drift``). Per
+domain: the mean relative change with a 95 % percentile-bootstrap CI over rooms (2000
+resamples, seeded), the sign count (rooms improved / rooms), the mean scale-free change
+and the mean drift. The mean over target domains (the control left out) has a nested
+bootstrap CI (domains, then rooms within each). A method helps in a domain when the CI
+lies below zero; a change whose CI spans zero is not told apart from noise.
+
+Budget (64×128, 2 cores): a room takes about 4 s per method once compiled (3 steps of
+batch 4: one training camera + 10 augmented copies; 9 held-out cameras), and each
+method compiles once (about 1 min). ``--table main`` (11 domains × 10 rooms × 1
+method) is then about 10 min; ``ablation`` (5 methods) about 40 min and ``baselines``
+(7) about an hour. The estimate is printed after the first room (compilation counted
+once) and revised after the second.
+
+    PYTHONPATH=. python experiments/paper_tables.py                     # ours vs none
+    PYTHONPATH=. python experiments/paper_tables.py --table ablation    # Table 1
+    PYTHONPATH=. python experiments/paper_tables.py --table baselines   # Figure 6
+    PYTHONPATH=. python experiments/paper_tables.py --quick             # smoke run (~1 min)
+
+``--quick``: ``large`` and the control, 2 rooms × 4 cameras, the table's first method
+(flags given explicitly win, e.g. ``--quick --cameras 10``).
+    PYTHONPATH=. python experiments/paper_tables.py --data PATH --format stanford
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import zlib
+
+import _common as E
+import _stats as S
+import jax
+import numpy as np
+from ablation import METHODS as ABLATION
+from tqdm import tqdm
+
+from jpanocal import calibrate as C
+from jpanocal import pipeline
+
+TABLES = {
+    "main": ("ours",),
+    "ablation": tuple(ABLATION),
+    "baselines": ("ours", *E.TEST_TIME),
+}
+#: The control domain: the source itself, where adaptation has nothing to fix.
+CONTROL = "source"
+#: World seed offset of the control's rooms: the checkpoint trained on source seed 0
+#: and validated on seed + 10 000 (pretrain_source.py), so these rooms are unseen.
+CONTROL_SEED = 50_000
+QUICK = {"rooms": 2, "cameras": 4}
+FULL = {"rooms": 10, "cameras": 10}
+
+
+def parse(argv):
+    p = E.parser("paper_tables", __doc__.splitlines()[0])
+    p.add_argument(
+        "--rooms-per-domain", dest="rooms", type=int, help="rooms per domain (default 10; quick 2)"
+    )
+    p.add_argument("--split", type=float, default=0.1, help="training fraction of each room")
+    p.add_argument("--table", choices=sorted(TABLES), default="main")
+    p.add_argument("--resamples", type=int, default=S.N_RESAMPLES, help="bootstrap resamples")
+    p.set_defaults(rooms=None, cameras=None)
+    args = p.parse_args(argv)
+    for k, v in (QUICK if args.quick else FULL).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if args.data is not None:
+        args.domains = ["data"]
+    elif not args.domains:
+        args.domains = [E.TARGETS[7], CONTROL] if args.quick else [*E.TARGETS, CONTROL]
+    full = TABLES[args.table]
+    args.methods = args.methods or list(full[:1] if args.quick else full)
+    return args
+
+
+def room_seed(args, domain: str, index: int) -> int:
+    """The room's own seed (training keys and split), the same for every method."""
+    return zlib.crc32(f"{args.seed}/{domain}/{index}".encode()) & 0x7FFFFFFF
+
+
+def rooms_of(args, domain: str) -> list[list]:
+    """``args.rooms`` rooms of ``args.cameras`` panoramas each, one list per room."""
+    if args.data is not None:
+        pans = pipeline.load_panoramas(
+            pipeline.DataConfig(data=args.data, fmt=args.format, h=args.height, w=args.width),
+            progress=False,
+        )
+    else:
+        if domain == CONTROL:
+            seed = args.seed + CONTROL_SEED
+        else:  # the other experiments' worlds (_common.panoramas)
+            seed = args.seed + 1000 * (E.TARGETS.index(domain) if domain in E.TARGETS else 0)
+        pans = pipeline.load_panoramas(
+            pipeline.DataConfig(
+                synthetic=domain,
+                h=args.height,
+                w=args.width,
+                rooms=args.rooms,
+                cameras=args.cameras,
+                seed=seed,
+            ),
+            progress=False,
+        )
+    rooms: dict = {}
+    for p in pans:
+        rooms.setdefault((p.meta.get("area"), p.room), []).append(p)
+    usable = [r[: args.cameras] for r in rooms.values() if len(r) >= 2]
+    return usable[: args.rooms]
+
+
+def compile_seconds(timings: dict) -> float:
+    """What the first step took beyond a steady one: compilation (about 0 once cached).
+
+    A one-step run has no steady step to compare with: its whole step counts.
+    """
+    first, steady = timings["first_step_s (compile + run)"], timings["step_s_median"]
+    if first is None:
+        return 0.0
+    return max(0.0, first - (steady or 0.0))
+
+
+def image_mean(fn, preds, gts) -> float:
+    """Mean over held-out images of a per-image statistic ``fn(pred, gt)``."""
+    return float(np.mean([fn(d, g) for d, g in zip(preds, gts, strict=True)]))
+
+
+def room_rows(model, variables, room, configs, *, split, seed, source) -> list[dict]:
+    """One row per method: every method adapts ``room`` from ``variables`` on its own."""
+    _, test = C.split_rooms(room, split, seed=seed)
+    held = [room[i] for i in test]
+    images = np.stack([p.image for p in held])
+    gts = [p.depth for p in held]
+    rows_b, pred_b = C.evaluate(model, variables, held)
+    b = C.summarize(rows_b)
+    sf_b = image_mean(S.scale_free_mae, pred_b, gts)
+    common = {
+        "room": room[0].room,
+        "seed": seed,
+        "n_train": len(room) - len(test),
+        "n_test": len(test),
+        "mae_before": b["mae"],
+        "abs_rel_before": b["abs_rel"],
+        "sf_mae_before": sf_b,
+        "ln_depth_before": image_mean(S.mean_log_depth, pred_b, gts),
+    }
+    out = []
+    for method, cfg in configs.items():
+        res, dt = E.timed(
+            C.calibrate_offline,
+            model,
+            variables,
+            room,
+            cfg,
+            key=jax.random.key(seed),
+            progress=False,
+            source=source,
+            split_seed=seed,
+        )
+        if res.eval_indices != test:
+            raise RuntimeError(f"calibrate_offline held out {res.eval_indices}, expected {test}")
+        a = C.summarize(res.after)
+        pred_a = C.predict_sharded(model, res.variables, images)
+        sf_a = image_mean(S.scale_free_mae, pred_a, gts)
+        out.append(
+            {
+                **common,
+                "method": method,
+                "mae_after": a["mae"],
+                "abs_rel_after": a["abs_rel"],
+                "sf_mae_after": sf_a,
+                "ln_depth_after": image_mean(S.mean_log_depth, pred_a, gts),
+                "rel_change": S.relative_change(b["mae"], a["mae"]),
+                "sf_change": S.relative_change(sf_b, sf_a),
+                "drift": S.scale_drift(pred_b, pred_a, gts),
+                "steps": res.steps,
+                "skipped": res.skipped,
+                "seconds": dt,
+                "compile_s": compile_seconds(res.timings),
+            }
+        )
+    return out
+
+
+def domain_summary(rows: list[dict], *, seed: int, n_resamples: int) -> dict:
+    """Per-domain statistics of one method's per-room rows."""
+    rel = [r["rel_change"] for r in rows]
+    mean, lo, hi = S.bootstrap_mean(rel, seed=seed, n_resamples=n_resamples)
+    improved, n = S.sign_count(rel)
+    avg = lambda k: float(np.mean([r[k] for r in rows]))
+    return {
+        "rooms": n,
+        "improved": improved,
+        "mae_before": avg("mae_before"),
+        "mae_after": avg("mae_after"),
+        "rel_change": mean,
+        "ci": [lo, hi],
+        "sf_mae_before": avg("sf_mae_before"),
+        "sf_mae_after": avg("sf_mae_after"),
+        "sf_change": avg("sf_change"),
+        "drift": avg("drift"),
+    }
+
+
+def grand_summary(per_domain: dict, rows: list[dict], *, seed: int, n_resamples: int) -> dict:
+    """Mean over domains (each weighs the same), nested bootstrap CI."""
+    groups = {d: [r["rel_change"] for r in rows if r["domain"] == d] for d in per_domain}
+    mean, lo, hi = S.nested_bootstrap_mean(groups, seed=seed, n_resamples=n_resamples)
+    avg = lambda k: float(np.mean([s[k] for s in per_domain.values()]))
+    return {
+        "domains": len(per_domain),
+        "rooms": sum(s["rooms"] for s in per_domain.values()),
+        "improved": sum(s["improved"] for s in per_domain.values()),
+        "mae_before": avg("mae_before"),
+        "mae_after": avg("mae_after"),
+        "rel_change": mean,
+        "ci": [lo, hi],
+        "sf_mae_before": avg("sf_mae_before"),
+        "sf_mae_after": avg("sf_mae_after"),
+        "sf_change": avg("sf_change"),
+        "drift": avg("drift"),
+    }
+
+
+def summaries(rows: list[dict], methods, args) -> dict:
+    """``{method: {domain or "mean (targets)": summary}}``."""
+    out = {}
+    kw = {"seed": args.seed, "n_resamples": args.resamples}
+    for m in methods:
+        mine = [r for r in rows if r["method"] == m]
+        doms = list(dict.fromkeys(r["domain"] for r in mine))
+        per = {d: domain_summary([r for r in mine if r["domain"] == d], **kw) for d in doms}
+        targets = {d: s for d, s in per.items() if d != CONTROL}
+        if targets:
+            per["mean (targets)"] = grand_summary(targets, mine, **kw)
+        out[m] = per
+    return out
+
+
+def markdown(summary: dict) -> str:
+    head = (
+        "| domain | method | MAE before | MAE after | Δ MAE [95 % CI] | improved "
+        "| Δ scale-free MAE | drift Δ ln D̂ |"
+    )
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    doms = list(dict.fromkeys(d for per in summary.values() for d in per))
+    for d in doms:
+        for m, per in summary.items():
+            if d not in per:
+                continue
+            s = per[d]
+            lo, hi = s["ci"]
+            name = f"{d} (control)" if d == CONTROL else d
+            lines.append(
+                f"| {name} | {m} | {s['mae_before']:.4f} | {s['mae_after']:.4f} "
+                f"| {pct(s['rel_change'])} [{pct(lo)}, {pct(hi)}] | {s['improved']}/{s['rooms']} "
+                f"| {pct(s['sf_change'])} | {s['drift']:+.3f} |"
+            )
+    return "\n".join(lines)
+
+
+def pct(x: float) -> str:
+    return f"{100 * x:+.1f} %"
+
+
+def figure(path, summary: dict, title: str) -> None:
+    """Per-domain mean relative change, 95 % CI error bars, one marker per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    doms = list(dict.fromkeys(d for per in summary.values() for d in per))
+    methods = list(summary)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.7 * len(doms) + 2), 3.8))
+    x = np.arange(len(doms))
+    width = 0.7 / max(len(methods), 1)
+    markers = "osD^vP*Xh<>"
+    for j, m in enumerate(methods):
+        at = [i for i, d in enumerate(doms) if d in summary[m]]
+        s = [summary[m][doms[i]] for i in at]
+        mean = np.array([v["rel_change"] for v in s]) * 100
+        lo = np.array([v["ci"][0] for v in s]) * 100
+        hi = np.array([v["ci"][1] for v in s]) * 100
+        ax.errorbar(
+            x[at] + (j - (len(methods) - 1) / 2) * width,
+            mean,
+            yerr=[mean - lo, hi - mean],
+            fmt=markers[j % len(markers)],
+            capsize=3,
+            label=m,
+        )
+    ax.axhline(0.0, color="k", lw=0.8)
+    if "mean (targets)" in doms:
+        ax.axvline(doms.index("mean (targets)") - 0.5, color="0.6", lw=0.8, ls="--")
+    ax.set_xticks(
+        x,
+        [f"{d}\n(control)" if d == CONTROL else d for d in doms],
+        rotation=30,
+        ha="right",
+        fontsize=8,
+    )
+    ax.set_ylabel("MAE change after/before − 1 [%]")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=min(4, len(methods)))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
+    summary = summaries(rows, args.methods, args)
+    n_aug = C.supplement_n_aug(args.split)
+    config = {
+        "table": args.table,
+        "methods": args.methods,
+        "domains": args.domains,
+        "rooms_per_domain": args.rooms,
+        "cameras": args.cameras,
+        "split": args.split,
+        "n_aug": n_aug,
+        "resamples": args.resamples,
+        "control": CONTROL,
+        "control_seed": args.seed + CONTROL_SEED,
+    }
+    payload = {
+        "config": config,
+        "args": vars(args) | {"out": str(args.out)},
+        "env": E.environment(),
+        "wall_s": wall,
+        "timing": timing,
+        "summary": summary,
+        "rows": rows,
+    }
+    E.write(args.out, name, payload, rows)
+    md = markdown(summary)
+    what = (
+        f"{args.rooms} rooms × {args.cameras} cameras per domain, {args.split:.0%} split, "
+        f"N_aug {n_aug}, {args.height}×{args.width}"
+    )
+    head = (
+        f"`{E.environment()['argv']}` ({what}; {wall / 60:.1f} min on {E.cpu_model()}). "
+        f"Δ = after/before − 1 per room, mean over rooms; CI: percentile bootstrap over rooms "
+        f"({args.resamples} resamples), nested over domains for the mean.\n\n"
+    )
+    (args.out / f"{name}.md").write_text(head + md + "\n")
+    title = f"{args.table}: MAE change per room, mean and 95 % bootstrap CI over rooms\n{what}"
+    figure(args.out / f"{name}.png", summary, title)
+    return summary
+
+
+def estimate(first_s: float, rows: list[dict], n_rooms: int, render_s: float, n_domains: int):
+    """The run's length from its first room: compilation once, then every room like it."""
+    compile_s = sum(r["compile_s"] for r in rows)
+    room_s = first_s - compile_s
+    total = compile_s + n_rooms * room_s + n_domains * render_s
+    return (
+        f"estimate: {n_rooms} rooms × {len(rows)} methods × {room_s / len(rows):.1f} s "
+        f"(the first room's {first_s:.1f} s less {compile_s:.1f} s compilation) + compilation "
+        f"+ rendering {render_s:.1f} s × {n_domains} domains ≈ {total / 60:.1f} min"
+    )
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    t_start = time.perf_counter()
+    name = args.table + ("_quick" if args.quick else "")
+    model, variables, _ = pipeline.load_model(args.checkpoint)
+    n_aug = C.supplement_n_aug(args.split)
+    configs = {
+        m: E.config(args, m, split=args.split, aug=C.AugConfig(n_aug=n_aug)) for m in args.methods
+    }
+    source = E.source_set(args) if any(C.get_method(m).source for m in args.methods) else None
+    n_rooms = len(args.domains) * args.rooms
+    print(
+        f"{args.table}: {len(args.domains)} domains × {args.rooms} rooms × {args.cameras} cameras, "
+        f"methods {', '.join(args.methods)}, split {args.split:.0%} (N_aug {n_aug}), "
+        f"{args.height}×{args.width}",
+        flush=True,
+    )
+    rows: list[dict] = []
+    timing: dict = {"render_s": {}, "room_s": []}
+    bar = tqdm(total=n_rooms, desc="rooms", unit="room")
+    for domain in args.domains:
+        bar.set_postfix_str(domain)
+        rooms, dt = E.timed(rooms_of, args, domain)
+        timing["render_s"][domain] = dt
+        if len(rooms) < args.rooms:
+            tqdm.write(f"{domain}: only {len(rooms)} rooms of ≥ 2 cameras")
+            bar.total -= args.rooms - len(rooms)
+        for i, room in enumerate(rooms):
+            t0 = time.perf_counter()
+            got = room_rows(
+                model,
+                variables,
+                room,
+                configs,
+                split=args.split,
+                seed=room_seed(args, domain, i),
+                source=source,
+            )
+            timing["room_s"].append(time.perf_counter() - t0)
+            for r in got:
+                r.update(domain=domain, room_index=i)
+                tqdm.write(
+                    f"{domain:13s} {i:2d} {r['method']:16s} MAE {r['mae_before']:.4f} → "
+                    f"{r['mae_after']:.4f} ({r['rel_change']:+.1%}), scale-free "
+                    f"{r['sf_change']:+.1%}, drift {r['drift']:+.3f}, {r['seconds']:.1f} s"
+                )
+            rows += got
+            if len(timing["room_s"]) == 1:
+                tqdm.write(estimate(timing["room_s"][0], got, bar.total, dt, len(args.domains)))
+            elif len(timing["room_s"]) == 2:
+                left = (bar.total - 2) * timing["room_s"][1]
+                tqdm.write(
+                    f"revised: {timing['room_s'][1]:.1f} s a room once compiled ≈ "
+                    f"{(time.perf_counter() - t_start + left) / 60:.1f} min in all"
+                )
+            bar.update()
+        write(args, name, rows, timing, time.perf_counter() - t_start)  # partial results
+    bar.close()
+    wall = time.perf_counter() - t_start
+    steady = timing["room_s"][1:] or timing["room_s"]
+    timing["room_s_median_after_first"] = float(np.median(steady))
+    summary = write(args, name, rows, timing, wall)
+    print(markdown(summary))
+    print(
+        f"wall {wall:.0f} s; {timing['room_s'][0]:.1f} s first room, "
+        f"{timing['room_s_median_after_first']:.1f} s per room after it (median); "
+        f"outputs in {args.out}/{name}.*"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
