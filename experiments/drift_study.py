@@ -25,12 +25,14 @@ import sys
 import time
 
 import _common as E
+import _stats as S
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from jpanocal import calibrate as C
+from jpanocal import metrics
 
 #: name -> (method, LossConfig overrides)
 VARIANTS = {
@@ -47,16 +49,11 @@ DOMAINS = ("source", "small", "large", "dataset", "rotation")
 
 
 def image_stats(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
-    """MAE, median-scaled MAE and mean ln D̂ of one prediction (metric clamp as
-    ``metrics.depth_metrics``: gt capped at 10 m, both floored at 0.1 m)."""
-    ok = (gt > 0) & np.isfinite(gt) & np.isfinite(pred) & (pred > 0)
-    g = np.clip(gt[ok], 0.1, 10.0)
-    p = np.maximum(pred[ok], 0.1)
-    s = np.median(g) / np.median(p)
+    """MAE (metrics.depth_metrics), median-scaled MAE and mean ln D̂ of one prediction."""
     return {
-        "mae": float(np.mean(np.abs(g - p))),
-        "scale_free_mae": float(np.mean(np.abs(g - s * p))),
-        "log_level": float(np.mean(np.log(pred[ok]))),
+        "mae": float(metrics.depth_metrics(jnp.asarray(pred), jnp.asarray(gt))["mae"]),
+        "scale_free_mae": S.scale_free_mae(pred, gt),
+        "log_level": S.mean_log_depth(pred, gt),
     }
 
 

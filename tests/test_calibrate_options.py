@@ -1,0 +1,116 @@
+"""The drift options of issue 14 change the gradient as documented, and leave the
+original's behaviour unchanged under its defaults.
+
+* ``LossConfig.geometry_grad``: which of the Chamfer/normal terms' two clouds carries
+  gradient. The loss is ``L(f(θ), g(θ))`` with ``f`` the prediction on the original view
+  and ``g`` the prediction on the warped view, so its total derivative is the sum of the
+  two paths: ``∇_both = ∇_original + ∇_warped``, each path alone non-zero.
+* ``LossConfig.scale_anchor``: ``(mean ln D̂ − mean ln D̂_ref)²`` on panoramas where the
+  stretch loss is silent.
+
+The cheap 2-conv BN network (tests/_standins.py) at 16×32, so each variant compiles in
+about a second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import _standins
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpanocal import calibrate as C
+from jpanocal.data import synthetic
+
+H, W = 16, 32
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = _standins.mini_model()
+    variables = dict(model.init(jax.random.key(0), jnp.zeros((1, H, W, 3)), train=False))
+    room = synthetic.make_panoramas(
+        "source", n_rooms=1, cameras_per_room=2, h=H, w=W, seed=3, samples=1
+    )
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
+    return model, variables, batch
+
+
+def _grads(setup, method, **loss):
+    model, variables, batch = setup
+    cfg = C.CalibConfig(method=method, loss=C.LossConfig(**loss))
+    state = C.init_state(variables, cfg)
+    fn = jax.jit(
+        jax.grad(lambda p: C.batch_loss(model, cfg, p, state, batch, jax.random.key(7))[0])
+    )
+    return np.concatenate([np.ravel(g) for g in jax.tree_util.tree_leaves(fn(state.params))])
+
+
+@pytest.mark.parametrize("method", ["chamfer-only", "normal-only"])
+def test_geometry_grad_splits_the_gradient_into_its_two_paths(setup, method):
+    both = _grads(setup, method)
+    warped = _grads(setup, method, geometry_grad="warped")
+    original = _grads(setup, method, geometry_grad="original")
+    scale = np.abs(both).max()
+    assert scale > 0 and np.abs(warped).max() > 1e-3 * scale
+    assert np.abs(original).max() > 1e-3 * scale
+    assert not np.allclose(warped, original)
+    # Same keys, same poses, same clouds: the two stop-gradients partition the total
+    # derivative. (Summation order differs between the three programs: float32 rounding
+    # of a sum over 2·16·32 points, well below 1e-5 of the largest entry.)
+    np.testing.assert_allclose(warped + original, both, rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_bad_geometry_grad_is_refused(setup):
+    with pytest.raises(ValueError, match="geometry_grad"):
+        _grads(setup, "chamfer-only", geometry_grad="neither")
+
+
+def test_anchor_value_and_gradient_are_analytic():
+    loss = C.TERMS["anchor"].loss
+    cfg = C.LossConfig(scale_anchor=1.0)
+    ref = jnp.asarray(np.random.default_rng(0).uniform(0.5, 4.0, (H, W)), jnp.float32)
+
+    def anchor(c, active=True):
+        return loss({"pred": c * ref, "ref": ref, "active": jnp.asarray(active)}, cfg)["anchor"]
+
+    c = 1.3
+    # mean ln(c·D) − mean ln D = ln c on every pixel: the anchor is (ln c)², its
+    # derivative 2 ln c / c. float32 logs of ~512 values: 1e-6 relative.
+    np.testing.assert_allclose(float(anchor(c)), np.log(c) ** 2, rtol=1e-5)
+    np.testing.assert_allclose(float(jax.grad(anchor)(c)), 2 * np.log(c) / c, rtol=1e-5)
+    assert float(anchor(c, active=False)) == 0.0
+    assert float(jax.grad(lambda c: anchor(c, active=False))(c)) == 0.0
+    assert float(anchor(1.0)) == 0.0
+    # Invalid pixels of either map are left out, not blended.
+    holes = ref.at[:4].set(0.0)
+    v = loss({"pred": c * holes, "ref": ref, "active": jnp.asarray(True)}, cfg)["anchor"]
+    np.testing.assert_allclose(float(v), np.log(c) ** 2, rtol=1e-5)
+
+
+def test_anchor_joins_any_method_and_is_silent_where_stretch_speaks(setup):
+    model, variables, batch = setup
+    ours = C.get_method("ours")
+    assert C.term_names(ours, C.LossConfig()) == ("stretch", "chamfer", "normal")  # parity
+    on = C.LossConfig(scale_anchor=5.0)
+    assert C.term_names(ours, on) == ("stretch", "chamfer", "normal", "anchor")
+    assert C.term_names(C.get_method("bn-stats"), on) == ()
+    assert on.weight("anchor") == 5.0 and C.LossConfig().weight("anchor") == 0.0
+    # With thresholds that call every scene small, the stretch loss fires everywhere
+    # and the anchor says nothing; with the trigger silent, the anchor is there.
+    for thresholds, silent in (((50.0, 60.0), True), ((-50.0, 50.0), False)):
+        loss = dataclasses.replace(on, stretch_thresholds=thresholds)
+        cfg = C.CalibConfig(method="stretch-only", loss=loss, optim=C.OptimConfig(lr=1e-2))
+        state = C.init_state(variables, cfg)
+        terms, _ = C.batch_terms(model, cfg, state.params, state, batch, jax.random.key(1))
+        assert np.asarray(terms["anchor"]["active"]).tolist() == [not silent] * 2
+        step = C.make_step(model, cfg)
+        new, m = step(state, batch, jax.random.key(1))
+        # First step: the network still equals its reference, so the anchor is 0 up to
+        # the two forward programs' float32 rounding of the mean log (~1e-7, squared).
+        assert float(m["anchor"]) < 1e-10
+        _, m2 = step(new, batch, jax.random.key(2))
+        assert (float(m2["anchor"]) > 1e-8) == (not silent)
