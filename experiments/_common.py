@@ -9,6 +9,7 @@ CSV and a PNG to ``experiments/results/<name>/``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -63,6 +64,12 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
         default="code",
         help="stretch trigger: code (0.1,0.9), source (the checkpoint's meta) or LO,HI",
     )
+    p.add_argument(
+        "--geometry-grad",
+        default=C.LossConfig().geometry_grad,
+        choices=("both", "warped", "original"),
+        help="which cloud of the Chamfer/normal terms carries gradient (LossConfig)",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 2 domains, 2 methods, tiny")
     p.add_argument("--out", type=Path, default=RESULTS / name)
     return p
@@ -106,7 +113,9 @@ def config(args, method: str, **kw) -> C.CalibConfig:
         checkpoint=args.checkpoint, stretch_thresholds=getattr(args, "stretch_thresholds", "code")
     )
     meta = pipeline.load_model(args.checkpoint)[2] if job.stretch_thresholds == "source" else None
-    calib = C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), **kw)
+    grad = getattr(args, "geometry_grad", C.LossConfig().geometry_grad)
+    loss = dataclasses.replace(kw.pop("loss", C.LossConfig()), geometry_grad=grad)
+    calib = C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), loss=loss, **kw)
     return pipeline.calibration_config(job, calib, meta)
 
 

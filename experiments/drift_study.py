@@ -42,8 +42,11 @@ VARIANTS = {
     "normal-only": ("normal-only", {}),
     "ours, geometry_grad=warped": ("ours", {"geometry_grad": "warped"}),
     "ours, geometry_grad=original": ("ours", {"geometry_grad": "original"}),
-    "ours, scale_anchor=10": ("ours", {"scale_anchor": 10.0}),
-    "ours, warped + anchor=10": ("ours", {"geometry_grad": "warped", "scale_anchor": 10.0}),
+    "ours, scale_anchor=10": ("ours-anchored", {"scale_anchor": 10.0}),
+    "ours, warped + anchor=10": (
+        "ours-anchored",
+        {"geometry_grad": "warped", "scale_anchor": 10.0},
+    ),
 }
 DOMAINS = ("source", "small", "large", "dataset", "rotation")
 

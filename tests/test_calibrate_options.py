@@ -5,8 +5,8 @@ original's behaviour unchanged under its defaults.
   gradient. The loss is ``L(f(θ), g(θ))`` with ``f`` the prediction on the original view
   and ``g`` the prediction on the warped view, so its total derivative is the sum of the
   two paths: ``∇_both = ∇_original + ∇_warped``, each path alone non-zero.
-* ``LossConfig.scale_anchor``: ``(mean ln D̂ − mean ln D̂_ref)²`` on panoramas where the
-  stretch loss is silent.
+* the ``anchor`` term (method ``ours-anchored``, weight ``LossConfig.scale_anchor``):
+  ``(mean ln D̂ − mean ln D̂_ref)²`` on panoramas where the stretch loss is silent.
 
 The cheap 2-conv BN network (tests/_standins.py) at 16×32, so each variant compiles in
 about a second.
@@ -91,19 +91,17 @@ def test_anchor_value_and_gradient_are_analytic():
     np.testing.assert_allclose(float(v), np.log(c) ** 2, rtol=1e-5)
 
 
-def test_anchor_joins_any_method_and_is_silent_where_stretch_speaks(setup):
+def test_anchored_method_is_silent_where_stretch_speaks(setup):
     model, variables, batch = setup
-    ours = C.get_method("ours")
-    assert C.term_names(ours, C.LossConfig()) == ("stretch", "chamfer", "normal")  # parity
+    assert C.get_method("ours").terms == ("stretch", "chamfer", "normal")  # parity
+    assert C.get_method("ours-anchored").terms == ("stretch", "chamfer", "normal", "anchor")
     on = C.LossConfig(scale_anchor=5.0)
-    assert C.term_names(ours, on) == ("stretch", "chamfer", "normal", "anchor")
-    assert C.term_names(C.get_method("bn-stats"), on) == ()
-    assert on.weight("anchor") == 5.0 and C.LossConfig().weight("anchor") == 0.0
+    assert on.weight("anchor") == 5.0 and C.LossConfig().weight("anchor") == 10.0
     # With thresholds that call every scene small, the stretch loss fires everywhere
     # and the anchor says nothing; with the trigger silent, the anchor is there.
     for thresholds, silent in (((50.0, 60.0), True), ((-50.0, 50.0), False)):
         loss = dataclasses.replace(on, stretch_thresholds=thresholds)
-        cfg = C.CalibConfig(method="stretch-only", loss=loss, optim=C.OptimConfig(lr=1e-2))
+        cfg = C.CalibConfig(method="ours-anchored", loss=loss, optim=C.OptimConfig(lr=1e-2))
         state = C.init_state(variables, cfg)
         terms, _ = C.batch_terms(model, cfg, state.params, state, batch, jax.random.key(1))
         assert np.asarray(terms["anchor"]["active"]).tolist() == [not silent] * 2

@@ -84,10 +84,11 @@ class LossConfig:
     # original view's B(D̂) and the warped view's B(D_warp)), "warped" (B(D̂) is a
     # stop-gradient target; only the prediction on the warped view learns) or "original".
     geometry_grad: str = "both"
-    # Weight of the scale anchor term (methods.TERMS["anchor"]): the squared difference of
-    # mean ln D̂ from the frozen reference network's, on panoramas where the stretch loss
-    # is silent, so that only the stretch loss moves the global scale. 0: off (parity).
-    scale_anchor: float = 0.0
+    # Weight of the scale anchor term (methods.TERMS["anchor"], in the "ours-anchored"
+    # method): the squared difference of mean ln D̂ from the frozen reference network's,
+    # on panoramas where the stretch loss is silent, so that only the stretch loss moves
+    # the global scale.
+    scale_anchor: float = 10.0
 
     def weight(self, term: str) -> float:
         if self.weights not in WEIGHT_PRESETS:

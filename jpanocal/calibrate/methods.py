@@ -459,7 +459,7 @@ TERMS: dict[str, Term] = {
         Term("crdoco", _crdoco_inputs, _rmse_loss("crdoco"), source=True),
         Term("feature", _feature_inputs, _rmse_loss("feature"), features=True, source=True),
         Term("gt", _gt_inputs, _rmse_loss("gt"), depth=True),
-        # LossConfig.scale_anchor > 0 adds it to any method (term_names).
+        # Weighted by LossConfig.scale_anchor.
         Term("anchor", _anchor_inputs, _anchor_loss),
     ]
 }
@@ -528,6 +528,11 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in [
         Method("ours", OURS, description="stretch + Chamfer + normal (Eq. 1)"),
+        Method(
+            "ours-anchored",
+            (*OURS, "anchor"),
+            description="ours + a log-depth anchor to the frozen network where stretch is silent",
+        ),
         Method("ours-no-stretch", ("chamfer", "normal")),
         Method("ours-no-chamfer", ("stretch", "normal")),
         Method("ours-no-normal", ("stretch", "chamfer")),
@@ -569,11 +574,8 @@ def get_method(name: str) -> Method:
 
 def term_names(method: Method, config: LossConfig) -> tuple[str, ...]:
     """The terms one step evaluates: the method's, with ``chamfer`` and ``normal``
-    merged into ``chamfer+normal`` under ``config.shared_pose``, and ``anchor`` added
-    when ``config.scale_anchor > 0``."""
+    merged into ``chamfer+normal`` under ``config.shared_pose``."""
     names = method.terms
     if config.shared_pose and "chamfer" in names and "normal" in names:
         names = tuple("chamfer+normal" if n == "chamfer" else n for n in names if n != "normal")
-    if config.scale_anchor > 0 and names and "anchor" not in names:
-        names = (*names, "anchor")
     return names
