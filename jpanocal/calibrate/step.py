@@ -307,10 +307,16 @@ def make_step(model, config: CalibConfig) -> Callable:
 
 def cached_step(model, config: CalibConfig) -> Callable:
     """The compiled :func:`make_step` of ``(model, config)``, shared across runs."""
-    # Fields that never enter the step (the split, rooms, n_aug, skip_bad) are normalised away
-    # so that, e.g., the 5% and 10% offline runs and the online run share one compile.
+    # Fields that never enter the step (the split, rooms, n_aug, epochs, skip_bad) are
+    # normalised away so that, e.g., the 5% and 10% offline runs and the online run share
+    # one compile.
+    base = CalibConfig()
     step_config = config.replace(
-        split=0.1, rooms="separate", skip_bad=False, aug=dataclasses.replace(config.aug, n_aug=0)
+        split=base.split,
+        rooms=base.rooms,
+        skip_bad=base.skip_bad,
+        aug=dataclasses.replace(config.aug, n_aug=0),
+        optim=dataclasses.replace(config.optim, epochs=base.optim.epochs),
     )
     return _step_for(model, step_config)
 
