@@ -51,9 +51,10 @@ def test_gaussian_noise_has_the_requested_variance(backend):
     img = _flat(0.5)  # far from the clip bounds (0.5 / 0.0707 ≈ 7 σ)
     out = np.asarray(shifts.gaussian(jax.random.key(1), img, backend=backend), np.float64)
     noise = out - 0.5
-    # 24,576 samples: the relative standard error of a variance is sqrt(2/n) ≈ 0.9 %.
+    # 24,576 samples: the relative standard error of a variance is sqrt(2/n) ≈ 0.9 %, so
+    # 5 % is 5.5 standard errors (measured 0.1 % skimage, 0.5 % jax).
     assert abs(noise.var() / 0.005 - 1) < 0.05
-    assert abs(noise.mean()) < 4 * np.sqrt(0.005 / noise.size)
+    assert abs(noise.mean()) < 4 * np.sqrt(0.005 / noise.size)  # 4 standard errors
 
 
 @pytest.mark.parametrize("backend", ["skimage", "jax"])
@@ -61,6 +62,8 @@ def test_speckle_noise_is_multiplicative_with_the_requested_variance(backend):
     img = _flat(0.3)  # clipping needs n > 2.3 (9.5 σ) or n < −1 (4 σ): negligible
     out = np.asarray(shifts.speckle(jax.random.key(2), img, backend=backend), np.float64)
     n = out / 0.3 - 1
+    # As for the Gaussian noise: 5 % is 5.5 standard errors of the variance of 24,576
+    # samples (measured 1.0 % skimage, 0.05 % jax).
     assert abs(n.var() / 0.06 - 1) < 0.05
     zero = np.asarray(shifts.speckle(jax.random.key(2), _flat(0.0), backend=backend))
     assert np.all(zero == 0)  # multiplicative: black stays black
@@ -76,6 +79,8 @@ def test_salt_and_pepper_flips_half_a_percent(backend):
     assert abs(changed.sum() - 0.005 * n) < 4 * np.sqrt(n * 0.005)
     assert set(np.unique(out[changed])) <= {0.0, 1.0}
     salt = (out[changed] == 1).mean()
+    # Salt vs pepper is Binomial(~123, ½): a standard error of 0.045, so ±0.2 is 4.4 of
+    # them (measured 0.47 skimage, 0.52 jax).
     assert 0.3 < salt < 0.7
 
 

@@ -85,9 +85,10 @@ def test_supervised_calibration_lowers_mae_on_its_room(net, room):
     for b, a in zip(before, after, strict=True):
         assert a["mae"] < 0.9 * b["mae"], (b["mae"], a["mae"])
     # The first batch is scored before the first step: the unadapted network's MAE.
-    # (Online predictor vs sharded evaluator: two XLA programs, float32 summation order.)
+    # (Online predictor vs sharded evaluator: two XLA programs, float32 summation order of
+    # a mean over 2048 pixels. Measured equal; was rel 1e-5.)
     for o, b in zip(res.online[:2], before[:2], strict=True):
-        assert o["mae"] == pytest.approx(b["mae"], rel=1e-5)
+        assert o["mae"] == pytest.approx(b["mae"], rel=1e-6)
 
 
 # ----------------------------------------------------------------------------- (b)
@@ -152,10 +153,11 @@ def test_stretch_term_fires_and_its_gradient_trains(mini, room):
     assert sorted(float(ks[0]) for ks, _ in kinds) == pytest.approx([0.8, 1.25])
     expect = _stretch_loss_by_hand(model, variables, images, between)
     start, moved, l1, l2 = _stretch_step(model, variables, batch, between)
-    # The step's term is the mean over the batch of the per-image stretch loss (jitted
-    # step vs eager by-hand calls: float32 rounding, 1e-5 relative).
+    # The step's term is the mean over the batch of the per-image stretch loss (the step's
+    # batched program vs the per-image by-hand one: float32 summation order over 2048
+    # pixels; measured 3.6e-8 relative, was rel 1e-5).
     assert min(expect) > 1e-3
-    assert l1 == pytest.approx(float(np.mean(expect)), rel=1e-5)
+    assert l1 == pytest.approx(float(np.mean(expect)), rel=1e-6)
     # Its gradient moves the parameters, downhill: the same loss is lower after.
     assert _changed(start, moved)
     assert l2 < l1, (l1, l2)

@@ -60,8 +60,10 @@ def test_geometry_grad_splits_the_gradient_into_its_two_paths(setup, method):
     assert not np.allclose(warped, original)
     # Same keys, same poses, same clouds: the two stop-gradients partition the total
     # derivative. (Summation order differs between the three programs: float32 rounding
-    # of a sum over 2·16·32 points, well below 1e-5 of the largest entry.)
-    np.testing.assert_allclose(warped + original, both, rtol=1e-4, atol=1e-5 * scale)
+    # of a sum over 2·16·32 points, of paths that reach up to 9× the total's largest
+    # entry and partly cancel in it. Measured 2.9e-7 of that entry, normal-only; was
+    # rtol 1e-4, atol 1e-5 of it.)
+    np.testing.assert_allclose(warped + original, both, rtol=1e-6, atol=2e-6 * scale)
 
 
 def test_bad_geometry_grad_is_refused(setup):
@@ -79,7 +81,9 @@ def test_anchor_value_and_gradient_are_analytic():
 
     c = 1.3
     # mean ln(c·D) − mean ln D = ln c on every pixel: the anchor is (ln c)², its
-    # derivative 2 ln c / c. float32 logs of ~512 values: 1e-6 relative.
+    # derivative 2 ln c / c. Each float32 mean of 512 logs (sums ≈ 330) carries ~7e-7 of
+    # summation rounding; their difference ln c = 0.26 makes that ~4e-6 relative and the
+    # square doubles it. Measured 7.3e-6 (value), 6.5e-6 (gradient), 3.2e-6 (with holes).
     np.testing.assert_allclose(float(anchor(c)), np.log(c) ** 2, rtol=1e-5)
     np.testing.assert_allclose(float(jax.grad(anchor)(c)), 2 * np.log(c) / c, rtol=1e-5)
     assert float(anchor(c, active=False)) == 0.0
@@ -113,4 +117,6 @@ def test_anchor_joins_any_method_and_is_silent_where_stretch_speaks(setup):
         # the two forward programs' float32 rounding of the mean log (~1e-7, squared).
         assert float(m["anchor"]) < 1e-10
         _, m2 = step(new, batch, jax.random.key(2))
+        # After one step at lr 1e-2 the anchor measured 1.1e-5 where it speaks, exactly 0
+        # where it is silent: 1e-8 lies far from both.
         assert (float(m2["anchor"]) > 1e-8) == (not silent)

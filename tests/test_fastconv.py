@@ -18,7 +18,8 @@ from jpanocal.models.convbase import normalise_padding
 from jpanocal.models.fastconv import FastConv, conv2d, weight_grad
 
 # float32 GEMM vs. float32 XLA convolution: different summation orders over up to 16k
-# pixels give ~1e-7..1e-6 relative; the bar is 1e-5.
+# pixels give ~1e-7..1e-6 relative (√N·eps ≈ 8e-6 would bound a sequential sum over
+# 16,384 terms); the bar is 1e-5. Measured at most 3.7e-7 (the vmap test).
 RTOL = 1e-5
 
 CASES = [
@@ -158,8 +159,10 @@ def test_unet_fast_conv_matches_default():
     v_fast = init_variables(fast, jax.random.key(0), 32, 64)
     assert jax.tree.structure(v) == jax.tree.structure(v_fast)
     x = jax.random.uniform(jax.random.key(1), (2, 32, 64, 3))
+    # The forward is lax.conv_general_dilated itself: measured bitwise equal; float32
+    # rounding of outputs ≤ 0.05 allows another fusion (was rtol 1e-5, atol 1e-6).
     np.testing.assert_allclose(
-        jax.jit(fast.apply)(v, x), jax.jit(default.apply)(v, x), rtol=1e-5, atol=1e-6
+        jax.jit(fast.apply)(v, x), jax.jit(default.apply)(v, x), rtol=1e-6, atol=1e-7
     )
 
     def loss(model):

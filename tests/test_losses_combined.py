@@ -51,8 +51,10 @@ def test_combined_gradients_equal_separate(method):
         # The two programs reach the same gradient by different float32 paths (the
         # combined one differentiates d1 from the gathered offsets and shares one gather,
         # the separate ones recompute distances in knn): per-entry rounding ~1e-6
-        # relative, amplified where contributions of both losses cancel (atol).
-        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-7)
+        # relative, amplified where contributions of both losses cancel (atol: 1e-6 of
+        # the largest entries, ≤ 0.0096). Measured at most 9.3e-10 absolute (was rtol 1e-5,
+        # atol 1e-7).
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-8)
 
 
 def test_combined_k_and_empty_mask():

@@ -29,7 +29,10 @@ def test_knn_matches_brute_force(maybe_jit, method, n, m, k):
     d, idx = f(q, r, mask)
     od, oidx = oracles.knn_brute(q, r, k, mask)
     np.testing.assert_array_equal(np.asarray(idx), oidx)
-    np.testing.assert_allclose(np.asarray(d), od, rtol=1e-5, atol=1e-6)
+    # The same float32 differences, squared and summed over 3 coordinates, against float64
+    # on the same float32 inputs: a few ulps, measured 1.8e-7 relative (was rtol 1e-5,
+    # atol 1e-6: the nearest squared distances here are ≥ 0.0019).
+    np.testing.assert_allclose(np.asarray(d), od, rtol=1e-6)
     assert mask[np.asarray(idx)].all()
 
 
@@ -83,7 +86,10 @@ def test_gradient_matches_finite_differences(method):
         args_p = (xp, r) if which == 0 else (q, xp)
         args_m = (xm, r) if which == 0 else (q, xm)
         fd = (f(*args_p) - f(*args_m)) / (2 * eps)
-        # float32 FD: the loss (~3) is resolved to ~1e-6, so the quotient to ~1e-3.
+        # float32 FD: the loss (9.72, a sum of 81 terms) is resolved to a few ulps (~2e-6)
+        # and the perturbed coordinates (≤ 4.5 m) to 2.4e-7 of the 1e-3 step, so the
+        # quotient (~1.35 along the query direction) to ~1e-3 relative. Measured: 1.4e-3
+        # (queries, kd-tree) and 5e-5 (references).
         np.testing.assert_allclose(float(jnp.sum(g * dirn)), float(fd), rtol=5e-3)
 
 
@@ -228,6 +234,8 @@ def test_kdtree_backends_agree_on_a_panorama(monkeypatch):
     np.testing.assert_array_equal(d_p, d_s)  # the same distances, column by column
     # Indices differ only where distances tie exactly.
     differ = i_p != i_s
+    # A backstop only: the loop below checks that every differing index is an exact tie.
+    # Measured: 0 of the 30,720 indices differ.
     assert differ.mean() < 0.05
     for row, col in zip(*np.nonzero(differ), strict=True):
         assert np.count_nonzero(d_s[row] == d_s[row, col]) > 1

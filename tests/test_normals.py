@@ -17,7 +17,10 @@ def test_smallest_eigenvector_matches_eigh():
     c = (a @ a.transpose(0, 2, 1)).astype(np.float32)
     ref = np.linalg.eigh(c.astype(np.float64))[1][..., 0]
     got = np.asarray(jax.jit(normals.smallest_eigenvector)(jnp.asarray(c)))
-    assert np.abs(np.sum(got * ref, -1)).min() > 0.9999
+    # 1 − |cos| floors at the float32 norm of ``got`` (~1e-7); the eigenvector error itself
+    # (~eps / relative eigengap, gaps ≥ 0.009 of the trace here) is far below it.
+    # Measured 1.1e-7 (tightened from 1e-4).
+    assert np.abs(np.sum(got * ref, -1)).min() > 1 - 1e-6
 
 
 def test_smallest_eigenvector_jvp_matches_float64_finite_differences():
@@ -55,7 +58,7 @@ def test_degenerate_covariances_are_finite(c):
     v = jax.jit(normals.smallest_eigenvector)(c)
     jac = jax.jit(jax.jacfwd(normals.smallest_eigenvector))(c)
     assert np.isfinite(np.asarray(v)).all() and np.isfinite(np.asarray(jac)).all()
-    assert abs(float(jnp.linalg.norm(v)) - 1) < 1e-5
+    assert abs(float(jnp.linalg.norm(v)) - 1) < 1e-6  # float32 unit vector; measured 0
     # Reverse mode under jit too: for the zero covariance this was NaN (XLA-optimised
     # transpose of the clamped 1/trace factors), even with a zero cotangent.
     for weight in (0.0, 1.0):
@@ -69,7 +72,8 @@ def test_estimate_normals_matches_pca_oracle(maybe_jit):
     p[:, 2] = 0.3 * np.sin(2 * p[:, 0]) + 0.01 * p[:, 2]
     got = np.asarray(maybe_jit(lambda x: normals.estimate_normals(x, k=15))(p))
     ref = oracles.pca_normals(p, 15)
-    assert np.abs(np.sum(got * ref, -1)).min() > 0.9999
+    # The float32 normalisation floor, as above: measured 1 − |cos| = 1.0e-7 (was 1e-4).
+    assert np.abs(np.sum(got * ref, -1)).min() > 1 - 1e-6
 
 
 def test_sign_rule_points_to_the_neighbour_majority():
@@ -81,8 +85,9 @@ def test_sign_rule_points_to_the_neighbour_majority():
     s = oracles.pca_normals(p, 15)
     n_pos = (np.einsum("nd,nkd->nk", s, p[idx] - p[:, None]) > 0).sum(1)
     expected = np.where((n_pos < 7.5)[:, None], -s, s)  # PyTorch3D: flip if n_pos < K/2
-    assert (np.sum(n * expected, -1) > 0.9999).all()
-    assert (expected[:, 2] > 0).mean() > 0.85  # on this bowl: mostly upwards
+    # The float32 normalisation floor, as above: measured 1 − cos = 9.4e-8 (was 1e-4).
+    assert (np.sum(n * expected, -1) > 1 - 1e-6).all()
+    assert (expected[:, 2] > 0).mean() > 0.85  # on this bowl: mostly upwards (measured 0.90)
 
 
 def test_masked_points_are_excluded_and_get_zero():
@@ -94,7 +99,7 @@ def test_masked_points_are_excluded_and_get_zero():
     mask[:20] = False
     n = np.asarray(jax.jit(lambda x, m: normals.estimate_normals(x, mask=m))(p, mask))
     assert (n[:20] == 0).all()
-    assert np.abs(n[20:, 2]).min() > 0.9999
+    assert np.abs(n[20:, 2]).min() > 1 - 1e-6  # float32 floor; measured 6e-8 (was 1e-4)
     g = jax.jit(
         jax.grad(lambda x: jnp.sum(normals.estimate_normals(x, mask=jnp.asarray(mask)) ** 3))
     )(p)
@@ -108,7 +113,9 @@ def test_vmap_equals_loop():
     for i in range(3):
         np.testing.assert_allclose(
             np.asarray(batched[i]), np.asarray(normals.estimate_normals(ps[i], k=8)), atol=1e-5
-        )  # float32 reassociation in the batched kernels
+        )  # float32 reassociation in the batched kernels, amplified by 1/eigengap: a 1-ulp
+        # change of these points moves their normals by up to 6.4e-6 (measured; the vmap
+        # itself measured 0 here)
 
 
 def test_grid_normals_agree_on_walls_and_differ_at_edges():
@@ -134,12 +141,16 @@ def test_grid_normals_agree_on_walls_and_differ_at_edges():
     inner = same.copy()
     inner[:1] = inner[-1:] = False  # pole rows: one-sided row differences
     truth = np.eye(3)[axis]
-    assert np.abs(np.sum(g * truth, -1))[inner].min() > 0.999
+    # On a plane the central-difference cross product is exact up to float32 rounding:
+    # measured 1 − |cos| = 6e-8 (tightened from 1e-3).
+    assert np.abs(np.sum(g * truth, -1))[inner].min() > 1 - 1e-6
     cos = np.abs(np.sum(g * kn, -1))
     # kNN neighbourhoods are 3-D balls: they also straddle an edge within ~0.3 m of it.
     far = inner & (np.sort(gap, -1)[..., 1] > 0.3)
     # Near the poles the 64×128 grid is sparse, so a 15-NN ball can be wider than 0.3 m:
-    # require agreement on 99% of those pixels.
+    # require agreement on 99% of those pixels. 1 − cos < 1e-3 (2.6°) tells a ball on one
+    # wall (exact to float32) from one that reaches another wall (off by up to 1.5e-2):
+    # measured 99.05% of these pixels agree to 1e-6 and 0.61% are off by more than 1e-3.
     assert np.quantile(cos[far], 0.01) > 0.999
     # Grid normals face the viewer.
     assert (np.sum(g * p, -1) <= 1e-6).all()

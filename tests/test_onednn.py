@@ -29,7 +29,9 @@ needs_onednn = pytest.mark.skipif(not onednn.available(), reason=onednn.status()
 
 # oneDNN and XLA sum the convolution in different orders in float32: ~1e-7 relative on the
 # forward and input gradient and ~1e-6 on weight gradients over a few thousand pixels,
-# against the float64 oracle. The bar for "the same numbers" is 1e-5.
+# against the float64 oracle. The bar for "the same numbers" is 1e-5. Measured at
+# most 2.0e-6: the weight gradient summed over 4·64·128 = 32,768 pixels (√N·eps ≈ 1e-5
+# would bound a sequential sum); the whole tiny UNet 7.6e-7.
 RTOL = 1e-5
 
 CASES = [

@@ -42,9 +42,12 @@ def test_bootstrap_matches_the_normal_approximation():
     x = np.random.default_rng(0).normal(size=400)
     mean, lo, hi = S.bootstrap_mean(x)
     half = Z * x.std() / np.sqrt(x.size)  # ≈ 1.96 / 20
+    # The sample std of 400 normals has a relative standard error of 1/sqrt(800) = 3.5 %:
+    # 10 % is 2.8 of them (measured −0.5 %).
     assert half == pytest.approx(1.96 / 20, rel=0.1)
     assert mean == pytest.approx(x.mean())
-    # Monte Carlo error of a 2000-resample quantile: a few % of the half-width.
+    # Monte Carlo error of a 2000-resample quantile: a few % of the half-width (measured
+    # 0.4 % and 0.06 %).
     assert lo == pytest.approx(mean - half, abs=0.1 * half)
     assert hi == pytest.approx(mean + half, abs=0.1 * half)
 
@@ -73,8 +76,12 @@ def test_nested_bootstrap_matches_its_closed_form_variance():
     v = ((m - m.mean()) ** 2).mean() / len(groups)
     v += sum(g.var() / g.size for g in groups) / len(groups) ** 2
     half = Z * np.sqrt(v)
-    assert half == pytest.approx(1.96 * np.sqrt(2) / 20, rel=0.15)  # √2 × the one-level
+    # √2 × the one-level half-width. The between-group half of v is estimated from 20
+    # group means (relative standard error sqrt(2/20) ≈ 32 % on that half, ~8 % on the
+    # half-width): 15 % is ~1.9 of them (measured 1.2 %).
+    assert half == pytest.approx(1.96 * np.sqrt(2) / 20, rel=0.15)
     assert mean == pytest.approx(m.mean())
+    # Monte Carlo error of the 2000-resample quantiles, as above (measured 1.5 %).
     assert lo == pytest.approx(mean - half, abs=0.1 * half)
     assert hi == pytest.approx(mean + half, abs=0.1 * half)
 
@@ -83,6 +90,7 @@ def test_nested_bootstrap_of_one_room_per_domain_is_the_plain_one():
     x = np.random.default_rng(2).normal(size=400)
     _, lo, hi = S.nested_bootstrap_mean([[v] for v in x])
     half = Z * x.std() / 20
+    # Monte Carlo error of the two 2000-resample quantiles: a few % (measured 1.7 %).
     assert hi - lo == pytest.approx(2 * half, rel=0.1)
 
 

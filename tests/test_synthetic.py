@@ -31,6 +31,8 @@ def _depth(spec, c, maybe_jit, h=H, w=W):
 def test_empty_room_depth_matches_ray_box_oracle(c, maybe_jit):
     spec = S.box_room(LO, HI, CAMS)
     ref = box_depth(rays(H, W), LO, HI, CAMS[c])
+    # float32 rays (≤ 5e-7 off the float64 oracle's) and float32 slab arithmetic at depths
+    # ≤ 6 m: ~1e-6 relative. Measured 3.8e-6 m here; the same bound in the tests below.
     np.testing.assert_array_less(np.abs(_depth(spec, c, maybe_jit) - ref), 1e-5)
 
 
@@ -42,6 +44,7 @@ def test_render_returns_the_same_exact_depth_and_a_valid_image():
     assert image.shape == (H, W, 3) and image.dtype == jnp.float32
     assert depth.shape == (H, W) and depth.dtype == jnp.float32
     ref = box_depth(rays(H, W), LO, HI, CAMS[1])
+    # float32 ray casting, as in the empty-room test: measured 2.7e-6 m.
     np.testing.assert_array_less(np.abs(np.asarray(depth) - ref), 1e-5)
     img = np.asarray(image)
     assert np.all(np.isfinite(img)) and img.min() >= 0 and img.max() <= 1
@@ -52,6 +55,7 @@ def test_rotated_camera_casts_rotated_rays(maybe_jit):
     R = np.asarray(poses.rotation_from_ypr(0.7, 0.3, -0.25))
     spec = S.box_room(LO, HI, CAMS[:1], rotations=R[None])
     ref = box_depth(rays(H, W) @ R.T, LO, HI, CAMS[0])
+    # float32 ray casting, as in the empty-room test: measured 8.6e-7 m.
     np.testing.assert_array_less(np.abs(_depth(spec, 0, maybe_jit) - ref), 1e-5)
 
 
@@ -63,6 +67,7 @@ def test_furniture_occludes_the_walls(maybe_jit):
     entry = box_entry_depth(d, *box, origin=CAMS[0])
     ref = np.minimum(walls, entry)
     got = _depth(spec, 0, maybe_jit)
+    # float32 ray casting, as in the empty-room test: measured 1.2e-6 m.
     np.testing.assert_array_less(np.abs(got - ref), 1e-5)
     hit = entry < walls
     assert hit.sum() > 20  # the box really covers part of the view
@@ -83,8 +88,9 @@ def test_an_open_doorway_shows_depth_beyond_the_wall(maybe_jit):
     assert through.sum() > 10
     # Pixels whose ray grazes the doorway's edge (within float error) may go either way.
     edge = np.abs(recess - walls) > 1e-3
+    # float32 ray casting, as in the empty-room test: measured 1.2e-6 m.
     np.testing.assert_array_less(np.abs(got - ref)[edge], 1e-5)
-    assert np.all(got[through] > walls[through] - 1e-5)
+    assert np.all(got[through] > walls[through] - 1e-5)  # the same float32 bound
     assert np.sum(got[through] > walls[through] + 1.0) >= 5  # some see the recess's far wall
 
 
@@ -102,7 +108,9 @@ def test_yaw_of_whole_columns_is_a_column_roll():
     R = np.asarray(poses.rotation_from_ypr(2 * math.pi * s / W))
     rot = dataclasses.replace(spec, cam_rot=R[None])
     up, turned = S.render_depth_jit(spec, 0, h=H, w=W), S.render_depth_jit(rot, 0, h=H, w=W)
-    np.testing.assert_allclose(np.asarray(turned), np.roll(np.asarray(up), s, axis=1), atol=2e-4)
+    # The yaw's float32 cos/sin tilt each ray by ~1e-7 rad, then float32 ray casting at
+    # depths ≤ 4.5 m: measured 1.7e-6 m (tightened from 2e-4).
+    np.testing.assert_allclose(np.asarray(turned), np.roll(np.asarray(up), s, axis=1), atol=1e-5)
 
 
 def test_rotation_domain_depth_is_upright_depth_resampled_by_the_rotation():
@@ -120,9 +128,12 @@ def test_rotation_domain_depth_is_upright_depth_resampled_by_the_rotation():
         row, col, _ = equirect.project(jnp.asarray(rays(H, W) @ R.T, jnp.float32), 4 * H, 4 * W)
         resampled = np.asarray(equirect.sample(jnp.asarray(hi_res), row, col))
         rel = np.abs(resampled - rotated) / rotated
-        # Bilinear resampling blurs depth edges, so judge the bulk, not every pixel.
-        assert np.median(rel) < 2e-3
-        assert np.mean(rel < 0.02) > 0.95
+        # Bilinear resampling blurs depth edges, so judge the bulk, not every pixel. On the
+        # walls, linear interpolation of the depth's curvature at 4× the resolution gives
+        # ~1e-4: measured medians 1.2e-4 and 1.3e-4 (was 2e-3). Off by more than 2 %: the
+        # pixels at depth edges, measured 0.4 % and 0.6 % (was 5 % allowed).
+        assert np.median(rel) < 1e-3
+        assert np.mean(rel < 0.02) > 0.97
 
 
 GEOMETRIC = ("source", "dataset", "large", "small", "rotation")
@@ -149,6 +160,8 @@ def test_domain_geometry_hits_its_band_without_much_rejection(domain):
     for _ in range(20):
         m = sampling._mean_depths(sampling._sample_once(rng, domain, 2))
         ok.append(bool(np.all((m > lo) & (m < hi))))
+    # A property of the samplers, not a rounding bound: measured 0.85 (small), 0.9
+    # (dataset) and 1.0 (the other domains) of these 20 draws.
     assert np.mean(ok) >= 0.75
 
 
@@ -173,10 +186,12 @@ def test_rotation_domain_angles_are_in_range():
     for i in range(5):
         spec = S.sample_room(jax.random.key(i), "rotation", n_cameras=4)
         for R in np.asarray(spec.cam_rot, np.float64):
-            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+            # float32 rotation entries: orthonormal to a few ulps, measured 1.3e-7; the
+            # angles read back from them move by ~1e-7 (both were 1e-5).
+            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
             pitch = -math.asin(np.clip(R[2, 0], -1, 1))
             roll = math.atan2(R[2, 1], R[2, 2])
-            assert abs(pitch) <= math.pi / 8 + 1e-5 and abs(roll) <= math.pi / 8 + 1e-5
+            assert abs(pitch) <= math.pi / 8 + 1e-6 and abs(roll) <= math.pi / 8 + 1e-6
 
 
 @pytest.mark.parametrize("domain", S.DOMAINS)

@@ -45,7 +45,10 @@ def test_knn_matches_torch(clouds, method, k):
     d, idx = neighbors.knn(src, tgt, k, method=method)
     td, tidx = tr.knn_points(_t(src), _t(tgt), k)
     d, idx, td, tidx = map(np.asarray, (d, idx, td.detach(), tidx))
-    np.testing.assert_allclose(d, td, rtol=1e-5, atol=1e-7)
+    # The same float32 formula Σ(p − q)² on both sides: measured bitwise equal; rtol 1e-6
+    # allows another order of the 3-term sum (was rtol 1e-5, atol 1e-7, with squared
+    # distances down to 4.8e-5).
+    np.testing.assert_allclose(d, td, rtol=1e-6)
     differ = idx != tidx
     # Where indices differ the two candidates must be an exact tie (same float32 distance
     # to rounding): recompute both in float64.
@@ -54,6 +57,7 @@ def test_knn_matches_torch(clouds, method, k):
         a = ((tgt[idx[differ]] - q) ** 2).sum(-1)
         b = ((tgt[tidx[differ]] - q) ** 2).sum(-1)
         np.testing.assert_allclose(a, b, rtol=1e-6)
+    # A backstop: ties are checked above, and the 1 mm noise makes them rare. Measured 0.
     assert differ.mean() < 1e-3
 
 
@@ -63,8 +67,13 @@ def test_normals_match_torch(clouds, method):
     n = np.asarray(normals.estimate_normals(src, k=15, knn_method=method))
     tn = tr.estimate_pointcloud_normals(_t(src), 15).numpy()
     cos = np.sum(n * tn, -1)
-    assert np.abs(cos).min() > 0.9999
-    # The sign rule is the same one, so signs agree wherever the vote is not a tie.
+    # torch's float32 LAPACK eigh vs the closed form, and the float32 norm of both:
+    # measured 1 − |cos| = 3.0e-7 (tightened from 1e-4).
+    assert np.abs(cos).min() > 1 - 2e-6
+    # The sign rule is the same one, so signs agree wherever the vote is not a tie. On the
+    # walls the neighbours lie within the 1 mm noise of the tangent plane: where the vote
+    # is 7 to 8, one projection's sign flipping with rounding flips the normal. Measured
+    # 12 of 2048 flipped (0.59 %).
     assert np.mean(cos > 0) > 0.99
 
 
@@ -76,10 +85,14 @@ def test_chamfer_value_and_grad_match_torch(clouds, method):
     ts, tq = _t(src, True), _t(tgt, True)
     tval = tr.chamfer_one_way(ts, _t(R), _t(t), tq)
     tval.backward()
+    # A float32 mean over 2048 gated distances in two summation orders (√N·eps ≈ 3e-6 for
+    # a sequential sum): measured 1.8e-7.
     np.testing.assert_allclose(float(val), float(tval.detach()), rtol=1e-5)
     for g, tg in ((gs, ts.grad), (gq, tq.grad)):
         g, tg = np.asarray(g), tg.numpy()
-        assert np.linalg.norm(g - tg) / np.linalg.norm(tg) < 1e-4
+        # 2(p − q)/N with p − q ≈ 2 cm from coordinates of ~3 m: the cancellation
+        # amplifies float32 rounding ~150× per entry. Measured 1.7e-6 (was 1e-4).
+        assert np.linalg.norm(g - tg) / np.linalg.norm(tg) < 1e-5
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -90,7 +103,11 @@ def test_normal_loss_value_and_grad_match_torch(clouds, method):
     ts, tq = _t(src, True), _t(tgt, True)
     tval = tr.normal_loss(ts, _t(R), _t(t), tq)
     tval.backward()
+    # A float32 mean over 2048 × 15 residuals in two summation orders (√N·eps ≈ 1e-5 for
+    # a sequential sum): measured 9.6e-8.
     np.testing.assert_allclose(float(val), float(tval.detach()), rtol=1e-5)
     for g, tg in ((gs, ts.grad), (gq, tq.grad)):
         g, tg = np.asarray(g), tg.numpy()
-        assert np.linalg.norm(g - tg) / np.linalg.norm(tg) < 1e-4
+        # As for Chamfer, plus torch's eigh backward vs the custom JVP (regularised by
+        # 1e-6·tr, a relative 1e-6 bias): measured 7.9e-6 (source), 3.6e-7 (target); was 1e-4.
+        assert np.linalg.norm(g - tg) / np.linalg.norm(tg) < 5e-5

@@ -36,7 +36,10 @@ def test_output_is_nonnegative_depth(tiny, maybe_jit):
     # Samples are independent in inference mode: a batch equals a loop over samples.
     apply = jax.jit(model.apply)
     loop = jnp.concatenate([apply(variables, x[i : i + 1]) for i in range(2)])
-    np.testing.assert_allclose(y, loop, rtol=1e-5, atol=1e-6)
+    # A batch of 2 vs 1 may change how XLA blocks each convolution (float32 summation order
+    # over ≤ 9·128 terms per output). The outputs are ≤ 0.054 at init, most near 0 (hence
+    # atol, 2e-6 of that scale): measured 1.3e-8 (was rtol 1e-5, atol 1e-6).
+    np.testing.assert_allclose(y, loop, rtol=2e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize(
@@ -92,8 +95,11 @@ def test_fast_conv_is_a_drop_in_or_reports_its_absence(tiny):
     v_fast = init_variables(fast, jax.random.key(0))
     same = jax.tree_util.tree_map(lambda a, b: a.shape == b.shape, v_fast, variables)
     assert all(jax.tree_util.tree_leaves(same))
+    # FastConv's forward is lax.conv_general_dilated itself (only its weight gradient
+    # differs): measured bitwise equal; float32 rounding of outputs ≤ 0.05 allows another
+    # fusion (was rtol 1e-5, atol 1e-5).
     np.testing.assert_allclose(
-        jax.jit(fast.apply)(variables, x), jax.jit(model.apply)(variables, x), rtol=1e-5, atol=1e-5
+        jax.jit(fast.apply)(variables, x), jax.jit(model.apply)(variables, x), rtol=1e-6, atol=1e-7
     )
 
 
@@ -114,5 +120,7 @@ def test_max_pool_derivatives_equal_xla_reduce_window(shape):
     np.testing.assert_array_equal(vjp(_max_pool3), vjp(ref))
     jvp = lambda f: jax.jit(lambda x, g: jax.jvp(f, (x,), (g,))[1])(x, g)
     np.testing.assert_array_equal(jvp(_max_pool3), jvp(ref))
-    # Each output's cotangent lands on exactly one input: the totals agree.
+    # Each output's cotangent lands on exactly one input: the totals agree, up to float32
+    # summation order over 10,240 N(0, 1) terms whose sum (121) is 1/67 of Σ|g| (8183):
+    # measured 1.3e-7 relative.
     np.testing.assert_allclose(float(vjp(_max_pool3).sum()), float(g.sum()), rtol=1e-5)
