@@ -83,16 +83,18 @@ def test_anchor_value_and_gradient_are_analytic():
     # mean ln(c·D) − mean ln D = ln c on every pixel: the anchor is (ln c)², its
     # derivative 2 ln c / c. Each float32 mean of 512 logs (sums ≈ 330) carries ~7e-7 of
     # summation rounding; their difference ln c = 0.26 makes that ~4e-6 relative and the
-    # square doubles it. Measured 7.3e-6 (value), 6.5e-6 (gradient), 3.2e-6 (with holes).
-    np.testing.assert_allclose(float(anchor(c)), np.log(c) ** 2, rtol=1e-5)
-    np.testing.assert_allclose(float(jax.grad(anchor)(c)), 2 * np.log(c) / c, rtol=1e-5)
+    # square doubles it. Measured 7.3e-6 (value), 6.5e-6 (gradient), 3.2e-6 (with holes);
+    # 4e-5 leaves the usual ~5x margin over that rounding (this test is new with the
+    # anchor: 1e-5, first written, left 1.4x).
+    np.testing.assert_allclose(float(anchor(c)), np.log(c) ** 2, rtol=4e-5)
+    np.testing.assert_allclose(float(jax.grad(anchor)(c)), 2 * np.log(c) / c, rtol=4e-5)
     assert float(anchor(c, active=False)) == 0.0
     assert float(jax.grad(lambda c: anchor(c, active=False))(c)) == 0.0
     assert float(anchor(1.0)) == 0.0
     # Invalid pixels of either map are left out, not blended.
     holes = ref.at[:4].set(0.0)
     v = loss({"pred": c * holes, "ref": ref, "active": jnp.asarray(True)}, cfg)["anchor"]
-    np.testing.assert_allclose(float(v), np.log(c) ** 2, rtol=1e-5)
+    np.testing.assert_allclose(float(v), np.log(c) ** 2, rtol=4e-5)  # as above
 
 
 def test_anchored_method_is_silent_where_stretch_speaks(setup):
