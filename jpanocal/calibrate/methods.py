@@ -189,18 +189,29 @@ def _points(depth):
     return pts, mask.reshape(h * w)
 
 
+def _stretch_factors(ctx: Context):
+    """Per panorama, the stretch factors ``ks (B, 2)`` and whether the stretch loss fires
+    (``losses.stretch_factors`` on ``D̂`` with the config's trigger), shared by the
+    stretch term and the anchor."""
+
+    def run():
+        lc = ctx.config.loss
+        return jax.vmap(
+            lambda d: losses.stretch_factors(
+                d,
+                trigger=lc.stretch_trigger,
+                thresholds=lc.stretch_thresholds,
+                delta=lc.stretch_delta,
+                sigma=lc.stretch_sigma,
+            )
+        )(ctx.pred_sg)
+
+    return ctx.once("stretch factors", run)
+
+
 def _stretch_inputs(ctx: Context) -> dict:
-    lc = ctx.config.loss
     b, h, w = ctx.shape
-    ks, active = jax.vmap(
-        lambda d: losses.stretch_factors(
-            d,
-            trigger=lc.stretch_trigger,
-            thresholds=lc.stretch_thresholds,
-            delta=lc.stretch_delta,
-            sigma=lc.stretch_sigma,
-        )
-    )(ctx.pred_sg)
+    ks, active = _stretch_factors(ctx)
     n_k = ks.shape[1]
     st = jax.vmap(lambda im, kk: jax.vmap(lambda k: stretch.stretch_image(im, k))(kk))(
         ctx.images, ks
@@ -237,18 +248,9 @@ def _geometric_inputs(stream: int) -> Callable[[Context], dict]:
 
 
 def _anchor_inputs(ctx: Context) -> dict:
-    lc = ctx.config.loss
     ref = _sg(ctx.reference(ctx.images))
     # Silent where the stretch loss speaks: there the scale is the stretch loss's to set.
-    _, stretch_on = jax.vmap(
-        lambda d: losses.stretch_factors(
-            d,
-            trigger=lc.stretch_trigger,
-            thresholds=lc.stretch_thresholds,
-            delta=lc.stretch_delta,
-            sigma=lc.stretch_sigma,
-        )
-    )(ctx.pred_sg)
+    _, stretch_on = _stretch_factors(ctx)
     has_stretch = "stretch" in ctx.terms
     active = ~stretch_on if has_stretch else jnp.ones_like(stretch_on)
     return {"pred": ctx.pred, "ref": ref, "active": active}
