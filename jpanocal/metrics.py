@@ -38,7 +38,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jpanocal import _validate as v
 
-__all__ = ["METRICS", "depth_metrics", "aggregate"]
+__all__ = ["METRICS", "depth_metrics", "aggregate", "log_depth_level", "scale_free_mae"]
 
 #: The metric keys of :func:`depth_metrics`, besides ``count``.
 METRICS = (
@@ -115,6 +115,60 @@ def depth_metrics(
     }
     out["count"] = count
     return out
+
+
+def _scored(pred, gt, mask):
+    shape = v.check_depth("pred", pred)
+    if v.check_depth("gt", gt) != shape:
+        raise ValueError(f"expected gt of shape {shape} like pred, got {jnp.shape(gt)}")
+    pred = jnp.asarray(pred, jnp.float32)
+    gt = jnp.asarray(gt, jnp.float32)
+    valid = jnp.isfinite(gt) & (gt > 0) & jnp.isfinite(pred) & (pred > 0)
+    if mask is not None:
+        if jnp.shape(mask) != shape:
+            raise ValueError(f"expected mask of shape {shape}, got {jnp.shape(mask)}")
+        valid &= jnp.asarray(mask, bool)
+    return pred, gt, valid
+
+
+def scale_free_mae(
+    pred: Float[ArrayLike, "h w"],
+    gt: Float[ArrayLike, "h w"],
+    *,
+    mask: Bool[ArrayLike, "h w"] | None = None,
+    min_depth: float = 0.1,
+    max_depth: float = 10.0,
+) -> Float[Array, ""]:
+    """MAE (m) of ``s · pred`` with ``s = median(gt) / median(pred)`` over the valid pixels.
+
+    The error left once the global scale is free: a calibration that only rescales
+    depth leaves it unchanged. Valid pixels are those of :func:`depth_metrics` with a
+    positive prediction; ``gt`` is clamped to ``[min_depth, max_depth]`` as there, the
+    prediction is not (a floor would break the invariance under scaling). NaN when no
+    pixel is valid. Works under ``jit`` and ``vmap``.
+    """
+    pred, gt, valid = _scored(pred, gt, mask)
+    g = jnp.clip(gt, min_depth, max_depth)
+    nan = jnp.float32(jnp.nan)
+    scale = jnp.nanmedian(jnp.where(valid, g, nan)) / jnp.nanmedian(jnp.where(valid, pred, nan))
+    err = jnp.where(valid, jnp.abs(g - scale * jnp.where(valid, pred, 1.0)), 0.0)
+    return err.sum() / valid.sum()
+
+
+def log_depth_level(
+    pred: Float[ArrayLike, "h w"],
+    gt: Float[ArrayLike, "h w"],
+    *,
+    mask: Bool[ArrayLike, "h w"] | None = None,
+) -> Float[Array, ""]:
+    """``mean(ln pred)`` over the pixels valid for :func:`scale_free_mae` (ln metres).
+
+    The scale of a prediction, as the stretch trigger reads it; the difference of two
+    networks' levels on the same image is their scale drift (a rescaling by ``k`` moves
+    it by ``ln k``). NaN when no pixel is valid.
+    """
+    pred, _, valid = _scored(pred, gt, mask)
+    return jnp.where(valid, jnp.log(jnp.where(valid, pred, 1.0)), 0.0).sum() / valid.sum()
 
 
 def _as_columns(items) -> dict[str, np.ndarray]:

@@ -28,7 +28,7 @@ from jpanocal.data import LOADERS as FORMATS
 
 log = logging.getLogger("jpanocal.pipeline")
 
-SHOWN = ("mae", "abs_rel", "rmse", "sq_rel", "delta1")
+SHOWN = ("mae", "scale_free_mae", "abs_rel", "rmse", "sq_rel", "delta1")
 
 
 # ----------------------------------------------------------------------------
@@ -342,6 +342,45 @@ def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) 
     )
 
 
+def with_scale_free_mae(rows: Sequence[dict], preds, panoramas) -> list[dict]:
+    """``rows`` (per-image metrics) with ``scale_free_mae`` added where there is depth."""
+    from jpanocal import metrics
+
+    out = []
+    for row, pred, p in zip(rows, preds, panoramas, strict=True):
+        row = dict(row)
+        if row and p.depth is not None:
+            row["scale_free_mae"] = float(metrics.scale_free_mae(pred, p.depth))
+        out.append(row)
+    return out
+
+
+def summarize(rows: Sequence[dict]) -> dict[str, float]:
+    """``calibrate.summarize`` plus the mean scale-free MAE of the same images."""
+    means = C.summarize(rows)
+    scored = [
+        r["scale_free_mae"] for r in rows if r and np.isfinite(r.get("scale_free_mae", np.nan))
+    ]
+    if means and scored:
+        means["scale_free_mae"] = float(np.mean(scored))
+    return means
+
+
+def scale_drift(before, after, panoramas) -> float:
+    """Mean over images of ``mean ln D̂_after − mean ln D̂_before`` (ln metres), on the
+    pixels with ground truth where there is some, else where the first prediction is
+    valid: negative means calibration made the network predict nearer. NaN if nothing."""
+    from jpanocal import metrics
+
+    diffs = []
+    for b, a, p in zip(before, after, panoramas, strict=True):
+        ref = p.depth if p.depth is not None else b
+        d = float(metrics.log_depth_level(a, ref) - metrics.log_depth_level(b, ref))
+        if np.isfinite(d):
+            diffs.append(d)
+    return float(np.mean(diffs)) if diffs else float("nan")
+
+
 def run_calibrate(
     *,
     job: JobConfig = JobConfig(),
@@ -382,6 +421,9 @@ def run_calibrate(
     batch_size = config.optim.batch_size
     before_rows, before_pred = C.evaluate(model, variables, eval_pans, batch_size=batch_size)
     after_pred = res.after_predictions
+    before_rows = with_scale_free_mae(before_rows, before_pred, eval_pans)
+    after_rows = with_scale_free_mae(res.after, after_pred, eval_pans)
+    drift = scale_drift(before_pred, after_pred, eval_pans)
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -391,10 +433,10 @@ def run_calibrate(
         row.update({f"before_{k}": v for k, v in before_rows[j].items()})
         if res.online:
             row.update({f"online_{k}": v for k, v in res.online[i].items()})
-        row.update({f"after_{k}": v for k, v in res.after[j].items()})
+        row.update({f"after_{k}": v for k, v in after_rows[j].items()})
         rows.append(row)
     write_csv(out / "metrics.csv", rows)
-    means = {"before": C.summarize(before_rows), "after": C.summarize(res.after)}
+    means = {"before": summarize(before_rows), "after": summarize(after_rows)}
     if res.online:
         means["online"] = C.summarize(res.online)
     ck = save_calibrated(out, model, res, {**dict(meta or {}), "calibrated": method})
@@ -416,6 +458,7 @@ def run_calibrate(
         "skipped_steps": res.skipped,
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
+        "scale_drift": drift,
         "timings": {**res.timings, "load_s": t_load, "total_s": time.perf_counter() - t0},
         "versions": versions(),
         "history": res.history,
@@ -426,6 +469,10 @@ def run_calibrate(
         f"{res.steps} steps ({res.skipped} skipped)"
     )
     printer(table({"before": means["before"], "after": means["after"]}))
+    printer(
+        f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}"
+        + ("" if means["after"] else "; no ground truth, so no metrics")
+    )
     ckpts = "checkpoint/" if isinstance(ck, str) else f"checkpoints/ ({len(ck)} rooms)"
     printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png")
     return summary

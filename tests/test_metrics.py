@@ -200,3 +200,39 @@ def test_bad_input_raises():
         metrics.aggregate([metrics.depth_metrics(pred, gt)], pooling="median")
     with pytest.raises(ValueError, match="list"):
         metrics.aggregate([])
+
+
+def test_scale_free_mae_by_hand_and_invariant_to_scale(maybe_jit):
+    # 1×4: gt 1, 2, 4 and one invalid pixel (0); pred 2, 2, 2 (its median 2, gt's 2):
+    # s = 1, errors |1−2|, |2−2|, |4−2| → (1 + 0 + 2) / 3 = 1.
+    gt = jnp.asarray([[1.0, 2.0, 4.0, 0.0]])
+    pred = jnp.asarray([[2.0, 2.0, 2.0, 5.0]])
+    f = maybe_jit(lambda p, g: metrics.scale_free_mae(p, g))
+    assert float(f(pred, gt)) == 1.0
+    # Any positive rescaling of the prediction leaves it unchanged; MAE moves.
+    for k in (0.25, 3.0):
+        assert float(f(k * pred, gt)) == pytest.approx(1.0, rel=1e-6)  # float32 products
+    # ln-level: mean ln 2 over the three valid pixels; a rescaling by k adds ln k.
+    lvl = maybe_jit(lambda p, g: metrics.log_depth_level(p, g))
+    assert float(lvl(pred, gt)) == pytest.approx(np.log(2.0), rel=1e-6)
+    assert float(lvl(3.0 * pred, gt)) - float(lvl(pred, gt)) == pytest.approx(np.log(3.0), 1e-6)
+    # Nothing valid: NaN, never an error.
+    assert np.isnan(float(f(pred, jnp.zeros_like(gt))))
+    assert np.isnan(float(lvl(-pred, gt)))
+
+
+def test_scale_free_mae_matches_a_numpy_oracle():
+    rng = np.random.default_rng(4)
+    gt = rng.uniform(0.05, 12.0, (16, 32))
+    gt[rng.random(gt.shape) < 0.2] = 0.0
+    pred = gt * rng.uniform(0.6, 1.4, gt.shape) + 0.3
+    pred[0, :3] = np.nan
+    ok = (gt > 0) & np.isfinite(pred) & (pred > 0)
+    g = np.clip(gt[ok], 0.1, 10.0)
+    s = np.median(g) / np.median(pred[ok])
+    want = np.mean(np.abs(g - s * pred[ok]))
+    got = float(
+        metrics.scale_free_mae(jnp.asarray(pred, jnp.float32), jnp.asarray(gt, jnp.float32))
+    )
+    # float32 inputs and medians over ~400 pixels: 1e-5 relative (measured 2e-7).
+    assert got == pytest.approx(want, rel=1e-5)
