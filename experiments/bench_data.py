@@ -96,7 +96,9 @@ def bench_loader(rows, quick: bool):
     h, w = (128, 256) if quick else (256, 512)
     n_rooms = 2 if quick else 4
     with tempfile.TemporaryDirectory() as tmp:
-        paths = S.make_dataset(tmp, "source", n_rooms, 4, h, w, 0, samples=1)
+        paths = S.make_dataset(
+            tmp, "source", n_rooms=n_rooms, cameras_per_room=4, h=h, w=w, seed=0, samples=1
+        )
         n = len(paths)
 
         def pil_only():

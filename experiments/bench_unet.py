@@ -94,7 +94,7 @@ def _jax_impl(preset: str, conv: str, x_np: np.ndarray, t_np: np.ndarray):
     from jpanocal.models.unet import create_model, init_variables
 
     model = create_model(preset, conv=conv)
-    v = init_variables(model, jax.random.key(0), 64, 128)
+    v = init_variables(jax.random.key(0), model, h=64, w=128)
     params, stats = v["params"], v["batch_stats"]
     x, target = jnp.asarray(x_np), jnp.asarray(t_np)
     tx = optax.chain(optax.add_decayed_weights(WEIGHT_DECAY), optax.adam(LR))

@@ -29,7 +29,7 @@ from jpanocal import demo, equirect, poses, stretch, warp
 
 H, W = 128, 256
 LO, HI = np.array([-2.0, -1.5, -1.2]), np.array([3.0, 2.5, 1.4])
-depth = demo.box_room_depth(H, W, tuple(LO), tuple(HI))
+depth = demo.box_room_depth(H, W, lo=tuple(LO), hi=tuple(HI))
 image = demo.box_room_image(depth)
 fig, axes = plt.subplots(1, 2, figsize=(12, 3))
 axes[0].imshow(np.asarray(image)); axes[0].set_title("RGB")
@@ -65,7 +65,7 @@ room that is the box `[k·lo_xy, lo_z] … [k·hi_xy, hi_z]`, which we can rende
 for col, k in enumerate((0.64, 1.5625)):
     s_img = stretch.stretch_image(image, k)
     s_dep = stretch.stretch_depth(depth, k)
-    exact = demo.box_room_depth(H, W, tuple(LO * [k, k, 1]), tuple(HI * [k, k, 1]))
+    exact = demo.box_room_depth(H, W, lo=tuple(LO * [k, k, 1]), hi=tuple(HI * [k, k, 1]))
     rel = np.abs(np.asarray(s_dep) - np.asarray(exact)) / np.asarray(exact)
     print(f"k={k}: median relative error vs the stretched box {np.median(rel[2:-2]):.2e}")
     axes[0, col].imshow(np.asarray(s_img)); axes[0, col].set_title(f"stretch_image, k={k}")

@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     if args.quick:
         preset, h, w = "tiny", 64, 128
     model = create_model(preset, conv=args.conv)
-    v = init_variables(model, jax.random.key(0), 64, 128)
+    v = init_variables(jax.random.key(0), model, h=64, w=128)
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.uniform(0, 1, (args.batch, h, w, 3)).astype(np.float32))
     t = jnp.asarray(rng.uniform(0.5, 5, (args.batch, h, w)).astype(np.float32))

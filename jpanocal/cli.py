@@ -89,11 +89,11 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     paths = synthetic.make_dataset(
         Path(args.out),
         args.domain,
-        args.rooms,
-        args.cameras,
-        args.height,
-        args.width,
-        args.seed,
+        n_rooms=args.rooms,
+        cameras_per_room=args.cameras,
+        h=args.height,
+        w=args.width,
+        seed=args.seed,
         area=args.area,
         samples=args.samples,
         progress=True,
@@ -107,7 +107,7 @@ def _cmd_convert_weights(args: argparse.Namespace) -> int:
     from jpanocal.models.unet import create_model
 
     variables = torch_import.load_torch_checkpoint(
-        args.input, args.preset, strict=not args.non_strict
+        args.input, preset=args.preset, strict=not args.non_strict
     )
     model = create_model(args.preset)
     extra = {"converted_from": str(Path(args.input).resolve())}

@@ -10,7 +10,7 @@ import numpy as np
 from jpanocal import equirect, poses, stretch, warp
 
 
-def box_room_depth(h: int, w: int, lo=(-2.0, -1.5, -1.2), hi=(3.0, 2.5, 1.4)) -> jnp.ndarray:
+def box_room_depth(h: int, w: int, *, lo=(-2.0, -1.5, -1.2), hi=(3.0, 2.5, 1.4)) -> jnp.ndarray:
     """Exact depth ``(h, w)`` of the box ``[lo, hi]`` seen from the origin (ray–slab exit)."""
     d = equirect.ray_directions(h, w)
     lo = jnp.asarray(lo, jnp.float32).reshape(1, 1, 3)

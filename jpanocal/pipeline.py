@@ -87,7 +87,9 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
             raise ValueError(f"expected --format in {FORMATS}, got {data.fmt!r}")
         from jpanocal.data import open_dataset
 
-        ds = open_dataset(data.fmt, path, data.h, data.w, skip_bad=data.skip_bad, progress=progress)
+        ds = open_dataset(
+            data.fmt, path, h=data.h, w=data.w, skip_bad=data.skip_bad, progress=progress
+        )
         pans = list(ds)
         if not pans:
             raise ValueError(f"no panoramas found in {path} (format {data.fmt})")
@@ -108,7 +110,7 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
     )
 
 
-def load_model(spec: str, conv: str | None = None):
+def load_model(spec: str, *, conv: str | None = None):
     """``(model, variables, meta)`` of a bundled model name, a pretrained folder
     (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``).
 
@@ -250,7 +252,7 @@ def write_csv(path: Path, rows: Sequence[dict]) -> None:
         wr.writerows(rows)
 
 
-def table(rows: dict[str, dict], metrics: Sequence[str] = SHOWN) -> str:
+def table(rows: dict[str, dict], *, metrics: Sequence[str] = SHOWN) -> str:
     """A Markdown table: one row per label, one column per metric."""
     head = "| | " + " | ".join(metrics) + " |"
     sep = "|---|" + "---|" * len(metrics)
@@ -335,7 +337,7 @@ def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
 def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) -> C.CalibConfig:
     """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
     model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint)."""
-    thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta)
+    thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
     return calib.replace(
         loss=dataclasses.replace(calib.loss, stretch_thresholds=thr),
         aug=dataclasses.replace(calib.aug, thresholds=thr),

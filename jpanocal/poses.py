@@ -41,7 +41,10 @@ def _rx(a):
 
 
 def rotation_from_ypr(
-    yaw: Float[ArrayLike, ""], pitch: Float[ArrayLike, ""] = 0.0, roll: Float[ArrayLike, ""] = 0.0
+    yaw: Float[ArrayLike, ""],
+    *,
+    pitch: Float[ArrayLike, ""] = 0.0,
+    roll: Float[ArrayLike, ""] = 0.0,
 ) -> Float[Array, "3 3"]:
     """``Rz(yaw) @ Ry(pitch) @ Rx(roll)``, radians, ``(3, 3)`` float32.
 
@@ -101,5 +104,7 @@ def sample_pose(
         lo, hi = rng
         return jax.random.uniform(k, (), jnp.float32, lo, hi)
 
-    R = rotation_from_ypr(draw(ky, yaw_range), draw(kp, pitch_range), draw(kr, roll_range))
+    R = rotation_from_ypr(
+        draw(ky, yaw_range), pitch=draw(kp, pitch_range), roll=draw(kr, roll_range)
+    )
     return R, t

@@ -59,7 +59,7 @@ def smoke_poses():
     R, t = poses.sample_pose(jax.random.key(0))
     poses.transform(jnp.zeros((H, W, 3)), R, t)
     poses.invert(R, t)
-    poses.rotation_from_ypr(0.3, 0.1, -0.2)
+    poses.rotation_from_ypr(0.3, pitch=0.1, roll=-0.2)
     jax.vmap(poses.sample_pose)(jax.random.split(jax.random.key(1), 3))
 
 
@@ -70,7 +70,7 @@ def smoke_unet():
     unet.antialiased_max_pool(x)
     unet.upsample_bilinear2x(x)
     model = unet.create_model("tiny")
-    variables = unet.init_variables(model, jax.random.key(0), 32, 32)
+    variables = unet.init_variables(jax.random.key(0), model, h=32, w=32)
     # Under jit (the checks run at trace time): eagerly every op of the network is
     # dispatched and compiled one by one (9 s instead of 1.5 s).
     jax.jit(model.apply)(variables, jnp.zeros((1, 32, 32, 3)))

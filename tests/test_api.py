@@ -20,37 +20,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "jpanocal"
 
-#: (module path, function, rule) pairs still to fix; shrink it, never grow it.
+#: (module path, function, rule) pairs exempt or still to fix; shrink it, never grow it.
 KNOWN = {
-    ("calibrate/config.py", "resolve_stretch_thresholds", "optional positional"),
-    ("calibrate/loops.py", "calibrate_online", "optional positional"),
-    ("calibrate/loops.py", "calibrate_offline", "optional positional"),
-    ("calibrate/step.py", "collapse_warning", "optional positional"),
+    # Not to fix: the entry point keeps ``main(argv=None)``. The ``jpanocal`` console
+    # script and ``python -m jpanocal.cli`` call it with no argument, the tests call
+    # ``main([...])`` positionally (the argparse convention), so it stays positional.
     ("cli.py", "main", "optional positional"),
-    ("data/__init__.py", "open_dataset", "optional positional"),
-    ("data/io.py", "split_cameras", "optional positional"),
-    ("data/omniscenes.py", "out_of_room", "optional positional"),
-    ("data/stanford.py", "file_stem", "optional positional"),
-    ("data/synthetic/sampling.py", "sample_room", "optional positional"),
-    ("data/synthetic/sampling.py", "make_panoramas", "optional positional"),
-    ("data/synthetic/sampling.py", "make_dataset", "optional positional"),
-    ("demo.py", "box_room_depth", "optional positional"),
-    ("models/checkpoint.py", "restore_checkpoint", "optional positional"),
-    ("models/fastconv.py", "band_rows", "optional positional"),
-    ("models/fastconv.py", "configure_cpu", "optional positional"),
-    ("models/pretrained.py", "load_pretrained", "optional positional"),
-    ("models/torch_import.py", "expected_state_dict_shapes", "optional positional"),
-    ("models/torch_import.py", "state_dict_to_variables", "optional positional"),
-    ("models/torch_import.py", "variables_to_state_dict", "optional positional"),
-    ("models/torch_import.py", "export_torch_state_dict", "optional positional"),
-    ("models/torch_import.py", "load_torch_checkpoint", "optional positional"),
-    ("models/unet.py", "antialiased_max_pool", "optional positional"),
-    ("models/unet.py", "create_model", "optional positional"),
-    ("models/unet.py", "init_variables", "optional positional"),
-    ("models/unet.py", "init_variables", "key not first"),
-    ("pipeline.py", "load_model", "optional positional"),
-    ("pipeline.py", "table", "optional positional"),
-    ("poses.py", "rotation_from_ypr", "optional positional"),
 }
 #: The jitted step's own calling convention, ``step(state, batch, key)``, which the
 #: step factory's pieces share: the key goes last there on purpose (multinerf's

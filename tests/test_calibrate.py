@@ -394,9 +394,9 @@ def test_resolve_stretch_thresholds():
     assert C.resolve_stretch_thresholds("0.2,0.7") == (0.2, 0.7)
     assert C.resolve_stretch_thresholds((0.2, 0.7)) == (0.2, 0.7)
     meta = {C.SOURCE_THRESHOLDS_KEY: [0.3, 0.6]}
-    assert C.resolve_stretch_thresholds("source", meta) == (0.3, 0.6)
+    assert C.resolve_stretch_thresholds("source", meta=meta) == (0.3, 0.6)
     with pytest.raises(ValueError, match="meta key"):
-        C.resolve_stretch_thresholds("source", {})
+        C.resolve_stretch_thresholds("source", meta={})
     for bad in ("0.9,0.1", "abc", "1,2,3", (0.5, float("nan"))):
         with pytest.raises(ValueError, match="stretch thresholds"):
             C.resolve_stretch_thresholds(bad)
@@ -407,7 +407,7 @@ def test_bundled_model_records_source_thresholds():
     from jpanocal.models import load_pretrained
 
     _, _, meta = load_pretrained("synthetic-small")
-    lo, hi = C.resolve_stretch_thresholds("source", meta)
+    lo, hi = C.resolve_stretch_thresholds("source", meta=meta)
     # Within the band of the source domain's mean depths (1.3–2.3 m: ln 0.26–0.83) give
     # or take the model's error, and wider than a point.
     assert -0.2 < lo < hi < 1.2 and hi - lo > 0.1

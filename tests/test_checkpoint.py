@@ -34,7 +34,7 @@ def _equal(a, b):
 def test_round_trip(tmp_path, state):
     model, v, tx, opt_state = state
     ckpt.save_checkpoint(tmp_path / "c", model=model, **v, opt_state=opt_state, step=7)
-    r = ckpt.restore_checkpoint(tmp_path / "c", model, opt_state_like=tx.init(v["params"]))
+    r = ckpt.restore_checkpoint(tmp_path / "c", model=model, opt_state_like=tx.init(v["params"]))
     assert r["step"] == 7 and r["config"]["preset"] == "tiny"
     assert _equal(r["params"], v["params"]) and _equal(r["batch_stats"], v["batch_stats"])
     assert jax.tree_util.tree_structure(r["opt_state"]) == jax.tree_util.tree_structure(opt_state)
@@ -48,7 +48,7 @@ def test_wrong_preset_is_a_clear_error(tmp_path, state):
     model, v, _, _ = state
     ckpt.save_checkpoint(tmp_path / "c", model=model, **v)
     with pytest.raises(ValueError, match="holds preset 'tiny'.*model is preset 'small'"):
-        ckpt.restore_checkpoint(tmp_path / "c", create_model("small"))
+        ckpt.restore_checkpoint(tmp_path / "c", model=create_model("small"))
 
 
 def test_corrupt_or_partial_checkpoints_are_reported(tmp_path, state):
@@ -60,15 +60,15 @@ def test_corrupt_or_partial_checkpoints_are_reported(tmp_path, state):
     data[len(data) // 2] ^= 0xFF
     victim.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="corrupt: .*modified files"):
-        ckpt.restore_checkpoint(path, model)
+        ckpt.restore_checkpoint(path, model=model)
     victim.unlink()
     with pytest.raises(ValueError, match="missing files"):
-        ckpt.restore_checkpoint(path, model)
+        ckpt.restore_checkpoint(path, model=model)
     (path / "manifest.json").unlink()
     with pytest.raises(ValueError, match="not a complete jpanocal checkpoint"):
-        ckpt.restore_checkpoint(path, model)
+        ckpt.restore_checkpoint(path, model=model)
     with pytest.raises(FileNotFoundError):
-        ckpt.restore_checkpoint(tmp_path / "nothing", model)
+        ckpt.restore_checkpoint(tmp_path / "nothing", model=model)
 
 
 def test_interrupted_save_keeps_the_previous_checkpoint(tmp_path, state, monkeypatch):
@@ -86,15 +86,15 @@ def test_interrupted_save_keeps_the_previous_checkpoint(tmp_path, state, monkeyp
         ckpt.save_checkpoint(
             tmp_path / "c", model=model, params=bumped, batch_stats=v["batch_stats"], step=2
         )
-    r = ckpt.restore_checkpoint(tmp_path / "c", model)
+    r = ckpt.restore_checkpoint(tmp_path / "c", model=model)
     assert r["step"] == 1 and _equal(r["params"], v["params"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c"]  # no temporary left behind
     # A save that died between its two renames: the old copy is found.
     (tmp_path / "c").rename(tmp_path / ".c.old")
-    assert ckpt.restore_checkpoint(tmp_path / "c", model)["step"] == 1
+    assert ckpt.restore_checkpoint(tmp_path / "c", model=model)["step"] == 1
     monkeypatch.setattr(ckpt, "_write_state", real_write)
     ckpt.save_checkpoint(tmp_path / "c", model=model, params=bumped, batch_stats=v["batch_stats"])
-    assert _equal(ckpt.restore_checkpoint(tmp_path / "c", model)["params"], bumped)
+    assert _equal(ckpt.restore_checkpoint(tmp_path / "c", model=model)["params"], bumped)
     assert not (tmp_path / ".c.old").exists()
 
 
@@ -112,7 +112,7 @@ def test_cli_convert_weights(tmp_path, capsys):
         )
         == 0
     )
-    r = ckpt.restore_checkpoint(tmp_path / "out", create_model("tiny"))
+    r = ckpt.restore_checkpoint(tmp_path / "out", model=create_model("tiny"))
     np.testing.assert_array_equal(
         r["params"]["pred"]["bias"], tm.state_dict()["pred.conv.bias"].numpy()
     )

@@ -154,8 +154,8 @@ def test_unet_fast_conv_matches_default():
     # Two levels of the tiny preset keep the two UNet-gradient compilations short.
     default = create_model("tiny", features=(4, 8), bottleneck=8)
     fast = create_model("tiny", features=(4, 8), bottleneck=8, conv="fast")
-    v = init_variables(default, jax.random.key(0), 32, 64)
-    v_fast = init_variables(fast, jax.random.key(0), 32, 64)
+    v = init_variables(jax.random.key(0), default, h=32, w=64)
+    v_fast = init_variables(jax.random.key(0), fast, h=32, w=64)
     assert jax.tree.structure(v) == jax.tree.structure(v_fast)
     x = jax.random.uniform(jax.random.key(1), (2, 32, 64, 3))
     np.testing.assert_allclose(
@@ -231,7 +231,7 @@ def test_banded_weight_grad_any_band_height(ks, padding, rows):
 
 def test_band_rows():
     # Powers of two with about BAND_PIXELS pixels per band, never more rows than the output.
-    assert fastconv.band_rows(1, 256, 512, 4096) == 8
-    assert fastconv.band_rows(4, 256, 512, 4096) == 2
-    assert fastconv.band_rows(4, 256, 512, 1024) == 1  # at least one row
-    assert fastconv.band_rows(1, 4, 8, 4096) == 4
+    assert fastconv.band_rows(1, 256, 512, band_pixels=4096) == 8
+    assert fastconv.band_rows(4, 256, 512, band_pixels=4096) == 2
+    assert fastconv.band_rows(4, 256, 512, band_pixels=1024) == 1  # at least one row
+    assert fastconv.band_rows(1, 4, 8, band_pixels=4096) == 4

@@ -431,7 +431,7 @@ def test_open_dataset_by_name(stanford):
     from jpanocal.data import open_dataset
 
     root, _ = stanford
-    ds = open_dataset("stanford", root, H, W, scene="small")
+    ds = open_dataset("stanford", root, h=H, w=W, scene="small")
     assert len(ds) == 1 and isinstance(ds, StanfordDataset)
     with pytest.raises(ValueError, match="expected kind"):
         open_dataset("matterport", root)

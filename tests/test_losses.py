@@ -14,7 +14,7 @@ from jpanocal import losses, poses
 
 RNG = np.random.default_rng(0)
 SRC = RNG.uniform(-2, 2, (300, 3)).astype(np.float32)
-R = np.asarray(poses.rotation_from_ypr(0.3, 0.1, 0.0))
+R = np.asarray(poses.rotation_from_ypr(0.3, pitch=0.1, roll=0.0))
 T = np.asarray([0.1, 0.2, -0.1], np.float32)
 TGT = (SRC @ R.T + T + RNG.normal(0, 0.05, SRC.shape)).astype(np.float32)
 TMASK = RNG.uniform(size=300) > 0.2
@@ -68,7 +68,7 @@ def test_chamfer_symmetric_reverse_term_respects_both_masks(maybe_jit):
     mask ``src_mask`` replaced by all-True in ``chamfer_loss``) matches q with b:
     loss 0.26, and b gets a gradient. Verified to fail, then to pass once reverted.
     """
-    Rm = np.asarray(poses.rotation_from_ypr(0.7, 0.2, -0.1), np.float64)
+    Rm = np.asarray(poses.rotation_from_ypr(0.7, pitch=0.2, roll=-0.1), np.float64)
     t = np.asarray([0.3, -0.2, 0.1])
     moved = np.asarray([[0.5, 0.0, 0.0], [0.1, 0.0, 0.0]])
     src = ((moved - t) @ Rm).astype(np.float32)  # src @ Rmᵀ + t = moved

@@ -165,7 +165,7 @@ def test_unet_onednn_equals_default_forward_and_gradients():
     agree with nn.Conv's and XLA's max-pool."""
     x = jax.random.uniform(jax.random.key(1), (2, 32, 64, 3))
     models = {c: create_model("tiny", conv=c) for c in ("default", "onednn")}
-    v = init_variables(models["default"], jax.random.key(0), 32, 64)
+    v = init_variables(jax.random.key(0), models["default"], h=32, w=64)
     # Randomised running statistics, so that BN is not the identity.
     v = {
         "params": v["params"],

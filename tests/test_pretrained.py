@@ -12,7 +12,7 @@ from jpanocal.models.unet import create_model, init_variables
 
 def test_round_trip_in_float16(tmp_path):
     model = create_model("tiny")
-    v = init_variables(model, jax.random.key(1))
+    v = init_variables(jax.random.key(1), model)
     save_pretrained(tmp_path / "m", model, v, {"h": 64, "w": 128, "seed": 0})
     model2, v2, meta = load_pretrained(tmp_path / "m")
     assert model2 == model and (meta["h"], meta["w"]) == (64, 128)

@@ -49,7 +49,7 @@ def test_render_returns_the_same_exact_depth_and_a_valid_image():
 
 
 def test_rotated_camera_casts_rotated_rays(maybe_jit):
-    R = np.asarray(poses.rotation_from_ypr(0.7, 0.3, -0.25))
+    R = np.asarray(poses.rotation_from_ypr(0.7, pitch=0.3, roll=-0.25))
     spec = S.box_room(LO, HI, CAMS[:1], rotations=R[None])
     ref = box_depth(rays(H, W) @ R.T, LO, HI, CAMS[0])
     np.testing.assert_array_less(np.abs(_depth(spec, 0, maybe_jit) - ref), 1e-5)
@@ -227,7 +227,9 @@ def test_bad_inputs_raise_value_errors():
 
 
 def test_make_dataset_reads_back_through_the_stanford_loader(tmp_path):
-    paths = S.make_dataset(tmp_path, "small", 2, 2, 16, 32, 3, samples=1)
+    paths = S.make_dataset(
+        tmp_path, "small", n_rooms=2, cameras_per_room=2, h=16, w=32, seed=3, samples=1
+    )
     mem = S.make_panoramas("small", n_rooms=2, cameras_per_room=2, h=16, w=32, seed=3, samples=1)
     assert len(paths) == 4 and all(p.is_file() for p in paths)
     ds = StanfordDataset(tmp_path, 16, 32)

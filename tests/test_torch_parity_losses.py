@@ -26,10 +26,10 @@ def clouds():
     rng = np.random.default_rng(3)
     src = np.asarray(equirect.backproject(demo.box_room_depth(32, 64))).reshape(-1, 3)
     src = (src + rng.normal(0, 1e-3, src.shape)).astype(np.float32)
-    R0 = np.asarray(poses.rotation_from_ypr(0.4, 0.05, -0.03))
+    R0 = np.asarray(poses.rotation_from_ypr(0.4, pitch=0.05, roll=-0.03))
     t0 = np.asarray([0.2, -0.1, 0.05], np.float32)
     tgt = (src @ R0.T + t0 + rng.normal(0, 0.02, src.shape)).astype(np.float32)
-    R = np.asarray(poses.rotation_from_ypr(0.42, 0.05, -0.03))
+    R = np.asarray(poses.rotation_from_ypr(0.42, pitch=0.05, roll=-0.03))
     t = np.asarray([0.18, -0.1, 0.06], np.float32)
     return src, R.astype(np.float32), t, tgt
 

@@ -13,7 +13,7 @@ from jpanocal.models.unet import PRESETS, create_model, init_variables, model_co
 @pytest.fixture(scope="module")
 def tiny():
     model = create_model("tiny")
-    return model, init_variables(model, jax.random.key(0))
+    return model, init_variables(jax.random.key(0), model)
 
 
 def test_presets():
@@ -89,7 +89,7 @@ def test_fast_conv_is_a_drop_in_or_reports_its_absence(tiny):
             fast.apply(variables, x)
         return
     # Same parameter tree, same numbers.
-    v_fast = init_variables(fast, jax.random.key(0))
+    v_fast = init_variables(jax.random.key(0), fast)
     same = jax.tree_util.tree_map(lambda a, b: a.shape == b.shape, v_fast, variables)
     assert all(jax.tree_util.tree_leaves(same))
     np.testing.assert_allclose(

@@ -37,7 +37,7 @@ def pair(request):
     preset = request.param
     features, bottleneck = PRESETS[preset]
     tm = ref.randomize(ref.TorchUNet(features, bottleneck), seed=3)
-    variables = ti.state_dict_to_variables(tm.state_dict(), preset)
+    variables = ti.state_dict_to_variables(tm.state_dict(), preset=preset)
     return preset, tm, create_model(preset), variables
 
 
@@ -56,7 +56,7 @@ def test_parameter_count_is_pano3d():
     tm = ref.TorchUNet(*PRESETS["pano3d"])
     assert sum(p.numel() for p in tm.parameters()) == 29_010_433
     model = create_model("pano3d")
-    v = jax.eval_shape(lambda: init_variables(model, jax.random.key(0)))
+    v = jax.eval_shape(lambda: init_variables(jax.random.key(0), model))
     assert count_params(v["params"]) == 29_010_433
     # BN running statistics are state, not parameters, in both frameworks.
     n_stats = sum(b.numel() for n, b in tm.named_buffers() if "running" in n)
@@ -93,7 +93,7 @@ def test_float64_semantics_are_exact():
     eager execution of the model is covered by test_unet.py on the tiny preset.
     """
     tm = ref.randomize(ref.TorchUNet(*PRESETS["small"]), seed=5)
-    variables = ti.state_dict_to_variables(tm.state_dict(), "small")  # exact float32 copy
+    variables = ti.state_dict_to_variables(tm.state_dict(), preset="small")  # exact float32 copy
     tm64 = copy.deepcopy(tm).double()
     x = _image(64, 128, seed=2).astype(np.float64)
     xt = torch.from_numpy(x).permute(0, 3, 1, 2).contiguous().requires_grad_(True)
@@ -133,14 +133,14 @@ def test_input_gradient_matches_torch(pair):
 
 def test_exporter_round_trip(pair):
     preset, tm, model, variables = pair
-    sd = ti.export_torch_state_dict(variables, preset)
+    sd = ti.export_torch_state_dict(variables, preset=preset)
     fresh = ref.TorchUNet(*PRESETS[preset])
     fresh.load_state_dict(sd, strict=True)  # the torch side accepts every key
     for k, v in tm.state_dict().items():
         if k.endswith("num_batches_tracked"):
             continue
         assert torch.equal(fresh.state_dict()[k], v), k
-    back = ti.state_dict_to_variables(sd, preset)
+    back = ti.state_dict_to_variables(sd, preset=preset)
     same = jax.tree_util.tree_map(np.array_equal, back, variables)
     assert all(jax.tree_util.tree_leaves(same))
 
@@ -171,7 +171,7 @@ def test_strict_mode_lists_every_problem():
     sd["up.up8.1.weight"] = torch.zeros(8, 8, 1, 1)
     sd["down.down16.filter"] = torch.ones(16, 1, 3, 3)
     with pytest.raises(ValueError) as err:
-        ti.state_dict_to_variables(sd, "tiny")
+        ti.state_dict_to_variables(sd, preset="tiny")
     msg = str(err.value)
     for name in (
         "pred.conv.bias",
@@ -186,18 +186,18 @@ def test_strict_mode_lists_every_problem():
 def test_non_strict_ignores_only_unexpected_keys():
     sd = _tiny_sd()
     sd["extra.weight"] = torch.zeros(2)
-    v = ti.state_dict_to_variables(sd, "tiny", strict=False)
+    v = ti.state_dict_to_variables(sd, preset="tiny", strict=False)
     assert "pred" in v["params"]
     with pytest.raises(ValueError, match="extra.weight"):
-        ti.state_dict_to_variables(sd, "tiny")
+        ti.state_dict_to_variables(sd, preset="tiny")
     del sd["pred.conv.weight"]
     with pytest.raises(ValueError, match="missing.*pred.conv.weight"):
-        ti.state_dict_to_variables(sd, "tiny", strict=False)
+        ti.state_dict_to_variables(sd, preset="tiny", strict=False)
 
 
 def test_wrong_preset_is_reported():
     with pytest.raises(ValueError, match="mis-shaped"):
-        ti.state_dict_to_variables(_tiny_sd(), "small")
+        ti.state_dict_to_variables(_tiny_sd(), preset="small")
 
 
 def test_loads_raw_wrapped_and_whole_module_checkpoints(tmp_path, monkeypatch):
@@ -222,7 +222,7 @@ def test_loads_raw_wrapped_and_whole_module_checkpoints(tmp_path, monkeypatch):
     with pytest.raises(ModuleNotFoundError):  # what a plain torch.load does
         torch.load(tmp_path / "whole.pth", weights_only=False)
     names = ("raw", "wrapped", "whole", "legacy")
-    loaded = [ti.load_torch_checkpoint(tmp_path / f"{n}.pth", "tiny") for n in names]
+    loaded = [ti.load_torch_checkpoint(tmp_path / f"{n}.pth", preset="tiny") for n in names]
     for v in loaded[1:]:
         assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(np.array_equal, v, loaded[0])))
     # ...and the raw state dict's tensors are the module's, bit for bit.
@@ -250,10 +250,10 @@ def test_restricted_unpickler_never_runs_code(tmp_path):
 
 def test_missing_and_corrupt_files(tmp_path):
     with pytest.raises(FileNotFoundError):
-        ti.load_torch_checkpoint(tmp_path / "nope.pth", "tiny")
+        ti.load_torch_checkpoint(tmp_path / "nope.pth", preset="tiny")
     (tmp_path / "bad.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read torch checkpoint"):
-        ti.load_torch_checkpoint(tmp_path / "bad.pth", "tiny")
+        ti.load_torch_checkpoint(tmp_path / "bad.pth", preset="tiny")
 
 
 def test_without_torch_names_the_extra(monkeypatch):
@@ -261,4 +261,4 @@ def test_without_torch_names_the_extra(monkeypatch):
     with pytest.raises(ImportError, match=r"pip install jpanocal\[torch\]"):
         ti.load_torch_checkpoint("whatever.pth")
     with pytest.raises(ImportError, match=r"pip install jpanocal\[torch\]"):
-        ti.export_torch_state_dict({}, "tiny")
+        ti.export_torch_state_dict({}, preset="tiny")

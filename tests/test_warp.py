@@ -98,7 +98,7 @@ def test_soft_matches_numpy_splat_oracle(wrap):
     h, w = 32, 64
     img, d = box_scene(h, w)
     d = d.at[3:6, 40:50].set(0.0)
-    R = poses.rotation_from_ypr(0.9, 0.1, -0.05)
+    R = poses.rotation_from_ypr(0.9, pitch=0.1, roll=-0.05)
     t = jnp.asarray([0.3, -0.4, 0.2], jnp.float32)
     res = jwarp(img, d, R, t, mode="soft", wrap=wrap)
     ref = oracles.soft_splat(img, d, R, t, wrap=wrap)

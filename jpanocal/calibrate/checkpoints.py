@@ -45,7 +45,7 @@ def restore_state(path: Path, model, like: CalibState) -> CalibState:
     from jpanocal.models import checkpoint
 
     ck = checkpoint.restore_checkpoint(
-        Path(path).absolute(), model, opt_state_like=_resumable(like)
+        Path(path).absolute(), model=model, opt_state_like=_resumable(like)
     )
     extra = ck["opt_state"]
     # orbax hands back numpy leaves (and possibly plain dicts): re-type into ``like``.

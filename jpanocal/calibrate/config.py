@@ -143,7 +143,7 @@ class AugConfig:
 SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
 
 
-def resolve_stretch_thresholds(spec, meta: dict | None = None) -> tuple[float, float]:
+def resolve_stretch_thresholds(spec, *, meta: dict | None = None) -> tuple[float, float]:
     """The stretch trigger's ``(low, high)`` thresholds on ``mean(ln D̂)`` from ``spec``.
 
     * ``"code"``: the original's (0.1, 0.9);

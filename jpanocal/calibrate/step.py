@@ -222,7 +222,7 @@ def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key
 COLLAPSE_RATIO = 0.5
 
 
-def collapse_warning(history: list[dict], ratio: float = COLLAPSE_RATIO) -> str | None:
+def collapse_warning(history: list[dict], *, ratio: float = COLLAPSE_RATIO) -> str | None:
     """A warning if the latest step's ``coverage`` fell below ``ratio`` × the first's.
 
     The geometric losses are means over valid points, and zero on an empty mask: a

@@ -31,8 +31,8 @@ __all__ = [
 LOADERS = ("stanford", "omniscenes", "folder")
 
 
-def open_dataset(kind: str, root, h: int = 256, w: int = 512, **kwargs) -> FileDataset:
-    """``open_dataset("stanford", root, h, w, scene="large", skip_bad=True)`` and the like.
+def open_dataset(kind: str, root, *, h: int = 256, w: int = 512, **kwargs) -> FileDataset:
+    """``open_dataset("stanford", root, h=h, w=w, scene="large", skip_bad=True)`` and the like.
 
     ``kind`` is one of :data:`LOADERS`; ``kwargs`` go to the loader (``skip_bad``,
     ``progress``, ``areas``, ``room_types``, ``scene``, ``split``, ``rooms``,

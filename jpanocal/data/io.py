@@ -278,7 +278,7 @@ def room_key(item) -> str:
     return f"{meta.get('area', '')}/{getattr(item, 'room', '')}"
 
 
-def split_cameras(panoramas_or_index, fraction: float, seed: int = 0) -> tuple[list, list]:
+def split_cameras(panoramas_or_index, fraction: float, *, seed: int = 0) -> tuple[list, list]:
     """Per-room split of cameras: about ``fraction`` of each room's cameras for training.
 
     ``panoramas_or_index`` is a sequence of :class:`Panorama` or :class:`Entry` (anything

@@ -76,7 +76,7 @@ def depth_from_pointcloud(points, R, t, h: int, w: int, *, min_range: float = 1e
     return depth.reshape(h, w).astype(np.float32)
 
 
-def out_of_room(points, position, q: float = 0.05) -> bool:
+def out_of_room(points, position, *, q: float = 0.05) -> bool:
     """The original's filter: is ``position (3,)`` outside the q–(1−q) quantile box of ``points``?
 
     Quantiles are taken as the original does (sorted values at ``int(n q)`` and

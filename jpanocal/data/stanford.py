@@ -50,7 +50,9 @@ _NAME = re.compile(
 )
 
 
-def file_stem(uuid: str, room_type: str, room_no: int | str, frame: str = "equirectangular") -> str:
+def file_stem(
+    uuid: str, room_type: str, room_no: int | str, *, frame: str = "equirectangular"
+) -> str:
     """``camera_<uuid>_<roomtype>_<k>_frame_<frame>_domain`` (add ``_rgb.png`` etc.)."""
     return f"camera_{uuid}_{room_type}_{room_no}_frame_{frame}_domain"
 

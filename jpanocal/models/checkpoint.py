@@ -151,7 +151,7 @@ def _resolve(path: Path) -> Path:
 
 
 def restore_checkpoint(
-    path: str | os.PathLike, model: UNet | None = None, *, opt_state_like: Any = None
+    path: str | os.PathLike, *, model: UNet | None = None, opt_state_like: Any = None
 ) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint`.
 

@@ -176,7 +176,7 @@ def weight_grad_flat(
 BAND_PIXELS = 4096
 
 
-def band_rows(n: int, ho: int, wo: int, band_pixels: int | None = None) -> int:
+def band_rows(n: int, ho: int, wo: int, *, band_pixels: int | None = None) -> int:
     """Output rows per band: the largest power of two ``≤ band_pixels / (n·wo)``, at least 1.
 
     ``band_pixels`` defaults to ``$JPANOCAL_BAND_PIXELS`` or :data:`BAND_PIXELS`."""
@@ -303,7 +303,7 @@ class FastConv(Conv2D):
 CPU_XLA_FLAGS: tuple[str, ...] = ()
 
 
-def configure_cpu(flags: Sequence[str] | None = None) -> str:
+def configure_cpu(*, flags: Sequence[str] | None = None) -> str:
     """Opt-in: append XLA:CPU flags to ``XLA_FLAGS`` before JAX initialises its backend.
 
     Must be called before the first JAX computation (XLA reads ``XLA_FLAGS`` once); raises

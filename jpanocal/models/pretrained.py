@@ -52,7 +52,7 @@ def save_pretrained(
     return directory
 
 
-def load_pretrained(name_or_dir: str | os.PathLike = "synthetic-small"):
+def load_pretrained(name_or_dir: str | os.PathLike):
     """``(model, variables, meta)`` of a bundled model name or a folder from ``save_pretrained``."""
     directory = Path(name_or_dir)
     if not (directory / "meta.json").is_file():

@@ -73,7 +73,7 @@ def _blocks(model: UNet) -> list[tuple[str, str]]:
     return out
 
 
-def expected_state_dict_shapes(preset: str | UNet = "pano3d") -> dict[str, tuple[int, ...]]:
+def expected_state_dict_shapes(preset: str | UNet) -> dict[str, tuple[int, ...]]:
     """Every tensor key of the Pano3D state dict with its shape (``num_batches_tracked`` omitted)."""
     model = _as_model(preset)
     shapes: dict[str, tuple[int, ...]] = {}
@@ -103,7 +103,7 @@ def expected_state_dict_shapes(preset: str | UNet = "pano3d") -> dict[str, tuple
 
 
 def state_dict_to_variables(
-    state_dict: Mapping[str, Any], preset: str | UNet = "pano3d", *, strict: bool = True
+    state_dict: Mapping[str, Any], *, preset: str | UNet = "pano3d", strict: bool = True
 ) -> dict[str, Any]:
     """Map a Pano3D state dict (tensors or arrays) to Flax ``{"params", "batch_stats"}``.
 
@@ -172,7 +172,7 @@ def state_dict_to_variables(
 
 
 def variables_to_state_dict(
-    variables: Mapping[str, Any], preset: str | UNet = "pano3d"
+    variables: Mapping[str, Any], *, preset: str | UNet = "pano3d"
 ) -> dict[str, np.ndarray]:
     """Flax variables → Pano3D state dict as NumPy arrays (float32; ``num_batches_tracked`` int64 0)."""
     model = _as_model(preset)
@@ -222,17 +222,17 @@ def _export_block(sd, params, stats, name, prefix, conv) -> None:
 
 
 def export_torch_state_dict(
-    variables: Mapping[str, Any], preset: str | UNet = "pano3d"
+    variables: Mapping[str, Any], *, preset: str | UNet = "pano3d"
 ) -> collections.OrderedDict:
     """Flax variables → a torch state dict with Pano3D key names, loadable strictly by
     the original ``UNet.load_state_dict`` (and by :func:`load_torch_checkpoint`)."""
     torch = _torch()
-    sd = variables_to_state_dict(variables, preset)
+    sd = variables_to_state_dict(variables, preset=preset)
     return collections.OrderedDict((k, torch.from_numpy(np.array(v))) for k, v in sd.items())
 
 
 def load_torch_checkpoint(
-    path: str | os.PathLike, preset: str | UNet = "pano3d", *, strict: bool = True
+    path: str | os.PathLike, *, preset: str | UNet = "pano3d", strict: bool = True
 ) -> dict[str, Any]:
     """Read a Pano3D UNet torch checkpoint into Flax ``{"params", "batch_stats"}``.
 
@@ -258,7 +258,7 @@ def load_torch_checkpoint(
                 )
         except Exception as err:
             raise ValueError(f"cannot read torch checkpoint {path}: {err}") from err
-    return state_dict_to_variables(_extract_state_dict(obj, path), preset, strict=strict)
+    return state_dict_to_variables(_extract_state_dict(obj, path), preset=preset, strict=strict)
 
 
 def _extract_state_dict(obj: Any, path: str) -> dict[str, Any]:

@@ -140,7 +140,7 @@ def _max_pool3_jvp(primals, tangents):
 
 
 def antialiased_max_pool(
-    x: Float[Array, "b h w c"], dense_max=None
+    x: Float[Array, "b h w c"], *, dense_max=None
 ) -> Float[Array, "b h//2 w//2 c"]:
     """Pano3D's ``AntialiasedMaxPool2d(kernel_size=3)``: dense max, reflect pad, blur, stride 2.
 
@@ -253,7 +253,7 @@ class UNet(nn.Module):
             for i in range(2):
                 x = Block(f, self.conv, self.dtype, name=f"enc{f}_{i}")(x, train)
             skips.append(x)
-            x = antialiased_max_pool(x, dense_max)
+            x = antialiased_max_pool(x, dense_max=dense_max)
         for i in range(2):
             x = Block(self.bottleneck, self.conv, self.dtype, name=f"bottleneck{i}")(x, train)
         for f, skip in zip(reversed(self.features), reversed(skips), strict=True):
@@ -266,7 +266,7 @@ class UNet(nn.Module):
         return nn.relu(x[..., 0])
 
 
-def create_model(preset: str = "pano3d", **overrides: Any) -> UNet:
+def create_model(preset: str, **overrides: Any) -> UNet:
     """A ``UNet`` from a preset name (``pano3d``, ``small``, ``tiny``); fields may be overridden."""
     if preset not in PRESETS:
         raise ValueError(f"expected preset to be one of {sorted(PRESETS)}, got {preset!r}")
@@ -293,7 +293,7 @@ def model_config(model: UNet) -> dict[str, Any]:
     return {"preset": preset, **cfg, "conv": model.conv}
 
 
-def init_variables(model: UNet, key: Array, h: int = 64, w: int = 128) -> dict[str, Any]:
+def init_variables(key: Array, model: UNet, *, h: int = 64, w: int = 128) -> dict[str, Any]:
     """Initial ``{"params", "batch_stats"}`` for ``model`` (shapes do not depend on ``h, w``)."""
     x = jnp.zeros((1, h, w, 3), jnp.float32)
     # Jitted (op by op, even the tiny preset takes 25 s), and compiled without XLA's

@@ -279,7 +279,7 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
         for _ in cams:
             yaw = rng.uniform(-math.pi, math.pi)
             pitch, roll = rng.uniform(-math.pi / 8, math.pi / 8, 2)
-            rots.append(np.asarray(rotation_from_ypr(yaw, pitch, roll), f32))
+            rots.append(np.asarray(rotation_from_ypr(yaw, pitch=pitch, roll=roll), f32))
         cam_rot = np.stack(rots)
     else:
         cam_rot = np.broadcast_to(np.eye(3, dtype=f32), (len(cams), 3, 3)).copy()
@@ -366,7 +366,7 @@ def _mean_depths(spec: RoomSpec, h: int = 16, w: int = 32) -> np.ndarray:
 
 
 def sample_room(
-    key: jax.Array, domain: str = SOURCE, *, n_cameras: int = 4, max_tries: int = 50
+    key: jax.Array, domain: str, *, n_cameras: int = 4, max_tries: int = 50
 ) -> RoomSpec:
     """Draw a room of ``domain`` with ``n_cameras`` cameras in free space, from ``key``.
 
@@ -405,7 +405,7 @@ def _apply_shift(key, image, domain):
 
 
 def make_panoramas(
-    domain: str = SOURCE,
+    domain: str,
     *,
     n_rooms: int,
     cameras_per_room: int = 4,
@@ -456,13 +456,13 @@ def make_panoramas(
 
 def make_dataset(
     root: str | Path,
-    domain: str = SOURCE,
+    domain: str,
+    *,
     n_rooms: int = 10,
     cameras_per_room: int = 4,
     h: int = 256,
     w: int = 512,
     seed: int = 0,
-    *,
     area: str = "area_1",
     samples: int = 4,
     progress: bool = False,
