@@ -49,7 +49,9 @@ def _grads(setup, method, **loss):
     return np.concatenate([np.ravel(g) for g in jax.tree_util.tree_leaves(fn(state.params))])
 
 
-@pytest.mark.parametrize("method", ["chamfer-only", "normal-only"])
+# normal-only: its inputs are the Chamfer term's (one _geometric_inputs), so one method
+# exercises both stop-gradients; chamfer-only would repeat the same two paths.
+@pytest.mark.parametrize("method", ["normal-only"])
 def test_geometry_grad_splits_the_gradient_into_its_two_paths(setup, method):
     both = _grads(setup, method)
     warped = _grads(setup, method, geometry_grad="warped")
@@ -97,26 +99,35 @@ def test_anchor_value_and_gradient_are_analytic():
     np.testing.assert_allclose(float(v), np.log(c) ** 2, rtol=4e-5)  # as above
 
 
-def test_anchored_method_is_silent_where_stretch_speaks(setup):
+def test_anchored_method_is_silent_where_stretch_speaks(setup, monkeypatch):
     model, variables, batch = setup
     assert C.get_method("ours").terms == ("stretch", "chamfer", "normal")  # parity
     assert C.get_method("ours-anchored").terms == ("stretch", "chamfer", "normal", "anchor")
     on = C.LossConfig(scale_anchor=5.0)
     assert on.weight("anchor") == 5.0 and C.LossConfig().weight("anchor") == 10.0
+    # The geometric terms play no part in the anchor's gating: a registered stretch +
+    # anchor method keeps the compile small (the registry is the only name map).
+    monkeypatch.setitem(
+        C.METHODS, "stretch+anchor", C.Method("stretch+anchor", ("stretch", "anchor"))
+    )
     # With thresholds that call every scene small, the stretch loss fires everywhere
     # and the anchor says nothing; with the trigger silent, the anchor is there.
     for thresholds, silent in (((50.0, 60.0), True), ((-50.0, 50.0), False)):
         loss = dataclasses.replace(on, stretch_thresholds=thresholds)
-        cfg = C.CalibConfig(method="ours-anchored", loss=loss, optim=C.OptimConfig(lr=1e-2))
+        cfg = C.CalibConfig(method="stretch+anchor", loss=loss, optim=C.OptimConfig(lr=1e-2))
         state = C.init_state(variables, cfg)
         terms, _ = C.batch_terms(model, cfg, state.params, state, batch, jax.random.key(1))
         assert np.asarray(terms["anchor"]["active"]).tolist() == [not silent] * 2
+        if silent:
+            one = jax.tree_util.tree_map(lambda x: x[0], terms["anchor"])
+            assert float(C.TERMS["anchor"].loss(one, loss)["anchor"]) == 0.0
+            continue
         step = C.make_step(model, cfg)
         new, m = step(state, batch, jax.random.key(1))
         # First step: the network still equals its reference, so the anchor is 0 up to
         # the two forward programs' float32 rounding of the mean log (~1e-7, squared).
         assert float(m["anchor"]) < 1e-10
         _, m2 = step(new, batch, jax.random.key(2))
-        # After one step at lr 1e-2 the anchor measured 1.1e-5 where it speaks, exactly 0
-        # where it is silent: 1e-8 lies far from both.
-        assert (float(m2["anchor"]) > 1e-8) == (not silent)
+        # After one step at lr 1e-2 the anchor measured 1.1e-5 where it speaks: 1e-8 is
+        # far below that and far above the first step's rounding.
+        assert float(m2["anchor"]) > 1e-8
