@@ -55,6 +55,22 @@ METRICS = (
 _SQUARED = ("rmse", "rmse_log10", "rmse_log")
 
 
+def _checked(pred, gt, mask):
+    """float32 ``pred``, ``gt`` and the valid set of :func:`depth_metrics` (gt finite and
+    > 0, pred finite, inside ``mask``), after the shape checks."""
+    shape = v.check_depth("pred", pred)
+    if v.check_depth("gt", gt) != shape:
+        raise ValueError(f"expected gt of shape {shape} like pred, got {jnp.shape(gt)}")
+    pred = jnp.asarray(pred, jnp.float32)
+    gt = jnp.asarray(gt, jnp.float32)
+    valid = jnp.isfinite(gt) & (gt > 0) & jnp.isfinite(pred)
+    if mask is not None:
+        if jnp.shape(mask) != shape:
+            raise ValueError(f"expected mask of shape {shape}, got {jnp.shape(mask)}")
+        valid &= jnp.asarray(mask, bool)
+    return pred, gt, valid
+
+
 def depth_metrics(
     pred: Float[ArrayLike, "h w"],
     gt: Float[ArrayLike, "h w"],
@@ -78,16 +94,7 @@ def depth_metrics(
       delta1, delta2, delta3`` and int32 ``count`` (valid pixels). NaN metrics when
       ``count == 0``. Works under ``jit`` and ``vmap``.
     """
-    shape = v.check_depth("pred", pred)
-    if v.check_depth("gt", gt) != shape:
-        raise ValueError(f"expected gt of shape {shape} like pred, got {jnp.shape(gt)}")
-    pred = jnp.asarray(pred, jnp.float32)
-    gt = jnp.asarray(gt, jnp.float32)
-    valid = jnp.isfinite(gt) & (gt > 0) & jnp.isfinite(pred)
-    if mask is not None:
-        if jnp.shape(mask) != shape:
-            raise ValueError(f"expected mask of shape {shape}, got {jnp.shape(mask)}")
-        valid &= jnp.asarray(mask, bool)
+    pred, gt, valid = _checked(pred, gt, mask)
     # Substitute harmless values off the valid set so nothing there reaches a log or a sum.
     p = jnp.maximum(jnp.where(valid, pred, 1.0), min_depth)
     g = jnp.minimum(jnp.maximum(jnp.where(valid, gt, 1.0), min_depth), max_depth)
@@ -118,17 +125,9 @@ def depth_metrics(
 
 
 def _scored(pred, gt, mask):
-    shape = v.check_depth("pred", pred)
-    if v.check_depth("gt", gt) != shape:
-        raise ValueError(f"expected gt of shape {shape} like pred, got {jnp.shape(gt)}")
-    pred = jnp.asarray(pred, jnp.float32)
-    gt = jnp.asarray(gt, jnp.float32)
-    valid = jnp.isfinite(gt) & (gt > 0) & jnp.isfinite(pred) & (pred > 0)
-    if mask is not None:
-        if jnp.shape(mask) != shape:
-            raise ValueError(f"expected mask of shape {shape}, got {jnp.shape(mask)}")
-        valid &= jnp.asarray(mask, bool)
-    return pred, gt, valid
+    # The scale-free metrics also need a positive prediction (a median ratio, a log).
+    pred, gt, valid = _checked(pred, gt, mask)
+    return pred, gt, valid & (pred > 0)
 
 
 def scale_free_mae(
