@@ -1,9 +1,14 @@
 """Pretrain the bundled `synthetic-small` UNet on the synthetic source domain.
 
-The source domain (DESIGN.md §6) is medium rooms with an upright camera and normal
-light. The model is trained with a depth loss (L1 + image-gradient L1) under
-augmentations that keep a panorama a panorama: horizontal flips, yaw rolls and
-colour jitter. Evaluation runs periodically on held-out source rooms.
+The source domain (DESIGN.md §6) is rooms of Matterport-like variety (footprints
+2.5–12 m, ceilings 2.3–4.5 m) with an upright camera at 1.0–1.7 m and normal light. The
+model is trained with a depth loss (L1 + image-gradient L1) under augmentations that
+keep a panorama a panorama: horizontal flips, yaw rolls and a mild colour jitter
+(±5 %, narrower than every photometric target shift, so that those keep a real error).
+With ``--multiscale N`` every N-th step trains on a batch at twice the native size
+(``batch / 4`` panoramas, the same pixel count), so that the model also predicts
+depth everywhere at 2× (its coverage there). Evaluation runs periodically on held-out
+source rooms at both sizes.
 
     python experiments/pretrain_source.py --out jpanocal/assets/synthetic-small
 
@@ -43,6 +48,9 @@ def render_split(domain: str, n_rooms: int, cameras: int, h: int, w: int, seed: 
     return images, depths
 
 
+JITTER = 0.05  # the colour jitter's half-width (brightness, contrast, saturation)
+
+
 def augment(key, image, depth):
     """Flip, yaw roll and colour jitter of one panorama; geometry stays consistent."""
     kf, kr, kb, kc, ks = jax.random.split(key, 5)
@@ -53,9 +61,11 @@ def augment(key, image, depth):
     shift = jax.random.randint(kr, (), 0, w)
     image = jnp.roll(image, shift, axis=1)
     depth = jnp.roll(depth, shift, axis=1)
-    brightness = jax.random.uniform(kb, (), minval=0.8, maxval=1.2)
-    contrast = jax.random.uniform(kc, (), minval=0.8, maxval=1.2)
-    sat = jax.random.uniform(ks, (), minval=0.8, maxval=1.2)
+    # ±5 %: the photometric target domains (low light ×0.75, white balance, gamma 1.5)
+    # lie outside it, so the source model meets them as a real shift (issue 14).
+    brightness = jax.random.uniform(kb, (), minval=1 - JITTER, maxval=1 + JITTER)
+    contrast = jax.random.uniform(kc, (), minval=1 - JITTER, maxval=1 + JITTER)
+    sat = jax.random.uniform(ks, (), minval=1 - JITTER, maxval=1 + JITTER)
     grey = image.mean(axis=-1, keepdims=True)
     image = grey + (image - grey) * sat
     mean = image.mean()
@@ -107,21 +117,34 @@ def make_train_step(model, tx):
 
 
 def evaluate(model, variables, images, depths, batch=16):
+    """Aggregate depth metrics, plus ``coverage`` (fraction of pixels predicted > 0) and
+    the mean ln D̂ / mean ln D over images (the stretch trigger's statistic)."""
     predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
-    per_image = []
+    per_image, cover, ln_pred, ln_gt = [], [], [], []
     for i in range(0, len(images), batch):
         pred = np.asarray(predict(variables, jnp.asarray(images[i : i + batch])))
         for p, g in zip(pred, depths[i : i + batch], strict=True):
             per_image.append(metrics.depth_metrics(p, g))
-    return {k: float(v) for k, v in metrics.aggregate(per_image).items()}
+            cover.append(float(np.mean(np.isfinite(p) & (p > 0))))
+            ln_pred.append(float(metrics.log_depth_level(p, g)))
+            ln_gt.append(float(metrics.log_depth_level(g, g)))
+    out = {k: float(v) for k, v in metrics.aggregate(per_image).items()}
+    out["coverage"] = float(np.mean(cover))
+    out["mean_ln_pred"], out["mean_ln_gt"] = float(np.mean(ln_pred)), float(np.mean(ln_gt))
+    # The slope d ln D̂ / d ln D over images: 1 for a scale-aware model.
+    out["ln_slope"] = float(np.polyfit(ln_gt, ln_pred, 1)[0]) if len(ln_gt) > 1 else float("nan")
+    return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="jpanocal/assets/synthetic-small")
     ap.add_argument("--preset", default="small")
-    ap.add_argument("--height", type=int, default=64)
-    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--height", type=int, default=128)
+    ap.add_argument("--width", type=int, default=256)
+    ap.add_argument("--conv", default="onednn", help="training convolution (same weights)")
+    ap.add_argument("--multiscale", type=int, default=4, help="every N-th step at 2×; 0: off")
+    ap.add_argument("--rooms-2x", type=int, default=100, help="training rooms rendered at 2×")
     ap.add_argument("--rooms", type=int, default=300)
     ap.add_argument("--cameras", type=int, default=4)
     ap.add_argument("--val-rooms", type=int, default=40)
@@ -149,9 +172,18 @@ def main(argv=None) -> int:
         else (np.zeros((0, h, w, 3), np.float32), np.zeros((0, h, w), np.float32))
     )
     val_x, val_y = render_split("source", args.val_rooms, 2, h, w, args.seed + 10_000, "render val")
+    multiscale = args.multiscale > 0 and args.rooms > 0
+    if multiscale:  # the first rooms again at 2× (same seed, so the same rooms)
+        train2_x, train2_y = render_split(
+            "source", args.rooms_2x, args.cameras, 2 * h, 2 * w, args.seed, "render train 2x"
+        )
+    val2_x, val2_y = render_split(
+        "source", args.val_rooms // 2, 1, 2 * h, 2 * w, args.seed + 10_000, "render val 2x"
+    )
     t_render = time.time() - t0
 
-    model = create_model(args.preset)
+    model = create_model(args.preset, conv=args.conv)
+    eval_model = create_model(args.preset)
     key = jax.random.key(args.seed)
     key, init_key = jax.random.split(key)
     variables = model.init(init_key, jnp.zeros((1, h, w, 3), jnp.float32), train=False)
@@ -172,20 +204,41 @@ def main(argv=None) -> int:
         )
         state = (state["params"], state["batch_stats"], None)
         args.steps = 0
-        m = evaluate(model, {"params": state[0], "batch_stats": state[1]}, val_x, val_y)
-        evals.append({"step": "restored", **m})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    raw = out / "variables.msgpack"
+
+    def both_sizes(state):
+        v = {"params": state[0], "batch_stats": state[1]}
+        m = evaluate(eval_model, v, val_x, val_y)
+        m2 = evaluate(eval_model, v, val2_x, val2_y)
+        return {**m, **{f"{k}_2x": m2[k] for k in ("mae", "delta1", "coverage", "ln_slope")}}
+
+    if args.from_variables:
+        evals.append({"step": "restored", **both_sizes(state)})
     bar = tqdm(range(1, args.steps + 1), desc="pretrain")
     for i in bar:
-        idx = rng.integers(0, len(train_x), args.batch)
         key, sub = jax.random.split(key)
-        state, loss = step(state, jnp.asarray(train_x[idx]), jnp.asarray(train_y[idx]), sub)
+        if multiscale and i % args.multiscale == 0:
+            idx = rng.integers(0, len(train2_x), max(1, args.batch // 4))
+            xs, ys = train2_x[idx], train2_y[idx]
+        else:
+            idx = rng.integers(0, len(train_x), args.batch)
+            xs, ys = train_x[idx], train_y[idx]
+        state, loss = step(state, jnp.asarray(xs), jnp.asarray(ys), sub)
         if i % 50 == 0:
             curve.append((i, float(loss)))
             bar.set_postfix(loss=f"{float(loss):.3f}")
         if i % args.eval_every == 0 or i == args.steps:
-            m = evaluate(model, {"params": state[0], "batch_stats": state[1]}, val_x, val_y)
+            m = both_sizes(state)
             evals.append({"step": i, **m})
-            tqdm.write(f"step {i}: val mae {m['mae']:.3f} m, delta1 {m['delta1']:.3f}")
+            # A raw copy at every evaluation: a killed run loses at most eval_every steps.
+            raw.write_bytes(flax.serialization.to_bytes({"params": state[0], "batch_stats": state[1]}))
+            tqdm.write(
+                f"step {i}: val mae {m['mae']:.3f} m, delta1 {m['delta1']:.3f}, "
+                f"coverage {m['coverage']:.3f} / 2x {m['coverage_2x']:.3f}, "
+                f"ln slope {m['ln_slope']:.2f}, {time.time() - t_train:.0f} s"
+            )
     t_train = time.time() - t_train
 
     variables = {"params": state[0], "batch_stats": state[1]}
@@ -194,8 +247,12 @@ def main(argv=None) -> int:
     if args.target_domains:
         for domain in [d for d in synthetic.DOMAINS if d != synthetic.SOURCE]:
             x, y = render_split(domain, 20, 2, h, w, args.seed + 20_000, f"render {domain}")
-            targets[domain] = evaluate(model, variables, x, y)
-            tqdm.write(f"{domain}: mae {targets[domain]['mae']:.3f}")
+            targets[domain] = evaluate(eval_model, variables, x, y)
+            tqdm.write(
+                f"{domain}: mae {targets[domain]['mae']:.3f}, "
+                f"mean ln D̂ {targets[domain]['mean_ln_pred']:.2f} "
+                f"(true {targets[domain]['mean_ln_gt']:.2f})"
+            )
     meta = {
         "name": "synthetic-small",
         "preset": args.preset,
@@ -208,18 +265,17 @@ def main(argv=None) -> int:
         "render_seconds": round(t_render, 1),
         "steps": args.steps,
         "batch": args.batch,
+        "multiscale": args.multiscale,
+        "jitter": JITTER,
         "train_panoramas": int(len(train_x)),
         "val_panoramas": int(len(val_x)),
         "jax": jax.__version__,
         "cpu": platform.processor() or platform.machine(),
         "source_val_metrics": final,
     }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     # A raw copy first, so that a failure in the packaging step loses no training.
-    raw = out / "variables.msgpack"
     raw.write_bytes(flax.serialization.to_bytes(variables))
-    save_pretrained(out, model, variables, meta)
+    save_pretrained(out, eval_model, variables, meta)
     if not args.from_variables:
         raw.unlink()
     log = {**meta, "curve": curve, "evals": evals, "target_domains": targets}

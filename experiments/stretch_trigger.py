@@ -171,6 +171,21 @@ def main(argv=None) -> int:
         f"\nsource thresholds (5th, 95th percentile of source mean ln D̂): "
         f"({source_thr[0]:.3f}, {source_thr[1]:.3f})"
     )
+    # Issue 14's precondition for any calibration claim: with the model's own (source)
+    # thresholds the trigger fires on ≥ 80 % of large and small images, and the
+    # stretch targets are closer to the truth than D̂ there.
+    checks = {}
+    for d, side in (("large", "large"), ("small", "small")):
+        if d in summary:
+            s = summary[d]
+            fires = s[f"fires_{side}_source"]
+            better = s[f"mae_targets_{side}"] < s["mae"]
+            checks[d] = {"fires_source": fires, "targets_better": bool(better)}
+            verdict = "met" if fires >= 0.8 and better else "MISSED"
+            print(
+                f"precondition on {d}: fires {fires:.0%} (source thresholds; ≥ 80 % needed), "
+                f"targets MAE {s[f'mae_targets_{side}']:.3f} vs D̂ {s['mae']:.3f}: {verdict}"
+            )
 
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -178,6 +193,7 @@ def main(argv=None) -> int:
         "args": vars(args),
         "thresholds": thresholds,
         "summary": summary,
+        "precondition": checks,
     }
     E.write(args.out, "stretch_trigger", payload, rows)
     _figure(args.out / "stretch_trigger.png", per_domain, thresholds)

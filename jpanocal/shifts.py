@@ -52,7 +52,7 @@ GAMMA = 1.5
 SPECKLE_VAR = 0.06
 GAUSSIAN_VAR = 0.005
 SALT_PEPPER_AMOUNT = 0.005
-_GEOMETRIC = ("source", "dataset", "large", "small", "rotation")
+_GEOMETRIC = ("source", "dataset", "large", "small", "rotation", "low_camera")
 
 
 def _image(image) -> Array:
@@ -160,7 +160,8 @@ def apply_shift(
 ) -> Float[Array, "h w 3"]:
     """The photometric shift of ``domain`` applied to ``image``; identity for geometric domains.
 
-    Geometric domains (``source``, ``dataset``, ``large``, ``small``, ``rotation``) change
+    Geometric domains (``source``, ``dataset``, ``large``, ``small``, ``rotation``,
+    ``low_camera``) change
     what is rendered, not the pixels, so they return the image unchanged.
     """
     if domain in _GEOMETRIC:

@@ -116,7 +116,9 @@ def test_skimage_backend_refuses_a_traced_key():
         jax.jit(lambda k: shifts.speckle(k, IMAGE))(jax.random.key(0))
 
 
-@pytest.mark.parametrize("domain", ["source", "dataset", "large", "small", "rotation"])
+@pytest.mark.parametrize(
+    "domain", ["source", "dataset", "large", "small", "rotation", "low_camera"]
+)
 def test_apply_shift_is_identity_for_geometric_domains(domain):
     np.testing.assert_array_equal(
         np.asarray(shifts.apply_shift(jax.random.key(0), IMAGE, domain)), IMAGE

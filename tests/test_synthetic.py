@@ -136,39 +136,82 @@ def test_rotation_domain_depth_is_upright_depth_resampled_by_the_rotation():
         assert np.mean(rel < 0.02) > 0.97
 
 
-GEOMETRIC = ("source", "dataset", "large", "small", "rotation")
+GEOMETRIC = ("source", *S.GEOMETRIC_DOMAINS)
+
+
+def _mean_ln(spec, c, h=24, w=48):
+    # A different resolution from sample_room's own 16×32 check.
+    return float(np.mean(np.log(np.asarray(S.render_depth_jit(spec, c, h=h, w=w), np.float64))))
 
 
 @pytest.mark.parametrize("domain", GEOMETRIC)
-def test_domain_mean_depth_band_over_50_rooms(domain):
-    lo, hi = S.MEAN_DEPTH_RANGE[domain]
+def test_domain_log_depth_band_over_50_rooms(domain):
+    lo, hi = S.LOG_DEPTH_RANGE[domain]
     means = []
     for i in range(50):
         spec = S.sample_room(jax.random.key(1000 + i), domain, n_cameras=2)
-        # A different resolution from sample_room's own 16×32 check.
-        means += [float(np.mean(S.render_depth_jit(spec, c, h=24, w=48))) for c in range(2)]
+        means += [_mean_ln(spec, c) for c in range(2)]
     means = np.asarray(means)
-    assert np.all((means > lo) & (means < hi)), (means.min(), means.max())
+    # The band is enforced at 16×32; at 24×48 the statistic moves by a few hundredths
+    # (measured up to 0.02 in these 100 panoramas), hence the 0.03 margin.
+    assert np.all((means > lo - 0.03) & (means < hi + 0.03)), (means.min(), means.max())
+
+
+def test_the_bands_leave_gaps_the_stretch_trigger_can_see():
+    # Issue 14: the source spans the original's thresholds (0.1, 0.9); large lies
+    # above ln D = 1.3 and small below −0.1, with no overlap with the source.
+    lo_s, hi_s = S.LOG_DEPTH_RANGE["source"]
+    assert lo_s <= 0.1 and hi_s >= 0.9
+    assert S.LOG_DEPTH_RANGE["large"][0] >= 1.3 > hi_s
+    assert S.LOG_DEPTH_RANGE["small"][1] <= -0.1 < lo_s
+
+
+def test_source_rooms_have_matterport_like_variety():
+    # Footprints about 2.5–12 m, ceilings 2.3–4.5 m, cameras at 1.0–1.7 m, and a mean
+    # ln D spread over most of the band (not piled at one room size).
+    sides, heights, cams, lns = [], [], [], []
+    for i in range(40):
+        spec = S.sample_room(jax.random.key(3000 + i), "source", n_cameras=2)
+        size = np.asarray(spec.room_hi) - np.asarray(spec.room_lo)
+        sides += list(size[:2])
+        heights.append(size[2])
+        cams += list(np.asarray(spec.cam_pos)[:, 2])
+        lns += [_mean_ln(spec, c) for c in range(2)]
+    assert 2.5 <= min(sides) and max(sides) <= 12.0 and max(sides) > 8.0
+    assert 2.3 <= min(heights) and max(heights) <= 4.5 and max(heights) - min(heights) > 1.5
+    assert 1.0 <= min(cams) and max(cams) <= 1.7
+    # Measured over these 80 panoramas: 5th / 95th percentiles 0.25 / 0.86.
+    p5, p95 = np.percentile(lns, [5, 95])
+    assert p5 < 0.35 and p95 > 0.75
+
+
+def test_low_camera_domain_is_the_source_seen_from_a_robot():
+    for i in range(10):
+        spec = S.sample_room(jax.random.key(i), "low_camera", n_cameras=4)
+        z = np.asarray(spec.cam_pos)[:, 2]
+        assert np.all((z >= 0.4) & (z <= 0.7))
+        size = np.asarray(spec.room_hi) - np.asarray(spec.room_lo)
+        assert 2.3 <= size[2] <= 4.5
 
 
 @pytest.mark.parametrize("domain", GEOMETRIC)
 def test_domain_geometry_hits_its_band_without_much_rejection(domain):
     # The rejection in sample_room is a safety net: most raw draws are already in band.
-    lo, hi = S.MEAN_DEPTH_RANGE[domain]
+    lo, hi = S.LOG_DEPTH_RANGE[domain]
     rng = np.random.default_rng(7)
     ok = []
     for _ in range(20):
-        m = sampling._mean_depths(sampling._sample_once(rng, domain, 2))
+        m = sampling._mean_log_depths(sampling._sample_once(rng, domain, 2))
         ok.append(bool(np.all((m > lo) & (m < hi))))
-    # A property of the samplers, not a rounding bound: measured 0.85 (small), 0.9
-    # (dataset) and 1.0 (the other domains) of these 20 draws.
+    # A property of the samplers, not a rounding bound: of 40 draws (seed 7) measured
+    # 0.85 (large), 0.95 (source) and 0.97 (the other domains).
     assert np.mean(ok) >= 0.75
 
 
 def test_source_domain_properties():
     spec = S.sample_room(jax.random.key(5), "source", n_cameras=4)
     z = np.asarray(spec.cam_pos)[:, 2]
-    assert np.all((z >= 1.0) & (z <= 1.6))
+    assert np.all((z >= 1.0) & (z <= 1.7))
     np.testing.assert_array_equal(np.asarray(spec.cam_rot), np.broadcast_to(np.eye(3), (4, 3, 3)))
     assert spec.n_boxes <= S.MAX_BOXES
 

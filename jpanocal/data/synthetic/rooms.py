@@ -6,7 +6,7 @@
 * the texture families ``PLAIN`` … ``GLASS`` (``FAMILY_NAMES``), evaluated by
   :mod:`~jpanocal.data.synthetic.shading`;
 * the domains (:data:`DOMAINS`: ``SOURCE``, :data:`PHOTOMETRIC_DOMAINS`,
-  :data:`GEOMETRIC_DOMAINS`) and their mean-depth bands :data:`MEAN_DEPTH_RANGE`;
+  :data:`GEOMETRIC_DOMAINS`) and their log-depth bands :data:`LOG_DEPTH_RANGE`;
 * :class:`RoomSpec`, a JAX pytree with fixed padded shapes, and :func:`box_room`, a plain
   room with grey textures (for tests).
 
@@ -31,7 +31,7 @@ __all__ = [
     "GLASS",
     "MAX_BOXES",
     "MAX_OPENINGS",
-    "MEAN_DEPTH_RANGE",
+    "LOG_DEPTH_RANGE",
     "N_LIGHTS",
     "N_SURFACES",
     "PHOTOMETRIC_DOMAINS",
@@ -66,19 +66,24 @@ PHOTOMETRIC_DOMAINS = (
     "gaussian",
     "salt_pepper",
 )
-GEOMETRIC_DOMAINS = ("dataset", "large", "small", "rotation")
-#: The source domain, then the paper's ten target domains.
-DOMAINS = (SOURCE, "dataset", *PHOTOMETRIC_DOMAINS, "large", "small", "rotation")
+GEOMETRIC_DOMAINS = ("dataset", "large", "small", "rotation", "low_camera")
+#: The source domain, then the paper's ten target domains, then ``low_camera`` (a
+#: robot's camera at 0.4–0.7 m, as the paper's OmniScenes robot captures).
+DOMAINS = (SOURCE, "dataset", *PHOTOMETRIC_DOMAINS, "large", "small", "rotation", "low_camera")
 
-#: Mean depth (metres, over all pixels of a panorama) that every camera of a sampled
-#: room satisfies; :func:`sample_room` redraws rooms that fall outside it.
-MEAN_DEPTH_RANGE = {
-    SOURCE: (1.3, 2.3),
-    "dataset": (1.3, 2.3),
-    "large": (2.5, 12.0),
-    "small": (0.5, 1.0),
-    "rotation": (1.3, 2.3),
-    **{d: (1.3, 2.3) for d in PHOTOMETRIC_DOMAINS},
+#: The band of ``mean(ln D)`` (over all pixels of a panorama; ``D`` in metres) that
+#: every camera of a sampled room satisfies; :func:`sample_room` redraws rooms outside
+#: it. The statistic is the stretch trigger's (:func:`jpanocal.stretch.scene_scale`):
+#: the source spans the original's thresholds (0.1, 0.9) as Matterport3D does, ``large``
+#: lies above and ``small`` below them with a margin.
+LOG_DEPTH_RANGE = {
+    SOURCE: (0.1, 1.0),
+    "dataset": (0.1, 1.0),
+    "large": (1.3, 2.8),
+    "small": (-1.0, -0.1),
+    "rotation": (0.1, 1.0),
+    "low_camera": (0.0, 1.0),
+    **{d: (0.1, 1.0) for d in PHOTOMETRIC_DOMAINS},
 }
 
 

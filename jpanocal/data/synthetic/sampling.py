@@ -4,7 +4,7 @@
 * ``_furniture`` (box furniture against walls or free-standing), ``_openings`` (doors,
   windows, open doorways as recess boxes) and free camera positions (``_free``);
 * ``_sample_once``, one raw draw, and :func:`sample_room`, which redraws rooms whose
-  mean depth falls outside the domain's :data:`~jpanocal.data.synthetic.rooms.MEAN_DEPTH_RANGE`;
+  mean log depth falls outside the domain's :data:`~jpanocal.data.synthetic.rooms.LOG_DEPTH_RANGE`;
 * :func:`make_panoramas` (render rooms in memory, with the domain shift applied) and
   :func:`make_dataset` (write them to disk in the Stanford2D3D layout).
 
@@ -33,7 +33,7 @@ from jpanocal.data.synthetic.rooms import (
     GLASS,
     MAX_BOXES,
     MAX_OPENINGS,
-    MEAN_DEPTH_RANGE,
+    LOG_DEPTH_RANGE,
     N_LIGHTS,
     N_SURFACES,
     PHOTOMETRIC_DOMAINS,
@@ -75,12 +75,17 @@ class _Style:
     corridor: bool = False  # hallways: one long axis
 
 
+# The source domain has Matterport-like variety (issue 14): footprints about 2.5–12 m,
+# ceilings 2.3–4.5 m, cameras at 1.0–1.7 m, furniture and doors of real sizes, so that
+# mean ln D spans about 0.1–1.0 and the network can learn scale cues. The target
+# geometric domains sit clearly outside it: ``large`` above (mean ln D ≥ 1.3, mostly a
+# wider footprint), ``small`` below (≤ −0.1), ``low_camera`` at a robot's height.
 _STYLE_SOURCE = _Style(
-    room_types=("office", "conferenceRoom", "lounge"),
-    width=(3.0, 4.8),
-    length=(3.4, 5.6),
-    height=(2.4, 2.9),
-    cam_height=(1.0, 1.6),
+    room_types=("office", "conferenceRoom", "lounge", "bedroom", "openspace"),
+    width=(2.5, 7.0),
+    length=(3.0, 12.0),
+    height=(2.3, 4.5),
+    cam_height=(1.0, 1.7),
     n_boxes=(0, 8),
     furniture="A",
     wall_families=(PLAIN, STRIPES, POSTER),
@@ -101,28 +106,35 @@ _STYLES = {
     ),
     "large": dataclasses.replace(
         _STYLE_SOURCE,
-        room_types=("hallway", "auditorium", "lobby"),
-        width=(8.0, 18.0),
-        length=(10.0, 24.0),
-        height=(3.6, 6.0),
-        cam_height=(1.0, 1.6),
+        room_types=("concourse", "auditorium", "lobby"),
+        width=(16.0, 30.0),
+        length=(18.0, 40.0),
+        height=(5.0, 9.0),
+        cam_height=(1.0, 1.7),
         n_boxes=(0, 8),
-        light=(6.0, 9.0),
     ),
     "small": dataclasses.replace(
         _STYLE_SOURCE,
         room_types=("WC", "pantry", "storage", "copyRoom"),
-        width=(0.8, 1.3),
-        length=(0.9, 1.5),
-        height=(1.9, 2.3),
-        cam_height=(0.9, 1.3),
+        width=(0.75, 1.15),
+        length=(0.85, 1.3),
+        height=(1.9, 2.2),
+        cam_height=(0.9, 1.2),
         n_boxes=(0, 3),
-        light=(0.8, 1.1),
     ),
+    # A robot's camera (the paper's OmniScenes TurtleBot captures): source rooms seen
+    # from 0.4–0.7 m.
+    "low_camera": dataclasses.replace(_STYLE_SOURCE, cam_height=(0.4, 0.7)),
 }
 _STYLES["rotation"] = _STYLE_SOURCE
 for _d in PHOTOMETRIC_DOMAINS:
     _STYLES[_d] = _STYLE_SOURCE
+
+
+def _light_scale(width: float, length: float) -> float:
+    """Light intensity relative to a 4 m room: the falloff is ~1/d², so wider rooms get
+    brighter lamps (linear in the footprint's side), as real large rooms have more light."""
+    return max(1.0, math.sqrt(width * length) / 4.0)
 
 
 def _palette(rng: np.random.Generator, palette: str, n: int) -> np.ndarray:
@@ -241,7 +253,7 @@ def _free(p, boxes, lo, hi, margin=0.3):
 
 # Free space kept around a camera (walls and furniture): large scenes keep the camera
 # away from the walls, as a person standing in a hallway or lobby would.
-_CAMERA_MARGIN = {"small": 0.25, "large": 1.2}
+_CAMERA_MARGIN = {"small": 0.25, "large": 2.0}
 
 
 def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomSpec:
@@ -249,12 +261,12 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
     f32 = np.float32
     room_type = str(rng.choice(style.room_types))
     W, L, H = rng.uniform(*style.width), rng.uniform(*style.length), rng.uniform(*style.height)
-    if room_type == "hallway":  # long and narrow, lower ceiling
-        W, L, H = rng.uniform(4.2, 6.0), rng.uniform(18.0, 36.0), rng.uniform(3.2, 4.0)
+    if room_type == "concourse":  # long, with a high ceiling
+        W, L = rng.uniform(12.0, 18.0), rng.uniform(40.0, 60.0)
     lo = np.array([-W / 2, -L / 2, 0.0])
     hi = np.array([W / 2, L / 2, H])
     n_boxes = int(rng.integers(style.n_boxes[0], style.n_boxes[1] + 1))
-    if room_type == "hallway":
+    if room_type == "concourse":
         n_boxes = min(n_boxes, 2)
     boxes = _furniture(rng, style, lo, hi, n_boxes)
     openings = _openings(rng, lo, hi, large=domain == "large")
@@ -337,6 +349,7 @@ def _sample_once(rng: np.random.Generator, domain: str, n_cameras: int) -> RoomS
         [np.array([*rng.uniform(lo[:2] * 0.6, hi[:2] * 0.6), H - 0.15]) for _ in range(N_LIGHTS)]
     )
     lint = np.array([rng.uniform(*style.light), rng.uniform(0.3, 0.7) * style.light[0]])
+    lint *= _light_scale(W, L)
     lint[n_lights:] = 0.0
     return dataclasses.replace(
         spec,
@@ -359,9 +372,13 @@ def _check_domain(domain: str) -> None:
         raise ValueError(f"expected domain in {DOMAINS}, got {domain!r}")
 
 
-def _mean_depths(spec: RoomSpec, h: int = 16, w: int = 32) -> np.ndarray:
+def _mean_log_depths(spec: RoomSpec, h: int = 16, w: int = 32) -> np.ndarray:
+    """``mean(ln D)`` per camera (every ray hits a surface, so every pixel is valid)."""
     return np.array(
-        [float(jnp.mean(render_depth_jit(spec, i, h=h, w=w))) for i in range(spec.n_cameras)]
+        [
+            float(jnp.mean(jnp.log(render_depth_jit(spec, i, h=h, w=w))))
+            for i in range(spec.n_cameras)
+        ]
     )
 
 
@@ -370,8 +387,8 @@ def sample_room(
 ) -> RoomSpec:
     """Draw a room of ``domain`` with ``n_cameras`` cameras in free space, from ``key``.
 
-    The geometry ranges of each domain are chosen so that the mean depth of its
-    panoramas lies in :data:`MEAN_DEPTH_RANGE`; the rare room outside that band (at
+    The geometry ranges of each domain are chosen so that the mean log depth of its
+    panoramas lies in :data:`LOG_DEPTH_RANGE`; the room outside that band (at
     16×32, for every camera) is redrawn (at most ``max_tries`` times), so the band is a
     guarantee. Sampling runs in NumPy from a generator seeded by the key's data, so it
     is deterministic and not traceable (call it outside ``jit``).
@@ -380,15 +397,15 @@ def sample_room(
     if not isinstance(n_cameras, int) or n_cameras < 1:
         raise ValueError(f"expected n_cameras to be a positive int, got {n_cameras!r}")
     rng = _seed_from_key(key)
-    lo, hi = MEAN_DEPTH_RANGE[domain]
+    lo, hi = LOG_DEPTH_RANGE[domain]
     spec = None
     for _ in range(max_tries):
         spec = _sample_once(rng, domain, n_cameras)
-        m = _mean_depths(spec)
+        m = _mean_log_depths(spec)
         if np.all((m > lo) & (m < hi)):
             return spec
     logging.getLogger("jpanocal.data").warning(
-        "sample_room(%s): no room in the mean-depth band %s after %d tries",
+        "sample_room(%s): no room in the log-depth band %s after %d tries",
         domain,
         (lo, hi),
         max_tries,
