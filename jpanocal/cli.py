@@ -116,6 +116,56 @@ def _cmd_convert_weights(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from jpanocal import predict
+
+    predict.run_predict(
+        args.data,
+        checkpoint=args.checkpoint,
+        out=args.out,
+        h=args.height,
+        w=args.width,
+        batch_size=args.batch_size,
+        ply=args.ply,
+    )
+    return 0
+
+
+def _add_predict_parser(sub) -> None:
+    """``jpanocal predict``: depth of every panorama of a folder (or one image), as
+    ``<stem>_depth.npy`` (metres), ``<stem>_depth.png`` (uint16, 1/512 m, 65535 missing),
+    optionally ``<stem>.ply``, and ``predict.json`` (jpanocal/predict.py)."""
+    from jpanocal import pipeline
+
+    p = sub.add_parser(
+        "predict",
+        help="depth of every panorama of a folder: .npy, 16-bit .png, optional .ply",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--data", required=True, help="a 2:1 panorama, or a folder of them (or its rgb/)"
+    )
+    p.add_argument(
+        "--checkpoint",
+        default=pipeline.JobConfig().checkpoint,
+        help="bundled model name or checkpoint folder (e.g. a calibrate run's checkpoint/)",
+    )
+    p.add_argument("--out", default="out/predict", type=Path, help="output folder")
+    p.add_argument(
+        "--height",
+        type=int,
+        default=None,
+        help="model input height; the depth is written at this size (None: the "
+        "checkpoint's native size, else 128; --width defaults to 2 × height)",
+    )
+    p.add_argument("--width", type=int, default=None, help="model input width")
+    p.add_argument("--batch-size", type=int, default=4, help="panoramas per batch")
+    p.add_argument(
+        "--ply", action="store_true", help="also write <stem>.ply, the coloured point cloud"
+    )
+    p.set_defaults(func=_cmd_predict)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
@@ -232,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="pano3d", help="pano3d, small or tiny")
     p.add_argument("--non-strict", action="store_true", help="ignore unexpected keys")
     p.set_defaults(func=_cmd_convert_weights)
+    _add_predict_parser(sub)
     return parser
 
 
