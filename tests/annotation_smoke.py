@@ -27,6 +27,7 @@ MODULES = [
     "jpanocal.data.synthetic",
     "jpanocal.models.unet",
     "jpanocal.models.fastconv",
+    "jpanocal.predict",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -191,6 +192,37 @@ def smoke_fastconv():
     jax.grad(lambda k_: fastconv.conv2d(x, k_).sum())(k)
     m = fastconv.FastConv(4)
     m.apply(m.init(jax.random.key(0), x), x)
+
+
+def smoke_predict():
+    import tempfile
+    from pathlib import Path
+
+    import flax.linen as nn
+
+    from jpanocal import predict
+    from jpanocal.data import io
+
+    class Dense(nn.Module):  # predict_folder takes any network; this one compiles at once
+        @nn.compact
+        def __call__(self, x, train: bool = False):
+            return nn.relu(nn.Dense(1)(x)[..., 0])
+
+    pts, cols = predict.point_cloud(DEPTH, IMAGE)
+    predict.point_cloud(np.asarray(DEPTH), np.asarray(IMAGE))
+    predict.native_size(None)
+    predict.resolve_size({"h": 64, "w": 128}, h=None, w=None)
+    with tempfile.TemporaryDirectory() as tmp:
+        predict.write_ply(Path(tmp) / "a.ply", pts, cols)
+        predict.write_ply(str(Path(tmp) / "b.ply"), np.asarray(pts), np.asarray(cols))
+        io.write_rgb(Path(tmp) / "in" / "p.png", np.zeros((H, W, 3), np.float32))
+        paths = predict.list_images(Path(tmp) / "in")
+        predict.check_panoramas(paths)
+        model = Dense()
+        variables = model.init(jax.random.key(0), jnp.zeros((1, H, W, 3)))
+        predict.predict_folder(
+            model, variables, paths, out=Path(tmp) / "out", h=H, w=W, ply=True, progress=False
+        )
 
 
 def main() -> int:
