@@ -24,7 +24,7 @@ from jpanocal import pipeline
 from jpanocal.data import synthetic
 
 RESULTS = Path(__file__).resolve().parent / "results"
-#: The paper's ten target domains (the synthetic world's, without the source).
+#: The target domains (the synthetic world's, without the source): the paper's ten and `low_camera`.
 TARGETS = tuple(d for d in synthetic.DOMAINS if d != synthetic.SOURCE)
 # The test-time baselines of Figure 6, then the UDA ones (which also see source data).
 BASELINES = (
@@ -41,13 +41,30 @@ BASELINES = (
 TEST_TIME = ("tent", "bn-stats", "flip", "mask", "pseudo-label", "photometric")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Fills ``--height``/``--width`` left unset with the checkpoint's native size."""
+
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+        ns = super().parse_args(args, namespace)
+        if getattr(ns, "height", 0) is None or getattr(ns, "width", 0) is None:
+            _, _, meta = pipeline.load_model(ns.checkpoint)
+            h, w = int(meta.get("h", 128)), int(meta.get("w", 256))
+            if ns.height is None and ns.width is None:
+                ns.height, ns.width = h, w
+            elif ns.height is None:
+                ns.height = ns.width // 2
+            else:
+                ns.width = 2 * ns.height
+        return ns
+
+
 def parser(name: str, doc: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"experiments/{name}.py", description=doc)
+    p = _Parser(prog=f"experiments/{name}.py", description=doc)
     p.add_argument("--data", default=None, help="real dataset folder (one domain: 'data')")
     p.add_argument("--format", default="folder", help="stanford | omniscenes | folder")
     p.add_argument("--checkpoint", default="synthetic-small")
-    p.add_argument("--height", type=int, default=64)
-    p.add_argument("--width", type=int, default=128)
+    p.add_argument("--height", type=int, default=None, help="default: the checkpoint's native")
+    p.add_argument("--width", type=int, default=None, help="default: 2 × height")
     p.add_argument("--rooms", type=int, default=2)
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument(

@@ -233,7 +233,9 @@ def main(argv=None) -> int:
             m = both_sizes(state)
             evals.append({"step": i, **m})
             # A raw copy at every evaluation: a killed run loses at most eval_every steps.
-            raw.write_bytes(flax.serialization.to_bytes({"params": state[0], "batch_stats": state[1]}))
+            raw.write_bytes(
+                flax.serialization.to_bytes({"params": state[0], "batch_stats": state[1]})
+            )
             tqdm.write(
                 f"step {i}: val mae {m['mae']:.3f} m, delta1 {m['delta1']:.3f}, "
                 f"coverage {m['coverage']:.3f} / 2x {m['coverage_2x']:.3f}, "

@@ -44,9 +44,9 @@ from jpanocal.data.synthetic.raycast import render_depth
 from jpanocal.data.synthetic.rooms import (
     DOMAINS,
     GEOMETRIC_DOMAINS,
+    LOG_DEPTH_RANGE,
     MAX_BOXES,
     MAX_OPENINGS,
-    LOG_DEPTH_RANGE,
     PHOTOMETRIC_DOMAINS,
     RoomSpec,
     box_room,
