@@ -66,11 +66,16 @@ def test_every_imported_package_is_declared():
     dists = importlib.metadata.packages_distributions()
     # Modules that a declared distribution brings in as its own dependency.
     transitive = {"jaxlib": "jax"}
+    # Distributions whose module is a compiled extension only: Python 3.11's
+    # packages_distributions() infers top-level names from .py files alone.
+    extension_only = {"OpenEXR": "openexr"}
     missing = []
     for module, where in sorted(_imported_modules().items()):
         providers = {_normalise(d) for d in dists.get(module, [])}
         if module in transitive:
             providers.add(transitive[module])
+        if module in extension_only:
+            providers.add(extension_only[module])
         if not providers & declared:
             missing.append(f"{module} (imported in {where}; provided by {sorted(providers)})")
     assert not missing, "imported but declared in no dependency or extra: " + ", ".join(missing)

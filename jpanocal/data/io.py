@@ -3,19 +3,29 @@
 A :class:`Panorama` is one panorama with its ground truth:
 
 * ``image``: ``(h, w, 3)`` float32 RGB in ``[0, 1]``;
-* ``depth``: ``(h, w)`` float32 metres, Euclidean ray length, ``0`` where missing;
+* ``depth``: ``(h, w)`` float32 metres, Euclidean ray length, ``0`` where invalid, or
+  ``None`` when the panorama has no ground truth (no valid pixel);
 * ``room``: the room's name (``"office_3"``, ``"hallway_1"``), used for per-room splits;
 * ``camera_id``: unique within the dataset;
 * ``meta``: a dict (domain, area, room type, source files, pose when known, ...).
 
 Images and depth are NumPy arrays: loaders run on the host, and callers move batches
 to the device. The panorama frame is the one of :mod:`jpanocal.equirect`.
+
+Depth files are ``.png`` (single-channel 16-bit), ``.npy`` (a float or integer ``(h, w)``
+array) or ``.exr`` (:mod:`jpanocal.data.exr`); :func:`read_depth` picks by extension.
+Every depth reader ends with the one validity rule of :mod:`jpanocal.data.validity`.
+A file that cannot be used (unreadable, truncated, an unusable dtype, an 8-bit depth
+PNG, more than :data:`MAX_PIXELS` pixels) raises :class:`BadFileError`, one line
+naming the file; loaders with ``skip_bad=True`` log it and go on.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
+import re
+import warnings
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
@@ -23,15 +33,21 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH, check_depth_range, clean_depth
+
 __all__ = [
     "BadFileError",
+    "DEPTH_EXTENSIONS",
+    "DEPTH_FORMATS",
     "Entry",
     "FileDataset",
+    "MAX_PIXELS",
     "Panorama",
     "SkipCounter",
     "batched",
     "room_key",
     "split_cameras",
+    "read_depth",
     "read_depth_png",
     "read_depth_npy",
     "read_rgb",
@@ -47,12 +63,24 @@ log = logging.getLogger("jpanocal.data")
 DEPTH_UNITS_PER_METRE = 512.0
 DEPTH_MISSING = 65535
 
+#: The largest image or depth map read, in pixels: a 16384×8192 panorama (16K). A file
+#: above it (a decompression bomb such as a 20000×10000 PNG) is refused from its header,
+#: before anything is decoded. Raise it here for larger panoramas.
+MAX_PIXELS = 16384 * 8192
+#: Depth file extensions, in the order a loader looks for them.
+DEPTH_EXTENSIONS = (".png", ".npy", ".exr")
+#: What the depth readers accept, for error messages.
+DEPTH_FORMATS = ".png (single-channel 16-bit), .npy (float or integer (h, w)), .exr (float)"
+_NPY_KINDS = "fiu"  # float, signed and unsigned integer dtypes
+_PNG_16BIT = ("I;16", "I;16B", "I;16L", "I")  # Pillow's modes of a 16-bit grey PNG
+
 
 class Panorama(NamedTuple):
-    """One panorama: image ``(h, w, 3)`` float32 in [0, 1], depth ``(h, w)`` metres (0 = missing)."""
+    """One panorama: image ``(h, w, 3)`` float32 in [0, 1], depth ``(h, w)`` metres (0 =
+    invalid) or None (no ground truth)."""
 
     image: np.ndarray
-    depth: np.ndarray
+    depth: np.ndarray | None
     room: str
     camera_id: str
     meta: dict[str, Any]
@@ -62,16 +90,35 @@ class BadFileError(ValueError):
     """A data file that cannot be used; the message names the file."""
 
 
+def _too_large(path: Path, size: int | str) -> BadFileError:
+    return BadFileError(
+        f"{path}: image of {size} pixels is beyond the limit of {MAX_PIXELS} pixels "
+        "(jpanocal.data.io.MAX_PIXELS; a decompression bomb?)"
+    )
+
+
 def _open_png(path: Path):
     from PIL import Image, UnidentifiedImageError
 
     if not path.is_file():
         raise BadFileError(f"{path}: file not found")
     try:
-        with Image.open(path) as im:
-            im.load()  # decode now: a truncated PNG fails here, not later
-            return im.copy()
+        with warnings.catch_warnings():
+            # Pillow warns above its own limit and refuses above twice it; ours is
+            # MAX_PIXELS, checked from the header below.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                w, h = im.size
+                if w * h > MAX_PIXELS:
+                    raise _too_large(path, f"{w}×{h}")
+                im.load()  # decode now: a truncated PNG fails here, not later
+                return im.copy()
+    except Image.DecompressionBombError as err:  # above twice Pillow's own limit
+        size = re.search(r"\((\d+) pixels\)", str(err))
+        raise _too_large(path, size.group(1) if size else "too many") from None
     except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as err:
+        if isinstance(err, BadFileError):
+            raise
         raise BadFileError(f"{path}: unreadable or truncated image ({err})") from err
 
 
@@ -95,14 +142,27 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 
 def read_depth_png(
-    path: str | Path, *, scale: float = DEPTH_UNITS_PER_METRE, missing: int | None = DEPTH_MISSING
+    path: str | Path,
+    *,
+    scale: float = DEPTH_UNITS_PER_METRE,
+    missing: int | None = DEPTH_MISSING,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
 ) -> np.ndarray:
     """A single-channel 16-bit depth PNG → ``(h, w)`` float32 metres (``value / scale``).
 
-    ``missing`` (65535 for Stanford2D3D) and 0 become depth 0 (invalid).
+    ``missing`` (65535 for Stanford2D3D) and 0 become depth 0 (invalid), and so does
+    every value outside the valid range (:mod:`jpanocal.data.validity`). An 8-bit PNG
+    (grey, palette or colour) is refused: 8 bits of millimetres stop at 0.255 m, so it
+    is a visualisation, not depth.
     """
     path = Path(path)
     im = _open_png(path)
+    if im.mode not in _PNG_16BIT:
+        bits = "8-bit " if im.mode in ("1", "L", "LA", "P", "PA", "RGB", "RGBA") else ""
+        raise BadFileError(
+            f"{path}: {bits}depth PNG of mode {im.mode} refused; expected depth as {DEPTH_FORMATS}"
+        )
     raw = np.asarray(im)
     if raw.ndim != 2:
         raise BadFileError(f"{path}: expected a single-channel depth PNG, got shape {raw.shape}")
@@ -110,23 +170,80 @@ def read_depth_png(
     depth = raw.astype(np.float64) / float(scale)
     if missing is not None:
         depth[raw == missing] = 0.0
-    return depth.astype(np.float32)
+    return clean_depth(depth, min_depth=min_depth, max_depth=max_depth)
 
 
-def read_depth_npy(path: str | Path, *, scale: float = 1.0) -> np.ndarray:
-    """A ``(h, w)`` ``.npy`` depth map → float32 metres (``value / scale``); NaN/neg → 0."""
+def read_depth_npy(
+    path: str | Path,
+    *,
+    scale: float = 1.0,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+) -> np.ndarray:
+    """A ``(h, w)`` float or integer ``.npy`` depth map → float32 metres (``value / scale``).
+
+    Non-finite, non-positive and out-of-range values become 0 (invalid). The header is
+    read first (memory-mapped), so a structured, string, object or boolean dtype, a
+    wrong rank or more than :data:`MAX_PIXELS` pixels is refused before any data is read.
+    """
     path = Path(path)
     if not path.is_file():
         raise BadFileError(f"{path}: file not found")
     try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as err:
-        raise BadFileError(f"{path}: unreadable or truncated .npy ({err})") from err
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError, TypeError) as err:
+        raise BadFileError(f"{path}: unreadable or truncated .npy ({_first_line(err)})") from None
+    if not isinstance(arr, np.ndarray):  # an .npz archive opened through this name
+        raise BadFileError(f"{path}: expected a .npy array, got {type(arr).__name__}")
+    if arr.dtype.names is not None or arr.dtype.kind not in _NPY_KINDS:
+        raise BadFileError(
+            f"{path}: unreadable depth dtype {arr.dtype.str!r}; expected a float or integer "
+            "(h, w) array of metres"
+        )
     if arr.ndim != 2:
         raise BadFileError(f"{path}: expected depth of shape (h, w), got {arr.shape}")
-    depth = arr.astype(np.float64) / float(scale)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth.astype(np.float32)
+    if arr.size > MAX_PIXELS:
+        raise _too_large(path, f"{arr.shape[1]}×{arr.shape[0]}")
+    try:
+        depth = np.array(arr, np.float64) / float(scale)
+    except (OSError, ValueError) as err:
+        raise BadFileError(f"{path}: unreadable or truncated .npy ({_first_line(err)})") from None
+    return clean_depth(depth, min_depth=min_depth, max_depth=max_depth)
+
+
+def read_depth(
+    path: str | Path,
+    *,
+    scale: float | None = None,
+    missing: int | None = None,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+) -> np.ndarray:
+    """Any depth file by extension → ``(h, w)`` float32 metres, invalid pixels 0.
+
+    ``.png``: 16-bit, ``value / scale`` with ``scale`` 1000 (millimetres) when None,
+    ``missing`` marks holes; ``.npy`` and ``.exr``: ``value / scale`` with ``scale`` 1
+    (metres) when None.
+    """
+    path = Path(path)
+    if scale is not None and not scale > 0:
+        raise ValueError(f"expected depth scale > 0, got {scale!r}")
+    kw = {"min_depth": min_depth, "max_depth": max_depth}
+    ext = path.suffix.lower()
+    if ext == ".png":
+        return read_depth_png(path, scale=scale or 1000.0, missing=missing, **kw)
+    if ext == ".npy":
+        return read_depth_npy(path, scale=scale or 1.0, **kw)
+    if ext == ".exr":
+        from jpanocal.data.exr import read_depth_exr
+
+        return read_depth_exr(path, scale=scale or 1.0, **kw)
+    raise BadFileError(f"{path}: unknown depth file type; expected {DEPTH_FORMATS}")
+
+
+def _first_line(err: Exception) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
 
 
 def write_rgb(path: str | Path, image: np.ndarray) -> None:
@@ -209,19 +326,38 @@ class FileDataset:
     Iterating streams :class:`Panorama` records (nothing is held in memory); with
     ``skip_bad=True`` a bad file is logged and counted in :attr:`skipped` and the
     iteration goes on, otherwise it raises :class:`BadFileError` naming the file.
-    Subclasses fill :attr:`entries` and implement :meth:`_read`.
+    Subclasses fill :attr:`entries` and implement :meth:`_read`, passing
+    :attr:`depth_range` to the depth readers.
+
+    Depth follows :mod:`jpanocal.data.validity` with ``min_depth`` and ``max_depth``
+    (defaults 0 and 1000 m). A panorama whose depth keeps no valid pixel is returned
+    with ``depth=None`` (no ground truth, left out of every metric mean) and
+    ``meta["depth_invalid"] = True``, after one warning naming the file; such files are
+    listed in :attr:`no_valid_depth`.
     """
 
     name = "dataset"
 
-    def __init__(self, h: int, w: int, *, skip_bad: bool = False, progress: bool = False) -> None:
+    def __init__(
+        self,
+        h: int,
+        w: int,
+        *,
+        skip_bad: bool = False,
+        progress: bool = False,
+        min_depth: float = MIN_DEPTH,
+        max_depth: float = MAX_DEPTH,
+    ) -> None:
         for label, val in (("h", h), ("w", w)):
             if not isinstance(val, int | np.integer) or val <= 0:
                 raise ValueError(f"expected {label} to be a positive int, got {val!r}")
         self.h, self.w = int(h), int(w)
+        lo, hi = check_depth_range(min_depth, max_depth)
+        self.depth_range = {"min_depth": lo, "max_depth": hi}
         self.skip_bad = skip_bad
         self.progress = progress
         self.skipped = SkipCounter()
+        self.no_valid_depth: list[str] = []
         self.entries: list[Entry] = []
 
     def __len__(self) -> int:
@@ -239,9 +375,24 @@ class FileDataset:
                 f"{entry.files.get('rgb')}: RGB of size {image.shape[:2]} but depth "
                 f"{entry.files.get('depth', '')} of size {depth.shape}"
             )
-        image = resize_rgb(image, self.h, self.w)
-        depth = resize_depth(depth, self.h, self.w)
         meta = {**entry.meta, **extra, "files": {k: str(v) for k, v in entry.files.items()}}
+        image = resize_rgb(image, self.h, self.w)
+        # The readers applied the rule already; this covers depth a loader renders itself.
+        # Checked after the resize, which keeps a subset of the pixels.
+        depth = resize_depth(clean_depth(depth, **self.depth_range), self.h, self.w)
+        if not depth.any():
+            where = entry.files.get("depth") or entry.files.get("rgb") or entry.camera_id
+            lo, hi = self.depth_range["min_depth"], self.depth_range["max_depth"]
+            log.warning(
+                "%s: no valid depth pixel (all non-finite, <= 0 or outside [%g, %g] m); "
+                "used without ground truth, left out of the metrics",
+                where,
+                lo,
+                hi,
+            )
+            self.no_valid_depth.append(str(where))
+            meta["depth_invalid"] = True
+            return Panorama(image, None, entry.room, entry.camera_id, meta)
         return Panorama(image, depth, entry.room, entry.camera_id, meta)
 
     def __iter__(self) -> Iterator[Panorama]:
@@ -268,6 +419,7 @@ class FileDataset:
         out.__dict__.update(self.__dict__)
         out.entries = list(entries)
         out.skipped = SkipCounter()
+        out.no_valid_depth = []
         return out
 
 

@@ -29,6 +29,7 @@ from jpanocal.data.io import (
     read_depth_png,
     read_rgb,
 )
+from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
 __all__ = [
     "LARGE_ROOM_TYPES",
@@ -81,6 +82,7 @@ class StanfordDataset(FileDataset):
             supplement's selection.
         skip_bad: log and count bad files instead of raising.
         progress: show a tqdm bar while iterating.
+        min_depth, max_depth: the valid depth range, metres (:mod:`jpanocal.data.validity`).
 
     ``meta`` holds ``area``, ``room_type``, ``uuid`` and, when a pose JSON exists, its
     ``camera_location`` and ``final_camera_rotation``.
@@ -99,8 +101,12 @@ class StanfordDataset(FileDataset):
         scene: str | None = None,
         skip_bad: bool = False,
         progress: bool = False,
+        min_depth: float = MIN_DEPTH,
+        max_depth: float = MAX_DEPTH,
     ) -> None:
-        super().__init__(h, w, skip_bad=skip_bad, progress=progress)
+        super().__init__(
+            h, w, skip_bad=skip_bad, progress=progress, min_depth=min_depth, max_depth=max_depth
+        )
         root = Path(root)
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: dataset folder not found")
@@ -152,7 +158,7 @@ class StanfordDataset(FileDataset):
 
     def _read(self, entry: Entry):
         image = read_rgb(entry.files["rgb"])
-        depth = read_depth_png(entry.files["depth"])
+        depth = read_depth_png(entry.files["depth"], **self.depth_range)
         extra = {}
         if "pose" in entry.files:
             try:
