@@ -35,6 +35,9 @@ def _data_config(args: argparse.Namespace):
         synthetic=args.synthetic,
         data=args.data,
         fmt=args.format,
+        min_depth=args.min_depth,
+        max_depth=args.max_depth,
+        omniscenes_split=args.omniscenes_split,
         h=args.height,
         w=args.width,
         rooms=args.rooms,
@@ -142,7 +145,30 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--synthetic", default=data.synthetic, help="built-in synthetic domain")
         p.add_argument("--data", default=data.data, help="dataset folder (instead of --synthetic)")
-        p.add_argument("--format", default=data.fmt, help="stanford | omniscenes | folder")
+        p.add_argument(
+            "--format",
+            default=data.fmt,
+            help="layout of --data: auto (recognised from the folder), stanford, omniscenes, "
+            "pano3d (Matterport3D), 3d60, structured3d or folder",
+        )
+        p.add_argument(
+            "--min-depth",
+            type=float,
+            default=data.min_depth,
+            help="ground-truth depth below this (m) is invalid, not scored",
+        )
+        p.add_argument(
+            "--max-depth",
+            type=float,
+            default=data.max_depth,
+            help="ground-truth depth above this (m) is invalid (hole codes such as 1e10); "
+            "the metrics still cap valid gt at 10 m as the original does",
+        )
+        p.add_argument(
+            "--omniscenes-split",
+            default=data.omniscenes_split,
+            help="OmniScenes' own split (its <split>_pano folder); not --split",
+        )
         p.add_argument(
             "--checkpoint",
             default=[job.checkpoint] if ev else job.checkpoint,

@@ -25,6 +25,7 @@ import numpy as np
 
 from jpanocal import calibrate as C
 from jpanocal.data import LOADERS as FORMATS
+from jpanocal.data import MAX_DEPTH, MIN_DEPTH
 
 log = logging.getLogger("jpanocal.pipeline")
 
@@ -47,7 +48,10 @@ class DataConfig:
 
     synthetic: str = "small"  # built-in synthetic target domain (used when data is None)
     data: str | None = None  # dataset folder, read in layout `fmt` (instead of synthetic)
-    fmt: str = "folder"  # layout of `data`: stanford | omniscenes | folder
+    fmt: str = "auto"  # layout of `data`: auto (from the folder) or one of data.LAYOUTS
+    min_depth: float = MIN_DEPTH  # valid ground truth: [min_depth, max_depth] m (data.validity)
+    max_depth: float = MAX_DEPTH
+    omniscenes_split: str = "turtlebot"  # OmniScenes' own <split>_pano (not CalibConfig.split)
     h: int = 64  # panorama height in pixels (width w = 2h)
     w: int = 128
     rooms: int = 2  # synthetic rooms
@@ -88,7 +92,15 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
         from jpanocal.data import open_dataset
 
         ds = open_dataset(
-            data.fmt, path, h=data.h, w=data.w, skip_bad=data.skip_bad, progress=progress
+            data.fmt,
+            path,
+            h=data.h,
+            w=data.w,
+            skip_bad=data.skip_bad,
+            progress=progress,
+            min_depth=data.min_depth,
+            max_depth=data.max_depth,
+            omniscenes_split=data.omniscenes_split,
         )
         pans = list(ds)
         if not pans:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from jpanocal.data.io import BadFileError, Entry, FileDataset, read_rgb
+from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
 __all__ = [
     "OmniScenesDataset",
@@ -127,10 +128,13 @@ class OmniScenesDataset(FileDataset):
     Args:
         root: the folder holding ``<split>_pano``, ``<split>_pose`` and ``pcd``.
         h, w: output size; depth is rendered directly at ``(h, w)``.
-        split: e.g. ``"turtlebot"`` (the supplement's split).
+        split: OmniScenes' own split, the ``<split>_pano`` folder: e.g. ``"turtlebot"``
+            (the supplement's split). The command line calls it ``--omniscenes-split``,
+            apart from ``--split``, the offline training fraction.
         rooms: keep only these ``<roomtype>_<roomno>`` rooms.
         filter_out_of_room: drop panoramas whose camera centre lies outside the room
             cloud's 5–95 % quantile box (the original's filter; off by default).
+        min_depth, max_depth: the valid depth range, metres (:mod:`jpanocal.data.validity`).
     """
 
     name = "omniscenes"
@@ -146,14 +150,22 @@ class OmniScenesDataset(FileDataset):
         filter_out_of_room: bool = False,
         skip_bad: bool = False,
         progress: bool = False,
+        min_depth: float = MIN_DEPTH,
+        max_depth: float = MAX_DEPTH,
     ) -> None:
-        super().__init__(h, w, skip_bad=skip_bad, progress=progress)
+        super().__init__(
+            h, w, skip_bad=skip_bad, progress=progress, min_depth=min_depth, max_depth=max_depth
+        )
         root = Path(root)
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: dataset folder not found")
         pano_dir = root / f"{split}_pano"
         if not pano_dir.is_dir():
-            raise BadFileError(f"{pano_dir}: missing (expected {root}/{split}_pano/<video>/*.jpg)")
+            found = sorted(p.name[: -len("_pano")] for p in root.glob("*_pano") if p.is_dir())
+            have = f"; splits here: {', '.join(found)} (--omniscenes-split)" if found else ""
+            raise BadFileError(
+                f"{pano_dir}: missing (expected {root}/{split}_pano/<video>/*.jpg){have}"
+            )
         self.root, self.split, self.filter_out_of_room = root, split, filter_out_of_room
         self._cloud_cache: tuple[Path, np.ndarray] | None = None
         for video in sorted(p for p in pano_dir.iterdir() if p.is_dir()):
