@@ -142,11 +142,13 @@ def test_evaluate_skips_a_file_without_valid_depth(tmp_path, capsys):
 def test_8bit_depth_png_is_refused_naming_the_16bit_formats(tmp_path):
     grey = RNG.integers(1, 256, (H, W), dtype=np.uint8)
     _folder(tmp_path, {"a.png": grey})
-    with pytest.raises(io.BadFileError, match=r"a.png: 8-bit depth PNG of mode L refused") as e:
+    with pytest.raises(
+        io.BadFileError, match=r"a.png: 8-bit grey depth PNG \(mode L\) refused"
+    ) as e:
         FolderDataset(tmp_path, H, W).load(0)
     assert "16-bit" in str(e.value) and ".npy" in str(e.value) and ".exr" in str(e.value)
     Image.fromarray(_rgb()).save(tmp_path / "depth" / "a.png")  # an RGB "depth" image
-    with pytest.raises(io.BadFileError, match=r"8-bit depth PNG of mode RGB refused"):
+    with pytest.raises(io.BadFileError, match=r"colour depth PNG \(mode RGB\) refused"):
         FolderDataset(tmp_path, H, W).load(0)
     ok = FolderDataset(tmp_path, H, W, skip_bad=True)
     assert list(ok) == [] and ok.skipped.count == 1

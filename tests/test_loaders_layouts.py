@@ -172,7 +172,9 @@ def test_structured3d_8bit_depth_is_refused(tmp_path):
     path = tmp_path / "scene_00001" / "2D_rendering" / "7" / "panorama" / "full" / "depth.png"
     Image.fromarray(RNG.integers(0, 256, (H, W), dtype=np.uint8)).save(path)
     ds = Structured3DDataset(tmp_path, H, W)
-    with pytest.raises(io.BadFileError, match=r"depth.png: 8-bit depth PNG of mode L refused"):
+    with pytest.raises(
+        io.BadFileError, match=r"depth.png: 8-bit grey depth PNG \(mode L\) refused"
+    ):
         ds.load(2)
 
 

@@ -73,6 +73,8 @@ DEPTH_EXTENSIONS = (".png", ".npy", ".exr")
 DEPTH_FORMATS = ".png (single-channel 16-bit), .npy (float or integer (h, w)), .exr (float)"
 _NPY_KINDS = "fiu"  # float, signed and unsigned integer dtypes
 _PNG_16BIT = ("I;16", "I;16B", "I;16L", "I")  # Pillow's modes of a 16-bit grey PNG
+_PNG_KINDS = {"1": "1-bit", "L": "8-bit grey", "LA": "8-bit grey", "P": "palette", "PA": "palette"}
+_PNG_KINDS |= {"RGB": "colour", "RGBA": "colour"}
 
 
 class Panorama(NamedTuple):
@@ -152,16 +154,16 @@ def read_depth_png(
     """A single-channel 16-bit depth PNG → ``(h, w)`` float32 metres (``value / scale``).
 
     ``missing`` (65535 for Stanford2D3D) and 0 become depth 0 (invalid), and so does
-    every value outside the valid range (:mod:`jpanocal.data.validity`). An 8-bit PNG
-    (grey, palette or colour) is refused: 8 bits of millimetres stop at 0.255 m, so it
-    is a visualisation, not depth.
+    every value outside the valid range (:mod:`jpanocal.data.validity`). An 8-bit grey,
+    palette or colour PNG is refused: 8 bits of millimetres stop at 0.255 m, so it is a
+    visualisation, not depth.
     """
     path = Path(path)
     im = _open_png(path)
     if im.mode not in _PNG_16BIT:
-        bits = "8-bit " if im.mode in ("1", "L", "LA", "P", "PA", "RGB", "RGBA") else ""
+        kind = _PNG_KINDS.get(im.mode, "non-16-bit")
         raise BadFileError(
-            f"{path}: {bits}depth PNG of mode {im.mode} refused; expected depth as {DEPTH_FORMATS}"
+            f"{path}: {kind} depth PNG (mode {im.mode}) refused; expected depth as {DEPTH_FORMATS}"
         )
     raw = np.asarray(im)
     if raw.ndim != 2:
