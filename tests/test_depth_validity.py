@@ -227,10 +227,10 @@ def test_truncated_and_garbage_exr_are_one_line(tmp_path):
         assert len(str(e.value).splitlines()) == 1
 
 
-def test_exr_without_the_extra_names_the_extra(tmp_path, monkeypatch):
+def test_exr_without_the_bindings_says_how_to_install_them(tmp_path, monkeypatch):
     path = exr.write_depth_exr(tmp_path / "d.exr", _metres())
     monkeypatch.setitem(sys.modules, "OpenEXR", None)  # import OpenEXR → ImportError
-    with pytest.raises(ImportError, match=r"d.exr: reading EXR depth needs .*jpanocal\[exr\]"):
+    with pytest.raises(ImportError, match=r"d.exr: reading EXR depth needs .*OpenEXR>=3\.3"):
         exr.read_depth_exr(path)
 
 

@@ -1,7 +1,8 @@
 """EXR depth maps (the format of 3D60, Pano3D and other renders of Matterport3D).
 
-Read through the ``OpenEXR`` Python bindings of the OpenEXR project (BSD-3-Clause), the
-optional extra ``jpanocal[exr]``; without it an EXR file gives one line naming the extra.
+Read through the ``OpenEXR`` Python bindings of the OpenEXR project (BSD-3-Clause), a
+core dependency; should the import fail (a broken install), an EXR file gives one line
+saying how to reinstall it.
 
 A depth EXR holds one channel (any name: ``Y``, ``Z``, ``R``, ...) or R, G and B with
 equal values (an optional ``A`` is ignored), of HALF (float16) or FLOAT (float32) pixels,
@@ -20,8 +21,8 @@ from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH, clean_depth
 
 __all__ = ["EXTRA", "read_depth_exr", "write_depth_exr"]
 
-#: The extra that installs the EXR reader.
-EXTRA = "pip install 'jpanocal[exr]'"
+#: How to install the EXR reader (a core dependency; this is for a broken install).
+EXTRA = "pip install 'OpenEXR>=3.3'"
 _FLOAT_DTYPES = (np.float16, np.float32)
 
 

@@ -11,7 +11,7 @@ replaced by ``depth`` and ``.png`` by ``.exr``, and the stereo placements replac
 ``center`` by ``up``, ``down``, ``left`` or ``right`` (``position=``). Depth is the
 Euclidean range in metres; its holes (``inf``) and every value outside
 ``[min_depth, max_depth]`` become 0 (:mod:`jpanocal.data.validity`). Reading EXR needs
-``jpanocal[exr]``.
+the ``OpenEXR`` bindings (a core dependency).
 
 The building (a Matterport3D scan id such as ``1LXtFkjw3qL``) is the ``room`` of the
 per-room splits, and the part folder is ``meta["area"]``.

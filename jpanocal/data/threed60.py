@@ -12,7 +12,7 @@ placement folder itself (``root/<source>/...``). The depth file is the colour fi
 ``color`` replaced by ``depth`` and ``.png`` by ``.exr`` (3D60's split files list them
 side by side). Depth is the Euclidean range in metres; its holes are ``inf`` and become
 0 with every value outside ``[min_depth, max_depth]`` (:mod:`jpanocal.data.validity`).
-Reading EXR needs ``jpanocal[exr]``.
+EXR is read with the ``OpenEXR`` bindings (a core dependency).
 
 Rooms: a Matterport3D sample is named ``<k>_<house>`` (``10_ed1e790a…ae881``: the k-th
 viewpoint of one house), so a name whose first part is a number groups by the rest;
