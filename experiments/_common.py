@@ -61,7 +61,7 @@ class _Parser(argparse.ArgumentParser):
 def parser(name: str, doc: str) -> argparse.ArgumentParser:
     p = _Parser(prog=f"experiments/{name}.py", description=doc)
     p.add_argument("--data", default=None, help="real dataset folder (one domain: 'data')")
-    p.add_argument("--format", default="folder", help="stanford | omniscenes | folder")
+    p.add_argument("--format", default="auto", help="layout of --data (auto: recognised)")
     p.add_argument("--checkpoint", default="synthetic-small")
     p.add_argument("--height", type=int, default=None, help="default: the checkpoint's native")
     p.add_argument("--width", type=int, default=None, help="default: 2 × height")
