@@ -241,10 +241,18 @@ def test_restricted_unpickler_never_runs_code(tmp_path):
         def __reduce__(self):
             return (print, ("pwned",))
 
+    class Unknown:  # a global of a module the loader does not know: a stand-in
+        def __reduce__(self):
+            return (ref.TorchUNet, ("pwned",))
+
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"x": Evil()}))
+    (tmp_path / "unknown.pkl").write_bytes(pickle.dumps({"x": Unknown()}))
     restricted = ti._restricted_pickle()
-    with open(tmp_path / "evil.pkl", "rb") as f:
-        obj = restricted.Unpickler(f).load()
+    # A builtin is refused outright (tests/test_safety.py runs the CLI on such files).
+    with open(tmp_path / "evil.pkl", "rb") as f, pytest.raises(pickle.UnpicklingError):
+        restricted.Unpickler(f).load()
+    with open(tmp_path / "unknown.pkl", "rb") as f:
+        obj = restricted.load(f)  # load() is restricted too (torch's legacy format uses it)
     assert isinstance(obj["x"], ti._StandIn) and obj["x"]._args == ("pwned",)
 
 

@@ -22,22 +22,32 @@ torch state-dict key                                        Flax variable
 Conv weights are ``(O, I, kh, kw)`` in torch and ``(kh, kw, I, O)`` (HWIO) in Flax;
 both are cross-correlations, so the conversion is a transpose, never a flip.
 
-Whole pickled modules (the calibration repo's ``unet_release.pth``) are read with a
-restricted unpickler that never imports the original source tree. It trusts only
-a fixed allow-list: torch's tensor/storage rebuild functions, ``torch.Size``,
-dtypes, ``torch.device``, ``collections.OrderedDict``, ``set``, ``frozenset`` and
-``torch.nn.Parameter``.
-Every other global (the checkpoint's own classes, and anything such as
-``builtins.eval`` or ``os.system``) becomes an inert stand-in that only records its
-arguments and state, so unpickling cannot run code from the file. Tensors are then
-gathered from the stand-ins' ``_parameters`` / ``_buffers`` / ``_modules`` the way
-``nn.Module.state_dict()`` names them.
+Reading a checkpoint never runs code from the file (issue 18):
+
+* plain state dicts (and dicts holding one) are read with ``torch.load(weights_only=True)``,
+  torch's own restricted unpickler;
+* whole pickled modules (the calibration repo's ``unet_release.pth``) are read with a
+  restricted unpickler that never imports the original source tree, for *every* pickle
+  in the file: torch's legacy (non-zip) format reads its magic number, protocol and
+  system-info pickles through ``pickle_module.load`` before the main one, and those go
+  through the same allow-list. It trusts only torch's tensor and parameter rebuild
+  functions, ``torch.Size``, dtypes, layouts, ``torch.device``,
+  ``collections.OrderedDict``, ``set``, ``frozenset`` and ``torch.nn.Parameter``.
+  A global from a module that no model class lives in (``builtins``, ``os``,
+  ``subprocess``, ``sys``, ``importlib``, ``pickle``, ...; :data:`_REFUSED_MODULES`) stops
+  the load with an error naming it. Every other global (the checkpoint's own classes)
+  becomes an inert stand-in that only records its arguments and state. Tensors are then
+  gathered from the stand-ins' ``_parameters`` / ``_buffers`` / ``_modules`` the way
+  ``nn.Module.state_dict()`` names them;
+* TorchScript archives are refused: ``torch.load`` would hand them to ``torch.jit.load``,
+  which runs the archive's own code (``__setstate__``) while loading.
 """
 
 from __future__ import annotations
 
 import collections
 import os
+import pickle
 import warnings
 from collections.abc import Mapping
 from typing import Any
@@ -102,15 +112,22 @@ def expected_state_dict_shapes(preset: str | UNet) -> dict[str, tuple[int, ...]]
     return shapes
 
 
+class StateDictMismatchError(ValueError):
+    """A state dict that does not fit the UNet. Its message is a report: a first line,
+    then one indented line per kind of problem listing every key concerned (the CLI
+    prints all of it)."""
+
+
 def state_dict_to_variables(
     state_dict: Mapping[str, Any], *, preset: str | UNet = "pano3d", strict: bool = True
 ) -> dict[str, Any]:
     """Map a Pano3D state dict (tensors or arrays) to Flax ``{"params", "batch_stats"}``.
 
-    Strict mode fails with one ``ValueError`` that lists every missing, unexpected
-    and mis-shaped tensor by name, and any ``down.down{f}.filter`` that is not the
-    fixed [1,2,1]² blur. With ``strict=False`` unexpected keys are ignored, but a
-    missing or mis-shaped tensor still fails (there is nothing to fill it with).
+    Strict mode fails with one :class:`StateDictMismatchError` (a ``ValueError``) that
+    lists every missing, unexpected, mis-shaped and non-finite (NaN or Inf) tensor by
+    name, and any ``down.down{f}.filter`` that is not the fixed [1,2,1]² blur. With
+    ``strict=False`` unexpected keys are ignored, but a missing, mis-shaped or
+    non-finite tensor still fails (there is nothing to fill it with).
     """
     model = _as_model(preset)
     arrays = {str(k): _to_numpy(v) for k, v in state_dict.items()}
@@ -135,7 +152,16 @@ def state_dict_to_variables(
         and tuple(arrays[k].shape) == expected[k]
         and not np.allclose(arrays[k], _BLUR[None, None], atol=1e-6)
     )
+    non_finite = sorted(
+        k
+        for k in expected
+        if k in arrays
+        and np.issubdtype(arrays[k].dtype, np.floating)
+        and not np.all(np.isfinite(arrays[k]))
+    )
     problems = []
+    if non_finite:
+        problems.append(f"non-finite (NaN or Inf) ({len(non_finite)}): " + ", ".join(non_finite))
     if missing:
         problems.append(f"missing ({len(missing)}): " + ", ".join(missing))
     if misshaped:
@@ -145,7 +171,7 @@ def state_dict_to_variables(
     if strict and bad_filter:
         problems.append("not the fixed [1,2,1]x[1,2,1]/16 blur: " + ", ".join(bad_filter))
     if problems:
-        raise ValueError(
+        raise StateDictMismatchError(
             f"state dict does not match the Pano3D UNet (features={tuple(model.features)}, "
             f"bottleneck={model.bottleneck}):\n  " + "\n  ".join(problems)
         )
@@ -240,25 +266,67 @@ def load_torch_checkpoint(
     or a pickled whole ``nn.Module`` (``unet_release.pth``), in torch's zip or legacy
     format. Plain state dicts are read with ``torch.load(weights_only=True)``; a
     whole module falls back to the restricted unpickler described in the module
-    docstring. See :func:`state_dict_to_variables` for what ``strict`` checks.
+    docstring, which never runs code from the file. A TorchScript archive is refused
+    (``ValueError``), as is a pickle that names a refused global. See
+    :func:`state_dict_to_variables` for what ``strict`` checks.
     """
     torch = _torch()
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no torch checkpoint at {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 - anything beyond plain tensors: use the stand-ins
-        try:
-            with warnings.catch_warnings():
-                # Legacy files compare module source code; stand-ins have none.
-                warnings.filterwarnings("ignore", message="Couldn't retrieve source code")
-                obj = torch.load(
-                    path, map_location="cpu", weights_only=False, pickle_module=_restricted_pickle()
-                )
-        except Exception as err:
-            raise ValueError(f"cannot read torch checkpoint {path}: {err}") from err
+    # One open file for the checks and the load: what was checked is what is read.
+    with open(path, "rb") as f:
+        if _is_torchscript(f):
+            raise ValueError(
+                f"refusing {path}: a TorchScript archive, whose own code would run while "
+                "loading; save its state_dict() with torch.save and convert that"
+            )
+        obj = _read(torch, f, path)
     return state_dict_to_variables(_extract_state_dict(obj, path), preset=preset, strict=strict)
+
+
+def _is_torchscript(f) -> bool:
+    """Whether ``f`` is a zip archive with TorchScript's ``constants.pkl`` record (torch's
+    own test, ``torch.serialization._is_torchscript_zip``, on the same records)."""
+    import zipfile
+
+    f.seek(0)
+    try:
+        if not zipfile.is_zipfile(f):
+            return False
+        f.seek(0)
+        with zipfile.ZipFile(f) as z:
+            # torch names a record by its path below the archive's top folder.
+            records = {n.split("/", 1)[-1] for n in z.namelist()}
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return False  # not a readable zip: torch.load says what is wrong with it
+    finally:
+        f.seek(0)
+    return "constants.pkl" in records or any(r.startswith("code/") for r in records)
+
+
+def _read(torch, f, path: str) -> Any:
+    with warnings.catch_warnings():
+        # torch warns about weights_only and, for legacy files, about module source code
+        # that stand-ins do not have; neither is the user's concern here.
+        warnings.simplefilter("ignore")
+        try:
+            return torch.load(f, map_location="cpu", weights_only=True)
+        except Exception:  # noqa: BLE001 - anything beyond plain tensors: the stand-ins
+            f.seek(0)
+        try:
+            return torch.load(
+                f, map_location="cpu", weights_only=False, pickle_module=_restricted_pickle()
+            )
+        except _Refused as err:
+            raise ValueError(f"refusing {path}: {err} (nothing from the file was run)") from None
+        except Exception as err:  # noqa: BLE001 - a corrupt or foreign file
+            raise ValueError(f"cannot read torch checkpoint {path}: {_one_line(err)}") from None
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
 
 
 def _extract_state_dict(obj: Any, path: str) -> dict[str, Any]:
@@ -292,6 +360,7 @@ class _StandIn:
     """Inert replacement for any class the restricted unpickler does not trust."""
 
     _qualname = "?"
+    dump_patches = False  # torch's legacy loader would otherwise write .patch files
 
     def __init__(self, *args, **kwargs):
         self._args, self._kwargs = args, kwargs
@@ -325,16 +394,31 @@ def _safe_reconstructor(cls, base, state):
         if state is not None:
             obj.__dict__["_state"] = state
         return obj
-    raise ValueError(f"refusing to reconstruct {cls!r} from a pickle")
+    raise _Refused(f"its pickle reconstructs {cls!r}, which no checkpoint needs")
 
 
 def _stand_in(module: str, name: str) -> type:
     return type(name, (_StandIn,), {"_qualname": f"{module}.{name}"})
 
 
+#: Modules that hold no model class: a global from one of them in a checkpoint can only
+#: be there to run something (``os.system``, ``builtins.exec``, ...), so the load stops
+#: with its name. (Any other unknown global becomes an inert stand-in, safe either way;
+#: ``functools``, ``_codecs`` and the like do occur in real pickled modules.)
+_REFUSED_MODULES = frozenset(
+    "builtins os posix nt subprocess sys shutil importlib runpy pty socket ctypes pickle "
+    "_pickle marshal code codeop webbrowser multiprocessing signal pydoc timeit pdb bdb "
+    "zipimport asyncio shlex glob tempfile sysconfig site io _io".split()
+)
+
+
+class _Refused(pickle.UnpicklingError):
+    """A pickle names a global that no checkpoint needs."""
+
+
 def _restricted_pickle():
-    """A ``pickle_module`` for ``torch.load`` whose ``Unpickler`` uses the allow-list."""
-    import pickle
+    """A ``pickle_module`` for ``torch.load`` whose ``Unpickler`` *and* ``load`` use the
+    allow-list (torch's legacy format reads its first pickles with ``load``)."""
     import types
 
     torch = _torch()
@@ -345,33 +429,41 @@ def _restricted_pickle():
         ("torch", "Size"): torch.Size,
         ("torch", "device"): torch.device,
         ("torch.nn.parameter", "Parameter"): torch.nn.Parameter,
+        ("torch.serialization", "_get_layout"): torch.serialization._get_layout,
+        # protocol 0/1 pickles build objects with it; ours makes stand-ins only
+        ("copyreg", "_reconstructor"): _safe_reconstructor,
     }
-    for name in dir(torch._utils):
-        if name.startswith("_rebuild_"):
+    # Only the rebuild functions of plain tensors and parameters: the others call
+    # functions named in the pickle (_rebuild_from_type_v2) or reach for devices.
+    for name in (
+        "_rebuild_tensor",
+        "_rebuild_tensor_v2",
+        "_rebuild_tensor_v3",
+        "_rebuild_parameter",
+        "_rebuild_parameter_with_state",
+    ):
+        if hasattr(torch._utils, name):
             allowed[("torch._utils", name)] = getattr(torch._utils, name)
-    dtypes = {n for n in dir(torch) if isinstance(getattr(torch, n, None), torch.dtype)}
-    storages = {n for n in dir(torch) if n.endswith("Storage")}
+    for name in dir(torch):
+        value = getattr(torch, name, None)
+        if isinstance(value, torch.dtype | torch.layout):
+            allowed[("torch", name)] = value
 
     class Unpickler(pickle.Unpickler):
         def find_class(self, module, name):
             if (module, name) in allowed:
                 return allowed[(module, name)]
-            if module == "torch" and (name in dtypes or name in storages):
-                return getattr(torch, name)
-            if module in ("torch.storage", "torch") and name in ("UntypedStorage", "TypedStorage"):
-                return getattr(torch, name)
-            if module == "torch.serialization" and name == "_get_layout":
-                return torch.serialization._get_layout
-            if module == "torch" and name in ("strided", "sparse_coo"):
-                return getattr(torch, name)
-            if (module, name) == ("copyreg", "_reconstructor"):
-                return _safe_reconstructor  # protocol 0/1 pickles build objects with it
+            if module.split(".")[0] in _REFUSED_MODULES or not name.isidentifier():
+                raise _Refused(f"its pickle calls {module}.{name}, which no checkpoint needs")
             return _stand_in(module, name)
+
+    def load(file, **kwargs):
+        return Unpickler(file, **kwargs).load()
 
     mod = types.ModuleType("jpanocal_restricted_pickle")
     mod.Unpickler = Unpickler
-    mod.load = pickle.load
-    mod.__name__ = "jpanocal_restricted_pickle"
+    mod.load = load
+    mod.UnpicklingError = pickle.UnpicklingError
     return mod
 
 
@@ -405,6 +497,7 @@ def _module_tensors(root: _StandIn) -> dict[str, Any]:
 
 __all__ = [
     "PRESETS",
+    "StateDictMismatchError",
     "expected_state_dict_shapes",
     "export_torch_state_dict",
     "load_torch_checkpoint",
