@@ -243,20 +243,53 @@ def test_collapse_warning_rule():
     assert C.collapse_warning([{"step": 0, "loss": 1.0}] * 3) is None  # no coverage metric
 
 
-def test_collapse_is_warned_once(mini, room, caplog):
-    """A learning rate far too high drives the network to 0 depth, and the run says so."""
+def test_divergence_guard_reverts_a_collapse(mini, room, caplog):
+    """A learning rate far too high drives the network to 0 depth while its loss falls
+    (issue 18, case 9; before the guard, the coverage of these four steps measured
+    1, 1, 0, 0). The guard reverts each collapsing update, and the run says so once."""
     model, variables, _, _ = mini  # the cheap network; the 32×64 room (calibrate's size rule)
     cfg = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=1.0, batch_size=2))
     with caplog.at_level("WARNING", logger="jpanocal.calibrate"):
         res = C.calibrate_online(
             model, variables, room * 2, cfg, key=jax.random.key(0), progress=False
         )
-    cov = [h["coverage"] for h in res.history]  # measured: 1, 1, 0, 0
-    assert cov[0] > 0.9 and cov[-1] < 0.5 * cov[0], cov
-    # The trap the warning is for: the loss falls while the network collapses.
-    assert res.history[-1]["loss"] < res.history[0]["loss"]
-    warned = [r for r in caplog.records if "collapsing towards zero depth" in r.getMessage()]
+    accepted = [h["accepted"] for h in res.history]
+    assert res.reverted == accepted.count(0.0) >= 1 and res.skipped == 0, accepted
+    # The reverted updates were the collapsing ones, and the network never collapsed.
+    assert all(h["coverage_after"] < 0.5 for h in res.history if not h["accepted"])
+    assert all(h["coverage"] > 0.9 for h in res.history)
+    images = jnp.asarray(np.stack([p.image for p in room]))
+    assert np.mean(np.asarray(model.apply(res.variables, images, train=False)) > 0) > 0.9
+    warned = [r for r in caplog.records if "reverted by the divergence guard" in r.getMessage()]
     assert len(warned) == 1, [r.getMessage() for r in caplog.records]
+
+
+@pytest.mark.parametrize("lr", [float("nan"), 1.0], ids=["nan", "collapse"])
+def test_divergence_guard_keeps_the_state_of_a_bad_update(mini, room, lr):
+    """lr NaN: finite gradients, NaN parameters. lr 1.0: finite parameters that stop
+    predicting depth (the online run above, step by step). A bad update is reverted (the
+    parameters and the optimiser state stay as they were) and counted; the step counter
+    still advances."""
+    model, variables, _, _ = mini
+    cfg = C.CalibConfig(method="ours-no-aug", optim=C.OptimConfig(lr=lr, batch_size=2))
+    step = C.cached_step(model, cfg)  # the online test's compiled step (same config)
+    state = C.init_state(variables, cfg)
+    stream, key, reverted = room * 2, jax.random.key(0), 0
+    for s in range(len(stream) // 2):
+        before = _flat(_copy({"params": state.params, "opt": state.opt_state}))
+        batch = C.make_batch(stream, [2 * s, 2 * s + 1], 2)
+        state, m = step(state, batch, jax.random.fold_in(key, s))
+        assert bool(m["finite"]) and int(state.skipped) == 0 and int(state.step) == s + 1
+        if bool(m["accepted"]):
+            continue
+        reverted += 1
+        assert bool(m["params_finite"]) == (lr == 1.0) and float(m["coverage_after"]) < 0.5
+        after = _flat({"params": state.params, "opt": state.opt_state})
+        for k, v in before.items():
+            np.testing.assert_array_equal(v, after[k], err_msg=k)
+    assert reverted == int(state.reverted) >= 1
+    if lr != lr:  # NaN: every update is bad
+        assert reverted == len(stream) // 2
 
 
 def test_split_rooms_per_room():
@@ -344,7 +377,8 @@ def test_offline_lowers_the_loss_and_resume_matches(net, room, tmp_path):
     part = C.calibrate_offline(model, variables, pans, CFG, stop_after=3, **kw)
     assert part.steps == 3 and (ck / "step_3").exists()
     resumed = C.calibrate_offline(model, variables, pans, CFG, resume=True, **kw)
-    assert resumed.steps == 6 and len(resumed.history) == 3
+    # The history of the 3 steps before the interruption comes back with the state.
+    assert resumed.steps == 6 and resumed.history == full.history
     for k_, v in _flat(full.variables).items():
         np.testing.assert_array_equal(v, _flat(resumed.variables)[k_])
 

@@ -257,10 +257,12 @@ RESUME_CFG = C.CalibConfig(
 
 
 def _same_run(a, b, skip: int):
-    """``b`` resumed ``a`` after ``skip`` steps: the same network and the same losses."""
+    """``b`` resumed ``a`` after ``skip`` steps: the same network and the same losses
+    (the history of the first ``skip`` steps comes back from the saved state)."""
     _assert_same(a.variables, b.variables)
-    assert b.steps == a.steps and [h["step"] for h in b.history] == list(range(skip, a.steps))
-    for ha, hb in zip(a.history[skip:], b.history, strict=True):
+    assert b.steps == a.steps and [h["step"] for h in b.history] == list(range(a.steps))
+    assert skip < a.steps
+    for ha, hb in zip(a.history, b.history, strict=True):
         assert ha == hb
 
 
@@ -303,7 +305,30 @@ def test_online_resume(net, room, tmp_path):
     resumed = C.calibrate_online(model, variables, room, RESUME_CFG, resume=True, **kw)
     _same_run(full, resumed, 1)
     assert resumed.after == full.after
-    # The second batch is scored after the resume, by the same network as uninterrupted.
-    # (The first batch was scored by the interrupted run; the resumed one does not
-    # record it again: resumed.online[:2] are empty.)
-    assert resumed.online[2:] == full.online[2:] and all("mae" in r for r in full.online)
+    # The second batch is scored after the resume, by the same network as uninterrupted;
+    # the first batch's scores (by the interrupted run) come back with the saved state.
+    assert resumed.online == full.online and all("mae" in r for r in full.online)
+
+
+def test_offline_resume_of_separate_rooms(net, tmp_path):
+    """Two rooms adapted separately, interrupted after one step of each (``stop_after``
+    counts per room) with the state saved per room, and resumed: each room ends as
+    uninterrupted, history (with its ``room``) and held-out metrics included. Each
+    room's last step is saved too, so a finished room is restored, not re-run. (The
+    UNet: a saved state records the model's config.)"""
+    model, variables = net
+    pans = synthetic.make_panoramas("large", n_rooms=2, cameras_per_room=4, h=H, w=W, seed=2)
+    kw = dict(key=jax.random.key(5), progress=False)
+    full = C.calibrate_offline(model, variables, pans, RESUME_CFG, **kw)
+    assert full.steps == 8 and len(full.room_variables) == 2  # 4 per room
+    ck = tmp_path / "ck"
+    kw.update(checkpoint_dir=ck, checkpoint_every=1, checkpoint_keep=1)
+    C.calibrate_offline(model, variables, pans, RESUME_CFG, stop_after=1, **kw)
+    rooms = sorted(p.name for p in ck.iterdir())
+    assert len(rooms) == 2 and all([s.name for s in (ck / r).iterdir()] == ["step_1"] for r in rooms)
+    resumed = C.calibrate_offline(model, variables, pans, RESUME_CFG, resume=True, **kw)
+    for room, v in full.room_variables.items():
+        _assert_same(v, resumed.room_variables[room])
+    assert resumed.history == full.history and resumed.after == full.after
+    # checkpoint_keep=1: only each room's last state is left.
+    assert all([s.name for s in (ck / r).iterdir()] == ["step_4"] for r in rooms)

@@ -9,12 +9,20 @@ One concern per module, in dependency order:
 * :mod:`~jpanocal.calibrate.step`: the state, the optimizer and the jitted step factory;
 * :mod:`~jpanocal.calibrate.evaluate`: sharded prediction, per-image metrics, summaries;
 * :mod:`~jpanocal.calibrate.checkpoints`: saving and resuming a run;
-* :mod:`~jpanocal.calibrate.loops`: batches, splits, schedules, online and offline runs.
+* :mod:`~jpanocal.calibrate.batches`: batches, splits and schedules;
+* :mod:`~jpanocal.calibrate.loops`: the online and offline runs;
+* :mod:`~jpanocal.calibrate.guard`: whether a finished run's network may be presented.
 
 Every public name is importable from ``jpanocal.calibrate`` itself.
 """
 
-from jpanocal.calibrate.checkpoints import latest_checkpoint, restore_state, save_state
+from jpanocal.calibrate.checkpoints import (
+    latest_checkpoint,
+    prune_checkpoints,
+    read_journal,
+    restore_state,
+    save_state,
+)
 from jpanocal.calibrate.config import (
     CODE_THRESHOLDS,
     LR_PRESETS,
@@ -31,6 +39,7 @@ from jpanocal.calibrate.config import (
     supplement_n_aug,
 )
 from jpanocal.calibrate.evaluate import evaluate, image_metrics, predict_sharded, summarize
+from jpanocal.calibrate.guard import coverage, failure, tree_finite
 from jpanocal.calibrate.loops import (
     CalibResult,
     calibrate_offline,
@@ -95,6 +104,8 @@ __all__ = [
     "calibrate_offline",
     "calibrate_online",
     "collapse_warning",
+    "coverage",
+    "failure",
     "evaluate",
     "filter_panoramas",
     "get_method",
@@ -108,6 +119,8 @@ __all__ = [
     "offline_schedule",
     "panorama_loss",
     "predict_sharded",
+    "prune_checkpoints",
+    "read_journal",
     "resolve_stretch_thresholds",
     "restore_state",
     "room_folder",
@@ -119,4 +132,5 @@ __all__ = [
     "supplement_n_aug",
     "term_names",
     "trainable_labels",
+    "tree_finite",
 ]

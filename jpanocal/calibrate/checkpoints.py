@@ -9,15 +9,17 @@ import jax.numpy as jnp
 
 from jpanocal.calibrate.step import CalibState
 
-__all__ = ["latest_checkpoint", "restore_state", "save_state"]
+__all__ = ["latest_checkpoint", "prune_checkpoints", "read_journal", "restore_state", "save_state"]
 
 
-def save_state(path: Path, model, state: CalibState) -> Path:
-    """Write ``state`` mid-run through ``jpanocal.models.checkpoint`` (orbax).
+def save_state(path: Path, model, state: CalibState, *, journal: dict | None = None) -> Path:
+    """Write ``state`` mid-run through ``jpanocal.models.checkpoint`` (orbax, atomic).
 
     The network goes in as params/batch_stats; the optimiser state, the frozen
-    reference network and the skipped count ride in the checkpoint's ``opt_state``
-    tree, the step counter in its ``step``.
+    reference network, the skipped and reverted counts and the guard's reference
+    coverage ride in the checkpoint's ``opt_state`` tree, the step counter in its
+    ``step``. ``journal`` (JSON: the history of the steps so far, online metrics) goes
+    in the manifest; :func:`read_journal` gives it back.
     """
     from jpanocal.models import checkpoint
 
@@ -28,7 +30,15 @@ def save_state(path: Path, model, state: CalibState) -> Path:
         batch_stats=state.batch_stats,
         opt_state=_resumable(state),
         step=int(state.step),
+        extra={"journal": journal or {}},
     )
+
+
+def read_journal(path: Path) -> dict:
+    """The ``journal`` a :func:`save_state` checkpoint was written with (``{}`` if none)."""
+    from jpanocal.models import checkpoint
+
+    return dict(checkpoint.read_manifest(Path(path)).get("extra", {}).get("journal") or {})
 
 
 def _resumable(state: CalibState) -> dict:
@@ -37,6 +47,8 @@ def _resumable(state: CalibState) -> dict:
         "ref_params": state.ref_params,
         "ref_batch_stats": state.ref_batch_stats,
         "skipped": state.skipped,
+        "reverted": state.reverted,
+        "coverage0": state.coverage0,
     }
 
 
@@ -66,17 +78,33 @@ def restore_state(path: Path, model, like: CalibState) -> CalibState:
         opt_state=to(extra["opt"], like.opt_state),
         step=jnp.asarray(ck["step"], jnp.int32),
         skipped=jnp.asarray(extra["skipped"], jnp.int32),
+        reverted=jnp.asarray(extra["reverted"], jnp.int32),
+        coverage0=jnp.asarray(extra["coverage0"], jnp.float32),
+    )
+
+
+def _steps(folder: Path) -> list[tuple[int, Path]]:
+    if not folder.exists():
+        return []
+    return sorted(
+        (int(p.name.split("_")[1]), p)
+        for p in folder.iterdir()
+        if p.is_dir() and p.name.startswith("step_") and p.name.split("_")[1].isdigit()
     )
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
     """The ``step_N`` folder with the largest N under ``folder``, or None."""
-    folder = Path(folder)
-    if not folder.exists():
-        return None
-    steps = sorted(
-        (int(p.name.split("_")[1]), p)
-        for p in folder.iterdir()
-        if p.is_dir() and p.name.startswith("step_") and p.name.split("_")[1].isdigit()
-    )
+    steps = _steps(Path(folder))
     return steps[-1][1] if steps else None
+
+
+def prune_checkpoints(folder: Path, *, keep: int) -> None:
+    """Delete all but the ``keep`` latest ``step_N`` folders under ``folder`` (only those:
+    nothing else there is touched)."""
+    import shutil
+
+    if keep < 1:
+        raise ValueError(f"expected keep >= 1, got {keep}")
+    for _, path in _steps(Path(folder))[:-keep]:
+        shutil.rmtree(path)

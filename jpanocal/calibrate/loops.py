@@ -1,4 +1,5 @@
-"""Online and offline calibration: the host-side loops, batches, splits and schedules.
+"""Online and offline calibration: the host-side loops (batches, splits and schedules are
+in ``calibrate.batches``, re-exported here).
 
 The library holds the pieces (the step factory, the schedules); these loops drive them
 (multinerf's ``train.py`` pattern, kept here because the CLI, the experiments and the
@@ -7,7 +8,9 @@ notebooks all run the same two protocols).
 Data order and keys are a pure function of ``(seed, step)``: the permutation of an
 epoch is drawn from ``fold_in(key, epoch)`` and the key of a step is
 ``fold_in(key, step)``, so a run resumed from a mid-epoch checkpoint ends with the
-same parameters as an uninterrupted one.
+same parameters as an uninterrupted one. Each saved state carries the run's history
+(and, online, the metrics recorded so far), so the resumed run also returns the same
+``history`` and ``online`` rows.
 """
 
 from __future__ import annotations
@@ -23,7 +26,20 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from jpanocal.calibrate.checkpoints import latest_checkpoint, restore_state, save_state
+from jpanocal.calibrate.batches import (
+    filter_panoramas,
+    make_batch,
+    offline_schedule,
+    room_folder,
+    split_rooms,
+)
+from jpanocal.calibrate.checkpoints import (
+    latest_checkpoint,
+    prune_checkpoints,
+    read_journal,
+    restore_state,
+    save_state,
+)
 from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.evaluate import evaluate, image_metrics
 from jpanocal.calibrate.methods import get_method
@@ -35,10 +51,11 @@ from jpanocal.calibrate.step import (
     resync_reference,
     state_variables,
 )
-from jpanocal.data.io import room_key, split_cameras
+from jpanocal.data.io import room_key
 
 log = logging.getLogger("jpanocal.calibrate")
 
+# The batch, split and schedule pieces live in calibrate.batches; re-exported here.
 __all__ = [
     "CalibResult",
     "calibrate_offline",
@@ -51,105 +68,6 @@ __all__ = [
 ]
 
 
-def _check_panorama(p, h: int | None = None, w: int | None = None) -> str | None:
-    """Why a panorama cannot be used, or None if it can."""
-    image = np.asarray(p.image)
-    if image.ndim != 3 or image.shape[-1] != 3:
-        return f"expected image of shape (h, w, 3), got {image.shape}"
-    if h is not None and image.shape[:2] != (h, w):
-        return f"expected image of shape ({h}, {w}, 3), got {image.shape}"
-    if image.shape[0] % 32 or image.shape[1] % 32:
-        return f"expected h and w divisible by 32, got {image.shape[:2]}"
-    if not np.all(np.isfinite(image)):
-        return "image holds NaN or Inf"
-    return None
-
-
-def filter_panoramas(panoramas: Sequence, *, skip_bad: bool) -> list:
-    """Drop (and log) unusable panoramas under ``skip_bad``; otherwise raise ``ValueError``."""
-    out, hw = [], None
-    for i, p in enumerate(panoramas):
-        why = _check_panorama(p, *(hw or (None, None)))
-        if why is None:
-            hw = hw or tuple(np.asarray(p.image).shape[:2])
-            out.append(p)
-        elif skip_bad:
-            log.warning("skipping panorama %d (room %s): %s", i, getattr(p, "room", "?"), why)
-        else:
-            raise ValueError(f"panorama {i}: {why} (use skip_bad to skip it)")
-    return out
-
-
-def make_batch(
-    panoramas: Sequence,
-    indices: Sequence[int],
-    batch_size: int,
-    *,
-    aug: Sequence[bool] | None = None,
-    with_depth: bool = True,
-    source: Sequence | None = None,
-    source_indices: Sequence[int] | None = None,
-) -> dict:
-    """Stack ``panoramas[indices]`` into a batch dict, padded to ``batch_size``.
-
-    Padding repeats the last panorama with ``valid=False`` so that every step has the
-    same shape (one compilation) and no padded entry can produce a NaN.
-    """
-    idx = list(indices)
-    n = len(idx)
-    if n == 0 or n > batch_size:
-        raise ValueError(f"expected 1..{batch_size} indices, got {n}")
-    pad = idx + [idx[-1]] * (batch_size - n)
-    batch = {
-        "image": np.stack([np.asarray(panoramas[i].image, np.float32) for i in pad]),
-        "valid": np.arange(batch_size) < n,
-    }
-    if with_depth:
-        batch["depth"] = np.stack([_depth_or_zeros(panoramas[i]) for i in pad])
-    # Always present (all False without augmentation): one batch structure, one compile.
-    a = list(aug) if aug is not None else [False] * n
-    batch["aug"] = np.asarray(a + [False] * (batch_size - n), bool)
-    if source is not None:
-        sidx = list(source_indices) + [source_indices[-1]] * (batch_size - n)
-        batch["src_image"] = np.stack([np.asarray(source[i].image, np.float32) for i in sidx])
-        batch["src_depth"] = np.stack([np.asarray(source[i].depth, np.float32) for i in sidx])
-    return batch
-
-
-def _depth_or_zeros(p):
-    if p.depth is None:
-        return np.zeros(np.asarray(p.image).shape[:2], np.float32)
-    return np.asarray(p.depth, np.float32)
-
-
-def split_rooms(
-    panoramas: Sequence, fraction: float, *, seed: int = 0
-) -> tuple[list[int], list[int]]:
-    """Per-room split of ``panoramas`` into (train indices, held-out indices).
-
-    The one split rule of the project, ``jpanocal.data.io.split_cameras``: rooms keyed by
-    ``(meta["area"], room)``, ``max(1, round(fraction · n))`` training cameras per room,
-    always leaving a held-out camera in a room of two or more, deterministic in ``seed``
-    and independent of the input order. A room with a single panorama trains on it.
-    """
-    if not 0 < fraction < 1:
-        raise ValueError(f"expected split fraction in (0, 1), got {fraction}")
-    items = [
-        _Item(i, getattr(p, "room", 0), getattr(p, "camera_id", str(i)), getattr(p, "meta", {}))
-        for i, p in enumerate(panoramas)
-    ]
-    train, test = split_cameras(items, fraction, seed=seed)
-    return [it.index for it in train], [it.index for it in test]
-
-
-class _Item(NamedTuple):
-    # What split_cameras reads of a panorama, plus its position in the input.
-    index: int
-    room: Any
-    camera_id: Any
-    meta: dict
-
-
 class CalibResult(NamedTuple):
     """What a run returns.
 
@@ -159,7 +77,9 @@ class CalibResult(NamedTuple):
     streaming (predict, then step), in stream order (online mode). ``after``: per-image
     metrics of the final network(s) on the evaluation images, in ``eval_indices`` order,
     and ``after_predictions`` their depth maps ``(n, h, w)``. ``history``: one dict per
-    step (offline per-room runs add the ``room``). ``eval_indices``/``train_indices``:
+    step (offline per-room runs add the ``room``), the steps before a resume included.
+    ``skipped``/``reverted``: updates not applied (non-finite loss or gradient) / undone
+    by the divergence guard (``calibrate.step``). ``eval_indices``/``train_indices``:
     which input panoramas were evaluated / trained on.
     """
 
@@ -174,6 +94,7 @@ class CalibResult(NamedTuple):
     train_indices: list[int]
     room_variables: dict = {}
     after_predictions: np.ndarray | None = None
+    reverted: int = 0
 
 
 def _check_source(method, source) -> list | None:
@@ -204,27 +125,36 @@ def _run_steps(
     desc,
     checkpoint_dir=None,
     checkpoint_every=0,
+    checkpoint_keep=None,
     resume=False,
     stop_after=None,
     before_step=None,
+    journal=None,
 ):
     """Drive ``step`` over ``schedule`` (a list of (indices, aug flags, epoch)).
 
     ``before_step(i, batch_indices, state)`` runs before each step (online metrics).
-    Resuming restores the latest checkpoint and skips the steps it already covers.
+    The state is saved every ``checkpoint_every`` steps and after the last one, keeping
+    the ``checkpoint_keep`` latest (all if None). ``journal`` (a JSON-able dict the
+    caller fills) and the history are saved with it. Resuming restores the latest
+    checkpoint, its history and journal, and skips the steps it already covers.
     """
+    journal = {} if journal is None else journal
     method = get_method(config.method)
     step_fn = cached_step(model, config)
     b = config.optim.batch_size
     src_rng_key = jax.random.fold_in(key, 2**20)
-    start = 0
+    start, history = 0, []
     if resume and checkpoint_dir is not None:
         ck = latest_checkpoint(checkpoint_dir)
         if ck is not None:
             state = restore_state(ck, model, state)
             start = int(state.step)
+            saved = read_journal(ck)
+            history = list(saved.pop("history", []))
+            journal.update(saved)
             log.info("resumed from %s at step %d", ck, start)
-    history, t_compile, t_steps, warned_collapse = [], None, [], False
+    t_compile, t_steps, warned_collapse, warned_revert = None, [], False, False
     it = range(start, len(schedule))
     if progress:
         from tqdm import tqdm
@@ -265,11 +195,18 @@ def _run_steps(
         history.append(metrics)
         if not metrics.get("finite", 1.0):
             log.warning("step %d: non-finite loss or gradient, update skipped", s)
+        elif not metrics.get("accepted", 1.0) and not warned_revert:
+            log.warning(_revert_reason(s, metrics))  # once per run; the count is in the result
+            warned_revert = True
         if not warned_collapse and (why := collapse_warning(history)):
             log.warning(why)  # once per run
             warned_collapse = True
-        if checkpoint_dir is not None and checkpoint_every and (s + 1) % checkpoint_every == 0:
-            save_state(Path(checkpoint_dir) / f"step_{s + 1}", model, state)
+        due = checkpoint_every and ((s + 1) % checkpoint_every == 0 or s + 1 == len(schedule))
+        if checkpoint_dir is not None and due:
+            path = Path(checkpoint_dir) / f"step_{s + 1}"
+            save_state(path, model, state, journal={**journal, "history": history})
+            if checkpoint_keep:
+                prune_checkpoints(checkpoint_dir, keep=checkpoint_keep)
         if stop_after is not None and s + 1 >= stop_after:
             break
     timings = {
@@ -278,6 +215,20 @@ def _run_steps(
         "steps_timed": len(t_steps),
     }
     return state, history, timings
+
+
+def _revert_reason(s: int, metrics: dict) -> str:
+    if not metrics.get("params_finite", 1.0):
+        why = "the updated parameters hold NaN or Inf"
+    else:
+        why = (
+            f"the updated network predicts valid depth on {metrics.get('coverage_after', 0):.0%} "
+            "of the pixels, below half the first step's (a collapse towards zero depth)"
+        )
+    return (
+        f"step {s}: update reverted by the divergence guard: {why}; the learning rate may "
+        "be too high (further reverts are counted, not logged)"
+    )
 
 
 def calibrate_online(
@@ -291,6 +242,7 @@ def calibrate_online(
     source: Sequence | None = None,
     checkpoint_dir: Path | None = None,
     checkpoint_every: int = 0,
+    checkpoint_keep: int | None = None,
     resume: bool = False,
     stop_after: int | None = None,
 ) -> CalibResult:
@@ -300,6 +252,11 @@ def calibrate_online(
     network, record the metrics against ground truth (when present), then take one
     step — the original's protocol. No augmentation (``n_aug`` is an offline notion).
     ``after`` re-evaluates the final network on the whole stream.
+
+    With ``checkpoint_dir``, the state is saved there every ``checkpoint_every`` steps
+    and after the last one (``step_N`` folders, the ``checkpoint_keep`` latest kept);
+    ``resume=True`` continues from the latest and returns what the uninterrupted run
+    would have (history and online rows included).
     """
     t_start = time.perf_counter()
     stream = filter_panoramas(stream, skip_bad=config.skip_bad)
@@ -314,7 +271,8 @@ def calibrate_online(
         for s in range(0, len(stream), b)
     ]
     predict = cached_predict(model)
-    online: dict[int, dict] = {}
+    # Saved with each state (JSON keys are strings), so a resumed run keeps them.
+    journal: dict[str, Any] = {"online": {}}
 
     def before_step(s, indices, state):
         if s >= len(stream) // b + (len(stream) % b > 0):
@@ -322,7 +280,8 @@ def calibrate_online(
         x = np.stack([np.asarray(stream[i].image, np.float32) for i in indices])
         pred = np.asarray(predict(state_variables(state), x))
         for i, d in zip(indices, pred, strict=True):
-            online[i] = image_metrics(d, stream[i].depth) if stream[i].depth is not None else {}
+            row = image_metrics(d, stream[i].depth) if stream[i].depth is not None else {}
+            journal["online"][str(i)] = row
 
     state = init_state(variables, config)
     state, history, timings = _run_steps(
@@ -337,44 +296,28 @@ def calibrate_online(
         desc=f"calibrate online ({config.method})",
         checkpoint_dir=checkpoint_dir,
         checkpoint_every=checkpoint_every,
+        checkpoint_keep=checkpoint_keep,
         resume=resume,
         stop_after=stop_after,
         before_step=before_step,
+        journal=journal,
     )
     final = state_variables(state)
     after, after_pred = evaluate(model, final, stream, batch_size=b, progress=progress)
     timings["total_s"] = time.perf_counter() - t_start
     return CalibResult(
         variables=final,
-        online=[online.get(i, {}) for i in range(len(stream))],
+        online=[journal["online"].get(str(i), {}) for i in range(len(stream))],
         after=after,
         history=history,
         skipped=int(state.skipped),
+        reverted=int(state.reverted),
         steps=int(state.step),
         timings=timings,
         eval_indices=list(range(len(stream))),
         train_indices=list(range(len(stream))),
         after_predictions=after_pred,
     )
-
-
-def offline_schedule(
-    train: Sequence[int], n_aug: int, batch_size: int, epochs: int, *, key: jax.Array
-) -> list[tuple[list[int], list[bool], int]]:
-    """The step list of an offline run: originals plus ``n_aug`` augmented copies of each.
-
-    Each epoch shuffles the ``len(train) · (1 + n_aug)`` entries with a permutation
-    drawn from ``fold_in(key, epoch)``: a pure function of the seed.
-    """
-    entries = [(i, a > 0) for i in train for a in range(1 + n_aug)]
-    out = []
-    for e in range(epochs):
-        perm = np.asarray(jax.random.permutation(jax.random.fold_in(key, e), len(entries)))
-        order = [entries[j] for j in perm]
-        for s in range(0, len(order), batch_size):
-            chunk = order[s : s + batch_size]
-            out.append(([i for i, _ in chunk], [a for _, a in chunk], e))
-    return out
 
 
 def calibrate_offline(
@@ -389,6 +332,7 @@ def calibrate_offline(
     split_seed: int = 0,
     checkpoint_dir: Path | None = None,
     checkpoint_every: int = 0,
+    checkpoint_keep: int | None = None,
     resume: bool = False,
     stop_after: int | None = None,
 ) -> CalibResult:
@@ -421,6 +365,7 @@ def calibrate_offline(
         source=_check_source(get_method(config.method), source),
         split_seed=split_seed,
         checkpoint_every=checkpoint_every,
+        checkpoint_keep=checkpoint_keep,
         resume=resume,
         stop_after=stop_after,
     )
@@ -440,11 +385,6 @@ def calibrate_offline(
         res = run([panoramas[i] for i in idx], key=rkey, checkpoint_dir=ck, desc=f" {room}")
         parts.append((room, idx, res))
     return _merge_rooms(parts, time.perf_counter() - t_start)
-
-
-def room_folder(room: str) -> str:
-    """A folder name for a room key (``"area_1/office_3"`` → ``"area_1_office_3"``)."""
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in room).strip("_") or "room"
 
 
 def _merge_rooms(parts, total_s: float) -> CalibResult:
@@ -467,6 +407,7 @@ def _merge_rooms(parts, total_s: float) -> CalibResult:
         after=[row for _, _, r in parts for row in r.after],
         history=history,
         skipped=sum(r.skipped for _, _, r in parts),
+        reverted=sum(r.reverted for _, _, r in parts),
         steps=sum(r.steps for _, _, r in parts),
         timings=timings,
         eval_indices=[i for _, idx, r in parts for i in glob(idx, r.eval_indices)],
@@ -488,6 +429,7 @@ def _offline_run(
     split_seed,
     checkpoint_dir,
     checkpoint_every,
+    checkpoint_keep,
     resume,
     stop_after,
     desc,
@@ -516,6 +458,7 @@ def _offline_run(
         desc=f"calibrate offline ({config.method}){desc}",
         checkpoint_dir=checkpoint_dir,
         checkpoint_every=checkpoint_every,
+        checkpoint_keep=checkpoint_keep,
         resume=resume,
         stop_after=stop_after,
     )
@@ -530,6 +473,7 @@ def _offline_run(
         after=after,
         history=history,
         skipped=int(state.skipped),
+        reverted=int(state.reverted),
         steps=int(state.step),
         timings=timings,
         eval_indices=test,

@@ -6,6 +6,14 @@ per-panorama loss under ``jax.vmap``, averages it over the valid panoramas of th
 and applies one optax update. A step whose loss or gradients are non-finite is not
 applied and is counted in ``CalibState.skipped``.
 
+**Divergence guard** (issue 18). After the update, the step checks the *updated*
+network: if a parameter is non-finite, or if it predicts valid depth on fewer than
+:data:`COLLAPSE_RATIO` × the first step's fraction of pixels (measured on the batch's
+first panorama: one extra inference pass of one image), the update is reverted (the
+parameters and the optimiser state stay as they were) and counted in
+``CalibState.reverted``. The geometric losses vanish on an empty mask, so without this
+a learning rate far too high drives the network to zero depth while its loss falls.
+
 BatchNorm stays in inference mode (running statistics frozen, scale and bias trained),
 as in the original; only the ``bn-stats`` method runs it in train mode.
 
@@ -105,7 +113,10 @@ class CalibState(NamedTuple):
 
     ``ref_params``/``ref_batch_stats`` are the frozen reference network of the stretch
     loss (re-synced per epoch). ``step`` counts steps attempted, ``skipped`` those not
-    applied because the loss or a gradient was non-finite.
+    applied because the loss or a gradient was non-finite, ``reverted`` those undone by
+    the divergence guard (non-finite parameters or a coverage collapse after the
+    update). ``coverage0`` is the first step's coverage (the guard's reference; −1
+    before the first step).
     """
 
     params: Any
@@ -115,6 +126,8 @@ class CalibState(NamedTuple):
     opt_state: Any
     step: jax.Array
     skipped: jax.Array
+    reverted: jax.Array
+    coverage0: jax.Array
 
 
 def init_state(variables: dict, config: CalibConfig) -> CalibState:
@@ -130,6 +143,8 @@ def init_state(variables: dict, config: CalibConfig) -> CalibState:
         opt_state=make_optimizer(config).init(params),
         step=jnp.zeros((), jnp.int32),
         skipped=jnp.zeros((), jnp.int32),
+        reverted=jnp.zeros((), jnp.int32),
+        coverage0=jnp.full((), -1.0, jnp.float32),
     )
 
 
@@ -217,8 +232,10 @@ def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key
     return mean(per), aux
 
 
-# A step whose coverage (batch_loss) falls below this fraction of the first step's
-# triggers the collapse warning.
+#: The divergence guard reverts an update after which the network predicts valid
+#: (> 0, finite) depth on fewer than this fraction × the first step's fraction of pixels;
+#: the same ratio triggers the collapse warning on the recorded coverage, and marks a
+#: finished run whose evaluation coverage fell below it (``calibrate.guard``).
 COLLAPSE_RATIO = 0.5
 
 
@@ -243,6 +260,11 @@ def collapse_warning(history: list[dict], *, ratio: float = COLLAPSE_RATIO) -> s
     )
 
 
+def _all_finite(tree) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def make_step(model, config: CalibConfig) -> Callable:
     """The jitted ``step(state, batch, key) -> (state, metrics)``; it donates ``state``.
 
@@ -250,9 +272,12 @@ def make_step(model, config: CalibConfig) -> Callable:
     ``valid (B,)`` bool (False for padding), optionally ``depth (B, h, w)`` ground truth
     (``gt`` method), ``aug (B,)`` bool (offline augmented views, synthesised inside the
     step with the current network) and ``src_image``/``src_depth`` (UDA baselines).
-    ``metrics`` holds ``loss``, each term, ``finite``, the running ``skipped`` count and
-    ``coverage`` (the fraction of pixels with a valid prediction, for methods that
-    predict on the batch; see :func:`collapse_warning`).
+    ``metrics`` holds ``loss``, each term, ``finite``, the running ``skipped`` and
+    ``reverted`` counts, ``accepted`` (the update was applied) and, for methods that
+    predict on the batch, ``coverage`` (the fraction of pixels with a valid prediction
+    before the update; see :func:`collapse_warning`), ``coverage_after`` (the updated
+    network's on the batch's first panorama) and ``params_finite`` (the divergence
+    guard's two tests, module docstring).
     """
     method = get_method(config.method)
     tx = make_optimizer(config)
@@ -279,7 +304,9 @@ def make_step(model, config: CalibConfig) -> Callable:
             return new, {
                 "loss": jnp.zeros((), jnp.float32),
                 "finite": finite,
+                "accepted": finite,
                 "skipped": new.skipped,
+                "reverted": new.reverted,
             }
 
         def loss_fn(params):
@@ -288,18 +315,33 @@ def make_step(model, config: CalibConfig) -> Callable:
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss) & jnp.all(
-            jnp.asarray([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
-        )
-        keep = lambda n, o: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), n, o)
+        finite = jnp.isfinite(loss) & _all_finite(grads)
+        # The divergence guard: the updated network itself, not only its loss.
+        params_finite = _all_finite(params)
+        coverage0 = jnp.where(state.coverage0 >= 0, state.coverage0, aux["coverage"])
+        probe = apply(model, params, state.batch_stats, batch["image"][:1])
+        coverage_after = jnp.mean((jnp.isfinite(probe) & (probe > 0)).astype(jnp.float32))
+        healthy = params_finite & (coverage_after >= COLLAPSE_RATIO * coverage0)
+        accepted = finite & healthy
+        keep = lambda n, o: jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), n, o)
         new = state._replace(
             params=keep(params, state.params),
             opt_state=keep(opt_state, state.opt_state),
             step=state.step + 1,
             skipped=state.skipped + (~finite).astype(jnp.int32),
+            reverted=state.reverted + (finite & ~healthy).astype(jnp.int32),
+            coverage0=coverage0,
         )
         metrics = {k: v for k, v in aux.items() if k != "per_panorama"}
-        metrics.update(loss=loss, finite=finite, skipped=new.skipped)
+        metrics.update(
+            loss=loss,
+            finite=finite,
+            params_finite=params_finite,
+            coverage_after=coverage_after,
+            accepted=accepted,
+            skipped=new.skipped,
+            reverted=new.reverted,
+        )
         return new, metrics
 
     return jax.jit(step, donate_argnums=0)
