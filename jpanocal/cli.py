@@ -10,14 +10,32 @@ Subcommands:
 * ``convert-weights IN.pth OUT/``: a torch Pano3D UNet checkpoint (state dict, dict with
   ``state_dict``, or pickled module) to an orbax checkpoint (needs ``jpanocal[torch]``).
 
-Each subcommand reports bad input as one line on stderr and exits with status 2.
+Exit status and messages (issue 18):
+
+* bad input (a flag out of range, a missing file, an output that may not be written,
+  a checkpoint that cannot be read) is one line on stderr, ``jpanocal CMD: error: …``,
+  and status 2; the arguments are checked before anything is loaded or compiled.
+  ``convert-weights`` prints its full mismatch report (every key) on the lines after;
+* ``calibrate`` whose calibrated network is not a usable result (non-finite,
+  collapsed, never updated; ``calibrate.guard``) writes its report, no checkpoint,
+  and exits with status 3;
+* Ctrl-C at any point, compilation included, prints ``jpanocal CMD: interrupted`` and
+  exits with status 130, at once, with no traceback; an interrupted ``calibrate`` can be
+  continued with ``--resume``;
+* anything unexpected is one line and status 1. ``--debug`` (or ``JPANOCAL_DEBUG=1``)
+  shows the Python traceback instead, for every case above.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 from pathlib import Path
+
+#: Exit statuses.
+EXIT_USER_ERROR, EXIT_UNEXPECTED, EXIT_FAILED_RUN, EXIT_INTERRUPTED = 2, 1, 3, 130
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -75,11 +93,32 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     if args.command == "evaluate":
         pipeline.run_evaluate(
-            args.checkpoint, data=_data_config(args), out=args.out, batch_size=args.batch_size
+            args.checkpoint,
+            data=_data_config(args),
+            out=args.out,
+            batch_size=args.batch_size,
+            overwrite=args.overwrite,
         )
         return 0
     job, calib, data = calibrate_configs(args)
-    pipeline.run_calibrate(job=job, calib=calib, data=data, out=args.out)
+    summary = pipeline.run_calibrate(
+        job=job,
+        calib=calib,
+        data=data,
+        out=args.out,
+        overwrite=args.overwrite,
+        resume=args.resume,
+        save_every=args.save_every,
+    )
+    if summary["status"] != "ok":
+        name, why = next(iter(summary["failures"].items()))
+        which = f"room {name}" if name else "the calibrated network"
+        print(
+            f"jpanocal calibrate: error: {which} is not a usable result: {why}; no checkpoint "
+            f"written for it (see {args.out}/summary.json)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED_RUN
     return 0
 
 
@@ -103,31 +142,62 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_convert_weights(args: argparse.Namespace) -> int:
+    from jpanocal import outputs
     from jpanocal.models import checkpoint, torch_import
     from jpanocal.models.unet import create_model
 
-    variables = torch_import.load_torch_checkpoint(
-        args.input, preset=args.preset, strict=not args.non_strict
-    )
+    out = Path(args.out)
     model = create_model(args.preset)
-    extra = {"converted_from": str(Path(args.input).resolve())}
-    out = checkpoint.save_checkpoint(args.out, model=model, **variables, extra=extra)
+    if not os.path.isfile(args.input):
+        raise FileNotFoundError(f"no torch checkpoint at {args.input}")
+    # The output is checked (and locked) before the input is read; written aside and
+    # moved into place only once complete.
+    with outputs.OutputFolder(out, produces=checkpoint.CHECKPOINT_FILES, flag="OUT") as folder:
+        folder.check(overwrite=args.overwrite)
+        variables = torch_import.load_torch_checkpoint(
+            args.input, preset=model, strict=not args.non_strict
+        )
+        stage = folder.staging()
+        extra = {"converted_from": str(Path(args.input).resolve())}
+        checkpoint.save_checkpoint(stage, model=model, **variables, extra=extra)
+        folder.publish(stage)
     print(f"wrote {out} (preset {args.preset})")
     return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``jpanocal calibrate: error: argument --lr: …``),
+    exit status 2, no usage block."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message}\n")
+
+
+def _safety_flags(p: argparse.ArgumentParser, *, overwrite: str | None) -> None:
+    if overwrite is not None:
+        p.add_argument("--overwrite", action="store_true", help=overwrite)
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show Python tracebacks (also JPANOCAL_DEBUG=1)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
-    parser = argparse.ArgumentParser(
-        prog="jpanocal", description="Test-time calibration of panoramic depth."
-    )
+    parser = _Parser(prog="jpanocal", description="Test-time calibration of panoramic depth.")
     parser.add_argument("--version", action="version", version=f"jpanocal {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show Python tracebacks (also JPANOCAL_DEBUG=1)"
+    )
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("demo", help="geometry demo on a built-in box room")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
+    _safety_flags(p, overwrite=None)
     p.set_defaults(func=_cmd_demo)
     from jpanocal import calibrate as C
     from jpanocal import pipeline
@@ -166,6 +236,11 @@ def build_parser() -> argparse.ArgumentParser:
             help="panoramas per step" + (" (evaluation)" if ev else ""),
         )
         p.add_argument("--skip-bad", action="store_true", help="log and skip unreadable images")
+        _safety_flags(
+            p,
+            overwrite="replace the outputs of an earlier run in --out (a folder holding "
+            "anything else is refused)" + ("" if ev else "; discards an interrupted run's state"),
+        )
         if not ev:
             p.add_argument("--method", default=calib.method, help="a name of calibrate.METHODS")
             p.add_argument("--mode", default=job.mode, help="online | offline")
@@ -212,6 +287,19 @@ def build_parser() -> argparse.ArgumentParser:
                 help="convolution implementation (None: the checkpoint's); onednn runs "
                 "them in oneDNN on CPU (pip install 'jpanocal[onednn]')",
             )
+            p.add_argument(
+                "--resume",
+                action="store_true",
+                help="continue the interrupted run on --out from its last saved state "
+                "(same flags; ends as an uninterrupted run would)",
+            )
+            p.add_argument(
+                "--save-every",
+                type=int,
+                default=pipeline.SAVE_EVERY,
+                help="save the run's state every N steps (and after each network's last) "
+                "for --resume",
+            )
         p.set_defaults(func=_cmd_calibrate)
     p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")
     p.add_argument("--domain", default="source", help="source or one of the ten target domains")
@@ -225,28 +313,136 @@ def build_parser() -> argparse.ArgumentParser:
         "--samples", type=int, default=4, choices=(1, 4), help="rays per pixel (anti-aliasing)"
     )
     p.add_argument("--out", required=True, help="output folder")
+    _safety_flags(p, overwrite=None)
     p.set_defaults(func=_cmd_synth)
     p = sub.add_parser("convert-weights", help="torch Pano3D UNet weights -> orbax checkpoint")
     p.add_argument("input", help="torch checkpoint (.pth)")
     p.add_argument("out", help="output checkpoint folder")
     p.add_argument("--preset", default="pano3d", help="pano3d, small or tiny")
     p.add_argument("--non-strict", action="store_true", help="ignore unexpected keys")
+    _safety_flags(p, overwrite="replace a checkpoint written earlier at OUT")
     p.set_defaults(func=_cmd_convert_weights)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
+    """The ``jpanocal`` command; returns the exit status (module docstring).
+
+    Called with ``argv=None`` (the console script, ``python -m jpanocal.cli``) it owns
+    the process: Ctrl-C then ends it at once, with status 130, even inside a compilation
+    (:func:`_exit_on_interrupt`). Called with a list (tests, other programs), Ctrl-C is
+    a ``KeyboardInterrupt`` caught here, and the status is returned.
+    """
+    args_list = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args_list or os.environ.get("JPANOCAL_DEBUG", "") not in ("", "0")
+    _current["command"] = next((a for a in args_list if not a.startswith("-")), None)
+    if argv is None and not debug:
+        _exit_on_interrupt()
     try:
+        return _main(args_list, debug)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        _say(f"{_prog()}: interrupted")
+        return EXIT_INTERRUPTED
+
+
+_current: dict[str, str | None] = {"command": None}
+
+
+def _prog() -> str:
+    return "jpanocal" + (f" {_current['command']}" if _current["command"] else "")
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _main(args_list: list[str], debug: bool) -> int:
+    try:
+        parser = build_parser()
+        try:
+            args = parser.parse_args(args_list)
+        except SystemExit as err:  # argparse: --help, --version, or a one-line error
+            return err.code if isinstance(err.code, int) else EXIT_USER_ERROR
+        if args.command is None:
+            parser.print_help()
+            return 0
+        _current["command"] = args.command
         return args.func(args)
-    except (ValueError, FileNotFoundError, ImportError) as err:
-        text = str(err).strip().splitlines() or [type(err).__name__]
-        print(f"jpanocal {args.command}: error: {text[0]}", file=sys.stderr)
-        return 2
+    except Exception as err:  # noqa: BLE001 - the one place where errors become messages
+        if debug:
+            raise
+        return _report(err)
+
+
+def _report(err: Exception) -> int:
+    from jpanocal.models.torch_import import StateDictMismatchError
+
+    lines = str(err).strip().splitlines() or [type(err).__name__]
+    if isinstance(err, StateDictMismatchError):  # the whole report: every key concerned
+        _say(f"{_prog()}: error: " + "\n".join(lines))
+        return EXIT_USER_ERROR
+    if isinstance(err, ValueError | OSError | ImportError):
+        _say(f"{_prog()}: error: {lines[0]}")
+        return EXIT_USER_ERROR
+    _say(
+        f"{_prog()}: error: unexpected {type(err).__name__}: {lines[0]} (pass --debug or set "
+        "JPANOCAL_DEBUG=1 for the traceback)"
+    )
+    return EXIT_UNEXPECTED
+
+
+def _exit_on_interrupt() -> None:
+    """Make Ctrl-C end the process at once with one line and status 130.
+
+    Python runs signal handlers in the main thread between bytecodes, so a Ctrl-C during
+    an XLA compilation (minutes, in C++) waits for it to finish, and the interpreter's
+    shutdown with XLA's threads still running then crashed (issue 18, case 11). Instead,
+    the C-level handler writes the signal to a pipe (``signal.set_wakeup_fd``) and a
+    watcher thread, which runs while the main thread is in C++ (jax releases the GIL
+    while compiling), prints the line and leaves with ``os._exit``: no cleanup runs, as
+    after SIGKILL, which the outputs are built to survive (``jpanocal.outputs``), and
+    ``--resume`` continues a calibration from its last saved state.
+    """
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    try:
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.signal(signal.SIGINT, lambda *_: None)  # the watcher acts, not the main thread
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    except (AttributeError, OSError, ValueError):  # no pipes or wakeup fds here
+        return
+
+    def watch():
+        while True:
+            try:
+                data = os.read(r, 64)
+            except OSError:
+                return
+            if signal.SIGINT in data:
+                _flush_then_exit(EXIT_INTERRUPTED, f"{_prog()}: interrupted")
+
+    threading.Thread(target=watch, name="jpanocal-interrupt", daemon=True).start()
+
+
+def _flush_then_exit(status: int, line: str) -> None:
+    def flush():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # noqa: BLE001, S110 - best effort before leaving
+                pass
+
+    t = threading.Thread(target=flush, daemon=True)
+    t.start()
+    t.join(timeout=1.0)  # never hang on a blocked stream
+    # A progress bar may have left the cursor mid-line: the message starts a line.
+    os.write(2, f"\n{line}\n".encode())
+    os._exit(status)
 
 
 if __name__ == "__main__":

@@ -5,15 +5,21 @@ Loading (synthetic domains, the on-disk loaders, checkpoints), writing the outpu
 printing the before → after table. Every user error is raised as ``ValueError`` or
 ``FileNotFoundError`` with one line of text; ``cli.main`` turns it into one line on
 stderr and exit status 2.
+
+Safety (issue 18): the arguments are checked before anything is loaded
+(``jpanocal.arguments``); outputs go through ``jpanocal.outputs.OutputFolder`` (refused
+over a file or someone else's folder, locked, written aside and moved into place as a
+whole); ``run_calibrate`` saves its state as it goes and ``resume=True`` continues an
+interrupted run bit for bit; a calibrated network that ended non-finite, collapsed or
+never updated (``calibrate.guard``) is not written, and the summary's ``status`` says so.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import logging
-import platform
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,12 +29,23 @@ from typing import Any
 import jax
 import numpy as np
 
+from jpanocal import arguments, outputs
 from jpanocal import calibrate as C
+from jpanocal import resume as resume_state
 from jpanocal.data import LOADERS as FORMATS
+
+# The report's writers, part of this module's namespace as before the split.
+from jpanocal.report import SHOWN, before_after_figure, table, versions, write_csv  # noqa: F401
 
 log = logging.getLogger("jpanocal.pipeline")
 
-SHOWN = ("mae", "scale_free_mae", "abs_rel", "rmse", "sq_rel", "delta1")
+#: What ``calibrate`` writes into its output folder, and what ``evaluate --out`` writes
+#: into its own (``--overwrite`` replaces a folder that holds nothing else).
+CALIBRATE_OUTPUTS = ("metrics.csv", "summary.json", "checkpoint", "checkpoints", "before_after.png")
+EVALUATE_OUTPUTS = ("evaluate.csv", "evaluate.json")
+#: ``--save-every``: the state of a ``calibrate`` run is saved every this many steps (and
+#: after each network's last step), for ``--resume``.
+SAVE_EVERY = 10
 
 
 # ----------------------------------------------------------------------------
@@ -113,11 +130,22 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
 def load_model(spec: str, *, conv: str | None = None):
     """``(model, variables, meta)`` of a bundled model name, a pretrained folder
     (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``).
+    A checkpoint with a NaN or Inf weight is refused (``ValueError``).
 
     ``conv`` (``"default"``, ``"fast"`` or ``"onednn"``, see ``UNet``) replaces the
     convolution implementation the checkpoint recorded; the weights are the same for all.
     """
     model, variables, meta = _load_model(spec)
+    if not C.tree_finite(variables):
+        bad = [
+            jax.tree_util.keystr(p)
+            for p, x in jax.tree_util.tree_flatten_with_path(variables)[0]
+            if not np.all(np.isfinite(np.asarray(x)))
+        ]
+        raise ValueError(
+            f"checkpoint {spec!r} holds non-finite weights: {len(bad)} arrays have NaN or "
+            f"Inf (first {bad[0]}); it is not a usable network"
+        )
     if conv is not None:
         from jpanocal.models.unet import CONVS
 
@@ -157,17 +185,43 @@ def model_from_config(config: dict):
     return unet.create_model(config.get("preset") or "pano3d", **kw)
 
 
-def save_calibrated(out: Path, model, res, meta: dict) -> str | dict[str, str]:
+def save_calibrated(
+    out: Path, model, res, meta: dict, *, rejected: Sequence[str] = ()
+) -> str | dict[str, str] | None:
     """Write the calibrated network: ``out/checkpoint`` when one network was calibrated;
     ``out/checkpoints/<room>`` per room when offline mode adapted rooms separately.
-    Returns the path, or ``{room: path}``."""
+    Returns the path, or ``{room: path}``. Networks named in ``rejected`` (a room key,
+    or ``""`` for the single network; see :func:`failures`) are not written."""
     if res.variables is not None:
+        if "" in rejected:
+            return None
         return str(save_model(out / "checkpoint", model, res.variables, meta))
     paths = {}
     for room, variables in res.room_variables.items():
+        if room in rejected:
+            continue
         path = out / "checkpoints" / C.room_folder(room)
         paths[room] = str(save_model(path, model, variables, meta))
     return paths
+
+
+def failures(res, eval_pans, before, after) -> dict[str, str]:
+    """``{network: reason}`` for each calibrated network that is not a usable result
+    (``calibrate.guard.failure``): ``""`` names the single network, else a room key."""
+    if res.variables is not None:
+        why = C.failure(res.variables, before, after, res.history)
+        return {} if why is None else {"": why}
+    from jpanocal.data.io import room_key
+
+    rooms = np.asarray([room_key(p) for p in eval_pans])
+    out = {}
+    for room, variables in res.room_variables.items():
+        mine = rooms == room
+        history = [h for h in res.history if h.get("room") == room]
+        why = C.failure(variables, np.asarray(before)[mine], np.asarray(after)[mine], history)
+        if why is not None:
+            out[room] = why
+    return out
 
 
 def save_model(path: Path, model, variables, meta: dict) -> Path:
@@ -202,123 +256,8 @@ def check_compatible(model, variables, h: int, w: int) -> None:
 # ----------------------------------------------------------------------------
 
 
-def versions() -> dict[str, str]:
-    import flax
-    import optax
-
-    import jpanocal
-
-    return {
-        "jpanocal": jpanocal.__version__,
-        "jax": jax.__version__,
-        "flax": flax.__version__,
-        "optax": optax.__version__,
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "backend": jax.default_backend(),
-        "devices": str(jax.devices()),
-        # Which exact kd-tree served method="kdtree"/"auto" (same neighbours up to ties).
-        "kdtree": _kdtree_version(),
-        # The oneDNN that ran conv="onednn" in this process (None if nothing used it).
-        "onednn": _onednn_version(),
-    }
-
-
-def _onednn_version() -> str | None:
-    from jpanocal.models import onednn
-
-    return onednn.version()
-
-
-def _kdtree_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    from jpanocal import neighbors
-
-    name = neighbors.kdtree_backend()
-    try:
-        return f"{name} {version(name)}"
-    except PackageNotFoundError:
-        return name
-
-
-def write_csv(path: Path, rows: Sequence[dict]) -> None:
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=keys)
-        wr.writeheader()
-        wr.writerows(rows)
-
-
-def table(rows: dict[str, dict], *, metrics: Sequence[str] = SHOWN) -> str:
-    """A Markdown table: one row per label, one column per metric."""
-    head = "| | " + " | ".join(metrics) + " |"
-    sep = "|---|" + "---|" * len(metrics)
-    body = [
-        f"| {label} | " + " | ".join(f"{m.get(k, float('nan')):.4f}" for k in metrics) + " |"
-        for label, m in rows.items()
-    ]
-    return "\n".join([head, sep, *body])
-
-
-def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> Path:
-    """RGB, depth before, depth after and ground truth for the first ``n`` panoramas.
-
-    The three depth panels of a row share one colour scale (0 to the largest 99th
-    percentile of the ground truth and the two predictions) and one colour bar, so that before and after compare by eye; their
-    titles carry the image's MAE.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = min(n, len(panoramas))
-    fig, axes = plt.subplots(
-        n,
-        5,
-        figsize=(13.6, 1.9 * n + 0.6),
-        squeeze=False,
-        gridspec_kw={"width_ratios": [1, 1, 1, 1, 0.05]},
-    )
-    for i in range(n):
-        p = panoramas[i]
-        has_gt = p.depth is not None and np.any(np.asarray(p.depth) > 0)
-        gt = np.asarray(p.depth) if p.depth is not None else np.zeros_like(before[i])
-        # One scale for the row, wide enough for over-estimates to show rather than clip.
-        depths = [np.asarray(d) for d in (gt, before[i], after[i])]
-        p99 = [
-            float(np.percentile(d[np.isfinite(d) & (d > 0)], 99)) for d in depths if np.any(d > 0)
-        ]
-        vmax = max(p99) if p99 else 1.0
-
-        def title(name, d, gt=gt, has_gt=has_gt):
-            if not has_gt:
-                return name
-            ok = gt > 0
-            return f"{name}, MAE {np.mean(np.abs(d[ok] - gt[ok])):.3f} m"
-
-        panels = [
-            ("RGB", np.asarray(p.image)),
-            (title("before", before[i]), before[i]),
-            (title("after", after[i]), after[i]),
-            ("ground truth", gt),
-        ]
-        im = None
-        for ax, (name, img) in zip(axes[i, :4], panels, strict=True):
-            if img.ndim == 3:
-                ax.imshow(np.clip(img, 0, 1))
-            else:
-                im = ax.imshow(img, cmap="turbo", vmin=0.0, vmax=vmax)
-            ax.set_title(name, fontsize=8)
-            ax.axis("off")
-        fig.colorbar(im, cax=axes[i, 4], label="depth [m]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+# versions, write_csv, table and before_after_figure live in jpanocal.report (imported
+# above, part of this module's namespace as before).
 
 
 def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
@@ -391,19 +330,45 @@ def run_calibrate(
     out: Path,
     progress: bool = True,
     printer=print,
+    overwrite: bool = False,
+    resume: bool = False,
+    save_every: int = SAVE_EVERY,
 ) -> dict:
     """Calibrate, evaluate before and after, write every output; returns the summary dict.
 
     ``job.conv`` overrides the checkpoint's convolution implementation (:func:`load_model`);
-    ``calib.skip_bad`` and ``data.skip_bad`` are one switch (``data``'s wins)."""
+    ``calib.skip_bad`` and ``data.skip_bad`` are one switch (``data``'s wins).
+
+    ``out`` must be new or empty, or hold only a previous run's outputs and
+    ``overwrite=True`` (``outputs.OutputFolder``). The state is saved every
+    ``save_every`` steps beside ``out``; after an interruption, ``resume=True`` (with the
+    same configs) continues from the last save and ends with the same outputs as an
+    uninterrupted run. The summary's ``status`` is ``"failed"`` (and ``failures`` says
+    why, per network) when a calibrated network is not a usable result; it is then not
+    written."""
     t0 = time.perf_counter()
-    method = calib.method
-    C.get_method(method)
-    if job.mode not in ("online", "offline"):
-        raise ValueError(f"expected --mode online or offline, got {job.mode!r}")
-    h, w = data.h, data.w
-    check_resolution(h, w)
+    C.get_method(calib.method)
+    arguments.check_calibrate(job, calib, data, save_every=save_every)
     out = Path(out)
+    with outputs.OutputFolder(out, produces=CALIBRATE_OUTPUTS) as folder:
+        record = resume_state.run_record(job=job, calib=calib, data=data)
+        resuming, overwrite = resume_state.prepare(
+            folder, record, resume=resume, overwrite=overwrite
+        )
+        folder.check(overwrite=overwrite)
+        resume_state.write_record(folder, record, overwrite=overwrite)
+        try:
+            return _calibrate_in(
+                folder, job, calib, data, out, progress, printer, resuming, save_every, t0
+            )
+        finally:  # a run stopped before its first save leaves nothing to resume
+            if not resume_state.saved_steps(folder.resume_dir):
+                shutil.rmtree(folder.resume_dir, ignore_errors=True)
+
+
+def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, save_every, t0):
+    """The body of :func:`run_calibrate`, inside its locked output folder."""
+    method, (h, w) = calib.method, (data.h, data.w)
     model, variables, meta = load_model(job.checkpoint, conv=job.conv)
     check_compatible(model, variables, h, w)
     config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
@@ -417,7 +382,18 @@ def run_calibrate(
     if C.get_method(method).source:
         kwargs["source"] = source_panoramas(config.source_domain, h, w, seed=job.seed)
     res = run(
-        model, variables, pans, config, key=key, progress=progress, stop_after=job.steps, **kwargs
+        model,
+        variables,
+        pans,
+        config,
+        key=key,
+        progress=progress,
+        stop_after=job.steps,
+        checkpoint_dir=folder.resume_dir / "states",
+        checkpoint_every=save_every,
+        checkpoint_keep=1,
+        resume=resuming,
+        **kwargs,
     )
     eval_pans = [pans[i] for i in res.eval_indices]
     batch_size = config.optim.batch_size
@@ -426,8 +402,10 @@ def run_calibrate(
     before_rows = with_scale_free_mae(before_rows, before_pred, eval_pans)
     after_rows = with_scale_free_mae(res.after, after_pred, eval_pans)
     drift = scale_drift(before_pred, after_pred, eval_pans)
+    failed = failures(res, eval_pans, before_pred, after_pred)
 
-    out.mkdir(parents=True, exist_ok=True)
+    stage = folder.staging()
+    stage.mkdir()
     rows = []
     for j, i in enumerate(res.eval_indices):
         p = pans[i]
@@ -437,13 +415,19 @@ def run_calibrate(
             row.update({f"online_{k}": v for k, v in res.online[i].items()})
         row.update({f"after_{k}": v for k, v in after_rows[j].items()})
         rows.append(row)
-    write_csv(out / "metrics.csv", rows)
+    write_csv(stage / "metrics.csv", rows)
     means = {"before": summarize(before_rows), "after": summarize(after_rows)}
     if res.online:
         means["online"] = C.summarize(res.online)
-    ck = save_calibrated(out, model, res, {**dict(meta or {}), "calibrated": method})
-    before_after_figure(out / "before_after.png", eval_pans, before_pred, after_pred)
+    meta_out = {**dict(meta or {}), "calibrated": method}
+    ck = save_calibrated(stage, model, res, meta_out, rejected=tuple(failed))
+    before_after_figure(stage / "before_after.png", eval_pans, before_pred, after_pred)
+    # Paths as they will be once the folder is in place.
+    final = lambda p: str(out.absolute() / Path(p).relative_to(stage.absolute()))
+    ck = final(ck) if isinstance(ck, str) else ck and {r: final(p) for r, p in ck.items()}
     summary = {
+        "status": "failed" if failed else "ok",
+        "failures": failed,
         "config": dataclasses.asdict(config),
         "job": dataclasses.asdict(job),
         "data_config": dataclasses.asdict(data),
@@ -458,6 +442,7 @@ def run_calibrate(
         "eval_indices": res.eval_indices,
         "steps": res.steps,
         "skipped_steps": res.skipped,
+        "reverted_steps": res.reverted,
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,
@@ -465,18 +450,28 @@ def run_calibrate(
         "versions": versions(),
         "history": res.history,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    (stage / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    folder.publish(stage)
+    shutil.rmtree(folder.resume_dir, ignore_errors=True)  # done: nothing to resume
     printer(
         f"{method} ({job.mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas, "
-        f"{res.steps} steps ({res.skipped} skipped)"
+        f"{res.steps} steps ({res.skipped} skipped, {res.reverted} reverted by the "
+        "divergence guard)"
     )
     printer(table({"before": means["before"], "after": means["after"]}))
     printer(
         f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}"
         + ("" if means["after"] else "; no ground truth, so no metrics")
     )
-    ckpts = "checkpoint/" if isinstance(ck, str) else f"checkpoints/ ({len(ck)} rooms)"
+    if isinstance(ck, str):
+        ckpts = "checkpoint/"
+    elif ck:
+        ckpts = f"checkpoints/ ({len(ck)} rooms)"
+    else:
+        ckpts = "no checkpoint"
     printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png")
+    for name, why in failed.items():
+        printer(f"not written: the calibrated network{f' of room {name}' if name else ''}: {why}")
     return summary
 
 
@@ -488,9 +483,30 @@ def run_evaluate(
     batch_size: int = 8,
     progress: bool = True,
     printer=print,
+    overwrite: bool = False,
 ) -> dict:
-    """Evaluate each checkpoint over one dataset, data-parallel over ``jax.devices()``."""
-    check_resolution(data.h, data.w)
+    """Evaluate each checkpoint over one dataset, data-parallel over ``jax.devices()``.
+
+    With ``out``, the outputs are written as :func:`run_calibrate` writes its own:
+    ``out`` new or empty, or holding only ``evaluate``'s outputs and ``overwrite=True``.
+    A checkpoint with non-finite weights is refused (``ValueError``)."""
+    arguments.check_data(data)
+    arguments.check_count("--batch-size", batch_size)
+    if out is not None:
+        with outputs.OutputFolder(Path(out), produces=EVALUATE_OUTPUTS) as folder:
+            folder.check(overwrite=overwrite)
+            summary, rows = _evaluate(checkpoints, data, batch_size, progress, printer)
+            stage = folder.staging()
+            stage.mkdir()
+            write_csv(stage / "evaluate.csv", rows)
+            (stage / "evaluate.json").write_text(json.dumps(summary, indent=2))
+            folder.publish(stage)
+        printer(f"wrote {out}/evaluate.csv, evaluate.json")
+        return summary
+    return _evaluate(checkpoints, data, batch_size, progress, printer)[0]
+
+
+def _evaluate(checkpoints, data, batch_size, progress, printer):
     loaded = []
     for spec in checkpoints:
         model, variables, _ = load_model(spec)
@@ -513,10 +529,4 @@ def run_evaluate(
     printer(f"{len(pans)} panoramas, {len(jax.devices())} device(s) ({jax.default_backend()})")
     printer(table(results))
     summary: dict[str, Any] = {"results": results, "n_panoramas": len(pans), "versions": versions()}
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_csv(out / "evaluate.csv", rows)
-        (out / "evaluate.json").write_text(json.dumps(summary, indent=2))
-        printer(f"wrote {out}/evaluate.csv, evaluate.json")
-    return summary
+    return summary, rows

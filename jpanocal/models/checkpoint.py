@@ -9,7 +9,9 @@ Layout of a checkpoint directory ``path/``::
 Guarantees:
 
 * **Atomic save.** Everything is written into a sibling temporary directory, the
-  manifest last; only then is the directory renamed into place. An existing
+  manifest last; only then is the directory renamed into place. A save replaces only
+  an earlier checkpoint or an empty folder: a file, or a folder holding anything but a
+  checkpoint, is refused (``ValueError``) and left as it is. An existing
   checkpoint is first renamed to ``.{name}.old`` and deleted after the swap, so a
   crash at any point leaves either the old or the new checkpoint complete (if it
   dies between the two renames, :func:`restore_checkpoint` falls back to
@@ -41,6 +43,8 @@ import numpy as np
 from jpanocal.models.unet import UNet, model_config
 
 _FORMAT = "jpanocal-checkpoint-1"
+#: The top-level names of a checkpoint folder.
+CHECKPOINT_FILES = ("state", "manifest.json")
 
 
 def _ocp():
@@ -86,6 +90,7 @@ def save_checkpoint(
     training command). Returns the checkpoint directory.
     """
     path = Path(path)
+    _check_replaceable(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     opt_paths, opt_leaves, _ = _leaf_paths(opt_state) if opt_state is not None else ([], [], None)
     tree = {
@@ -121,6 +126,28 @@ def save_checkpoint(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def _check_replaceable(path: Path) -> None:
+    """A save replaces only a checkpoint (a folder with a jpanocal manifest) or an empty
+    folder: never a file or a folder of someone else's files (issue 18)."""
+    if not (path.exists() or path.is_symlink()):
+        return
+    if not path.is_dir():
+        raise ValueError(f"refusing to write a checkpoint over the file {path}")
+    entries = sorted(p.name for p in path.iterdir())
+    if entries and not _is_checkpoint(path):
+        raise ValueError(
+            f"refusing to replace {path}: it holds {', '.join(entries[:5])}"
+            f"{' ...' if len(entries) > 5 else ''}, not a jpanocal checkpoint"
+        )
+
+
+def _is_checkpoint(path: Path) -> bool:
+    try:
+        return read_manifest(path).get("format") == _FORMAT
+    except (ValueError, OSError):
+        return False
 
 
 def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
@@ -238,4 +265,4 @@ def _check_shapes(path, model, params, batch_stats) -> None:
         raise ValueError(f"checkpoint {path}: mis-shaped variables: " + "; ".join(bad[:10]))
 
 
-__all__ = ["read_manifest", "restore_checkpoint", "save_checkpoint"]
+__all__ = ["CHECKPOINT_FILES", "read_manifest", "restore_checkpoint", "save_checkpoint"]

@@ -1,0 +1,106 @@
+"""Checks of a job's arguments, run before any data is loaded or anything is compiled.
+
+Each check raises ``ValueError`` with one line that names the ``jpanocal`` flag, the
+expected range and the value received (``expected --lr finite and > 0, got nan``); the
+CLI prints it and exits with status 2. The pipeline calls these first, so library
+callers get the same checks.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "check_calibrate",
+    "check_count",
+    "check_data",
+    "check_fraction",
+    "check_positive",
+    "check_seed",
+]
+
+#: Seeds go to ``jax.random.key`` and NumPy's generators, which take 0 ≤ seed < 2³².
+SEED_RANGE = (0, 2**32)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def check_count(flag: str, value: Any, *, minimum: int = 1) -> None:
+    """An integer ≥ ``minimum``."""
+    if not (_is_int(value) and value >= minimum):
+        raise ValueError(f"expected {flag} an integer >= {minimum}, got {value!r}")
+
+
+def check_positive(flag: str, value: Any) -> None:
+    """A finite number > 0."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and value > 0):
+        raise ValueError(f"expected {flag} finite and > 0, got {value!r}")
+
+
+def check_fraction(flag: str, value: Any) -> None:
+    """A number in the open interval (0, 1)."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not (ok and 0 < value < 1):
+        raise ValueError(f"expected {flag} in (0, 1), got {value!r}")
+
+
+def check_seed(flag: str, value: Any) -> None:
+    lo, hi = SEED_RANGE
+    if not (_is_int(value) and lo <= value < hi):
+        raise ValueError(f"expected {flag} an integer in [0, 2**32), got {value!r}")
+
+
+def check_data(data: Any) -> None:
+    """A ``pipeline.DataConfig``: resolution, where the panoramas come from (the domain,
+    or the folder and its ``--format``), synthetic counts and seed."""
+    h, w = data.h, data.w
+    if not (_is_int(h) and _is_int(w)) or h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
+    if data.data is None:
+        from jpanocal.data import synthetic as syn
+
+        if data.synthetic not in syn.DOMAINS:
+            raise ValueError(
+                f"unknown domain {data.synthetic!r}; expected one of {', '.join(syn.DOMAINS)}"
+            )
+    else:
+        from jpanocal.data import LOADERS
+
+        if not Path(data.data).exists():
+            raise FileNotFoundError(f"no such dataset folder: {data.data}")
+        if data.fmt not in LOADERS:
+            raise ValueError(f"expected --format in {LOADERS}, got {data.fmt!r}")
+    check_count("--rooms", data.rooms)
+    check_count("--cameras", data.cameras)
+    check_seed("--seed", data.seed)
+
+
+def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> None:
+    """``pipeline.JobConfig``, ``calibrate.CalibConfig`` and ``pipeline.DataConfig`` of
+    ``jpanocal calibrate``; ``save_every`` is ``--save-every``."""
+    check_data(data)
+    if job.mode not in ("online", "offline"):
+        raise ValueError(f"expected --mode online or offline, got {job.mode!r}")
+    if job.steps is not None:
+        check_count("--steps", job.steps)
+    check_seed("--seed", job.seed)
+    if job.stretch_thresholds != "source":  # "source" needs the checkpoint: checked later
+        from jpanocal.calibrate import resolve_stretch_thresholds
+
+        resolve_stretch_thresholds(job.stretch_thresholds)
+    o = calib.optim
+    check_positive("--lr", o.learning_rate)
+    wd = o.weight_decay
+    if not (isinstance(wd, numbers.Real) and math.isfinite(wd) and wd >= 0):
+        raise ValueError(f"expected weight decay finite and >= 0, got {wd!r}")
+    check_count("--batch-size", o.batch_size)
+    check_count("--epochs", o.epochs)
+    check_count("--n-aug", calib.aug.n_aug, minimum=0)
+    check_fraction("--split", calib.split)
+    check_count("--save-every", save_every)
