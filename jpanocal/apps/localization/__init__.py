@@ -1,0 +1,45 @@
+"""Map-free visual localization from one reference panorama (paper Sec. 4.2, 5.3).
+
+A reference panorama and its depth (ground truth or predicted, calibrated or not) make
+a map, the point cloud ``B(D̂_ref)``. Synthetic views of the map at ``N_t × N_r`` poses
+form a database; a query panorama is localized by global retrieval, local matching and
+RANSAC on bearing–point pairs, all without Structure-from-Motion.
+
+One concern per module, in dependency order; every public name is importable from
+``jpanocal.apps.localization`` itself:
+
+* :mod:`~jpanocal.apps.localization.solver`: absolute pose from bearings (JAX): the
+  linear and the upright solvers, LM refinement on SE(3), RANSAC vmapped over hypotheses;
+* :mod:`~jpanocal.apps.localization.features`: the training-free global descriptor (JAX)
+  and scikit-image SIFT/ORB keypoints with mutual-nearest, ratio-tested matching;
+* :mod:`~jpanocal.apps.localization.database`: the map, the view poses, the rendered
+  database (``jpanocal.warp``);
+* :mod:`~jpanocal.apps.localization.pipeline`: :func:`localize`, its config and result;
+* :mod:`~jpanocal.apps.localization.evaluate`: pose errors, medians and accuracies;
+* :mod:`~jpanocal.apps.localization.queries`: posed queries in the synthetic world.
+
+Pose convention (``jpanocal.poses.transform``): a point ``p`` in the reference camera's
+frame lands at ``p @ R.T + t`` in the query camera's frame.
+"""
+
+from jpanocal.apps.localization.solver import (
+    SAMPLE_SIZE,
+    PoseEstimate,
+    angular_errors,
+    dlt_pose,
+    ransac_pose,
+    refine_pose,
+    translation_given_rotation,
+    upright_pose,
+)
+
+__all__ = [
+    "SAMPLE_SIZE",
+    "PoseEstimate",
+    "angular_errors",
+    "dlt_pose",
+    "ransac_pose",
+    "refine_pose",
+    "translation_given_rotation",
+    "upright_pose",
+]
