@@ -22,6 +22,23 @@ Pose convention (``jpanocal.poses.transform``): a point ``p`` in the reference c
 frame lands at ``p @ R.T + t`` in the query camera's frame.
 """
 
+from jpanocal.apps.localization.database import (
+    DatabaseConfig,
+    MapCloud,
+    ViewDatabase,
+    build_database,
+    build_map,
+    sample_view_poses,
+    view_points,
+)
+from jpanocal.apps.localization.features import (
+    FEATURES,
+    Features,
+    empty_features,
+    global_descriptor,
+    local_features,
+    match_features,
+)
 from jpanocal.apps.localization.solver import (
     SAMPLE_SIZE,
     PoseEstimate,
@@ -34,12 +51,25 @@ from jpanocal.apps.localization.solver import (
 )
 
 __all__ = [
+    "FEATURES",
     "SAMPLE_SIZE",
+    "DatabaseConfig",
+    "Features",
+    "MapCloud",
     "PoseEstimate",
+    "ViewDatabase",
     "angular_errors",
+    "build_database",
+    "build_map",
     "dlt_pose",
+    "empty_features",
+    "global_descriptor",
+    "local_features",
+    "match_features",
     "ransac_pose",
     "refine_pose",
+    "sample_view_poses",
     "translation_given_rotation",
     "upright_pose",
+    "view_points",
 ]
