@@ -27,6 +27,7 @@ MODULES = [
     "jpanocal.data.synthetic",
     "jpanocal.models.unet",
     "jpanocal.models.fastconv",
+    "jpanocal.apps.localization",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -191,6 +192,43 @@ def smoke_fastconv():
     jax.grad(lambda k_: fastconv.conv2d(x, k_).sum())(k)
     m = fastconv.FastConv(4)
     m.apply(m.init(jax.random.key(0), x), x)
+
+
+def smoke_localization():
+    from jpanocal.apps import localization as L
+
+    rng = np.random.default_rng(3)
+    b = rng.normal(size=(16, 3)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    p = 2 * b
+    eye, zero = np.eye(3, dtype=np.float32), np.zeros(3, np.float32)
+
+    def solvers(b, p):
+        # Under one jit (the checks run at trace time): eagerly the SVDs and the LM loop
+        # are dispatched op by op (~15 s); RANSAC kept tiny to compile fast.
+        L.angular_errors(b, p, eye, zero)
+        L.dlt_pose(b, p, weights=jnp.ones(16, bool))
+        L.upright_pose(b[:3], p[:3])
+        L.translation_given_rotation(b, p, eye)
+        L.refine_pose(b, p, eye, zero, iterations=1)
+        L.global_descriptor(IMAGE)
+        L.global_descriptor(IMAGE, mask=jnp.ones((H, W), bool), scales=1)
+        return L.ransac_pose(jax.random.key(0), b, p, hypotheses=4, iterations=1)
+
+    jax.jit(solvers)(b, p)
+    f = L.local_features(np.asarray(IMAGE))
+    L.match_features(f, L.empty_features())
+    L.build_map(IMAGE, DEPTH)
+    config = L.DatabaseConfig(n_translations=2, n_rotations=1, margin=0.0, clearance=0.1)
+    L.sample_view_poses(np.asarray(DEPTH), config=config)
+    L.view_points(np.zeros((2, 2), np.float32), DEPTH, eye, zero)
+    db = L.build_database(IMAGE, DEPTH, config=config)
+    L.retrieve(db, np.zeros(db.descriptors.shape[1], np.float32), top_k=1)
+    L.bearings(np.zeros((2, 2), np.float32), H, W)
+    L.localize(np.asarray(IMAGE), np.asarray(IMAGE), np.asarray(DEPTH), database=db)
+    L.pose_errors(eye, zero, eye, zero)
+    L.summarize_localization([0.1], [1.0], [True])
+    L.relative_pose(zero, eye, zero + 1, eye)
 
 
 def main() -> int:

@@ -31,6 +31,12 @@ from jpanocal.apps.localization.database import (
     sample_view_poses,
     view_points,
 )
+from jpanocal.apps.localization.evaluate import (
+    THRESHOLDS,
+    accuracy_key,
+    pose_errors,
+    summarize_localization,
+)
 from jpanocal.apps.localization.features import (
     FEATURES,
     Features,
@@ -38,6 +44,21 @@ from jpanocal.apps.localization.features import (
     global_descriptor,
     local_features,
     match_features,
+)
+from jpanocal.apps.localization.pipeline import (
+    LocalizeConfig,
+    LocalizeResult,
+    bearings,
+    localize,
+    localize_query,
+    retrieve,
+)
+from jpanocal.apps.localization.queries import (
+    Queries,
+    free_in_room,
+    relative_pose,
+    render_at,
+    sample_queries,
 )
 from jpanocal.apps.localization.solver import (
     SAMPLE_SIZE,
@@ -53,22 +74,37 @@ from jpanocal.apps.localization.solver import (
 __all__ = [
     "FEATURES",
     "SAMPLE_SIZE",
+    "THRESHOLDS",
     "DatabaseConfig",
     "Features",
+    "LocalizeConfig",
+    "LocalizeResult",
     "MapCloud",
     "PoseEstimate",
+    "Queries",
     "ViewDatabase",
+    "accuracy_key",
     "angular_errors",
+    "bearings",
     "build_database",
     "build_map",
     "dlt_pose",
     "empty_features",
+    "free_in_room",
     "global_descriptor",
     "local_features",
+    "localize",
+    "localize_query",
     "match_features",
+    "pose_errors",
     "ransac_pose",
     "refine_pose",
+    "relative_pose",
+    "render_at",
+    "retrieve",
+    "sample_queries",
     "sample_view_poses",
+    "summarize_localization",
     "translation_given_rotation",
     "upright_pose",
     "view_points",

@@ -299,7 +299,7 @@ def ransac_pose(
     mask: Bool[ArrayLike, " n"] | None = None,
     solver: str = "dlt",
     hypotheses: int = 512,
-    threshold: float = 0.035,
+    threshold: float | Float[ArrayLike, ""] = 0.035,
     min_inliers: int = 12,
     refine_rounds: int = 2,
     iterations: int = 10,
@@ -337,7 +337,7 @@ def ransac_pose(
     idx = jax.vmap(lambda k: jax.random.choice(k, n, (s,), replace=False, p=prob))(keys)
     Rs, ts = jax.vmap(minimal)(b[idx], p[idx])
     errs = jax.vmap(angular_errors, in_axes=(None, None, 0, 0))(b, p, Rs, ts)
-    tau2 = jnp.float32(threshold) ** 2
+    tau2 = jnp.asarray(threshold, jnp.float32) ** 2
     score = jnp.sum(jnp.where(valid[None], jnp.minimum(errs**2, tau2), 0.0), axis=-1)
     finite = jnp.all(jnp.isfinite(Rs), (1, 2)) & jnp.all(jnp.isfinite(ts), 1)
     score = jnp.where(finite & jnp.isfinite(score), score, jnp.inf)
