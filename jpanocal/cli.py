@@ -232,7 +232,97 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="pano3d", help="pano3d, small or tiny")
     p.add_argument("--non-strict", action="store_true", help="ignore unexpected keys")
     p.set_defaults(func=_cmd_convert_weights)
+    # --- localize (issue 16): this parser, and _cmd_localize below `return parser`. ---
+    from jpanocal.apps.localization import DatabaseConfig, LocalizeConfig
+
+    loc, dbc = LocalizeConfig(), DatabaseConfig()
+    p = sub.add_parser(
+        "localize",
+        help="map-free localization of a query panorama against one reference and its depth",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("query", help="query panorama (PNG or JPEG)")
+    p.add_argument("ref", help="reference panorama (PNG or JPEG)")
+    p.add_argument(
+        "ref_depth", help="reference depth: .npy in metres, or a 16-bit PNG (see --depth-scale)"
+    )
+    p.add_argument(
+        "--depth-scale",
+        type=float,
+        default=None,
+        help="depth units per metre (None: 512 for a PNG, as Stanford2D3D; 1 for .npy)",
+    )
+    p.add_argument("--height", type=int, default=None, help="working height (None: the ref's)")
+    p.add_argument("--width", type=int, default=None, help="working width (None: 2 × height)")
+    p.add_argument("--n-translations", type=int, default=dbc.n_translations, help="N_t")
+    p.add_argument("--n-rotations", type=int, default=dbc.n_rotations, help="N_r")
+    p.add_argument("--features", default=dbc.features, choices=("sift", "orb"))
+    p.add_argument("--top-k", type=int, default=loc.top_k, help="views retrieved")
+    p.add_argument("--solver", default=loc.solver, choices=("dlt", "upright"))
+    p.add_argument("--seed", type=int, default=loc.seed, help="database and RANSAC seed")
+    p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+    p.set_defaults(func=_cmd_localize)
     return parser
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    """Print the query's pose in the reference frame; exit 1 when it is not localized."""
+    import dataclasses
+    import json
+
+    import numpy as np
+
+    from jpanocal.apps import localization as L
+    from jpanocal.data import io
+
+    query, ref = io.read_rgb(args.query), io.read_rgb(args.ref)
+    if str(args.ref_depth).lower().endswith(".npy"):
+        depth = io.read_depth_npy(args.ref_depth, scale=args.depth_scale or 1.0)
+    else:
+        scale = args.depth_scale or io.DEPTH_UNITS_PER_METRE
+        depth = io.read_depth_png(args.ref_depth, scale=scale)
+    h = args.height or ref.shape[0]
+    w = args.width or (2 * args.height if args.height else ref.shape[1])
+    if h < 16 or w < 32:
+        raise ValueError(f"expected a working size of at least 16×32, got {h}×{w}")
+    query, ref = io.resize_rgb(query, h, w), io.resize_rgb(ref, h, w)
+    depth = io.resize_depth(depth, h, w)
+    if not np.any(depth > 0):
+        raise ValueError(f"{args.ref_depth}: no valid depth (every pixel is 0 or missing)")
+    db_cfg = dataclasses.replace(
+        L.DatabaseConfig(),
+        n_translations=args.n_translations,
+        n_rotations=args.n_rotations,
+        features=args.features,
+        seed=args.seed,
+    )
+    cfg = L.LocalizeConfig(database=db_cfg, top_k=args.top_k, solver=args.solver, seed=args.seed)
+    r = L.localize(query, ref, depth, config=cfg)
+    centre = -r.R.T @ r.t
+    print(f"localized: {'yes' if r.success else 'no (' + r.reason + ')'}")
+    print(f"inliers: {r.inliers} of {len(r.matches)} matches (view {r.view})")
+    print("R (reference -> query):")
+    for row in r.R:
+        print("  " + " ".join(f"{x: .6f}" for x in row))
+    print("t (m): " + " ".join(f"{x: .6f}" for x in r.t))
+    print("query centre in the reference frame (m): " + " ".join(f"{x: .4f}" for x in centre))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "success": r.success,
+            "reason": r.reason,
+            "R": r.R.tolist(),
+            "t": r.t.tolist(),
+            "centre": centre.tolist(),
+            "inliers": r.inliers,
+            "matches": len(r.matches),
+            "view": r.view,
+            "size": [h, w],
+            "timings": r.timings,
+        }
+        args.out.write_text(json.dumps(payload, indent=2))
+        print(f"wrote {args.out}")
+    return 0 if r.success else 1
 
 
 def main(argv: list[str] | None = None) -> int:

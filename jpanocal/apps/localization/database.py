@@ -27,7 +27,12 @@ import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
 from jpanocal import equirect
-from jpanocal.apps.localization.features import Features, global_descriptor, local_features
+from jpanocal.apps.localization.features import (
+    FEATURES,
+    Features,
+    global_descriptor,
+    local_features,
+)
 
 __all__ = [
     "DatabaseConfig",
@@ -66,6 +71,21 @@ class DatabaseConfig:
     max_features: int = 1000
     seed: int = 0
     keep_images: bool = False
+
+    def __post_init__(self):
+        if self.n_translations < 0 or self.n_rotations < 1:
+            raise ValueError(
+                f"expected n_translations >= 0 and n_rotations >= 1, got "
+                f"{self.n_translations} and {self.n_rotations}"
+            )
+        if self.features not in FEATURES:
+            raise ValueError(f"expected features in {FEATURES}, got {self.features!r}")
+        if self.render_mode not in ("soft", "zbuffer"):
+            raise ValueError(f"expected render_mode 'soft' or 'zbuffer', got {self.render_mode!r}")
+        if self.height_range[0] > self.height_range[1]:
+            raise ValueError(
+                f"expected height_range (lo, hi) with lo <= hi, got {self.height_range}"
+            )
 
 
 class MapCloud(NamedTuple):
@@ -148,7 +168,7 @@ def sample_view_poses(
     depth = np.asarray(equirect.valid_depth(jnp.asarray(ref_depth, jnp.float32))[0])
     pts = np.asarray(equirect.backproject(depth))[depth > 0]
     none = (np.zeros((0, 3, 3), np.float32), np.zeros((0, 3), np.float32))
-    if cfg.n_translations < 1 or cfg.n_rotations < 1 or len(pts) < 4:
+    if cfg.n_translations < 1 or len(pts) < 4:
         return none
     lo = np.percentile(pts, 2, axis=0)
     hi = np.percentile(pts, 98, axis=0)

@@ -79,6 +79,17 @@ class LocalizeConfig:
     iterations: int = 10
     seed: int = 0
 
+    def __post_init__(self):
+        if self.solver not in SAMPLE_SIZE:
+            raise ValueError(f"expected solver in {tuple(SAMPLE_SIZE)}, got {self.solver!r}")
+        for name in ("top_k", "pool", "verify", "hypotheses"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"expected {name} >= 1, got {getattr(self, name)}")
+        if not 0 < self.ratio <= 1:
+            raise ValueError(f"expected ratio in (0, 1], got {self.ratio}")
+        if not self.inlier_px > 0:
+            raise ValueError(f"expected inlier_px > 0, got {self.inlier_px}")
+
 
 class LocalizeResult(NamedTuple):
     """The pose of a query and how it was found.
@@ -187,8 +198,6 @@ def localize_query(
 ) -> LocalizeResult:
     """Localize ``query_image`` (same size as the database's views) against ``database``."""
     cfg = config or LocalizeConfig()
-    if cfg.solver not in SAMPLE_SIZE:
-        raise ValueError(f"expected solver in {tuple(SAMPLE_SIZE)}, got {cfg.solver!r}")
     t0 = time.perf_counter()
     img = np.asarray(query_image, np.float32)
     if img.shape != (database.h, database.w, 3):

@@ -226,6 +226,24 @@ def _residuals(b, p, w, R, t):
     return (jnp.sqrt(w)[:, None] * jnp.cross(b, _unit(q))).reshape(-1)
 
 
+def _jacobian(b, p, w, R, t):
+    """d residuals / d (ω, v) at 0, ``(3n, 6)``, in closed form.
+
+    ``Exp(ω) (R p + t) + v`` moves ``q = R p + t`` by ``−[q]ₓ ω + v``; ``u = q/‖q‖`` by
+    ``(I − u uᵀ)/‖q‖`` of that; the residual ``b × u`` by ``[b]ₓ`` of that.
+    """
+    q = p @ R.T + t[None]
+    nq = jnp.sqrt(jnp.sum(q * q, axis=-1))
+    nq = jnp.where(nq > 0, nq, 1.0)
+    u = q / nq[:, None]
+    proj = (jnp.eye(3, dtype=q.dtype)[None] - u[:, :, None] * u[:, None, :]) / nq[:, None, None]
+    dq = jnp.concatenate(
+        [-_hat(q), jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), q.shape + (3,))], -1
+    )
+    J = jnp.einsum("nij,njk,nkl->nil", _hat(b), proj, dq)
+    return (jnp.sqrt(w)[:, None, None] * J).reshape(-1, 6)
+
+
 def _perturbed(R, t, delta):
     E = _so3_exp(delta[:3])
     return E @ R, E @ t + delta[3:]
@@ -244,7 +262,7 @@ def refine_pose(
     """Levenberg–Marquardt on SE(3) of ``Σ w ‖b × (R p + t)/‖R p + t‖‖²`` from ``(R, t)``.
 
     Each iteration linearises at the current pose with the left perturbation
-    ``(ω, v)``, solves ``(JᵀJ + λ diag JᵀJ) δ = −Jᵀ r`` and keeps the step only if the
+    ``(ω, v)`` (closed-form Jacobian), solves ``(JᵀJ + λ diag JᵀJ) δ = −Jᵀ r`` and keeps the step only if the
     cost drops (``λ`` ÷ 10, else × 10). The cost never increases; a pose with no
     weighted pair is returned unchanged.
     """
@@ -260,10 +278,8 @@ def refine_pose(
 
     def body(_, carry):
         R_, t_, lam, c = carry
-        f = lambda d: _residuals(b, p, w, *_perturbed(R_, t_, d))
-        zero = jnp.zeros((6,), jnp.float32)
-        r = f(zero)
-        J = jax.jacfwd(f)(zero)
+        r = _residuals(b, p, w, R_, t_)
+        J = _jacobian(b, p, w, R_, t_)
         H = J.T @ J
         g = J.T @ r
         A = H + lam * jnp.diag(jnp.diag(H)) + 1e-12 * jnp.eye(6, dtype=jnp.float32)
