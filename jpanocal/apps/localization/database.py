@@ -48,7 +48,13 @@ __all__ = [
 @dataclasses.dataclass(frozen=True)
 class DatabaseConfig:
     """How the view database is built. The supplement uses ``n_translations=100`` and
-    ``n_rotations=8``; the defaults are smaller for a CPU.
+    ``n_rotations=8``; the defaults are smaller for a CPU. ``n_rotations=1`` by default
+    because here a yaw of the database camera changes nothing that the pipeline sees: a
+    yaw of ``2π k / N_r`` (with ``N_r`` dividing ``w``) rolls the rendered view by whole
+    columns, the global descriptor is invariant to that roll and the keypoints are
+    detected across the seam, so rotated copies of a view are near-duplicates that fill
+    the top-K with one translation (NetVLAD and SuperPoint on a perspective crop, the
+    paper's, are not yaw-invariant; ours are).
 
     ``margin`` (m): the bounding box of the map (its 2nd–98th percentiles per axis) is
     shrunk by this on every side in x and y. ``height_range`` (m): camera heights relative
@@ -60,8 +66,8 @@ class DatabaseConfig:
     the rendered views (for figures).
     """
 
-    n_translations: int = 24
-    n_rotations: int = 2
+    n_translations: int = 32
+    n_rotations: int = 1
     margin: float = 0.3
     height_range: tuple[float, float] = (-0.2, 0.2)
     clearance: float = 0.3
