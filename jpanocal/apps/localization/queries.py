@@ -111,8 +111,9 @@ def sample_queries(
     [−π, π) (any yaw). At most ``tries`` draws: a room too small for the band gives fewer
     queries. Deterministic in ``key`` (NumPy generator seeded by its data).
     """
-    data = np.asarray(jax.random.key_data(key), np.uint32).ravel().tolist()
-    rng = np.random.default_rng(data)
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # a typed key; a raw uint32 key is its own data
+    rng = np.random.default_rng(np.asarray(key, np.uint32).ravel().tolist())
     c_ref = np.asarray(spec.cam_pos, np.float64)[reference]
     R_ref = np.asarray(spec.cam_rot, np.float64)[reference]
     centres, rots = [], []
