@@ -54,6 +54,8 @@ def add_flags(p):
     p.add_argument("--solver", default=L.LocalizeConfig().solver, choices=("dlt", "upright"))
     p.add_argument("--verify", type=int, default=L.LocalizeConfig().verify)
     p.add_argument("--no-gt", action="store_true", help="skip the ground-truth-depth ceiling")
+    # CPU-sized default: 4 cameras per room (1 calibrates, 3 references), 2 rooms.
+    p.set_defaults(cameras=4)
     return p
 
 
