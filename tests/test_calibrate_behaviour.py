@@ -325,7 +325,9 @@ def test_offline_resume_of_separate_rooms(net, tmp_path):
     kw.update(checkpoint_dir=ck, checkpoint_every=1, checkpoint_keep=1)
     C.calibrate_offline(model, variables, pans, RESUME_CFG, stop_after=1, **kw)
     rooms = sorted(p.name for p in ck.iterdir())
-    assert len(rooms) == 2 and all([s.name for s in (ck / r).iterdir()] == ["step_1"] for r in rooms)
+    assert len(rooms) == 2 and all(
+        [s.name for s in (ck / r).iterdir()] == ["step_1"] for r in rooms
+    )
     resumed = C.calibrate_offline(model, variables, pans, RESUME_CFG, resume=True, **kw)
     for room, v in full.room_variables.items():
         _assert_same(v, resumed.room_variables[room])

@@ -52,7 +52,9 @@ def _interrupt_after_save(monkeypatch, k):
 
 
 @pytest.mark.parametrize("mode, steps", [("offline", 3), ("online", 2)])
-def test_interrupted_calibrate_resumes_bit_for_bit(small_ckpt, tmp_path, capsys, monkeypatch, mode, steps):
+def test_interrupted_calibrate_resumes_bit_for_bit(
+    small_ckpt, tmp_path, capsys, monkeypatch, mode, steps
+):
     full, out = tmp_path / "full", tmp_path / "run"
     assert cli.main(_argv(small_ckpt, full, mode)) == 0
     ref = json.loads((full / "summary.json").read_text())

@@ -34,6 +34,7 @@ def _err_line(capsys) -> str:
 # Cases 1 and 2: reading a checkpoint never runs code from it
 # ----------------------------------------------------------------------------
 
+
 class _System:
     """A pickle whose load runs a shell command that creates ``path``."""
 
