@@ -27,6 +27,7 @@ MODULES = [
     "jpanocal.data.synthetic",
     "jpanocal.models.unet",
     "jpanocal.models.fastconv",
+    "jpanocal.apps.navigation",
 ]
 PRESENT = [m for m in MODULES if importlib.util.find_spec(m) is not None]
 jaxtyping.install_import_hook(PRESENT, "beartype.beartype")
@@ -191,6 +192,38 @@ def smoke_fastconv():
     jax.grad(lambda k_: fastconv.conv2d(x, k_).sum())(k)
     m = fastconv.FastConv(4)
     m.apply(m.init(jax.random.key(0), x), x)
+
+
+def smoke_navigation():
+    import math
+
+    import jpanocal.apps.navigation as N
+
+    plan = N.floor_plan(
+        [((0.0, 0.0, 0.0), (3.0, 2.5, 2.5)), ((2.9, 0.8, 0.0), (4.0, 1.8, 2.1))],
+        obstacles=[((1.8, 1.8, 0.0), (2.4, 2.5, 0.8))],
+    )
+    pose = jnp.asarray([1.0, 1.2, 0.3], jnp.float32)
+    cfg = N.MapConfig(resolution=0.1, max_range=2.0)
+    image, depth = jax.jit(N.render, static_argnames=("h", "w", "samples"))(
+        plan, pose, h=H, w=W, samples=1
+    )
+    jax.jit(N.render_depth, static_argnames=("h", "w"))(plan, pose, h=H, w=W)
+    occ, free = jax.jit(N.local_map, static_argnames=("config",))(depth, config=cfg)
+    grid = N.GridSpec((0.0, 0.0), (30, 40), 0.1)
+    N.to_global(occ, free, pose, grid=grid, config=cfg)
+    g = N.integrate(jnp.zeros((30, 40)), occ, free, pose, grid=grid, config=cfg)
+    loc = N.local_grid(cfg)
+    jax.jit(N.match, static_argnames=("grid",))(occ, occ, jnp.zeros(3), grid=loc)
+    N.move(plan, pose, jnp.asarray(N.FORWARD), radius=0.18, turn=math.radians(10.0))
+    N.collides(plan, pose[:2], radius=0.18)
+    N.inside(plan, jnp.zeros((4, 2)))
+    N.free_space(plan, grid)
+    N.compose(pose, N.relative(pose, pose))
+    N.odometry(jax.random.key(0), jnp.zeros(3))
+    N.wrap_angle(jnp.asarray(4.0))
+    free_t, occ_t = N.true_occupancy(plan, grid)
+    N.map_metrics(np.asarray(g), free_t, occ_t, free_t | occ_t, resolution=0.1)
 
 
 def main() -> int:

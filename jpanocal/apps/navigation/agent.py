@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpanocal.apps.navigation import mapping, planning, raycast, scene, tracking
-from jpanocal.apps.navigation.scene import FORWARD, STOP, FloorPlan, GridSpec
+from jpanocal.apps.navigation.scene import FORWARD, LEFT, STOP, FloorPlan, GridSpec
 
 __all__ = [
     "PAPER_N_AUG",
@@ -180,7 +180,8 @@ def ground_truth(image: np.ndarray, gt_depth: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Episode:
-    """What an episode did. Poses ``(T + 1, 3)``: before each action and the final one.
+    """What an episode did. Poses ``(T + 1, 3)``: before each action and the final one
+    (every episode observes and maps its final pose).
 
     ``end``: why it ended (``max_steps``, ``explored``, ``stop``, ``replay_end`` or the
     failure); ``failure``: None, or ``start_in_collision``, ``invalid_depth``,
@@ -387,7 +388,7 @@ def run_episode(
     prev_occ = jnp.zeros((config.map.local_cells,) * 2, bool)
     odo = jnp.zeros(3, jnp.float32)  # the first step's "motion": none, and nothing to match
     k_odo, k_shift, k_cal = jax.random.split(key, 3)
-    for t in range(0 if ep.failure else max_steps):
+    for t in range(0 if ep.failure else max_steps + 1):  # the last pass only observes
         image, gt_depth = k["observe"](plan, true)
         image = np.asarray(shifts.apply_shift(jax.random.fold_in(k_shift, t), image, config.shift))
         if ep.actions and ep.actions[-1] == FORWARD and len(cache) < n_fwd:
@@ -396,7 +397,8 @@ def run_episode(
                 depth, info = depth.calibrated(jax.random.fold_in(k_cal, t), cache, calib=calib)
                 ep.calibrated_at, ep.calibration = t, info
         d = np.asarray(depth(image, np.asarray(gt_depth)), np.float32)
-        invalid = invalid + 1 if np.mean(d > 0) < config.min_valid else 0
+        blind = np.mean(d > 0) < config.min_valid
+        invalid = invalid + 1 if blind else 0
         if invalid >= config.max_invalid:
             ep.end = ep.failure = "invalid_depth"
             break
@@ -408,11 +410,15 @@ def run_episode(
         ests[-1] = np.asarray(est)
         if t in snapshots:
             ep.snapshots[t] = np.asarray(log_odds)
+        if t == max_steps:
+            break  # ep.end stays "max_steps"
         if task == "slam":
             if t >= len(actions):
                 ep.end = "replay_end"
                 break
             action, why = int(actions[t]), None
+        elif blind:  # nothing to plan on: turn to look elsewhere
+            action, why = LEFT, None
         else:
             g = np.asarray(log_odds)
             action, why = _policy(task, g, collision_map, ests[-1], ep.goal, grid, config)
