@@ -203,6 +203,7 @@ class Episode:
     goal: np.ndarray | None = None
     success: bool | None = None
     calibrated_at: int | None = None
+    exhausted_at: int | None = None
     calibration: dict = field(default_factory=dict)
     matched: float = 0.0
     seconds: float = 0.0
@@ -270,30 +271,36 @@ def _centres(grid: GridSpec) -> np.ndarray:
     return np.stack(np.meshgrid(xs, ys), axis=-1)
 
 
-def _goal_cells(task, g, centres, est, goal, config: AgentConfig) -> np.ndarray:
-    """Where the planner may go: near a frontier (exploration) or at the goal."""
-    pc, res = config.planner, config.map.resolution
-    if task == "pointgoal":
-        d = np.linalg.norm(centres - np.asarray(goal)[:2], axis=-1)
-        return d <= max(config.stop_radius - res, res)
+def _frontier_goals(g, centres, est, config: AgentConfig) -> np.ndarray:
+    """Known free cells within ``approach`` of a frontier (a frontier cell itself may lie in
+    the inflated band), at least ``min_trip`` from the agent (nearer is no trip at all)."""
     from scipy import ndimage
 
-    # Cells within ``approach`` of a frontier (a frontier cell itself may lie in the
-    # inflated band); none under the agent's own disc, which would be no trip at all.
+    pc, res = config.planner, config.map.resolution
     r = max(1, int(round(pc.approach / res)))
     disk = np.hypot(*np.mgrid[-r : r + 1, -r : r + 1]) <= r
     near = ndimage.binary_dilation(planning.frontiers(g, config=pc), structure=disk)
-    away = np.linalg.norm(centres - np.asarray(est)[:2], axis=-1) > config.radius + res
+    away = np.linalg.norm(centres - np.asarray(est)[:2], axis=-1) > pc.min_trip
     return near & away & (g < pc.free)
 
 
-def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: AgentConfig):
+def _disc(centres, xy, radius: float) -> np.ndarray:
+    return np.linalg.norm(centres - np.asarray(xy[:2], np.float64), axis=-1) <= radius
+
+
+def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: AgentConfig, memory):
     """The next action and, if the episode must end, why (host side).
 
-    The planner tries its own thresholds first, then each relaxation of
+    Paths are planned with the planner's own thresholds, then each relaxation of
     ``PlanConfig.relax`` (less inflation, then only confident obstacles), so that a
-    doorway narrowed by depth errors is still tried; when none finds a path the episode
-    ends (``explored`` or ``unreachable``).
+    doorway narrowed by depth errors is still tried. An explorer keeps its goal (in
+    ``memory``) for ``PlanConfig.commit`` steps and then while it is still near a
+    frontier, until it is reached: replanning to the nearest frontier every step makes it
+    dither, since with predicted depth the frontiers move with every view (Active Neural
+    SLAM likewise keeps a long-term goal for 25 steps). With no reachable frontier it patrols: it drives to the known free cell
+    farthest from it along a path and looks again, until its steps run out (the paper's
+    exploration has a fixed number of steps); with nowhere to go it ends (``explored``).
+    A point goal without a path ends as ``unreachable``.
     """
     pc = config.planner
     res = grid.resolution
@@ -301,24 +308,63 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     if task == "pointgoal" and math.hypot(goal[0] - est[0], goal[1] - est[1]) < config.stop_radius:
         return STOP, "stop"
     known = np.abs(log_odds) > 1e-6
+    target = memory.get("target")
+    if target is not None and math.hypot(target[0] - est[0], target[1] - est[1]) < pc.reached:
+        target = memory["target"] = None
     cells = [start] + ([grid.cell(goal)] if task == "pointgoal" else [])
     rs, cs = planning.window(known, cells, int(round(1.0 / res)) + 1)
     g = log_odds[rs, cs]
     sub = GridSpec((grid.origin[0] + cs.start * res, grid.origin[1] + rs.start * res), g.shape, res)
-    goals = _goal_cells(task, g, _centres(sub), est, goal, config)
+    centres = _centres(sub)
     local_start = (start[0] - rs.start, start[1] - cs.start)
     radius_cells = int(math.ceil(config.radius / res))
-    for inflate, occupied in ((pc.inflate, pc.occupied), *pc.relax):
-        level = dataclasses.replace(pc, inflate=inflate, occupied=occupied)
-        cost = planning.cost_map(
-            g, radius=config.radius, resolution=res, collisions=collisions[rs, cs], config=level
-        )
-        path = planning.shortest_path(
-            cost, local_start, goals, radius_cells=radius_cells, config=level
-        )
+    blocked = collisions[rs, cs]
+
+    def plan(goals, levels):
+        for inflate, occupied in levels:
+            level = dataclasses.replace(pc, inflate=inflate, occupied=occupied)
+            cost = planning.cost_map(
+                g, radius=config.radius, resolution=res, collisions=blocked, config=level
+            )
+            path = planning.shortest_path(
+                cost, local_start, goals, radius_cells=radius_cells, config=level
+            )
+            if path is not None:
+                return path
+        return None
+
+    levels = [(pc.inflate, pc.occupied), *pc.relax]
+    act = lambda path: (planning.next_action(est, path, grid=sub, config=pc), None)
+    if task == "pointgoal":
+        path = plan(_disc(centres, goal, max(config.stop_radius - res, res)), levels)
+        return act(path) if path is not None else (None, "unreachable")
+    frontier = _frontier_goals(g, centres, est, config)
+    if target is not None:
+        # Keep a goal for ``commit`` steps, then only while it is still near a frontier;
+        # a patrol goal until it is reached. Drop it when no path leads there.
+        iy, ix = sub.cell(target[:2])
+        inside_ = 0 <= iy < g.shape[0] and 0 <= ix < g.shape[1]
+        fresh = memory["t"] - target[3] < pc.commit
+        keep = target[2] == "patrol" or fresh or (inside_ and frontier[iy, ix])
+        path = plan(_disc(centres, target, res), levels) if keep else None
         if path is not None:
-            return planning.next_action(est, path, grid=sub, config=pc), None
-    return None, "explored" if task == "exploration" else "unreachable"
+            return act(path)
+        target = memory["target"] = None
+    path = plan(frontier, levels)
+    if path is not None:
+        end = centres[path[-1]]
+        memory["target"] = (float(end[0]), float(end[1]), "frontier", memory["t"])
+        return act(path)
+    memory["exhausted"] = True
+    cost = planning.cost_map(g, radius=config.radius, resolution=res, collisions=blocked, config=pc)
+    far = ~_disc(centres, est, 1.0) & (g < pc.free)
+    cell = planning.farthest_cell(cost, local_start, far, radius_cells=radius_cells, config=pc)
+    if cell is None:
+        return None, "explored"
+    end = centres[cell]
+    memory["target"] = (float(end[0]), float(end[1]), "patrol", memory["t"])
+    path = plan(_disc(centres, end, res), levels[:1])
+    return act(path) if path is not None else (LEFT, None)
 
 
 def _mark_collision(collisions: np.ndarray, est, grid: GridSpec, config: AgentConfig) -> None:
@@ -384,7 +430,7 @@ def run_episode(
         ep.end = ep.failure = "start_in_collision"
     from jpanocal import shifts
 
-    cache, invalid, matched = [], 0, 0
+    cache, invalid, matched, memory = [], 0, 0, {}
     prev_occ = jnp.zeros((config.map.local_cells,) * 2, bool)
     odo = jnp.zeros(3, jnp.float32)  # the first step's "motion": none, and nothing to match
     k_odo, k_shift, k_cal = jax.random.split(key, 3)
@@ -410,6 +456,7 @@ def run_episode(
         ests[-1] = np.asarray(est)
         if t in snapshots:
             ep.snapshots[t] = np.asarray(log_odds)
+        memory["t"] = t
         if t == max_steps:
             break  # ep.end stays "max_steps"
         if task == "slam":
@@ -421,7 +468,9 @@ def run_episode(
             action, why = LEFT, None
         else:
             g = np.asarray(log_odds)
-            action, why = _policy(task, g, collision_map, ests[-1], ep.goal, grid, config)
+            action, why = _policy(task, g, collision_map, ests[-1], ep.goal, grid, config, memory)
+            if memory.get("exhausted") and ep.exhausted_at is None:
+                ep.exhausted_at = t
         if action is None:
             ep.end = why
             ep.failure = None if why == "explored" else why

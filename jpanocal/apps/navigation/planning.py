@@ -29,7 +29,15 @@ import numpy as np
 
 from jpanocal.apps.navigation.scene import FORWARD, LEFT, RIGHT, GridSpec
 
-__all__ = ["PlanConfig", "cost_map", "frontiers", "next_action", "shortest_path", "window"]
+__all__ = [
+    "PlanConfig",
+    "cost_map",
+    "farthest_cell",
+    "frontiers",
+    "next_action",
+    "shortest_path",
+    "window",
+]
 
 
 @dataclass(frozen=True)
@@ -43,7 +51,10 @@ class PlanConfig:
     escape_cost: float = 20.0
     lookahead: float = 0.45
     tolerance: float = math.radians(7.0)
-    approach: float = 0.3  # exploration goals: cells this close to a frontier
+    approach: float = 0.3  # exploration goals: cells this close to a frontier,
+    min_trip: float = 0.5  # and at least this far from the agent
+    reached: float = 0.4  # an exploration goal this close is reached
+    commit: int = 10  # steps an explorer keeps its goal whatever the map says
     # Fallbacks (inflate, occupied) when no path exists: no extra clearance, then only
     # obstacles seen about twice net (a single spurious hit adds 0.85).
     relax: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, 1.5))
@@ -120,15 +131,9 @@ def shortest_path(
     """
     from skimage.graph import MCP_Geometric
 
-    ny, nx = cost.shape
-    if not (0 <= start[0] < ny and 0 <= start[1] < nx):
+    cost = _escape(cost, start, radius_cells, config)
+    if cost is None:
         return None
-    cost = np.asarray(cost, np.float64)
-    if not np.isfinite(cost[start]) or cost[start] < 0:
-        yy, xx = np.ogrid[:ny, :nx]
-        zone = (yy - start[0]) ** 2 + (xx - start[1]) ** 2 <= (radius_cells + 2) ** 2
-        cost = np.where(zone & np.isposinf(cost), config.escape_cost, cost)
-        cost[start] = max(cost[start], config.escape_cost)
     passable = np.isfinite(cost) & (cost > 0)
     ends = [tuple(int(i) for i in c) for c in np.argwhere(np.asarray(goals, bool) & passable)]
     if not ends:
@@ -140,6 +145,44 @@ def shortest_path(
         return None
     best = min(reached, key=lambda e: dist[e])
     return [tuple(int(i) for i in rc) for rc in mcp.traceback(best)]
+
+
+def _escape(cost, start, radius_cells: int, config: PlanConfig):
+    """``cost`` with an impassable start opened (see :func:`shortest_path`), or None when
+    the start lies off the map."""
+    ny, nx = cost.shape
+    if not (0 <= start[0] < ny and 0 <= start[1] < nx):
+        return None
+    cost = np.asarray(cost, np.float64)
+    if not np.isfinite(cost[start]) or cost[start] < 0:
+        yy, xx = np.ogrid[:ny, :nx]
+        zone = (yy - start[0]) ** 2 + (xx - start[1]) ** 2 <= (radius_cells + 2) ** 2
+        cost = np.where(zone & np.isposinf(cost), config.escape_cost, cost)
+        cost[start] = max(cost[start], config.escape_cost)
+    return cost
+
+
+def farthest_cell(
+    cost: np.ndarray,
+    start: tuple[int, int],
+    candidates: np.ndarray,
+    *,
+    radius_cells: int,
+    config: PlanConfig = PlanConfig(),
+) -> tuple[int, int] | None:
+    """The candidate cell farthest from ``start`` along a path (geodesic), or None when
+    none is reachable: where an explorer without a reachable frontier goes to look again."""
+    from skimage.graph import MCP_Geometric
+
+    cost = _escape(cost, start, radius_cells, config)
+    if cost is None:
+        return None
+    dist, _ = MCP_Geometric(cost).find_costs([tuple(start)])
+    ok = np.asarray(candidates, bool) & np.isfinite(dist) & np.isfinite(cost) & (cost > 0)
+    if not ok.any():
+        return None
+    flat = np.where(ok, dist, -1.0)
+    return tuple(int(i) for i in np.unravel_index(np.argmax(flat), flat.shape))
 
 
 def next_action(
