@@ -12,8 +12,9 @@ Each step of :func:`run_episode`:
 3. depth → local map L̂_t (:func:`~.mapping.local_map`); the pose estimate is the
    previous one composed with the scan-matched motion (:func:`~.tracking.match`, fused
    with the odometry; not learned); L̂_t is added to the log-odds map G_t;
-4. the policy picks an action: the next move towards the nearest frontier (exploration),
-   towards the goal or ``STOP`` (point goal), or the recorded action (SLAM replay);
+4. the policy picks an action: the next move towards a frontier goal, kept for a while,
+   or, with no frontier left in reach, towards a patrol point (exploration); towards the
+   goal or ``STOP`` (point goal); or the recorded action (SLAM replay);
 5. the simulator moves the agent (a colliding move does not happen and is counted; the
    agent marks the blocked cell ahead, as Active Neural SLAM does) and reads the odometry.
 
@@ -36,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpanocal import shifts
 from jpanocal.apps.navigation import mapping, planning, raycast, scene, tracking
 from jpanocal.apps.navigation.scene import FORWARD, LEFT, STOP, FloorPlan, GridSpec
 
@@ -428,8 +430,6 @@ def run_episode(
     trues, ests = [np.asarray(true)], [np.asarray(est)]
     if bool(scene.collides(plan, true[:2], radius=config.radius)):
         ep.end = ep.failure = "start_in_collision"
-    from jpanocal import shifts
-
     cache, invalid, matched, memory = [], 0, 0, {}
     prev_occ = jnp.zeros((config.map.local_cells,) * 2, bool)
     odo = jnp.zeros(3, jnp.float32)  # the first step's "motion": none, and nothing to match
