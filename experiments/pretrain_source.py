@@ -136,6 +136,32 @@ def evaluate(model, variables, images, depths, batch=16):
     return out
 
 
+def reestimate_batch_stats(model, variables, images, *, batch=12, momentum=0.9):
+    """BatchNorm running statistics re-estimated at ``images``' size: the mean over
+    batches of each layer's batch mean and (biased) variance, in train mode.
+
+    Multiscale training mixes 1× and 2× batches into one exponential running average,
+    which fits neither size: before this step the bundled model predicted 21 % too far
+    on held-out source rooms (mean ln D̂ 0.79 against 0.60). A BN layer in train mode
+    normalises with its batch's statistics, never the running ones, so each layer's
+    batch statistics do not depend on the estimate: one pass suffices. Flax reports
+    ``m · old + (1 − m) · batch``; the batch statistic is recovered from it.
+    """
+    fwd = jax.jit(
+        lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"])[1]["batch_stats"]
+    )
+    old = variables["batch_stats"]
+    total, n = None, 0
+    for i in range(0, len(images) - batch + 1, batch):
+        new = fwd(variables, jnp.asarray(images[i : i + batch]))
+        stats = jax.tree.map(lambda a, b: (a - momentum * b) / (1 - momentum), new, old)
+        total = stats if total is None else jax.tree.map(jnp.add, total, stats)
+        n += 1
+    if n == 0:
+        raise ValueError(f"expected at least {batch} images to re-estimate BN, got {len(images)}")
+    return {"params": variables["params"], "batch_stats": jax.tree.map(lambda t: t / n, total)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="jpanocal/assets/synthetic-small")
@@ -155,6 +181,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
         "--target-domains", action="store_true", help="also evaluate the ten target domains"
+    )
+    ap.add_argument(
+        "--bn-rooms",
+        type=int,
+        default=60,
+        help="training rooms (the first ones) whose panoramas re-estimate the BatchNorm "
+        "statistics at the native size after training; 0: keep the running averages",
     )
     ap.add_argument(
         "--from-variables",
@@ -244,6 +277,17 @@ def main(argv=None) -> int:
     t_train = time.time() - t_train
 
     variables = {"params": state[0], "batch_stats": state[1]}
+    if args.bn_rooms:
+        # The first training rooms (same seed: room i is fold_in(seed, i)) at 1×.
+        bn_x, _ = render_split("source", args.bn_rooms, args.cameras, h, w, args.seed, "render bn")
+        variables = reestimate_batch_stats(eval_model, variables, bn_x)
+        evals.append(
+            {
+                "step": "bn re-estimated",
+                **both_sizes((variables["params"], variables["batch_stats"])),
+            }
+        )
+        tqdm.write(f"BN re-estimated on {len(bn_x)} panoramas: {evals[-1]}")
     final = evals[-1]
     targets = {}
     if args.target_domains:
@@ -268,6 +312,7 @@ def main(argv=None) -> int:
         "steps": args.steps,
         "batch": args.batch,
         "multiscale": args.multiscale,
+        "bn_rooms": args.bn_rooms,
         "jitter": JITTER,
         "train_panoramas": int(len(train_x)),
         "val_panoramas": int(len(val_x)),
