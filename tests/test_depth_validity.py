@@ -161,17 +161,20 @@ def test_16bit_png_in_millimetres_reads_back_exactly(tmp_path):
     np.testing.assert_array_equal(pano.depth, (raw / 1000.0).astype(np.float32))
 
 
-def test_missing_depth_names_the_accepted_extensions(tmp_path):
-    _folder(tmp_path, {"a.npy": _metres()})
+def test_missing_depth_names_the_accepted_extensions(tmp_path, caplog):
+    """A missing depth file is a panorama without ground truth (issue 15 item 1,
+    tests/test_own_panoramas.py); the warning says which names and formats were
+    looked for, in case the file is there under another extension."""
+    _folder(tmp_path, {"a.npy": _metres(), "b.npy": _metres()})
     (tmp_path / "depth" / "a.npy").unlink()
-    ds = FolderDataset(tmp_path, H, W)
-    with pytest.raises(io.BadFileError) as e:
-        ds.load(0)
-    msg = str(e.value)
-    assert "a{.png|.npy|.exr}: depth file not found" in msg and "16-bit" in msg
+    with caplog.at_level(logging.WARNING, logger="jpanocal.data"):
+        ds = FolderDataset(tmp_path, H, W)
+    (msg,) = [r.getMessage() for r in caplog.records]
+    assert "1 of 2 panoramas have no depth file" in msg and "a{.png|.npy|.exr}" in msg
+    assert "16-bit" in msg and ds.load(0).depth is None
+    (tmp_path / "depth" / "b.npy").unlink()
     (tmp_path / "depth").rmdir()
-    with pytest.raises(io.BadFileError, match=r"depth: missing .*\.png \(single-channel 16-bit"):
-        FolderDataset(tmp_path, H, W)
+    assert [p.depth for p in FolderDataset(tmp_path, H, W)] == [None, None]  # RGB only
 
 
 # ---------------------------------------------------------------- EXR depth

@@ -299,9 +299,12 @@ def test_folder_png_with_depth_scale_and_npy(tmp_path):
     assert a.room == b.room == "lab"
     default = list(FolderDataset(root, H, W))
     np.testing.assert_array_equal(default[1].depth, np.where(np.isnan(metres), 0, metres))
-    with pytest.raises(io.BadFileError, match="depth file not found"):
-        (root / "depth" / "lab__0.png").unlink()
-        FolderDataset(root, H, W).load(0)
+    # A missing depth file is a panorama without ground truth, not a bad file (issue 15:
+    # depth is optional in a folder; tests/test_own_panoramas.py).
+    (root / "depth" / "lab__0.png").unlink()
+    missing = FolderDataset(root, H, W).load(0)
+    assert missing.depth is None and missing.room == "lab"
+    np.testing.assert_array_equal(missing.image, rgb_a / np.float32(255))
 
 
 # ---------------------------------------------------------------- OmniScenes

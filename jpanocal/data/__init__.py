@@ -72,14 +72,17 @@ def open_dataset(
     h: int = 256,
     w: int = 512,
     omniscenes_split: str | None = None,
+    room_pattern: str | None = None,
     **kwargs,
 ) -> FileDataset:
     """``open_dataset("stanford", root, h=h, w=w, scene="large", skip_bad=True)`` and the like.
 
     ``kind`` is one of :data:`LOADERS`; ``"auto"`` reads the layout from the folder
     (:func:`jpanocal.data.layouts.detect_layout`). ``omniscenes_split`` is OmniScenes'
-    own split (its ``split=``), ignored by the other layouts. ``kwargs`` go to the
-    loader: ``skip_bad``, ``progress``, ``min_depth``, ``max_depth`` for all; ``areas``,
+    own split (its ``split=``), ignored by the other layouts. ``room_pattern`` groups a
+    folder's panoramas into rooms (:mod:`jpanocal.data.folder`); the other layouts name
+    their rooms themselves, so it is refused there. ``kwargs`` go to the loader:
+    ``skip_bad``, ``progress``, ``min_depth``, ``max_depth``, ``allow_aspect`` for all; ``areas``,
     ``room_types``, ``scene`` (Stanford2D3D); ``rooms``, ``filter_out_of_room``
     (OmniScenes); ``position``, ``buildings`` (Pano3D); ``placement``, ``sources``
     (3D60); ``configuration``, ``lighting``, ``scenes`` (Structured3D); ``depth_scale``,
@@ -91,4 +94,11 @@ def open_dataset(
         kind = detect_layout(root)
     if kind == "omniscenes" and omniscenes_split is not None:
         kwargs["split"] = omniscenes_split
+    if room_pattern is not None:
+        if kind != "folder":
+            raise ValueError(
+                f"--room-pattern groups the panoramas of a folder layout; {root} is in the "
+                f"{kind} layout, which names its rooms itself"
+            )
+        kwargs["room_pattern"] = room_pattern
     return _loader(kind)(root, h, w, **kwargs)

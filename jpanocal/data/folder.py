@@ -1,14 +1,23 @@
-"""A generic folder of panoramas: ``rgb/*.png|jpg`` with ``depth/<same stem>.png|.npy|.exr``.
+"""A generic folder of panoramas: ``rgb/*.png|jpg``, with optional ``depth/<same stem>.png|.npy|.exr``.
 
+Depth is optional: a folder with ``rgb/`` alone, or a panorama whose depth file is
+missing, gives ``depth=None`` (no ground truth: calibrated on, predicted, never scored).
 Depth in metres is ``raw / depth_scale``. ``depth_scale=None`` picks 1000 for PNGs
 (16-bit millimetre depth, the common convention) and 1 for ``.npy`` and ``.exr``
 (metres). Invalid depth (non-finite, <= 0, outside ``[min_depth, max_depth]``, and the
-optional ``missing`` code of a PNG) becomes 0 (:mod:`jpanocal.data.validity`). Each
-panorama is its own room unless the stem reads ``<room>__<camera>`` (two underscores).
+optional ``missing`` code of a PNG) becomes 0 (:mod:`jpanocal.data.validity`).
+
+Rooms (the unit of offline mode's per-room split): a stem ``<room>__<camera>`` (two
+underscores) names its room; every other panorama belongs to one room named after the
+folder. ``room_pattern``, a regular expression searched in each stem, replaces that
+rule: its first group names the room (``r"^(.*)_\\d+$"`` puts ``hall_1`` and ``hall_2``
+in room ``hall``); a stem it does not match is a bad file.
 """
 
 from __future__ import annotations
 
+import logging
+import re
 from pathlib import Path
 
 from jpanocal.data.io import (
@@ -22,13 +31,42 @@ from jpanocal.data.io import (
 )
 from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
-__all__ = ["FolderDataset"]
+__all__ = ["FolderDataset", "room_of"]
+
+log = logging.getLogger("jpanocal.data")
 
 _IMAGE_EXT = (".png", ".jpg", ".jpeg")
 
 
+def _compile(room_pattern: str | None) -> re.Pattern | None:
+    if room_pattern is None:
+        return None
+    try:
+        pattern = re.compile(room_pattern)
+    except re.error as err:
+        raise ValueError(f"expected --room-pattern to be a regular expression: {err}") from None
+    if pattern.groups < 1:
+        raise ValueError(
+            f"expected --room-pattern with a group naming the room, e.g. '^(.*)_\\d+$', "
+            f"got {room_pattern!r}"
+        )
+    return pattern
+
+
+def room_of(stem: str, *, default: str, room_pattern: str | None = None) -> str | None:
+    """The room of a panorama named ``stem``: ``room_pattern``'s first group when a
+    pattern is given (None when it does not match), else the part before ``__``, else
+    ``default``."""
+    pattern = _compile(room_pattern)
+    if pattern is not None:
+        m = pattern.search(stem)
+        return m.group(1) if m is not None and m.group(1) else None
+    room, _, cam = stem.partition("__")
+    return room if cam else default
+
+
 class FolderDataset(FileDataset):
-    """``root/rgb/*.{png,jpg}`` + ``root/depth/*.{png,npy,exr}``, streamed as :class:`Panorama`."""
+    """``root/rgb/*.{png,jpg}`` + optional ``root/depth/*.{png,npy,exr}``, streamed as :class:`Panorama`."""
 
     name = "folder"
 
@@ -40,47 +78,81 @@ class FolderDataset(FileDataset):
         *,
         depth_scale: float | None = None,
         missing: int | None = None,
+        room_pattern: str | None = None,
         skip_bad: bool = False,
         progress: bool = False,
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
+        allow_aspect: bool = False,
     ) -> None:
         super().__init__(
-            h, w, skip_bad=skip_bad, progress=progress, min_depth=min_depth, max_depth=max_depth
+            h,
+            w,
+            skip_bad=skip_bad,
+            progress=progress,
+            min_depth=min_depth,
+            max_depth=max_depth,
+            allow_aspect=allow_aspect,
         )
         root = Path(root)
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: dataset folder not found")
         rgb_dir, depth_dir = root / "rgb", root / "depth"
-        for d in (rgb_dir, depth_dir):
-            if not d.is_dir():
-                raise BadFileError(
-                    f"{d}: missing (expected {root}/rgb/*.png|*.jpg and {root}/depth/ "
-                    f"with depth as {DEPTH_FORMATS})"
-                )
+        if not rgb_dir.is_dir():
+            raise BadFileError(
+                f"{rgb_dir}: missing (expected {root}/rgb/*.png|*.jpg, and optionally "
+                f"{root}/depth/ with depth as {DEPTH_FORMATS})"
+            )
         if depth_scale is not None and not depth_scale > 0:
             raise ValueError(f"expected depth_scale > 0, got {depth_scale!r}")
+        _compile(room_pattern)  # a bad pattern fails here, once
         self.root, self.depth_scale, self.missing = root, depth_scale, missing
-        for rgb in sorted(p for p in rgb_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT):
+        self.room_pattern = room_pattern
+        default_room = root.resolve().name or "folder"
+        images = sorted(p for p in rgb_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT)
+        without = 0
+        for rgb in images:
             cands = [depth_dir / f"{rgb.stem}{ext}" for ext in DEPTH_EXTENSIONS]
             depth = next((c for c in cands if c.is_file()), None)
-            room, _, cam = rgb.stem.partition("__")
+            room = room_of(rgb.stem, default=default_room, room_pattern=room_pattern)
+            if room is None:
+                err = BadFileError(
+                    f"{rgb}: --room-pattern {room_pattern!r} does not match the name "
+                    f"{rgb.stem!r} (or its first group is empty)"
+                )
+                if not skip_bad:
+                    raise err
+                self.skipped.record(err)
+                continue
+            without += depth is None
             files = {"rgb": rgb} if depth is None else {"rgb": rgb, "depth": depth}
-            self.entries.append(
-                Entry(rgb.stem, room if cam else rgb.stem, files, {"dataset": self.name})
-            )
+            self.entries.append(Entry(rgb.stem, room, files, {"dataset": self.name}))
         if not self.entries:
             raise BadFileError(f"{rgb_dir}: empty dataset, no *.png/*.jpg images")
+        #: How many panoramas have no depth file (no ground truth).
+        self.without_depth = without
+        if without and depth_dir.is_dir():
+            # Some depth but not all: perhaps a typo or an unread format, so say which
+            # names were looked for.
+            first = next(e for e in self.entries if "depth" not in e.files).camera_id
+            log.warning(
+                "%s: %d of %d panoramas have no depth file (e.g. %s/%s{%s}; accepted: %s): "
+                "calibrated on and predicted, not scored",
+                root,
+                without,
+                len(self.entries),
+                depth_dir,
+                first,
+                "|".join(DEPTH_EXTENSIONS),
+                DEPTH_FORMATS,
+            )
+        elif without:
+            log.info("%s: no depth/ folder: panoramas without ground truth", root)
 
     def _read(self, entry: Entry):
         image = read_rgb(entry.files["rgb"])
         path = entry.files.get("depth")
         if path is None:
-            stem = Path(entry.files["rgb"]).stem
-            exts = "|".join(DEPTH_EXTENSIONS)
-            raise BadFileError(
-                f"{self.root / 'depth' / stem}{{{exts}}}: depth file not found for "
-                f"{entry.files['rgb']} (accepted: {DEPTH_FORMATS})"
-            )
+            return image, None, {}
         depth = read_depth(path, scale=self.depth_scale, missing=self.missing, **self.depth_range)
         return image, depth, {}

@@ -45,6 +45,7 @@ __all__ = [
     "Panorama",
     "SkipCounter",
     "batched",
+    "check_split",
     "room_key",
     "split_cameras",
     "read_depth",
@@ -335,7 +336,12 @@ class FileDataset:
     (defaults 0 and 1000 m). A panorama whose depth keeps no valid pixel is returned
     with ``depth=None`` (no ground truth, left out of every metric mean) and
     ``meta["depth_invalid"] = True``, after one warning naming the file; such files are
-    listed in :attr:`no_valid_depth`.
+    listed in :attr:`no_valid_depth`. A loader whose ``_read`` returns ``None`` for the
+    depth (the ``folder`` layout without a depth file) gives ``depth=None`` silently.
+
+    Panoramas are equirectangular, width = 2 × height. Another aspect is refused (a
+    :class:`BadFileError` naming the file) unless ``allow_aspect=True``, which resamples
+    it to ``(h, w)`` with one warning per file.
     """
 
     name = "dataset"
@@ -349,6 +355,7 @@ class FileDataset:
         progress: bool = False,
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
+        allow_aspect: bool = False,
     ) -> None:
         for label, val in (("h", h), ("w", w)):
             if not isinstance(val, int | np.integer) or val <= 0:
@@ -358,6 +365,7 @@ class FileDataset:
         self.depth_range = {"min_depth": lo, "max_depth": hi}
         self.skip_bad = skip_bad
         self.progress = progress
+        self.allow_aspect = bool(allow_aspect)
         self.skipped = SkipCounter()
         self.no_valid_depth: list[str] = []
         self.entries: list[Entry] = []
@@ -365,20 +373,42 @@ class FileDataset:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def _read(self, entry: Entry) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    def _read(self, entry: Entry) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
         raise NotImplementedError
+
+    def _check_aspect(self, entry: Entry, image: np.ndarray) -> None:
+        H, W = image.shape[:2]
+        if W == 2 * H:
+            return
+        where = entry.files.get("rgb") or entry.camera_id
+        if not self.allow_aspect:
+            raise BadFileError(
+                f"{where}: expected a 2:1 equirectangular panorama (width = 2 × height), "
+                f"got {H}×{W} (h×w); --allow-aspect resamples it to {self.h}×{self.w}"
+            )
+        log.warning(
+            "%s: not 2:1 (%d×%d, h×w), resampled to %d×%d (--allow-aspect)",
+            where,
+            H,
+            W,
+            self.h,
+            self.w,
+        )
 
     def load(self, index: int | Entry) -> Panorama:
         """Read one panorama (resized to ``(h, w)``); raises :class:`BadFileError` on bad files."""
         entry = self.entries[index] if isinstance(index, int | np.integer) else index
         image, depth, extra = self._read(entry)
-        if image.shape[:2] != depth.shape:
+        self._check_aspect(entry, image)
+        if depth is not None and image.shape[:2] != depth.shape:
             raise BadFileError(
                 f"{entry.files.get('rgb')}: RGB of size {image.shape[:2]} but depth "
                 f"{entry.files.get('depth', '')} of size {depth.shape}"
             )
         meta = {**entry.meta, **extra, "files": {k: str(v) for k, v in entry.files.items()}}
         image = resize_rgb(image, self.h, self.w)
+        if depth is None:  # no depth file: a panorama without ground truth
+            return Panorama(image, None, entry.room, entry.camera_id, meta)
         # The readers applied the rule already; this covers depth a loader renders itself.
         # Checked after the resize, which keeps a subset of the pixels.
         depth = resize_depth(clean_depth(depth, **self.depth_range), self.h, self.w)
@@ -464,4 +494,25 @@ def split_cameras(panoramas_or_index, fraction: float, *, seed: int = 0) -> tupl
         train_idx.update(idx[j] for j in order[:n_train])
     train = [it for i, it in enumerate(items) if i in train_idx]
     test = [it for i, it in enumerate(items) if i not in train_idx]
+    return train, test
+
+
+def check_split(panoramas_or_index, fraction: float, *, seed: int = 0) -> tuple[list, list]:
+    """:func:`split_cameras`, refusing in one line a split that would evaluate nothing.
+
+    A room of one panorama trains on it and holds nothing out, so a dataset of
+    single-panorama rooms (one panorama in all, or names that put every panorama in a
+    room of its own) would train and then have nothing to evaluate. Raises
+    ``ValueError`` naming the counts and the ways out; returns ``(train, test)``.
+    """
+    train, test = split_cameras(panoramas_or_index, fraction, seed=seed)
+    if not test:
+        n = len(train)
+        rooms = len({room_key(it) for it in train})
+        raise ValueError(
+            f"nothing would be evaluated: {n} panorama(s) in {rooms} room(s), and offline "
+            "mode holds out cameras only in rooms of two or more (name panoramas "
+            "<room>__<camera> or pass --room-pattern to group them, add panoramas, or use "
+            "--mode online, which calibrates on every panorama and evaluates them all)"
+        )
     return train, test

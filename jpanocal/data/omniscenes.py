@@ -152,9 +152,16 @@ class OmniScenesDataset(FileDataset):
         progress: bool = False,
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
+        allow_aspect: bool = False,
     ) -> None:
         super().__init__(
-            h, w, skip_bad=skip_bad, progress=progress, min_depth=min_depth, max_depth=max_depth
+            h,
+            w,
+            skip_bad=skip_bad,
+            progress=progress,
+            min_depth=min_depth,
+            max_depth=max_depth,
+            allow_aspect=allow_aspect,
         )
         root = Path(root)
         if not root.is_dir():
