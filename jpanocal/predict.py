@@ -44,6 +44,7 @@ from jpanocal.data.io import (
     resize_rgb,
     write_depth_png,
 )
+from jpanocal.resolution import DEFAULT_SIZE, job_size, native_size, resolve_size
 
 __all__ = [
     "DEFAULT_SIZE",
@@ -61,8 +62,6 @@ __all__ = [
 log = logging.getLogger("jpanocal.predict")
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
-#: The model input size ``(h, w)`` for a checkpoint whose meta records no native size.
-DEFAULT_SIZE = (128, 256)
 
 _PathLike = str | os.PathLike
 
@@ -124,16 +123,6 @@ def check_panoramas(paths: Sequence[_PathLike]) -> list[tuple[int, int]]:
             )
         sizes.append((height, width))
     return sizes
-
-
-def native_size(meta: Mapping[str, Any] | None) -> tuple[int, int]:
-    """The checkpoint's native input size ``(h, w)`` from its meta (``"h"``, ``"w"``, as
-    :func:`jpanocal.models.save_pretrained` records and calibrated checkpoints inherit),
-    else :data:`DEFAULT_SIZE`."""
-    meta = meta or {}
-    if meta.get("h") and meta.get("w"):
-        return int(meta["h"]), int(meta["w"])
-    return DEFAULT_SIZE
 
 
 def point_cloud(
@@ -261,26 +250,6 @@ def _write_outputs(out: Path, path: Path, size, image, depth, *, ply: bool) -> d
     return record
 
 
-def resolve_size(
-    meta: Mapping[str, Any] | None, *, h: int | None, w: int | None
-) -> tuple[int, int]:
-    """The input size to predict at: ``--height/--width`` when given (one of them gives
-    the other at 2:1), else the checkpoint's :func:`native_size`. Must be 2:1 and a
-    multiple of 32 (the UNet's five poolings)."""
-    from jpanocal.pipeline import check_resolution
-
-    if h is None and w is None:
-        h, w = native_size(meta)
-    elif w is None:
-        w = 2 * h
-    elif h is None:
-        h = w // 2
-    check_resolution(h, w)
-    if w != 2 * h:
-        raise ValueError(f"expected a 2:1 model input size (width = 2 × height), got {h}×{w}")
-    return h, w
-
-
 def run_predict(
     data: _PathLike,
     *,
@@ -303,10 +272,8 @@ def run_predict(
     paths = list_images(data)
     check_panoramas(paths)
     model, variables, meta = pipeline.load_model(checkpoint)
-    h, w = resolve_size(meta, h=h, w=w)
+    h, w = job_size(meta, h=h, w=w, doing="predicting")
     native = native_size(meta)
-    if (meta or {}).get("h") and (h, w) != native:
-        log.warning("predicting at %d×%d, but the checkpoint's native size is %d×%d", h, w, *native)
     pipeline.check_compatible(model, variables, h, w)
     t_load = time.perf_counter() - t0
     records = predict_folder(

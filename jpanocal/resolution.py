@@ -1,0 +1,88 @@
+"""The model input size of a job: the checkpoint's native size unless asked otherwise.
+
+A network predicts depth best at the size it was trained at: the bundled model lost
+more than half its accuracy when run at twice its size, with no warning (issue 15).
+So ``jpanocal calibrate``, ``evaluate`` and ``predict`` default ``--height/--width`` to
+the checkpoint's **native size**, the ``"h"``/``"w"`` of its meta (which
+:func:`jpanocal.models.save_pretrained` records and calibrated checkpoints inherit),
+and warn in one line when another size is asked for. A checkpoint whose meta records
+no size runs at :data:`DEFAULT_SIZE`, without a warning (there is nothing to compare
+with). Sizes are 2:1 (equirectangular) and multiples of 32 (the UNet's five poolings).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+__all__ = [
+    "DEFAULT_SIZE",
+    "check_resolution",
+    "job_size",
+    "native_size",
+    "recorded_size",
+    "resolve_size",
+]
+
+log = logging.getLogger("jpanocal.resolution")
+
+#: The model input size ``(h, w)`` for a checkpoint whose meta records no native size.
+DEFAULT_SIZE = (128, 256)
+
+
+def check_resolution(h: int, w: int) -> None:
+    """One-line ``ValueError`` unless ``h`` and ``w`` are positive multiples of 32."""
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
+
+
+def recorded_size(meta: Mapping[str, Any] | None) -> tuple[int, int] | None:
+    """The ``(h, w)`` a checkpoint's meta records, or None."""
+    meta = meta or {}
+    if meta.get("h") and meta.get("w"):
+        return int(meta["h"]), int(meta["w"])
+    return None
+
+
+def native_size(meta: Mapping[str, Any] | None) -> tuple[int, int]:
+    """The checkpoint's native input size ``(h, w)`` from its meta (``"h"``, ``"w"``),
+    else :data:`DEFAULT_SIZE`."""
+    return recorded_size(meta) or DEFAULT_SIZE
+
+
+def resolve_size(
+    meta: Mapping[str, Any] | None, *, h: int | None, w: int | None
+) -> tuple[int, int]:
+    """The input size to run at: ``--height/--width`` when given (one of them gives
+    the other at 2:1), else the checkpoint's :func:`native_size`. Must be 2:1 and a
+    multiple of 32."""
+    if h is None and w is None:
+        h, w = native_size(meta)
+    elif w is None:
+        w = 2 * h
+    elif h is None:
+        h = w // 2
+    check_resolution(h, w)
+    if w != 2 * h:
+        raise ValueError(f"expected a 2:1 model input size (width = 2 × height), got {h}×{w}")
+    return h, w
+
+
+def job_size(
+    meta: Mapping[str, Any] | None, *, h: int | None, w: int | None, doing: str = "running"
+) -> tuple[int, int]:
+    """:func:`resolve_size`, with one warning line when the size differs from the size
+    the checkpoint records (``doing`` names the job: ``"calibrating"``, ...)."""
+    h, w = resolve_size(meta, h=h, w=w)
+    native = recorded_size(meta)
+    if native is not None and (h, w) != native:
+        log.warning(
+            "%s at %d×%d, but the checkpoint's native size is %d×%d (leave out "
+            "--height/--width to run at it)",
+            doing,
+            h,
+            w,
+            *native,
+        )
+    return h, w
