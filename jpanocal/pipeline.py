@@ -24,8 +24,12 @@ import jax
 import numpy as np
 
 from jpanocal import calibrate as C
+from jpanocal import outputs
 from jpanocal.data import LOADERS as FORMATS
 from jpanocal.data import MAX_DEPTH, MIN_DEPTH
+from jpanocal.data.io import check_split
+from jpanocal.outputs import before_after_figure
+from jpanocal.resolution import check_resolution, job_size, resolve_size
 
 log = logging.getLogger("jpanocal.pipeline")
 
@@ -35,11 +39,6 @@ SHOWN = ("mae", "scale_free_mae", "abs_rel", "rmse", "sq_rel", "delta1")
 # ----------------------------------------------------------------------------
 # Loading
 # ----------------------------------------------------------------------------
-
-
-def check_resolution(h: int, w: int) -> None:
-    if h <= 0 or w <= 0 or h % 32 or w % 32:
-        raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
 
 
 @dataclass(frozen=True)
@@ -52,8 +51,10 @@ class DataConfig:
     min_depth: float = MIN_DEPTH  # valid ground truth: [min_depth, max_depth] m (data.validity)
     max_depth: float = MAX_DEPTH
     omniscenes_split: str = "turtlebot"  # OmniScenes' own <split>_pano (not CalibConfig.split)
-    h: int = 64  # panorama height in pixels (width w = 2h)
-    w: int = 128
+    h: int | None = None  # panorama height in pixels (None: the checkpoint's native size)
+    w: int | None = None  # panorama width (None: 2h, or the checkpoint's native size)
+    room_pattern: str | None = None  # folder layout: regex whose first group names the room
+    allow_aspect: bool = False  # resample non-2:1 panoramas (with a warning) instead of refusing
     rooms: int = 2  # synthetic rooms
     cameras: int = 4  # synthetic cameras per room
     seed: int = 0  # synthetic world seed
@@ -61,6 +62,13 @@ class DataConfig:
 
     def replace(self, **kwargs) -> DataConfig:
         return dataclasses.replace(self, **kwargs)
+
+    def sized(self, meta: dict | None, *, doing: str = "running") -> DataConfig:
+        """This config with ``h``/``w`` resolved against a checkpoint's ``meta``: the
+        checkpoint's native size when unset (``resolution.job_size``, which warns in one
+        line when a given size is not the native one)."""
+        h, w = job_size(meta, h=self.h, w=self.w, doing=doing)
+        return self.replace(h=h, w=w)
 
     @property
     def label(self) -> str:
@@ -81,7 +89,12 @@ class JobConfig:
 
 def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
     """Panoramas of a synthetic domain, or read from ``data.data`` in layout ``data.fmt``
-    (through ``jpanocal.data.open_dataset``, the one dataset opener)."""
+    (through ``jpanocal.data.open_dataset``, the one dataset opener). An unset size is
+    ``resolution.DEFAULT_SIZE``, the size of a checkpoint without meta: jobs resolve it
+    against their checkpoint first (:meth:`DataConfig.sized`)."""
+    if data.h is None or data.w is None:
+        h, w = resolve_size(None, h=data.h, w=data.w)
+        data = data.replace(h=h, w=w)
     check_resolution(data.h, data.w)
     if data.data is not None:
         path = Path(data.data)
@@ -101,6 +114,8 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
             min_depth=data.min_depth,
             max_depth=data.max_depth,
             omniscenes_split=data.omniscenes_split,
+            room_pattern=data.room_pattern,
+            allow_aspect=data.allow_aspect,
         )
         pans = list(ds)
         if not pans:
@@ -275,64 +290,6 @@ def table(rows: dict[str, dict], *, metrics: Sequence[str] = SHOWN) -> str:
     return "\n".join([head, sep, *body])
 
 
-def before_after_figure(path: Path, panoramas, before, after, *, n: int = 3) -> Path:
-    """RGB, depth before, depth after and ground truth for the first ``n`` panoramas.
-
-    The three depth panels of a row share one colour scale (0 to the largest 99th
-    percentile of the ground truth and the two predictions) and one colour bar, so that before and after compare by eye; their
-    titles carry the image's MAE.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = min(n, len(panoramas))
-    fig, axes = plt.subplots(
-        n,
-        5,
-        figsize=(13.6, 1.9 * n + 0.6),
-        squeeze=False,
-        gridspec_kw={"width_ratios": [1, 1, 1, 1, 0.05]},
-    )
-    for i in range(n):
-        p = panoramas[i]
-        has_gt = p.depth is not None and np.any(np.asarray(p.depth) > 0)
-        gt = np.asarray(p.depth) if p.depth is not None else np.zeros_like(before[i])
-        # One scale for the row, wide enough for over-estimates to show rather than clip.
-        depths = [np.asarray(d) for d in (gt, before[i], after[i])]
-        p99 = [
-            float(np.percentile(d[np.isfinite(d) & (d > 0)], 99)) for d in depths if np.any(d > 0)
-        ]
-        vmax = max(p99) if p99 else 1.0
-
-        def title(name, d, gt=gt, has_gt=has_gt):
-            if not has_gt:
-                return name
-            ok = gt > 0
-            return f"{name}, MAE {np.mean(np.abs(d[ok] - gt[ok])):.3f} m"
-
-        panels = [
-            ("RGB", np.asarray(p.image)),
-            (title("before", before[i]), before[i]),
-            (title("after", after[i]), after[i]),
-            ("ground truth", gt),
-        ]
-        im = None
-        for ax, (name, img) in zip(axes[i, :4], panels, strict=True):
-            if img.ndim == 3:
-                ax.imshow(np.clip(img, 0, 1))
-            else:
-                im = ax.imshow(img, cmap="turbo", vmin=0.0, vmax=vmax)
-            ax.set_title(name, fontsize=8)
-            ax.axis("off")
-        fig.colorbar(im, cax=axes[i, 4], label="depth [m]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
-
-
 def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
     """Labelled panoramas of a synthetic domain for the UDA baselines (t2net, crdoco,
     feature-consistency): two rooms, four cameras each."""
@@ -413,15 +370,17 @@ def run_calibrate(
     C.get_method(method)
     if job.mode not in ("online", "offline"):
         raise ValueError(f"expected --mode online or offline, got {job.mode!r}")
-    h, w = data.h, data.w
-    check_resolution(h, w)
     out = Path(out)
     model, variables, meta = load_model(job.checkpoint, conv=job.conv)
+    data = data.sized(meta, doing="calibrating")
+    h, w = data.h, data.w
     check_compatible(model, variables, h, w)
     config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
     pans = load_panoramas(data, progress=progress)
     n_loaded = len(pans)
     pans = C.filter_panoramas(pans, skip_bad=data.skip_bad)
+    if job.mode == "offline":  # a split that holds nothing out is refused before training
+        check_split(pans, config.split, seed=job.seed)
     t_load = time.perf_counter() - t0
     key = jax.random.key(job.seed)
     run = C.calibrate_online if job.mode == "online" else C.calibrate_offline
@@ -455,6 +414,9 @@ def run_calibrate(
         means["online"] = C.summarize(res.online)
     ck = save_calibrated(out, model, res, {**dict(meta or {}), "calibrated": method})
     before_after_figure(out / "before_after.png", eval_pans, before_pred, after_pred)
+    unlabelled = outputs.predictions_and_report(
+        out, model, variables, res, pans, before_eval=before_pred, batch_size=batch_size
+    )
     summary = {
         "config": dataclasses.asdict(config),
         "job": dataclasses.asdict(job),
@@ -473,22 +435,23 @@ def run_calibrate(
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,
+        **unlabelled,
         "timings": {**res.timings, "load_s": t_load, "total_s": time.perf_counter() - t0},
         "versions": versions(),
         "history": res.history,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    n_gt = unlabelled["ground_truth"]["evaluated"]
     printer(
-        f"{method} ({job.mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas, "
-        f"{res.steps} steps ({res.skipped} skipped)"
+        f"{method} ({job.mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas "
+        f"({n_gt} with ground truth), {res.steps} steps ({res.skipped} skipped)"
     )
-    printer(table({"before": means["before"], "after": means["after"]}))
-    printer(
-        f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}"
-        + ("" if means["after"] else "; no ground truth, so no metrics")
-    )
+    note = unlabelled["ground_truth"]["note"]
+    printer(note if note else table({"before": means["before"], "after": means["after"]}))
+    printer(outputs.calibration_line(unlabelled["calibration"]))
+    printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
     ckpts = "checkpoint/" if isinstance(ck, str) else f"checkpoints/ ({len(ck)} rooms)"
-    printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png")
+    printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png, predictions/")
     return summary
 
 
@@ -501,11 +464,14 @@ def run_evaluate(
     progress: bool = True,
     printer=print,
 ) -> dict:
-    """Evaluate each checkpoint over one dataset, data-parallel over ``jax.devices()``."""
-    check_resolution(data.h, data.w)
+    """Evaluate each checkpoint over one dataset, data-parallel over ``jax.devices()``.
+
+    An unset ``data.h``/``data.w`` is the first checkpoint's native size; a checkpoint
+    whose native size differs gets a one-line warning (``DataConfig.sized``)."""
     loaded = []
     for spec in checkpoints:
-        model, variables, _ = load_model(spec)
+        model, variables, meta = load_model(spec)
+        data = data.sized(meta, doing=f"evaluating {spec}")
         check_compatible(model, variables, data.h, data.w)
         loaded.append((spec, model, variables))
     pans = load_panoramas(data, progress=progress)
@@ -519,12 +485,13 @@ def run_evaluate(
         per, _ = C.evaluate(model, variables, pans, batch_size=batch_size, progress=progress)
         results[spec] = {**C.summarize(per), "seconds": time.perf_counter() - t0}
         rows += [
-            {"checkpoint": spec, "index": i, "room": p.room, **m}
+            {"checkpoint": spec, "index": i, "room": p.room, "camera_id": p.camera_id, **m}
             for i, (p, m) in enumerate(zip(pans, per, strict=True))
         ]
     printer(f"{len(pans)} panoramas, {len(jax.devices())} device(s) ({jax.default_backend()})")
     printer(table(results))
     summary: dict[str, Any] = {"results": results, "n_panoramas": len(pans), "versions": versions()}
+    summary["resolution"] = [data.h, data.w]
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)

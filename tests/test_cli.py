@@ -235,5 +235,6 @@ def test_subprocess_exit_status_without_traceback():
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [
-        "jpanocal calibrate: error: expected height and width divisible by 32, got 100×128"
+        # --width defaults to 2 × --height (it was a fixed 128 before issue 15).
+        "jpanocal calibrate: error: expected height and width divisible by 32, got 100×200"
     ]

@@ -291,11 +291,12 @@ def test_depth_range_flags_reach_the_loader(tmp_path):
     (tmp_path / "depth").mkdir()
     np.save(tmp_path / "depth" / "a.npy", d)
     flags = ["--data", str(tmp_path), "--min-depth", "1", "--max-depth", "8"]
-    data = cli._data_config(cli.build_parser().parse_args(["evaluate", *flags]))
+    args = cli.build_parser().parse_args(["evaluate", *flags, "--height", "64"])
+    data = cli._data_config(args)
     assert (data.min_depth, data.max_depth) == (1.0, 8.0)
     (pano,) = pipeline.load_panoramas(data, progress=False)
     want = np.where((d >= 1) & (d <= 8), d, 0)
-    # Read at the default 64×128: nearest resizing repeats each pixel 4× in each direction.
+    # Read at 64×128: nearest resizing repeats each pixel 4× in each direction.
     np.testing.assert_array_equal(pano.depth, np.repeat(np.repeat(want, 4, 0), 4, 1))
     bad = cli.main(["evaluate", *flags[:2], "--min-depth", "9", "--max-depth", "8"])
     assert bad == 2
