@@ -24,12 +24,12 @@ import jax
 import numpy as np
 
 from jpanocal import calibrate as C
-from jpanocal import outputs
+from jpanocal import results
 from jpanocal.data import LOADERS as FORMATS
 from jpanocal.data import MAX_DEPTH, MIN_DEPTH
 from jpanocal.data.io import check_split
-from jpanocal.outputs import before_after_figure
 from jpanocal.resolution import check_resolution, job_size, resolve_size
+from jpanocal.results import before_after_figure
 
 log = logging.getLogger("jpanocal.pipeline")
 
@@ -414,7 +414,7 @@ def run_calibrate(
         means["online"] = C.summarize(res.online)
     ck = save_calibrated(out, model, res, {**dict(meta or {}), "calibrated": method})
     before_after_figure(out / "before_after.png", eval_pans, before_pred, after_pred)
-    unlabelled = outputs.predictions_and_report(
+    unlabelled = results.predictions_and_report(
         out, model, variables, res, pans, before_eval=before_pred, batch_size=batch_size
     )
     summary = {
@@ -448,7 +448,7 @@ def run_calibrate(
     )
     note = unlabelled["ground_truth"]["note"]
     printer(note if note else table({"before": means["before"], "after": means["after"]}))
-    printer(outputs.calibration_line(unlabelled["calibration"]))
+    printer(results.calibration_line(unlabelled["calibration"]))
     printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
     ckpts = "checkpoint/" if isinstance(ck, str) else f"checkpoints/ ({len(ck)} rooms)"
     printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png, predictions/")

@@ -21,7 +21,7 @@ import pytest
 from PIL import Image
 
 from jpanocal import calibrate as C
-from jpanocal import cli, metrics, models, outputs, pipeline, resolution
+from jpanocal import cli, metrics, models, pipeline, resolution, results
 from jpanocal.data import io
 from jpanocal.data import synthetic as S
 from jpanocal.data.folder import FolderDataset
@@ -329,9 +329,9 @@ def test_figure_picks_panoramas_round_robin_over_rooms(pans, tmp_path, monkeypat
         io.Panorama(p.image, p.depth, r, f"{r}{i}", {})
         for i, (p, r) in enumerate(zip((pans * 2)[:6], rooms, strict=True))
     ]
-    assert outputs.spread_over_rooms(group, 3) == [0, 3, 5]
-    assert outputs.spread_over_rooms(group, 5) == [0, 3, 5, 1, 4]
-    assert outputs.spread_over_rooms(group, 9) == [0, 3, 5, 1, 4, 2]
+    assert results.spread_over_rooms(group, 3) == [0, 3, 5]
+    assert results.spread_over_rooms(group, 5) == [0, 3, 5, 1, 4]
+    assert results.spread_over_rooms(group, 9) == [0, 3, 5, 1, 4, 2]
     titles = []
     real = matplotlib.figure.Figure.suptitle
     monkeypatch.setattr(
@@ -340,7 +340,7 @@ def test_figure_picks_panoramas_round_robin_over_rooms(pans, tmp_path, monkeypat
         lambda self, t, **kw: (titles.append(t), real(self, t, **kw))[1],
     )
     depth = [np.asarray(p.depth) for p in group]
-    outputs.before_after_figure(tmp_path / "f.png", group, depth, depth)
+    results.before_after_figure(tmp_path / "f.png", group, depth, depth)
     assert titles == ["3 of 6 evaluated panoramas, from 3 of 3 room(s): a0, b3, c5"]
     assert png_size(tmp_path / "f.png") == (
         round((3.4 * 4 + 0.4) * 90),
