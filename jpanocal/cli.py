@@ -10,14 +10,32 @@ Subcommands:
 * ``convert-weights IN.pth OUT/``: a torch Pano3D UNet checkpoint (state dict, dict with
   ``state_dict``, or pickled module) to an orbax checkpoint (needs ``jpanocal[torch]``).
 
-Each subcommand reports bad input as one line on stderr and exits with status 2.
+Exit status and messages (issue 18):
+
+* bad input (a flag out of range, a missing file, an output that may not be written,
+  a checkpoint that cannot be read) is one line on stderr, ``jpanocal CMD: error: …``,
+  and status 2; the arguments are checked before anything is loaded or compiled.
+  ``convert-weights`` prints its full mismatch report (every key) on the lines after;
+* ``calibrate`` whose calibrated network is not a usable result (non-finite,
+  collapsed, never updated; ``calibrate.guard``) writes its report, no checkpoint,
+  and exits with status 3;
+* Ctrl-C at any point, compilation included, prints ``jpanocal CMD: interrupted`` and
+  exits with status 130, at once, with no traceback; an interrupted ``calibrate`` can be
+  continued with ``--resume``;
+* anything unexpected is one line and status 1. ``--debug`` (or ``JPANOCAL_DEBUG=1``)
+  shows the Python traceback instead, for every case above.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 from pathlib import Path
+
+#: Exit statuses.
+EXIT_USER_ERROR, EXIT_UNEXPECTED, EXIT_FAILED_RUN, EXIT_INTERRUPTED = 2, 1, 3, 130
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -80,11 +98,32 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     if args.command == "evaluate":
         pipeline.run_evaluate(
-            args.checkpoint, data=_data_config(args), out=args.out, batch_size=args.batch_size
+            args.checkpoint,
+            data=_data_config(args),
+            out=args.out,
+            batch_size=args.batch_size,
+            overwrite=args.overwrite,
         )
         return 0
     job, calib, data = calibrate_configs(args)
-    pipeline.run_calibrate(job=job, calib=calib, data=data, out=args.out)
+    summary = pipeline.run_calibrate(
+        job=job,
+        calib=calib,
+        data=data,
+        out=args.out,
+        overwrite=args.overwrite,
+        resume=args.resume,
+        save_every=args.save_every,
+    )
+    if summary["status"] != "ok":
+        name, why = next(iter(summary["failures"].items()))
+        which = f"room {name}" if name else "the calibrated network"
+        print(
+            f"jpanocal calibrate: error: {which} is not a usable result: {why}; no checkpoint "
+            f"written for it (see {args.out}/summary.json)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED_RUN
     return 0
 
 
@@ -108,15 +147,25 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_convert_weights(args: argparse.Namespace) -> int:
+    from jpanocal import outputs
     from jpanocal.models import checkpoint, torch_import
     from jpanocal.models.unet import create_model
 
-    variables = torch_import.load_torch_checkpoint(
-        args.input, preset=args.preset, strict=not args.non_strict
-    )
+    out = Path(args.out)
     model = create_model(args.preset)
-    extra = {"converted_from": str(Path(args.input).resolve())}
-    out = checkpoint.save_checkpoint(args.out, model=model, **variables, extra=extra)
+    if not os.path.isfile(args.input):
+        raise FileNotFoundError(f"no torch checkpoint at {args.input}")
+    # The output is checked (and locked) before the input is read; written aside and
+    # moved into place only once complete.
+    with outputs.OutputFolder(out, produces=checkpoint.CHECKPOINT_FILES, flag="OUT") as folder:
+        folder.check(overwrite=args.overwrite)
+        variables = torch_import.load_torch_checkpoint(
+            args.input, preset=model, strict=not args.non_strict
+        )
+        stage = folder.staging()
+        extra = {"converted_from": str(Path(args.input).resolve())}
+        checkpoint.save_checkpoint(stage, model=model, **variables, extra=extra)
+        folder.publish(stage)
     print(f"wrote {out} (preset {args.preset})")
     return 0
 
@@ -171,18 +220,39 @@ def _add_predict_parser(sub) -> None:
     p.set_defaults(func=_cmd_predict)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``jpanocal calibrate: error: argument --lr: …``),
+    exit status 2, no usage block."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message}\n")
+
+
+def _safety_flags(p: argparse.ArgumentParser, *, overwrite: str | None) -> None:
+    if overwrite is not None:
+        p.add_argument("--overwrite", action="store_true", help=overwrite)
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show Python tracebacks (also JPANOCAL_DEBUG=1)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jpanocal import __version__
 
-    parser = argparse.ArgumentParser(
-        prog="jpanocal", description="Test-time calibration of panoramic depth."
-    )
+    parser = _Parser(prog="jpanocal", description="Test-time calibration of panoramic depth.")
     parser.add_argument("--version", action="version", version=f"jpanocal {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show Python tracebacks (also JPANOCAL_DEBUG=1)"
+    )
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("demo", help="geometry demo on a built-in box room")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=256)
+    _safety_flags(p, overwrite=None)
     p.set_defaults(func=_cmd_demo)
     from jpanocal import calibrate as C
     from jpanocal import pipeline
@@ -261,6 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
             help="panoramas per step" + (" (evaluation)" if ev else ""),
         )
         p.add_argument("--skip-bad", action="store_true", help="log and skip unreadable images")
+        _safety_flags(
+            p,
+            overwrite="replace the outputs of an earlier run in --out (a folder holding "
+            "anything else is refused)" + ("" if ev else "; discards an interrupted run's state"),
+        )
         if not ev:
             p.add_argument("--method", default=calib.method, help="a name of calibrate.METHODS")
             p.add_argument("--mode", default=job.mode, help="online | offline")
@@ -307,6 +382,19 @@ def build_parser() -> argparse.ArgumentParser:
                 help="convolution implementation (None: the checkpoint's); onednn runs "
                 "them in oneDNN on CPU (pip install 'jpanocal[onednn]')",
             )
+            p.add_argument(
+                "--resume",
+                action="store_true",
+                help="continue the interrupted run on --out from its last saved state "
+                "(same flags; ends as an uninterrupted run would)",
+            )
+            p.add_argument(
+                "--save-every",
+                type=int,
+                default=pipeline.SAVE_EVERY,
+                help="save the run's state every N steps (and after each network's last) "
+                "for --resume",
+            )
         p.set_defaults(func=_cmd_calibrate)
     p = sub.add_parser("synth", help="render synthetic rooms to disk (Stanford2D3D layout)")
     p.add_argument("--domain", default="source", help="source or one of the ten target domains")
@@ -320,29 +408,227 @@ def build_parser() -> argparse.ArgumentParser:
         "--samples", type=int, default=4, choices=(1, 4), help="rays per pixel (anti-aliasing)"
     )
     p.add_argument("--out", required=True, help="output folder")
+    _safety_flags(p, overwrite=None)
     p.set_defaults(func=_cmd_synth)
     p = sub.add_parser("convert-weights", help="torch Pano3D UNet weights -> orbax checkpoint")
     p.add_argument("input", help="torch checkpoint (.pth)")
     p.add_argument("out", help="output checkpoint folder")
     p.add_argument("--preset", default="pano3d", help="pano3d, small or tiny")
     p.add_argument("--non-strict", action="store_true", help="ignore unexpected keys")
+    _safety_flags(p, overwrite="replace a checkpoint written earlier at OUT")
     p.set_defaults(func=_cmd_convert_weights)
     _add_predict_parser(sub)
+    # --- localize (issue 16): this parser, and _cmd_localize below `return parser`. ---
+    from jpanocal.apps.localization import DatabaseConfig, LocalizeConfig
+
+    loc, dbc = LocalizeConfig(), DatabaseConfig()
+    p = sub.add_parser(
+        "localize",
+        help="map-free localization of a query panorama against one reference and its depth",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("query", help="query panorama (PNG or JPEG)")
+    p.add_argument("ref", help="reference panorama (PNG or JPEG)")
+    p.add_argument(
+        "ref_depth", help="reference depth: .npy in metres, or a 16-bit PNG (see --depth-scale)"
+    )
+    p.add_argument(
+        "--depth-scale",
+        type=float,
+        default=None,
+        help="depth units per metre (None: 512 for a PNG, as Stanford2D3D; 1 for .npy)",
+    )
+    p.add_argument("--height", type=int, default=None, help="working height (None: the ref's)")
+    p.add_argument("--width", type=int, default=None, help="working width (None: 2 × height)")
+    p.add_argument("--n-translations", type=int, default=dbc.n_translations, help="N_t")
+    p.add_argument("--n-rotations", type=int, default=dbc.n_rotations, help="N_r")
+    p.add_argument("--features", default=dbc.features, choices=("sift", "orb"))
+    p.add_argument("--top-k", type=int, default=loc.top_k, help="views retrieved")
+    p.add_argument("--solver", default=loc.solver, choices=("dlt", "upright"))
+    p.add_argument("--seed", type=int, default=loc.seed, help="database and RANSAC seed")
+    p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+    p.set_defaults(func=_cmd_localize)
     return parser
 
 
+def _cmd_localize(args: argparse.Namespace) -> int:
+    """Print the query's pose in the reference frame; exit 1 when it is not localized."""
+    import dataclasses
+    import json
+
+    import numpy as np
+
+    from jpanocal.apps import localization as L
+    from jpanocal.data import io
+
+    query, ref = io.read_rgb(args.query), io.read_rgb(args.ref)
+    if str(args.ref_depth).lower().endswith(".npy"):
+        depth = io.read_depth_npy(args.ref_depth, scale=args.depth_scale or 1.0)
+    else:
+        scale = args.depth_scale or io.DEPTH_UNITS_PER_METRE
+        depth = io.read_depth_png(args.ref_depth, scale=scale)
+    h = args.height or ref.shape[0]
+    w = args.width or (2 * args.height if args.height else ref.shape[1])
+    if h < 16 or w < 32:
+        raise ValueError(f"expected a working size of at least 16×32, got {h}×{w}")
+    query, ref = io.resize_rgb(query, h, w), io.resize_rgb(ref, h, w)
+    depth = io.resize_depth(depth, h, w)
+    if not np.any(depth > 0):
+        raise ValueError(f"{args.ref_depth}: no valid depth (every pixel is 0 or missing)")
+    db_cfg = dataclasses.replace(
+        L.DatabaseConfig(),
+        n_translations=args.n_translations,
+        n_rotations=args.n_rotations,
+        features=args.features,
+        seed=args.seed,
+    )
+    cfg = L.LocalizeConfig(database=db_cfg, top_k=args.top_k, solver=args.solver, seed=args.seed)
+    r = L.localize(query, ref, depth, config=cfg)
+    centre = -r.R.T @ r.t
+    print(f"localized: {'yes' if r.success else 'no (' + r.reason + ')'}")
+    print(f"inliers: {r.inliers} of {len(r.matches)} matches (view {r.view})")
+    print("R (reference -> query):")
+    for row in r.R:
+        print("  " + " ".join(f"{x: .6f}" for x in row))
+    print("t (m): " + " ".join(f"{x: .6f}" for x in r.t))
+    print("query centre in the reference frame (m): " + " ".join(f"{x: .4f}" for x in centre))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "success": r.success,
+            "reason": r.reason,
+            "R": r.R.tolist(),
+            "t": r.t.tolist(),
+            "centre": centre.tolist(),
+            "inliers": r.inliers,
+            "matches": len(r.matches),
+            "view": r.view,
+            "size": [h, w],
+            "timings": r.timings,
+        }
+        args.out.write_text(json.dumps(payload, indent=2))
+        print(f"wrote {args.out}")
+    return 0 if r.success else 1
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
+    """The ``jpanocal`` command; returns the exit status (module docstring).
+
+    Called with ``argv=None`` (the console script, ``python -m jpanocal.cli``) it owns
+    the process: Ctrl-C then ends it at once, with status 130, even inside a compilation
+    (:func:`_exit_on_interrupt`). Called with a list (tests, other programs), Ctrl-C is
+    a ``KeyboardInterrupt`` caught here, and the status is returned.
+    """
+    args_list = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args_list or os.environ.get("JPANOCAL_DEBUG", "") not in ("", "0")
+    _current["command"] = next((a for a in args_list if not a.startswith("-")), None)
+    if argv is None and not debug:
+        _exit_on_interrupt()
     try:
+        return _main(args_list, debug)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        _say(f"{_prog()}: interrupted")
+        return EXIT_INTERRUPTED
+
+
+_current: dict[str, str | None] = {"command": None}
+
+
+def _prog() -> str:
+    return "jpanocal" + (f" {_current['command']}" if _current["command"] else "")
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _main(args_list: list[str], debug: bool) -> int:
+    try:
+        parser = build_parser()
+        try:
+            args = parser.parse_args(args_list)
+        except SystemExit as err:  # argparse: --help, --version, or a one-line error
+            return err.code if isinstance(err.code, int) else EXIT_USER_ERROR
+        if args.command is None:
+            parser.print_help()
+            return 0
+        _current["command"] = args.command
         return args.func(args)
-    except (ValueError, FileNotFoundError, ImportError) as err:
-        text = str(err).strip().splitlines() or [type(err).__name__]
-        print(f"jpanocal {args.command}: error: {text[0]}", file=sys.stderr)
-        return 2
+    except Exception as err:  # noqa: BLE001 - the one place where errors become messages
+        if debug:
+            raise
+        return _report(err)
+
+
+def _report(err: Exception) -> int:
+    from jpanocal.models.torch_import import StateDictMismatchError
+
+    lines = str(err).strip().splitlines() or [type(err).__name__]
+    if isinstance(err, StateDictMismatchError):  # the whole report: every key concerned
+        _say(f"{_prog()}: error: " + "\n".join(lines))
+        return EXIT_USER_ERROR
+    if isinstance(err, ValueError | OSError | ImportError):
+        _say(f"{_prog()}: error: {lines[0]}")
+        return EXIT_USER_ERROR
+    _say(
+        f"{_prog()}: error: unexpected {type(err).__name__}: {lines[0]} (pass --debug or set "
+        "JPANOCAL_DEBUG=1 for the traceback)"
+    )
+    return EXIT_UNEXPECTED
+
+
+def _exit_on_interrupt() -> None:
+    """Make Ctrl-C end the process at once with one line and status 130.
+
+    Python runs signal handlers in the main thread between bytecodes, so a Ctrl-C during
+    an XLA compilation (minutes, in C++) waits for it to finish, and the interpreter's
+    shutdown with XLA's threads still running then crashed (issue 18, case 11). Instead,
+    the C-level handler writes the signal to a pipe (``signal.set_wakeup_fd``) and a
+    watcher thread, which runs while the main thread is in C++ (jax releases the GIL
+    while compiling), prints the line and leaves with ``os._exit``: no cleanup runs, as
+    after SIGKILL, which the outputs are built to survive (``jpanocal.outputs``), and
+    ``--resume`` continues a calibration from its last saved state.
+    """
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    try:
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.signal(signal.SIGINT, lambda *_: None)  # the watcher acts, not the main thread
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    except (AttributeError, OSError, ValueError):  # no pipes or wakeup fds here
+        return
+
+    def watch():
+        while True:
+            try:
+                data = os.read(r, 64)
+            except OSError:
+                return
+            if signal.SIGINT in data:
+                _flush_then_exit(EXIT_INTERRUPTED, f"{_prog()}: interrupted")
+
+    threading.Thread(target=watch, name="jpanocal-interrupt", daemon=True).start()
+
+
+def _flush_then_exit(status: int, line: str) -> None:
+    def flush():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # noqa: BLE001, S110 - best effort before leaving
+                pass
+
+    t = threading.Thread(target=flush, daemon=True)
+    t.start()
+    t.join(timeout=1.0)  # never hang on a blocked stream
+    # A progress bar may have left the cursor mid-line: the message starts a line.
+    os.write(2, f"\n{line}\n".encode())
+    os._exit(status)
 
 
 if __name__ == "__main__":
