@@ -300,25 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--out", default=None if ev else "out/calibrate", type=Path, help="output folder"
         )
-        p.add_argument(
-            "--room-pattern",
-            default=data.room_pattern,
-            help="folder layout: a regex searched in each file stem, its first group names "
-            "the room (None: <room>__<camera> stems, the rest one room)",
-        )
-        p.add_argument(
-            "--allow-aspect",
-            action="store_true",
-            help="resample panoramas that are not 2:1 (with a warning) instead of refusing them",
-        )
-        p.add_argument(
-            "--height",
-            type=int,
-            default=data.h,
-            help="model input height (None: the checkpoint's native size; --width "
-            "defaults to 2 × height)",
-        )
-        p.add_argument("--width", type=int, default=data.w, help="model input width")
+        room = "folder layout: regex on file names, group 1 = room (None: <room>__<cam>)"
+        p.add_argument("--room-pattern", default=data.room_pattern, help=room)
+        p.add_argument("--allow-aspect", action="store_true", help="resample non-2:1 input")
+        native = "model input height (None: the checkpoint's native size)"
+        p.add_argument("--height", type=int, default=data.h, help=native)
+        p.add_argument("--width", type=int, default=data.w, help="model input width (None: 2h)")
         p.add_argument("--rooms", type=int, default=data.rooms, help="synthetic rooms")
         p.add_argument(
             "--cameras", type=int, default=data.cameras, help="synthetic cameras per room"

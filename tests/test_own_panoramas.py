@@ -285,7 +285,7 @@ def test_another_size_warns_once_with_the_native_size(ck, pans, tmp_path, caplog
     assert json.loads((out / "evaluate.json").read_text())["resolution"] == [2 * H, 2 * W]
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
-        assert cli.main(argv) == 0  # the native size: no warning
+        assert cli.main([*argv, "--overwrite"]) == 0  # the native size: no warning
     assert not [r for r in caplog.records if "native size" in r.getMessage()]
     # item 8: evaluate.csv names each panorama.
     rows = list(csv.DictReader(open(out / "evaluate.csv")))
