@@ -57,11 +57,16 @@ def check_seed(flag: str, value: Any) -> None:
 
 
 def check_data(data: Any) -> None:
-    """A ``pipeline.DataConfig``: resolution, where the panoramas come from (the domain,
-    or the folder and its ``--format``), synthetic counts and seed."""
+    """A ``pipeline.DataConfig``: resolution (when given), where the panoramas come from
+    (the domain, or the folder and its ``--format``), synthetic counts and seed."""
     h, w = data.h, data.w
-    if not (_is_int(h) and _is_int(w)) or h <= 0 or w <= 0 or h % 32 or w % 32:
-        raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
+    for flag, value in (("--height", h), ("--width", w)):
+        if value is not None and not _is_int(value):
+            raise ValueError(f"expected {flag} an integer, got {value!r}")
+    if h is not None or w is not None:  # None: the checkpoint's native size, known later
+        from jpanocal.resolution import resolve_size
+
+        resolve_size(None, h=h, w=w)  # divisible by 32 and 2:1
     if data.data is None:
         from jpanocal.data import synthetic as syn
 

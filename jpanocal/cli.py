@@ -56,6 +56,8 @@ def _data_config(args: argparse.Namespace):
         min_depth=args.min_depth,
         max_depth=args.max_depth,
         omniscenes_split=args.omniscenes_split,
+        room_pattern=args.room_pattern,
+        allow_aspect=args.allow_aspect,
         h=args.height,
         w=args.width,
         rooms=args.rooms,
@@ -298,8 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--out", default=None if ev else "out/calibrate", type=Path, help="output folder"
         )
-        p.add_argument("--height", type=int, default=data.h, help="panorama height")
-        p.add_argument("--width", type=int, default=data.w, help="panorama width")
+        room = "folder layout: regex on file names, group 1 = room (None: <room>__<cam>)"
+        p.add_argument("--room-pattern", default=data.room_pattern, help=room)
+        p.add_argument("--allow-aspect", action="store_true", help="resample non-2:1 input")
+        native = "model input height (None: the checkpoint's native size)"
+        p.add_argument("--height", type=int, default=data.h, help=native)
+        p.add_argument("--width", type=int, default=data.w, help="model input width (None: 2h)")
         p.add_argument("--rooms", type=int, default=data.rooms, help="synthetic rooms")
         p.add_argument(
             "--cameras", type=int, default=data.cameras, help="synthetic cameras per room"

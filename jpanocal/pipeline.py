@@ -34,15 +34,25 @@ from jpanocal import calibrate as C
 from jpanocal import resume as resume_state
 from jpanocal.data import LOADERS as FORMATS
 from jpanocal.data import MAX_DEPTH, MIN_DEPTH
+from jpanocal.data.io import check_split
 
 # The report's writers, part of this module's namespace as before the split.
 from jpanocal.report import SHOWN, before_after_figure, table, versions, write_csv  # noqa: F401
+from jpanocal.resolution import check_resolution, job_size, resolve_size
+from jpanocal.results import calibration_line, predictions_and_report
 
 log = logging.getLogger("jpanocal.pipeline")
 
 #: What ``calibrate`` writes into its output folder, and what ``evaluate --out`` writes
 #: into its own (``--overwrite`` replaces a folder that holds nothing else).
-CALIBRATE_OUTPUTS = ("metrics.csv", "summary.json", "checkpoint", "checkpoints", "before_after.png")
+CALIBRATE_OUTPUTS = (
+    "metrics.csv",
+    "summary.json",
+    "checkpoint",
+    "checkpoints",
+    "before_after.png",
+    "predictions",
+)
 EVALUATE_OUTPUTS = ("evaluate.csv", "evaluate.json")
 #: ``--save-every``: the state of a ``calibrate`` run is saved every this many steps (and
 #: after each network's last step), for ``--resume``.
@@ -52,11 +62,6 @@ SAVE_EVERY = 10
 # ----------------------------------------------------------------------------
 # Loading
 # ----------------------------------------------------------------------------
-
-
-def check_resolution(h: int, w: int) -> None:
-    if h <= 0 or w <= 0 or h % 32 or w % 32:
-        raise ValueError(f"expected height and width divisible by 32, got {h}×{w}")
 
 
 @dataclass(frozen=True)
@@ -69,8 +74,10 @@ class DataConfig:
     min_depth: float = MIN_DEPTH  # valid ground truth: [min_depth, max_depth] m (data.validity)
     max_depth: float = MAX_DEPTH
     omniscenes_split: str = "turtlebot"  # OmniScenes' own <split>_pano (not CalibConfig.split)
-    h: int = 64  # panorama height in pixels (width w = 2h)
-    w: int = 128
+    h: int | None = None  # panorama height in pixels (None: the checkpoint's native size)
+    w: int | None = None  # panorama width (None: 2h, or the checkpoint's native size)
+    room_pattern: str | None = None  # folder layout: regex whose first group names the room
+    allow_aspect: bool = False  # resample non-2:1 panoramas (with a warning) instead of refusing
     rooms: int = 2  # synthetic rooms
     cameras: int = 4  # synthetic cameras per room
     seed: int = 0  # synthetic world seed
@@ -78,6 +85,13 @@ class DataConfig:
 
     def replace(self, **kwargs) -> DataConfig:
         return dataclasses.replace(self, **kwargs)
+
+    def sized(self, meta: dict | None, *, doing: str = "running") -> DataConfig:
+        """This config with ``h``/``w`` resolved against a checkpoint's ``meta``: the
+        checkpoint's native size when unset (``resolution.job_size``, which warns in one
+        line when a given size is not the native one)."""
+        h, w = job_size(meta, h=self.h, w=self.w, doing=doing)
+        return self.replace(h=h, w=w)
 
     @property
     def label(self) -> str:
@@ -98,7 +112,12 @@ class JobConfig:
 
 def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
     """Panoramas of a synthetic domain, or read from ``data.data`` in layout ``data.fmt``
-    (through ``jpanocal.data.open_dataset``, the one dataset opener)."""
+    (through ``jpanocal.data.open_dataset``, the one dataset opener). An unset size is
+    ``resolution.DEFAULT_SIZE``, the size of a checkpoint without meta: jobs resolve it
+    against their checkpoint first (:meth:`DataConfig.sized`)."""
+    if data.h is None or data.w is None:
+        h, w = resolve_size(None, h=data.h, w=data.w)
+        data = data.replace(h=h, w=w)
     check_resolution(data.h, data.w)
     if data.data is not None:
         path = Path(data.data)
@@ -118,6 +137,8 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
             min_depth=data.min_depth,
             max_depth=data.max_depth,
             omniscenes_split=data.omniscenes_split,
+            room_pattern=data.room_pattern,
+            allow_aspect=data.allow_aspect,
         )
         pans = list(ds)
         if not pans:
@@ -380,13 +401,17 @@ def run_calibrate(
 
 def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, save_every, t0):
     """The body of :func:`run_calibrate`, inside its locked output folder."""
-    method, (h, w) = calib.method, (data.h, data.w)
+    method = calib.method
     model, variables, meta = load_model(job.checkpoint, conv=job.conv)
+    data = data.sized(meta, doing="calibrating")
+    h, w = data.h, data.w
     check_compatible(model, variables, h, w)
     config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
     pans = load_panoramas(data, progress=progress)
     n_loaded = len(pans)
     pans = C.filter_panoramas(pans, skip_bad=data.skip_bad)
+    if job.mode == "offline":  # a split that holds nothing out is refused before training
+        check_split(pans, config.split, seed=job.seed)
     t_load = time.perf_counter() - t0
     key = jax.random.key(job.seed)
     run = C.calibrate_online if job.mode == "online" else C.calibrate_offline
@@ -434,6 +459,9 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     meta_out = {**dict(meta or {}), "calibrated": method}
     ck = save_calibrated(stage, model, res, meta_out, rejected=tuple(failed))
     before_after_figure(stage / "before_after.png", eval_pans, before_pred, after_pred)
+    unlabelled = predictions_and_report(
+        stage, model, variables, res, pans, before_eval=before_pred, batch_size=batch_size
+    )
     # Paths as they will be once the folder is in place.
     final = lambda p: str(out.absolute() / Path(p).relative_to(stage.absolute()))
     ck = final(ck) if isinstance(ck, str) else ck and {r: final(p) for r, p in ck.items()}
@@ -458,6 +486,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,
+        **unlabelled,
         "timings": {**res.timings, "load_s": t_load, "total_s": time.perf_counter() - t0},
         "versions": versions(),
         "history": res.history,
@@ -465,23 +494,23 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     (stage / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     folder.publish(stage)
     shutil.rmtree(folder.resume_dir, ignore_errors=True)  # done: nothing to resume
+    n_gt = unlabelled["ground_truth"]["evaluated"]
     printer(
-        f"{method} ({job.mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas, "
-        f"{res.steps} steps ({res.skipped} skipped, {res.reverted} reverted by the "
-        "divergence guard)"
+        f"{method} ({job.mode}) on {summary['data']}, {len(eval_pans)} evaluated panoramas "
+        f"({n_gt} with ground truth), {res.steps} steps ({res.skipped} skipped, "
+        f"{res.reverted} reverted by the divergence guard)"
     )
-    printer(table({"before": means["before"], "after": means["after"]}))
-    printer(
-        f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}"
-        + ("" if means["after"] else "; no ground truth, so no metrics")
-    )
+    note = unlabelled["ground_truth"]["note"]
+    printer(note if note else table({"before": means["before"], "after": means["after"]}))
+    printer(calibration_line(unlabelled["calibration"]))
+    printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
     if isinstance(ck, str):
         ckpts = "checkpoint/"
     elif ck:
         ckpts = f"checkpoints/ ({len(ck)} rooms)"
     else:
         ckpts = "no checkpoint"
-    printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png")
+    printer(f"wrote {out}/metrics.csv, summary.json, {ckpts}, before_after.png, predictions/")
     for name, why in failed.items():
         printer(f"not written: the calibrated network{f' of room {name}' if name else ''}: {why}")
     return summary
@@ -501,7 +530,9 @@ def run_evaluate(
 
     With ``out``, the outputs are written as :func:`run_calibrate` writes its own:
     ``out`` new or empty, or holding only ``evaluate``'s outputs and ``overwrite=True``.
-    A checkpoint with non-finite weights is refused (``ValueError``)."""
+    A checkpoint with non-finite weights is refused (``ValueError``). An unset
+    ``data.h``/``data.w`` is the first checkpoint's native size; a checkpoint whose native
+    size differs gets a one-line warning (``DataConfig.sized``)."""
     arguments.check_data(data)
     arguments.check_count("--batch-size", batch_size)
     if out is not None:
@@ -521,7 +552,8 @@ def run_evaluate(
 def _evaluate(checkpoints, data, batch_size, progress, printer):
     loaded = []
     for spec in checkpoints:
-        model, variables, _ = load_model(spec)
+        model, variables, meta = load_model(spec)
+        data = data.sized(meta, doing=f"evaluating {spec}")
         check_compatible(model, variables, data.h, data.w)
         loaded.append((spec, model, variables))
     pans = load_panoramas(data, progress=progress)
@@ -535,10 +567,11 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         per, _ = C.evaluate(model, variables, pans, batch_size=batch_size, progress=progress)
         results[spec] = {**C.summarize(per), "seconds": time.perf_counter() - t0}
         rows += [
-            {"checkpoint": spec, "index": i, "room": p.room, **m}
+            {"checkpoint": spec, "index": i, "room": p.room, "camera_id": p.camera_id, **m}
             for i, (p, m) in enumerate(zip(pans, per, strict=True))
         ]
     printer(f"{len(pans)} panoramas, {len(jax.devices())} device(s) ({jax.default_backend()})")
     printer(table(results))
     summary: dict[str, Any] = {"results": results, "n_panoramas": len(pans), "versions": versions()}
+    summary["resolution"] = [data.h, data.w]
     return summary, rows
