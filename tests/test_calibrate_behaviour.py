@@ -248,8 +248,13 @@ def test_offline_rooms_are_adapted_separately(mini):
 # boundary: a resume that restored or re-synced it wrongly changes the loss from
 # there on. The bundled model predicts mean ln D̂ ≈ −0.07 on this room, below the
 # code's 0.1: the term fires (a "small" scene) on every panorama.
+# The thresholds put every prediction above the "large" one, so that the stretch term (and
+# its frozen reference network, which a resume must restore) acts on every step whatever
+# the bundled model predicts at 32×64 (the 128×256 model, at a quarter of its native
+# size, predicts this room inside the code's (0.1, 0.9) band, where the term is silent).
 RESUME_CFG = C.CalibConfig(
     method="stretch-only",
+    loss=C.LossConfig(stretch_thresholds=(-5.0, -4.0)),
     split=0.5,
     aug=C.AugConfig(n_aug=1),
     optim=C.OptimConfig(lr=1e-4, batch_size=2, epochs=2),

@@ -181,12 +181,20 @@ def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
     s = summaries["onednn"]
     assert s["conv"] == "onednn" and s["versions"]["onednn"].startswith("oneDNN 3.")
     assert s["steps"] == 1 and s["train_indices"] == summaries["default"]["train_indices"]
-    # The loss is a mean over ~10^3 points of kNN distances; one Adam step at lr 1e-4
-    # moves the metrics by ~1e-2 relative. 1e-4 is 100× the float32 differences seen
-    # (~1e-6) and 100× below the step's own effect.
-    for when in ("before", "after"):
-        for k, ref in summaries["default"]["metrics"][when].items():
-            assert s["metrics"][when][k] == pytest.approx(ref, rel=1e-4, abs=1e-6), (when, k)
+    # "before" is one forward pass: float32 summation order only (~1e-6 relative seen),
+    # 1e-4 leaves 100×.
+    ref_before = summaries["default"]["metrics"]["before"]
+    for k, ref in ref_before.items():
+        assert s["metrics"]["before"][k] == pytest.approx(ref, rel=1e-4, abs=1e-6), k
+    # "after" follows one Adam step. Adam divides each gradient by its own magnitude, so
+    # parameters whose gradient is at float32 noise level take a full-lr step whose sign
+    # the summation order decides: the two convolutions' runs then differ by more than
+    # rounding (measured 1.1e-4 relative in MAE with the 128×256 bundled model, ~1e-6
+    # with the earlier 64×128 one). The test bounds that difference by 5 % of the step's
+    # own effect on each metric: a wrong convolution gradient moves it by ~100 %.
+    for k, ref in summaries["default"]["metrics"]["after"].items():
+        effect = abs(ref - ref_before[k])
+        assert abs(s["metrics"]["after"][k] - ref) <= 0.05 * effect + 1e-6, (k, effect)
     ck = checkpoint.restore_checkpoint(tmp_path / "onednn" / "checkpoint")
     assert ck["config"]["conv"] == "onednn"
 

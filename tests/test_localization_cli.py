@@ -82,13 +82,8 @@ def test_localize_user_errors_are_one_line_with_status_2(files, case, message, c
         argv = ["localize", q, r, str(tmp / "zeros.npy")]
     else:
         argv = ["localize", q, r, d, "--height", "8"]
-    if case == "bad solver":  # argparse's own usage error, also status 2
-        with pytest.raises(SystemExit) as exc:
-            cli.main(argv)
-        assert exc.value.code == 2
-    else:
-        assert cli.main(argv) == 2
+    # argparse's own usage errors are one line with status 2 too (cli._Parser, issue 18).
+    assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
-    if case != "bad solver":
-        assert len(err.strip().splitlines()) == 1 and err.startswith("jpanocal localize: error:")
+    assert len(err.strip().splitlines()) == 1 and err.startswith("jpanocal localize: error:")
