@@ -44,7 +44,9 @@ def test_notebook_08_metrics_match_its_episodes(tmp_path):
 
     # The same plan, start and agent as the notebook's first cell.
     _, variables, meta = models.load_pretrained("synthetic-small")
-    plan = N.sample_floorplan(jax.random.key(3), n_rooms=2)
+    # Key 0, not 3: with the 128×256 bundled model, plan 3's first map showed no reachable
+    # frontier, so both episodes ended at step 0 and "ours" never calibrated.
+    plan = N.sample_floorplan(jax.random.key(0), n_rooms=2)
     start = N.spawn_poses(jax.random.key(4), plan, 1)[0]
     h, w = got["hw"]
     assert (h, w) == (min(meta["h"], 64), min(meta["w"], 128))
