@@ -131,3 +131,57 @@ def test_anchored_method_is_silent_where_stretch_speaks(setup, monkeypatch):
         # After one step at lr 1e-2 the anchor measured 1.1e-5 where it speaks: 1e-8 is
         # far below that and far above the first step's rounding.
         assert float(m2["anchor"]) > 1e-8
+
+
+# ----------------------------------------------------------------------------
+# LossConfig.geometry_scale="frozen" (method ours-scale-free)
+# ----------------------------------------------------------------------------
+
+
+def test_freeze_scale_keeps_the_value_and_removes_the_scale_gradient():
+    rng = np.random.default_rng(1)
+    d = jnp.asarray(rng.uniform(0.5, 4.0, (H, W)), jnp.float32).at[:3].set(0.0)  # holes
+    mask = jnp.asarray(rng.random((H, W)) > 0.2)
+    for m in (None, mask):
+        # exp(sg(l) - l) is exp(0) = 1 exactly: the same numbers, bit for bit.
+        np.testing.assert_array_equal(np.asarray(C.freeze_scale(d, m)), np.asarray(d))
+    w = jnp.asarray(rng.normal(size=(H, W)), jnp.float32)
+
+    def loss(depth, frozen, m=None):
+        x = C.freeze_scale(depth, m) if frozen else depth
+        return jnp.sum(w * x**2)  # any loss with a scale component
+
+    ok = np.asarray(d > 0)
+    for m, used in ((None, ok), (mask, ok & np.asarray(mask))):
+        g_learned = np.asarray(jax.grad(loss)(d, False, m))
+        g_frozen = np.asarray(jax.grad(loss)(d, True, m))
+        dd = np.asarray(d, np.float64)
+        # Along the global scale (the direction D itself: every pixel of the map is
+        # scaled, the used ones set the level) the learned gradient pulls, the frozen
+        # one does not: Σ D_i ∂L/∂D_i = 0. (float32 sums of ~400 terms of size ~10:
+        # measured 1e-4 against a learned component of ~100 and Σ|D g| ~ 4000.)
+        along_learned = float(np.sum(dd * g_learned))
+        along_frozen = float(np.sum(dd * g_frozen))
+        assert abs(along_learned) > 1.0
+        assert abs(along_frozen) < 1e-5 * np.sum(np.abs(dd * g_learned))
+        # Closed form (NumPy, float64): g' = g − (Σ_j D_j g_j) / (N D_i) on the N used pixels.
+        g = 2 * np.asarray(w, np.float64) * dd
+        safe = np.where(used, dd, 1.0)
+        expect = g - np.where(used, np.sum(dd * g) / (used.sum() * safe), 0.0)
+        np.testing.assert_allclose(g_frozen, expect, rtol=1e-4, atol=1e-4 * np.abs(g).max())
+
+
+def test_scale_free_method_changes_only_the_geometric_gradient(setup):
+    # The parity method is untouched by the new field; the new method only fixes it.
+    assert C.get_method("ours").loss == () and C.LossConfig().geometry_scale == "learned"
+    cfg = C.resolve(C.CalibConfig(method="ours-scale-free"))
+    assert cfg.loss.geometry_scale == "frozen" and cfg.loss.gate == C.LossConfig().gate
+    assert C.resolve(C.CalibConfig(method="ours")) == C.CalibConfig(method="ours")
+    learned = _grads(setup, "chamfer-only")
+    frozen = _grads(setup, "chamfer-only", geometry_scale="frozen")
+    assert np.abs(frozen).max() > 1e-3 * np.abs(learned).max()
+    assert not np.allclose(frozen, learned, rtol=1e-3, atol=1e-6 * np.abs(learned).max())
+    with pytest.raises(ValueError, match="geometry_scale"):
+        _grads(setup, "chamfer-only", geometry_scale="half")
+    with pytest.raises(ValueError, match="LossConfig fields"):
+        C.Method("bad", ("chamfer",), loss=(("no_such_field", 1),))

@@ -57,8 +57,10 @@ from jpanocal.calibrate.methods import (
     Method,
     Term,
     adain,
+    freeze_scale,
     get_method,
     panorama_loss,
+    resolve,
     term_names,
 )
 from jpanocal.calibrate.network import make_predict
@@ -108,6 +110,7 @@ __all__ = [
     "failure",
     "evaluate",
     "filter_panoramas",
+    "freeze_scale",
     "get_method",
     "image_metrics",
     "init_state",
@@ -121,6 +124,7 @@ __all__ = [
     "predict_sharded",
     "prune_checkpoints",
     "read_journal",
+    "resolve",
     "resolve_stretch_thresholds",
     "restore_state",
     "room_folder",

@@ -84,6 +84,12 @@ class LossConfig:
     # original view's B(D̂) and the warped view's B(D_warp)), "warped" (B(D̂) is a
     # stop-gradient target; only the prediction on the warped view learns) or "original".
     geometry_grad: str = "both"
+    # Whether the Chamfer and normal terms may move the global depth scale: "learned"
+    # (parity: they may, and they pull the prediction inwards, BENCHMARKS "Drift study")
+    # or "frozen" (each cloud's mean ln D is a stop-gradient, methods.freeze_scale: the
+    # values are unchanged, the gradient changes the shape only; the stretch loss alone
+    # sets the scale).
+    geometry_scale: str = "learned"
     # Weight of the scale anchor term (methods.TERMS["anchor"], in the "ours-anchored"
     # method): the squared difference of mean ln D̂ from the frozen reference network's,
     # on panoramas where the stretch loss is silent, so that only the stretch loss moves

@@ -50,6 +50,7 @@ Baselines (supplement §B), as implemented here:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -68,7 +69,9 @@ __all__ = [
     "Term",
     "adain",
     "get_method",
+    "freeze_scale",
     "panorama_loss",
+    "resolve",
     "term_names",
 ]
 
@@ -266,15 +269,43 @@ def _anchor_loss(x, config):
     return {"anchor": jnp.where(x["active"], jnp.square(level - ref_level), 0.0)}
 
 
-def _clouds(x):
-    src, src_mask = _points(x["pred"])
-    tgt, tgt_valid = _points(x["warp_pred"])
+GEOMETRY_SCALES = ("learned", "frozen")
+
+
+def freeze_scale(depth, mask=None):
+    """``depth`` with the same value and no gradient along its global scale.
+
+    ``D · exp(sg(ℓ) − ℓ)`` with ``ℓ`` the mean of ``ln D`` over the valid pixels (and
+    ``mask``, when given): numerically ``D`` itself (``exp(0) = 1``), but the gradient of
+    any loss of the result is projected onto the directions that keep ``ℓ`` fixed, so
+    ``Σ_i D_i ∂L/∂D_i = 0`` over the valid pixels. A geometric loss of frozen-scale
+    clouds can change the shape of a prediction, never its level
+    (``LossConfig.geometry_scale="frozen"``).
+    """
+    d, ok = equirect.valid_depth(depth)
+    if mask is not None:
+        ok = ok & mask
+    level = losses.masked_mean(jnp.log(jnp.where(ok, d, 1.0)), ok)
+    return depth * jnp.exp(_sg(level) - level)
+
+
+def _clouds(x, config):
+    pred, warp_pred = x["pred"], x["warp_pred"]
+    if config.geometry_scale not in GEOMETRY_SCALES:
+        raise ValueError(
+            f"expected geometry_scale in {GEOMETRY_SCALES}, got {config.geometry_scale!r}"
+        )
+    if config.geometry_scale == "frozen":
+        pred = freeze_scale(pred)
+        warp_pred = freeze_scale(warp_pred, x["warp_mask"])
+    src, src_mask = _points(pred)
+    tgt, tgt_valid = _points(warp_pred)
     return src, src_mask, tgt, tgt_valid & x["warp_mask"].reshape(-1)
 
 
 def _geometric(fn, x, config, **kw):
     # One panorama's clouds through a geometric loss, with the config's gate and search.
-    src, src_mask, tgt, tgt_mask = _clouds(x)
+    src, src_mask, tgt, tgt_mask = _clouds(x, config)
     return fn(
         src,
         x["R"],
@@ -494,7 +525,9 @@ class Method:
 
     ``trains``: ``"all"``, ``"bn-affine"`` (BatchNorm scale/bias only) or ``"bn-stats"``
     (no loss; running statistics only). ``augment``: whether offline mode adds the
-    N_aug augmented views.
+    N_aug augmented views. ``loss``: ``(field, value)`` pairs of :class:`LossConfig`
+    that the method fixes (``ours`` freezes the geometric terms' scale; its parity twin
+    ``ours-original`` fixes nothing), applied by :func:`resolve` inside the step.
     """
 
     name: str
@@ -502,11 +535,16 @@ class Method:
     trains: str = "all"
     augment: bool = True
     description: str = ""
+    loss: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
         unknown = [t for t in self.terms if t not in TERMS]
         if unknown:
             raise ValueError(f"method {self.name!r}: unknown terms {unknown}")
+        fields = {f.name for f in dataclasses.fields(LossConfig)}
+        bad = [k for k, _ in self.loss if k not in fields]
+        if bad:
+            raise ValueError(f"method {self.name!r}: unknown LossConfig fields {bad}")
 
     @property
     def source(self) -> bool:
@@ -534,6 +572,12 @@ METHODS: dict[str, Method] = {
             "ours-anchored",
             (*OURS, "anchor"),
             description="ours + a log-depth anchor to the frozen network where stretch is silent",
+        ),
+        Method(
+            "ours-scale-free",
+            OURS,
+            description="ours with scale-frozen Chamfer and normal terms (only stretch sets scale)",
+            loss=(("geometry_scale", "frozen"),),
         ),
         Method("ours-no-stretch", ("chamfer", "normal")),
         Method("ours-no-chamfer", ("stretch", "normal")),
@@ -572,6 +616,14 @@ def get_method(name: str) -> Method:
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
     return METHODS[name]
+
+
+def resolve(config):
+    """``config`` (a ``CalibConfig``) with its method's :attr:`Method.loss` settings applied."""
+    fixed = get_method(config.method).loss
+    if not fixed:
+        return config
+    return dataclasses.replace(config, loss=dataclasses.replace(config.loss, **dict(fixed)))
 
 
 def term_names(method: Method, config: LossConfig) -> tuple[str, ...]:

@@ -41,6 +41,7 @@ from jpanocal.calibrate.methods import (
     Context,
     get_method,
     panorama_loss,
+    resolve,
     term_names,
 )
 from jpanocal.calibrate.network import apply
@@ -165,6 +166,7 @@ def resync_reference(state: CalibState) -> CalibState:
 
 def batch_terms(model, config: CalibConfig, params, state: CalibState, batch, key) -> dict:
     """Run the network on the batch and build every term's inputs ``{name: {…(B, …)}}``."""
+    config = resolve(config)
     method = get_method(config.method)
     ac = config.aug
     images = batch["image"]
@@ -216,6 +218,7 @@ def batch_terms(model, config: CalibConfig, params, state: CalibState, batch, ke
 
 def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key):
     """Mean over the valid panoramas of :func:`panorama_loss`, vmapped over the batch."""
+    config = resolve(config)
     terms, pred = batch_terms(model, config, params, state, batch, key)
     per, values = jax.vmap(lambda t: panorama_loss(t, config.loss))(terms)
     valid = batch["valid"].astype(jnp.float32)
