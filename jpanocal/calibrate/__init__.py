@@ -40,6 +40,7 @@ from jpanocal.calibrate.config import (
 )
 from jpanocal.calibrate.evaluate import evaluate, image_metrics, predict_sharded, summarize
 from jpanocal.calibrate.guard import coverage, failure, tree_finite
+from jpanocal.calibrate.level import LEVELS, cached_relevel, make_relevel, scale_head
 from jpanocal.calibrate.loops import (
     CalibResult,
     calibrate_offline,
@@ -92,6 +93,7 @@ __all__ = [
     "MEAN_THRESHOLDS",
     "OFFLINE_SPLIT",
     "METHODS",
+    "LEVELS",
     "Method",
     "OptimConfig",
     "SIGMA",
@@ -110,8 +112,10 @@ __all__ = [
     "failure",
     "evaluate",
     "filter_panoramas",
+    "cached_relevel",
     "freeze_scale",
     "get_method",
+    "make_relevel",
     "image_metrics",
     "init_state",
     "latest_checkpoint",
@@ -126,6 +130,7 @@ __all__ = [
     "read_journal",
     "resolve",
     "resolve_stretch_thresholds",
+    "scale_head",
     "restore_state",
     "room_folder",
     "resync_reference",

@@ -90,6 +90,11 @@ class LossConfig:
     # values are unchanged, the gradient changes the shape only; the stretch loss alone
     # sets the scale).
     geometry_scale: str = "learned"
+    # Who sets the global level of D̂: "learned" (parity: the losses and the optimiser)
+    # or "source" (after every step the depth head is rescaled so that mean ln D̂ on the
+    # step's panoramas where the stretch loss is silent equals the frozen reference
+    # network's; calibrate/level.py).
+    level: str = "learned"
     # Weight of the scale anchor term (methods.TERMS["anchor"], in the "ours-anchored"
     # method): the squared difference of mean ln D̂ from the frozen reference network's,
     # on panoramas where the stretch loss is silent, so that only the stretch loss moves

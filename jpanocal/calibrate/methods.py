@@ -576,8 +576,9 @@ METHODS: dict[str, Method] = {
         Method(
             "ours-scale-free",
             OURS,
-            description="ours with scale-frozen Chamfer and normal terms (only stretch sets scale)",
-            loss=(("geometry_scale", "frozen"),),
+            description="ours; the stretch loss alone sets the scale (frozen-scale geometric "
+            "terms, source level elsewhere)",
+            loss=(("geometry_scale", "frozen"), ("level", "source")),
         ),
         Method("ours-no-stretch", ("chamfer", "normal")),
         Method("ours-no-chamfer", ("stretch", "normal")),

@@ -1,0 +1,115 @@
+"""The source level: ``LossConfig.level="source"``, the exact scale anchor of issue 14.
+
+The Chamfer and normal terms pull the prediction inwards (BENCHMARKS.md, "Drift study"),
+and even with their scale gradient removed (``geometry_scale="frozen"``) Adam's
+per-parameter step sizes and the coupled weight decay still move the global level
+(measured: ``ours-scale-free`` at lr 1e-4 drifts −0.003 to −0.10 in mean ln D̂ on the
+source control). With ``level="source"``, after every step the network's output is
+rescaled so that, on that step's panoramas where the stretch loss is silent, its mean
+``ln D̂`` equals the frozen reference network's (the source weights, or the network at
+the start of the epoch, which was itself re-levelled). Where the stretch loss fires the
+scale is the stretch loss's to set, and those panoramas are left out; a batch where it
+fires everywhere is not re-levelled.
+
+The rescaling is exact: the depth head is a convolution with one output channel
+followed by ReLU, which is positively homogeneous, so multiplying the head's kernel
+and bias by ``s > 0`` multiplies every prediction by ``s``. :func:`head_path` finds that
+convolution (the only parameter collection with a one-channel ``kernel``).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax.core import unfreeze
+
+from jpanocal import equirect, losses
+from jpanocal.calibrate.config import CalibConfig
+from jpanocal.calibrate.methods import resolve
+from jpanocal.calibrate.network import apply
+
+__all__ = ["LEVELS", "cached_relevel", "head_path", "image_levels", "make_relevel", "scale_head"]
+
+#: ``LossConfig.level``: "learned" (parity: the losses set the level) or "source".
+LEVELS = ("learned", "source")
+
+
+def head_path(params) -> str:
+    """The name of the depth head: the one top-level module whose kernel has one output."""
+    names = [
+        k
+        for k, v in unfreeze(params).items()
+        if isinstance(v, dict) and "kernel" in v and v["kernel"].shape[-1] == 1
+    ]
+    if len(names) != 1:
+        raise ValueError(
+            "level='source' needs a network whose depth head is one top-level convolution "
+            f"with a single output channel (followed by ReLU); found {names or 'none'}"
+        )
+    return names[0]
+
+
+def scale_head(params, s):
+    """``params`` with the depth head's kernel and bias multiplied by ``s`` (> 0)."""
+    params = unfreeze(params)
+    name = head_path(params)
+    params[name] = {k: v * jnp.asarray(s, v.dtype) for k, v in params[name].items()}
+    return params
+
+
+def image_levels(depth) -> tuple[jax.Array, jax.Array]:
+    """Per panorama of ``depth (B, h, w)``: mean ``ln D`` over valid pixels, and whether
+    it has a valid pixel."""
+
+    def one(d):
+        v, ok = equirect.valid_depth(d)
+        return losses.masked_mean(jnp.log(jnp.where(ok, v, 1.0)), ok), jnp.any(ok)
+
+    return jax.vmap(one)(depth)
+
+
+def make_relevel(model, config: CalibConfig) -> Callable:
+    """``relevel(state, batch) -> (state, shift)``: rescale the network's output so its
+    mean ``ln D̂`` on ``batch["image"]``'s valid panoramas where the stretch loss is
+    silent equals the reference network's; ``shift`` is the change of ``ln D̂`` applied
+    (0 when no panorama qualifies). Jitted: a step factory, like ``make_step``."""
+    lc = resolve(config).loss
+
+    def relevel(state, batch):
+        images, valid = batch["image"], batch["valid"]
+        ref = apply(model, state.ref_params, state.ref_batch_stats, images)
+        cur = apply(model, state.params, state.batch_stats, images)
+        l_ref, ok_ref = image_levels(ref)
+        l_cur, ok_cur = image_levels(cur)
+        _, fires = jax.vmap(
+            lambda d: losses.stretch_factors(
+                d,
+                trigger=lc.stretch_trigger,
+                thresholds=lc.stretch_thresholds,
+                delta=lc.stretch_delta,
+                sigma=lc.stretch_sigma,
+            )
+        )(ref)
+        use = valid & ok_ref & ok_cur & ~fires
+        n = jnp.sum(use)
+        shift = jnp.where(
+            n > 0, jnp.sum(jnp.where(use, l_ref - l_cur, 0.0)) / jnp.maximum(n, 1), 0.0
+        )
+        shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
+        return state._replace(params=scale_head(state.params, jnp.exp(shift))), shift
+
+    return jax.jit(relevel, donate_argnums=0)
+
+
+def cached_relevel(model, config: CalibConfig) -> Callable:
+    """The compiled :func:`make_relevel` of ``(model, config)`` (only the loss config
+    enters it), shared across runs."""
+    return _relevel_for(model, CalibConfig(method=config.method, loss=config.loss))
+
+
+@functools.lru_cache(maxsize=16)
+def _relevel_for(model, config: CalibConfig) -> Callable:
+    return make_relevel(model, config)

@@ -1,0 +1,158 @@
+"""``LossConfig.level="source"`` (calibrate/level.py) and the drift guard of issue 14.
+
+* ``scale_head`` multiplies every prediction by ``s`` exactly (the head is conv → ReLU);
+* one ``relevel`` call restores the reference network's mean ``ln D̂`` on the panoramas
+  where the stretch loss is silent, and leaves a batch where it fires everywhere alone;
+* the drift guard: on a source-domain room, ``ours-scale-free`` keeps mean ``ln D̂``
+  where it was, while the original's ``ours`` shrinks it (the failure the option fixes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import _standins
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpanocal import calibrate as C
+from jpanocal.data import synthetic
+
+H, W = 16, 32
+
+
+@pytest.fixture(scope="module")
+def mini():
+    model = _standins.mini_model()
+    variables = dict(model.init(jax.random.key(0), jnp.zeros((1, H, W, 3)), train=False))
+    room = synthetic.make_panoramas(
+        "source", n_rooms=1, cameras_per_room=2, h=H, w=W, seed=3, samples=1
+    )
+    return model, variables, room
+
+
+def _levels(pred):
+    return np.array([np.log(d[d > 0]).mean() for d in np.asarray(pred, np.float64)])
+
+
+def test_scale_head_scales_every_prediction_exactly(mini):
+    model, variables, room = mini
+    x = jnp.asarray(np.stack([p.image for p in room]))
+    assert C.level.head_path(variables["params"]) == "Conv_2"  # the 1×1, one-channel conv
+    base = model.apply(variables, x)
+    scaled = model.apply({**variables, "params": C.scale_head(variables["params"], 0.7)}, x)
+    # relu(0.7 z) = 0.7 relu(z); float32 rounding of one product per pixel.
+    np.testing.assert_allclose(np.asarray(scaled), 0.7 * np.asarray(base), rtol=1e-6, atol=1e-7)
+
+
+def test_head_path_refuses_a_network_without_one_head():
+    with pytest.raises(ValueError, match="single output channel"):
+        C.level.head_path({"a": {"kernel": jnp.zeros((1, 1, 4, 2))}})
+
+
+def _state_and_batch(mini, thresholds):
+    model, variables, room = mini
+    cfg = C.CalibConfig(method="ours-scale-free", loss=C.LossConfig(stretch_thresholds=thresholds))
+    state = C.init_state(variables, cfg)
+    # The network drifted: its head predicts 20 % nearer than the reference.
+    state = state._replace(params=C.scale_head(state.params, jnp.float32(0.8)))
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 4))
+    return model, cfg, state, batch
+
+
+def test_relevel_restores_the_reference_level_where_stretch_is_silent(mini):
+    # Thresholds wide open: the stretch loss is silent on every panorama.
+    model, cfg, state, batch = _state_and_batch(mini, (-50.0, 50.0))
+    ref = C.predict_sharded(
+        model,
+        {"params": state.ref_params, "batch_stats": state.ref_batch_stats},
+        batch["image"][:2],
+    )
+    new, shift = C.make_relevel(model, cfg)(state, batch)
+    np.testing.assert_allclose(float(shift), -np.log(0.8), rtol=1e-5)  # ln 1.25
+    got = C.predict_sharded(model, C.state_variables(new), batch["image"][:2])
+    # Padded rows of the batch (valid False) take no part: the two real panoramas'
+    # mean level matches the reference's to float32 rounding of ~512 logs.
+    assert abs(_levels(got).mean() - _levels(ref).mean()) < 1e-5
+
+
+def test_relevel_leaves_the_level_to_the_stretch_loss_where_it_fires(mini):
+    # Thresholds (50, 60): every panorama is "small", the stretch loss speaks everywhere.
+    model, cfg, state, batch = _state_and_batch(mini, (50.0, 60.0))
+    # Copied: the relevel function donates the state's buffers, as the step does.
+    before = jax.tree_util.tree_map(np.array, C.state_variables(state))
+    new, shift = C.make_relevel(model, cfg)(state, batch)
+    assert float(shift) == 0.0
+    for a, b in zip(
+        jax.tree_util.tree_leaves(before),
+        jax.tree_util.tree_leaves(C.state_variables(new)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_bad_level_is_refused(mini):
+    model, variables, _ = mini
+    room = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=1, h=32, w=64, seed=3)
+    cfg = C.CalibConfig(method="chamfer-only", loss=C.LossConfig(level="somewhere"))
+    with pytest.raises(ValueError, match="level"):
+        C.calibrate_online(model, variables, room, cfg, key=jax.random.key(0), progress=False)
+
+
+@pytest.fixture(scope="module")
+def source_room():
+    # The bundled model at half its native size (64×128 keeps the two compiles short;
+    # the level mechanism does not depend on the size). Seed 50 000: the benchmarks'
+    # unseen source rooms.
+    model, variables = _standins.pretrained_model_and_variables()
+    room = synthetic.make_panoramas(
+        "source", n_rooms=1, cameras_per_room=3, h=64, w=128, seed=50_003, samples=1
+    )
+    return model, variables, room
+
+
+def _drift(source_room, method):
+    model, variables, room = source_room
+    cfg = C.CalibConfig(
+        method=method,
+        split=0.34,  # one training camera, two held out
+        optim=C.OptimConfig(lr=1e-4, epochs=2),
+        aug=C.AugConfig(n_aug=3),
+    )
+    res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(1), progress=False)
+    out = {}
+    for name, idx in (("train", res.train_indices), ("held", res.eval_indices)):
+        x = np.stack([room[i].image for i in idx])
+        b = C.predict_sharded(model, variables, x)
+        a = C.predict_sharded(model, res.variables, x)
+        out[name] = float(_levels(a).mean() - _levels(b).mean())
+    return out, res
+
+
+def test_drift_guard_source_level_holds_on_a_source_room(source_room):
+    drift, res = _drift(source_room, "ours-scale-free")
+    assert res.steps >= 2
+    assert all(np.isfinite(h["level_shift"]) for h in res.history)
+    # The training panorama: exact by construction, up to float32 rounding of the
+    # head's rescaling and of ~8000 logs per panorama.
+    assert abs(drift["train"]) < 1e-3, drift
+    # The held-out cameras of the same room: the issue's band (|Δ mean ln D̂| < 0.02).
+    assert abs(drift["held"]) < 0.02, drift
+
+
+def test_drift_guard_fails_for_the_original_objective(source_room):
+    # The same run with the parity objective shrinks the prediction beyond the band:
+    # the guard above tells the two apart (measured −0.05 to −0.2 at this lr,
+    # BENCHMARKS.md "Drift study").
+    drift, _ = _drift(source_room, "ours")
+    assert drift["held"] < -0.02 and drift["train"] < -0.02, drift
+
+
+def test_resolve_is_idempotent_and_keeps_the_user_fields():
+    cfg = C.CalibConfig(method="ours-scale-free", loss=C.LossConfig(gate=0.3))
+    once = C.resolve(cfg)
+    assert C.resolve(once) == once
+    assert once.loss.gate == 0.3 and once.loss.level == "source"
+    assert dataclasses.replace(once.loss, level="learned", geometry_scale="learned") == cfg.loss
