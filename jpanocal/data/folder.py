@@ -29,7 +29,6 @@ from jpanocal.data.io import (
     read_depth,
     read_rgb,
 )
-from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
 __all__ = ["FolderDataset", "room_of"]
 
@@ -70,33 +69,14 @@ class FolderDataset(FileDataset):
 
     name = "folder"
 
-    def __init__(
+    def _scan(
         self,
-        root: str | Path,
-        h: int = 256,
-        w: int = 512,
+        root: Path,
         *,
         depth_scale: float | None = None,
         missing: int | None = None,
         room_pattern: str | None = None,
-        skip_bad: bool = False,
-        progress: bool = False,
-        min_depth: float = MIN_DEPTH,
-        max_depth: float = MAX_DEPTH,
-        allow_aspect: bool = False,
     ) -> None:
-        super().__init__(
-            h,
-            w,
-            skip_bad=skip_bad,
-            progress=progress,
-            min_depth=min_depth,
-            max_depth=max_depth,
-            allow_aspect=allow_aspect,
-        )
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: dataset folder not found")
         rgb_dir, depth_dir = root / "rgb", root / "depth"
         if not rgb_dir.is_dir():
             raise BadFileError(
@@ -106,29 +86,28 @@ class FolderDataset(FileDataset):
         if depth_scale is not None and not depth_scale > 0:
             raise ValueError(f"expected depth_scale > 0, got {depth_scale!r}")
         _compile(room_pattern)  # a bad pattern fails here, once
-        self.root, self.depth_scale, self.missing = root, depth_scale, missing
+        self.depth_scale, self.missing = depth_scale, missing
         self.room_pattern = room_pattern
         default_room = root.resolve().name or "folder"
-        images = sorted(p for p in rgb_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT)
-        without = 0
-        for rgb in images:
+
+        def entry(rgb: Path) -> Entry:
             cands = [depth_dir / f"{rgb.stem}{ext}" for ext in DEPTH_EXTENSIONS]
             depth = next((c for c in cands if c.is_file()), None)
             room = room_of(rgb.stem, default=default_room, room_pattern=room_pattern)
             if room is None:
-                err = BadFileError(
+                raise BadFileError(
                     f"{rgb}: --room-pattern {room_pattern!r} does not match the name "
                     f"{rgb.stem!r} (or its first group is empty)"
                 )
-                if not skip_bad:
-                    raise err
-                self.skipped.record(err)
-                continue
-            without += depth is None
             files = {"rgb": rgb} if depth is None else {"rgb": rgb, "depth": depth}
-            self.entries.append(Entry(rgb.stem, room, files, {"dataset": self.name}))
-        if not self.entries:
-            raise BadFileError(f"{rgb_dir}: empty dataset, no *.png/*.jpg images")
+            return Entry(rgb.stem, room, files, {})
+
+        self._collect(
+            sorted(p for p in rgb_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT),
+            entry,
+            empty=f"{rgb_dir}: empty dataset, no *.png/*.jpg images",
+        )
+        without = sum("depth" not in e.files for e in self.entries)
         #: How many panoramas have no depth file (no ground truth).
         self.without_depth = without
         if without and depth_dir.is_dir():

@@ -22,12 +22,13 @@ naming the file; loaders with ``skip_bad=True`` log it and go on.
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import logging
 import re
 import warnings
 import zlib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -326,11 +327,18 @@ class Entry(NamedTuple):
 class FileDataset:
     """Base of the on-disk loaders: a list of :class:`Entry`, read lazily one at a time.
 
+    ``FileDataset(root, h, w, *, skip_bad, progress, min_depth, max_depth, allow_aspect,
+    **layout)``: ``root`` must be a folder (``FileNotFoundError`` otherwise); ``h, w`` is
+    the output size (RGB area-resized, depth nearest-resized); the keyword arguments
+    that follow are those of every loader, and ``layout`` holds the loader's own, which
+    go to its :meth:`_scan`.
+
     Iterating streams :class:`Panorama` records (nothing is held in memory); with
     ``skip_bad=True`` a bad file is logged and counted in :attr:`skipped` and the
     iteration goes on, otherwise it raises :class:`BadFileError` naming the file.
-    Subclasses fill :attr:`entries` and implement :meth:`_read`, passing
-    :attr:`depth_range` to the depth readers.
+    Subclasses implement :meth:`_scan`, which fills :attr:`entries` (with
+    :meth:`_collect`), and, unless their files are read as the default :meth:`_read`
+    reads them, :meth:`_read`, passing :attr:`depth_range` to the depth readers.
 
     Depth follows :mod:`jpanocal.data.validity` with ``min_depth`` and ``max_depth``
     (defaults 0 and 1000 m). A panorama whose depth keeps no valid pixel is returned
@@ -348,15 +356,21 @@ class FileDataset:
 
     def __init__(
         self,
-        h: int,
-        w: int,
+        root: str | Path,
+        h: int = 256,
+        w: int = 512,
         *,
         skip_bad: bool = False,
         progress: bool = False,
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
         allow_aspect: bool = False,
+        **layout: Any,
     ) -> None:
+        try:  # a keyword the loader does not take fails first, as in its own signature
+            inspect.signature(self._scan).bind(root, **layout)
+        except TypeError as err:
+            raise TypeError(f"{type(self).__name__}.__init__() {err}") from None
         for label, val in (("h", h), ("w", w)):
             if not isinstance(val, int | np.integer) or val <= 0:
                 raise ValueError(f"expected {label} to be a positive int, got {val!r}")
@@ -369,12 +383,54 @@ class FileDataset:
         self.skipped = SkipCounter()
         self.no_valid_depth: list[str] = []
         self.entries: list[Entry] = []
+        root = Path(root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"{root}: dataset folder not found")
+        self.root = root
+        self._scan(root, **layout)
 
     def __len__(self) -> int:
         return len(self.entries)
 
-    def _read(self, entry: Entry) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+    def _scan(self, root: Path, **layout: Any) -> None:
+        """Find the panoramas of the folder ``root`` in the loader's layout (its keyword
+        arguments are the loader's own) and fill :attr:`entries`, normally with
+        :meth:`_collect`."""
         raise NotImplementedError
+
+    def _read(self, entry: Entry) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+        """The entry's ``rgb`` and ``depth`` files, depth by its extension with the
+        defaults of :func:`read_depth` (metres for ``.npy`` and ``.exr``), and no extra
+        ``meta``; a loader of other files or units overrides it."""
+        image = read_rgb(entry.files["rgb"])
+        return image, read_depth(entry.files["depth"], **self.depth_range), {}
+
+    def _bad_file(self, err: BadFileError) -> None:
+        """Raise ``err``, or with ``skip_bad=True`` log it, count it in :attr:`skipped`
+        and return (the caller goes on to the next file)."""
+        if not self.skip_bad:
+            raise err
+        self.skipped.record(err)
+
+    def _collect(
+        self, found: Iterable[Any], entry: Callable[[Any], Entry | None], *, empty: str
+    ) -> None:
+        """Append ``entry(item)`` to :attr:`entries` for each item of ``found`` (a path,
+        say), in order; ``None`` leaves the item out. A :class:`BadFileError` raised by
+        ``entry`` goes through :meth:`_bad_file` (one raised while iterating ``found``
+        is not caught). ``meta["dataset"]`` is the loader's :attr:`name` unless ``entry``
+        set it. Raises ``BadFileError(empty)`` when :attr:`entries` ends up empty."""
+        for item in found:
+            try:
+                new = entry(item)
+            except BadFileError as err:
+                self._bad_file(err)
+                continue
+            if new is not None:
+                new.meta.setdefault("dataset", self.name)
+                self.entries.append(new)
+        if not self.entries:
+            raise BadFileError(empty)
 
     def _check_aspect(self, entry: Entry, image: np.ndarray) -> None:
         H, W = image.shape[:2]
@@ -437,9 +493,7 @@ class FileDataset:
             try:
                 yield self.load(entry)
             except BadFileError as err:
-                if not self.skip_bad:
-                    raise
-                self.skipped.record(err)
+                self._bad_file(err)
 
     def batches(self, n: int) -> Iterator[list[Panorama]]:
         """Stream lists of ``n`` panoramas."""

@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from jpanocal.data.io import BadFileError, Entry, FileDataset, read_rgb
-from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
 __all__ = [
     "OmniScenesDataset",
@@ -93,15 +92,21 @@ def out_of_room(points, position, *, q: float = 0.05) -> bool:
     return not bool(np.all((lo < pos) & (pos < hi)))
 
 
-def read_pose(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """A 3×4 ``[R₀ | t₀]`` text file → our ``(R, t)`` (``R = R₀``, ``t = −R₀ t₀``)."""
+def _read_numbers(path: str | Path, what: str, missing: str) -> tuple[Path, np.ndarray]:
+    """``path`` and its whitespace numbers as a 2-d float64 array; :class:`BadFileError`
+    (``"<path>: <missing> not found"``, ``"<path>: unreadable <what> (...)"``) otherwise."""
     path = Path(path)
     if not path.is_file():
-        raise BadFileError(f"{path}: pose file not found")
+        raise BadFileError(f"{path}: {missing} not found")
     try:
-        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        return path, np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as err:
-        raise BadFileError(f"{path}: unreadable pose ({err})") from err
+        raise BadFileError(f"{path}: unreadable {what} ({err})") from err
+
+
+def read_pose(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A 3×4 ``[R₀ | t₀]`` text file → our ``(R, t)`` (``R = R₀``, ``t = −R₀ t₀``)."""
+    path, m = _read_numbers(path, "pose", "pose file")
     if m.shape != (3, 4):
         raise BadFileError(f"{path}: expected a 3×4 pose matrix, got shape {m.shape}")
     R0, t0 = m[:, :3], m[:, 3]
@@ -110,13 +115,7 @@ def read_pose(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_pointcloud(path: str | Path) -> np.ndarray:
     """Whitespace text ``x y z [r g b]`` → ``(n, 3)`` float64 points."""
-    path = Path(path)
-    if not path.is_file():
-        raise BadFileError(f"{path}: point cloud not found")
-    try:
-        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as err:
-        raise BadFileError(f"{path}: unreadable point cloud ({err})") from err
+    path, data = _read_numbers(path, "point cloud", "point cloud")
     if data.ndim != 2 or data.shape[1] < 3 or len(data) == 0:
         raise BadFileError(f"{path}: expected rows of x y z [r g b], got shape {data.shape}")
     return data[:, :3]
@@ -139,33 +138,14 @@ class OmniScenesDataset(FileDataset):
 
     name = "omniscenes"
 
-    def __init__(
+    def _scan(
         self,
-        root: str | Path,
-        h: int = 256,
-        w: int = 512,
+        root: Path,
         *,
         split: str = "turtlebot",
         rooms: Sequence[str] | None = None,
         filter_out_of_room: bool = False,
-        skip_bad: bool = False,
-        progress: bool = False,
-        min_depth: float = MIN_DEPTH,
-        max_depth: float = MAX_DEPTH,
-        allow_aspect: bool = False,
     ) -> None:
-        super().__init__(
-            h,
-            w,
-            skip_bad=skip_bad,
-            progress=progress,
-            min_depth=min_depth,
-            max_depth=max_depth,
-            allow_aspect=allow_aspect,
-        )
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: dataset folder not found")
         pano_dir = root / f"{split}_pano"
         if not pano_dir.is_dir():
             found = sorted(p.name[: -len("_pano")] for p in root.glob("*_pano") if p.is_dir())
@@ -173,52 +153,54 @@ class OmniScenesDataset(FileDataset):
             raise BadFileError(
                 f"{pano_dir}: missing (expected {root}/{split}_pano/<video>/*.jpg){have}"
             )
-        self.root, self.split, self.filter_out_of_room = root, split, filter_out_of_room
+        self.split, self.filter_out_of_room = split, filter_out_of_room
         self._cloud_cache: tuple[Path, np.ndarray] | None = None
-        for video in sorted(p for p in pano_dir.iterdir() if p.is_dir()):
-            parts = video.name.split("_")
-            if len(parts) < 3 or not parts[2].isdigit():
-                err = BadFileError(
-                    f"{video}: video folder name should read <prefix>_<roomtype>_<roomno>[_...]"
-                )
-                if not skip_bad:
-                    raise err
-                self.skipped.record(err)
-                continue
-            room = f"{parts[1]}_{parts[2]}"
-            if rooms is not None and room not in rooms:
-                continue
-            for img in sorted(
-                p for p in video.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png")
-            ):
-                files = {
-                    "rgb": img,
-                    "pose": root / f"{split}_pose" / video.name / f"{img.stem}.txt",
-                    "pcd": root / "pcd" / f"{room}.txt",
-                }
-                meta = {
-                    "room_type": parts[1],
-                    "video": video.name,
-                    "dataset": self.name,
-                    "split": split,
-                }
-                self.entries.append(Entry(f"{video.name}/{img.stem}", room, files, meta))
-        if filter_out_of_room:
-            kept = []
-            for e in self.entries:
-                try:
-                    R, t = read_pose(e.files["pose"])
-                    inside = not out_of_room(self._cloud(e.files["pcd"]), -R.T @ t)
-                except BadFileError as err:
-                    if not skip_bad:
-                        raise
-                    self.skipped.record(err)
+
+        def videos():
+            for video in sorted(p for p in pano_dir.iterdir() if p.is_dir()):
+                parts = video.name.split("_")
+                if len(parts) < 3 or not parts[2].isdigit():
+                    self._bad_file(
+                        BadFileError(
+                            f"{video}: video folder name should read "
+                            "<prefix>_<roomtype>_<roomno>[_...]"
+                        )
+                    )
                     continue
-                if inside:
-                    kept.append(e)
-            self.entries = kept
-        if not self.entries:
-            raise BadFileError(f"{pano_dir}: empty dataset, no panoramas")
+                room = f"{parts[1]}_{parts[2]}"
+                if rooms is not None and room not in rooms:
+                    continue
+                for img in sorted(
+                    p for p in video.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png")
+                ):
+                    yield parts, room, img
+
+        def entry(item: tuple[list[str], str, Path]) -> Entry:
+            parts, room, img = item
+            video = img.parent
+            files = {
+                "rgb": img,
+                "pose": root / f"{split}_pose" / video.name / f"{img.stem}.txt",
+                "pcd": root / "pcd" / f"{room}.txt",
+            }
+            meta = {
+                "room_type": parts[1],
+                "video": video.name,
+                "dataset": self.name,
+                "split": split,
+            }
+            return Entry(f"{video.name}/{img.stem}", room, files, meta)
+
+        empty = f"{pano_dir}: empty dataset, no panoramas"
+        self._collect(videos(), entry, empty=empty)
+        if filter_out_of_room:  # a second pass, over the panoramas found
+            found, self.entries = self.entries, []
+            self._collect(found, self._in_room, empty=empty)
+
+    def _in_room(self, entry: Entry) -> Entry | None:
+        """``entry``, or None when its camera centre lies outside the room cloud's box."""
+        R, t = read_pose(entry.files["pose"])
+        return None if out_of_room(self._cloud(entry.files["pcd"]), -R.T @ t) else entry
 
     def _cloud(self, path: Path) -> np.ndarray:
         # Panoramas are sorted by room, so one cached cloud serves a whole video.

@@ -21,9 +21,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from jpanocal.data.exr import read_depth_exr
-from jpanocal.data.io import BadFileError, Entry, FileDataset, read_rgb
-from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
+from jpanocal.data.io import Entry, FileDataset
 
 __all__ = ["POSITIONS", "Pano3DDataset", "color_suffix"]
 
@@ -42,63 +40,40 @@ class Pano3DDataset(FileDataset):
     Args:
         root: a folder of part folders, or one part folder (holding building folders).
         h, w: output size (RGB area-resized, depth nearest-resized).
+        skip_bad, progress, min_depth, max_depth, allow_aspect: as for every :class:`FileDataset`.
         position: one of :data:`POSITIONS` (``"center"``, the monocular view).
         color: the colour render's name in the file names (``"emission"``).
         buildings: keep only these building folders.
-        skip_bad, progress, min_depth, max_depth: as for every :class:`FileDataset`.
     """
 
     name = "pano3d"
 
-    def __init__(
+    def _scan(
         self,
-        root: str | Path,
-        h: int = 256,
-        w: int = 512,
+        root: Path,
         *,
         position: str = "center",
         color: str = "emission",
         buildings: list[str] | tuple[str, ...] | None = None,
-        skip_bad: bool = False,
-        progress: bool = False,
-        min_depth: float = MIN_DEPTH,
-        max_depth: float = MAX_DEPTH,
-        allow_aspect: bool = False,
     ) -> None:
-        super().__init__(
-            h,
-            w,
-            skip_bad=skip_bad,
-            progress=progress,
-            min_depth=min_depth,
-            max_depth=max_depth,
-            allow_aspect=allow_aspect,
-        )
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: dataset folder not found")
         if position not in POSITIONS:
             raise ValueError(f"expected position in {POSITIONS}, got {position!r}")
         suffix = color_suffix(position=position, color=color)
-        self.root, self.position = root, position
-        found = sorted({*root.glob(f"*/*{suffix}"), *root.glob(f"*/*/*{suffix}")})
-        for rgb in found:
+        self.position = position
+
+        def entry(rgb: Path) -> Entry | None:
             building = rgb.parent.name
             if buildings is not None and building not in buildings:
-                continue
+                return None
             part = rgb.parent.parent.name if rgb.parent.parent != root else ""
             depth = rgb.with_name(rgb.name[: -len(suffix)] + f"_depth_{position}_0.exr")
             cam = "/".join(x for x in (part, building, rgb.name[: -len(suffix)]) if x)
             meta = {"area": part, "building": building, "position": position}
-            meta["dataset"] = self.name
-            self.entries.append(Entry(cam, building, {"rgb": rgb, "depth": depth}, meta))
-        if not self.entries:
-            raise BadFileError(
-                f"{root}: empty dataset, no <building>/*{suffix} (Pano3D layout) "
-                "under it or its part folders"
-            )
+            return Entry(cam, building, {"rgb": rgb, "depth": depth}, meta)
 
-    def _read(self, entry: Entry):
-        image = read_rgb(entry.files["rgb"])
-        depth = read_depth_exr(entry.files["depth"], **self.depth_range)
-        return image, depth, {}
+        self._collect(
+            sorted({*root.glob(f"*/*{suffix}"), *root.glob(f"*/*/*{suffix}")}),
+            entry,
+            empty=f"{root}: empty dataset, no <building>/*{suffix} (Pano3D layout) "
+            "under it or its part folders",
+        )

@@ -29,7 +29,6 @@ from jpanocal.data.io import (
     read_depth_png,
     read_rgb,
 )
-from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
 __all__ = [
     "LARGE_ROOM_TYPES",
@@ -90,33 +89,14 @@ class StanfordDataset(FileDataset):
 
     name = "stanford2d3d"
 
-    def __init__(
+    def _scan(
         self,
-        root: str | Path,
-        h: int = 256,
-        w: int = 512,
+        root: Path,
         *,
         areas: Sequence[str] | None = None,
         room_types: Sequence[str] | None = None,
         scene: str | None = None,
-        skip_bad: bool = False,
-        progress: bool = False,
-        min_depth: float = MIN_DEPTH,
-        max_depth: float = MAX_DEPTH,
-        allow_aspect: bool = False,
     ) -> None:
-        super().__init__(
-            h,
-            w,
-            skip_bad=skip_bad,
-            progress=progress,
-            min_depth=min_depth,
-            max_depth=max_depth,
-            allow_aspect=allow_aspect,
-        )
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: dataset folder not found")
         if scene is not None:
             if scene not in SCENES:
                 raise ValueError(f"expected scene in {tuple(SCENES)}, got {scene!r}")
@@ -131,37 +111,34 @@ class StanfordDataset(FileDataset):
             if missing:
                 raise FileNotFoundError(f"{root}: areas not found: {missing}")
             area_dirs = [p for p in area_dirs if p.name in set(areas)]
-        self.root = root
-        for area in area_dirs:
-            rgb_dir = area / "pano" / "rgb"
-            if not rgb_dir.is_dir():
-                raise BadFileError(f"{rgb_dir}: missing (expected {area.name}/pano/rgb/*_rgb.png)")
-            for rgb in sorted(rgb_dir.glob("*_rgb.png")):
-                try:
-                    fields = parse_name(rgb.name)
-                except BadFileError as err:
-                    if not skip_bad:
-                        raise
-                    self.skipped.record(err)
-                    continue
-                if room_types is not None and fields["room_type"] not in room_types:
-                    continue
-                stem = rgb.name[: -len("_rgb.png")]
-                files = {"rgb": rgb, "depth": area / "pano" / "depth" / f"{stem}_depth.png"}
-                pose = area / "pano" / "pose" / f"{stem}_pose.json"
-                if pose.is_file():
-                    files["pose"] = pose
-                meta = {
-                    "area": area.name,
-                    "room_type": fields["room_type"],
-                    "uuid": fields["uuid"],
-                    "dataset": self.name,
-                }
-                cam_id = f"{area.name}/{stem}"
-                self.entries.append(Entry(cam_id, fields["room"], files, meta))
-        if not self.entries:
-            what = f" of room types {tuple(room_types)}" if room_types is not None else ""
-            raise BadFileError(f"{root}: empty dataset, no panoramas{what} under area_*/pano/rgb/")
+
+        def rgb_files():
+            for area in area_dirs:
+                rgb_dir = area / "pano" / "rgb"
+                if not rgb_dir.is_dir():
+                    raise BadFileError(
+                        f"{rgb_dir}: missing (expected {area.name}/pano/rgb/*_rgb.png)"
+                    )
+                yield from sorted(rgb_dir.glob("*_rgb.png"))
+
+        def entry(rgb: Path) -> Entry | None:
+            fields = parse_name(rgb.name)
+            if room_types is not None and fields["room_type"] not in room_types:
+                return None
+            area, stem = rgb.parents[2], rgb.name[: -len("_rgb.png")]
+            files = {"rgb": rgb, "depth": area / "pano" / "depth" / f"{stem}_depth.png"}
+            pose = area / "pano" / "pose" / f"{stem}_pose.json"
+            if pose.is_file():
+                files["pose"] = pose
+            meta = {"area": area.name, "room_type": fields["room_type"], "uuid": fields["uuid"]}
+            return Entry(f"{area.name}/{stem}", fields["room"], files, meta)
+
+        what = f" of room types {tuple(room_types)}" if room_types is not None else ""
+        self._collect(
+            rgb_files(),
+            entry,
+            empty=f"{root}: empty dataset, no panoramas{what} under area_*/pano/rgb/",
+        )
 
     def _read(self, entry: Entry):
         image = read_rgb(entry.files["rgb"])

@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from jpanocal.data.io import BadFileError, Entry, FileDataset, read_depth_png, read_rgb
-from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
 
 __all__ = ["CONFIGURATIONS", "LIGHTINGS", "MM_PER_METRE", "Structured3DDataset"]
 
@@ -39,65 +38,47 @@ class Structured3DDataset(FileDataset):
     Args:
         root: the folder holding the ``scene_*`` folders.
         h, w: output size (RGB area-resized, depth nearest-resized).
+        skip_bad, progress, min_depth, max_depth, allow_aspect: as for every :class:`FileDataset`.
+        scenes: keep only these ``scene_*`` folders.
         configuration: ``"full"`` (default), ``"simple"`` or ``"empty"``.
         lighting: ``"raw"`` (default), ``"warm"`` or ``"cold"``.
-        scenes: keep only these ``scene_*`` folders.
-        skip_bad, progress, min_depth, max_depth: as for every :class:`FileDataset`.
     """
 
     name = "structured3d"
 
-    def __init__(
+    def _scan(
         self,
-        root: str | Path,
-        h: int = 256,
-        w: int = 512,
+        root: Path,
         *,
+        scenes: list[str] | tuple[str, ...] | None = None,
         configuration: str = "full",
         lighting: str = "raw",
-        scenes: list[str] | tuple[str, ...] | None = None,
-        skip_bad: bool = False,
-        progress: bool = False,
-        min_depth: float = MIN_DEPTH,
-        max_depth: float = MAX_DEPTH,
-        allow_aspect: bool = False,
     ) -> None:
-        super().__init__(
-            h,
-            w,
-            skip_bad=skip_bad,
-            progress=progress,
-            min_depth=min_depth,
-            max_depth=max_depth,
-            allow_aspect=allow_aspect,
-        )
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: dataset folder not found")
         if configuration not in CONFIGURATIONS:
             raise ValueError(f"expected configuration in {CONFIGURATIONS}, got {configuration!r}")
         if lighting not in LIGHTINGS:
             raise ValueError(f"expected lighting in {LIGHTINGS}, got {lighting!r}")
-        self.root = root
         rgb_name = f"rgb_{lighting}light.png"
-        for pano in sorted(root.glob("scene_*/2D_rendering/*/panorama")):
+
+        def entry(pano: Path) -> Entry | None:
             scene, room_id = pano.parents[2].name, pano.parent.name
             if scenes is not None and scene not in scenes:
-                continue
+                return None
             rgb = pano / configuration / rgb_name
             if not rgb.is_file():
-                continue  # a room rendered without this configuration or lighting
+                return None  # a room rendered without this configuration or lighting
             files = {"rgb": rgb, "depth": pano / configuration / "depth.png"}
             if (pano / "camera_xyz.txt").is_file():
                 files["camera"] = pano / "camera_xyz.txt"
             meta = {"room_id": room_id, "configuration": configuration, "lighting": lighting}
-            meta["dataset"] = self.name
-            self.entries.append(Entry(f"{scene}/{room_id}", scene, files, meta))
-        if not self.entries:
-            raise BadFileError(
-                f"{root}: empty dataset, no scene_*/2D_rendering/<room>/panorama/"
-                f"{configuration}/{rgb_name} (Structured3D layout)"
-            )
+            return Entry(f"{scene}/{room_id}", scene, files, meta)
+
+        self._collect(
+            sorted(root.glob("scene_*/2D_rendering/*/panorama")),
+            entry,
+            empty=f"{root}: empty dataset, no scene_*/2D_rendering/<room>/panorama/"
+            f"{configuration}/{rgb_name} (Structured3D layout)",
+        )
 
     def _read(self, entry: Entry):
         image = read_rgb(entry.files["rgb"])

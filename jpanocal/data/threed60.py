@@ -23,9 +23,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from jpanocal.data.exr import read_depth_exr
-from jpanocal.data.io import BadFileError, Entry, FileDataset, read_rgb
-from jpanocal.data.validity import MAX_DEPTH, MIN_DEPTH
+from jpanocal.data.io import Entry, FileDataset
 
 __all__ = ["PLACEMENTS", "ThreeD60Dataset", "sample_room"]
 
@@ -45,60 +43,38 @@ class ThreeD60Dataset(FileDataset):
     Args:
         root: the 3D60 folder (holding ``Center_Left_Down/`` ...) or one placement folder.
         h, w: output size (RGB area-resized, depth nearest-resized).
+        skip_bad, progress, min_depth, max_depth, allow_aspect: as for every :class:`FileDataset`.
         placement: ``"Left_Down"`` (the centre view, default), ``"Right"`` or ``"Up"``.
         sources: keep only these sources (``["Matterport3D"]``).
-        skip_bad, progress, min_depth, max_depth: as for every :class:`FileDataset`.
     """
 
     name = "3d60"
 
-    def __init__(
+    def _scan(
         self,
-        root: str | Path,
-        h: int = 256,
-        w: int = 512,
+        root: Path,
         *,
         placement: str = "Left_Down",
         sources: list[str] | tuple[str, ...] | None = None,
-        skip_bad: bool = False,
-        progress: bool = False,
-        min_depth: float = MIN_DEPTH,
-        max_depth: float = MAX_DEPTH,
-        allow_aspect: bool = False,
     ) -> None:
-        super().__init__(
-            h,
-            w,
-            skip_bad=skip_bad,
-            progress=progress,
-            min_depth=min_depth,
-            max_depth=max_depth,
-            allow_aspect=allow_aspect,
-        )
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: dataset folder not found")
         if placement not in PLACEMENTS:
             raise ValueError(f"expected placement in {tuple(PLACEMENTS)}, got {placement!r}")
         suffix = f"_color_0_{placement}_0.0.png"
         base = root / PLACEMENTS[placement] if (root / PLACEMENTS[placement]).is_dir() else root
-        self.root, self.placement = root, placement
-        for rgb in sorted(base.glob(f"*/*{suffix}")):
+        self.placement = placement
+
+        def entry(rgb: Path) -> Entry | None:
             source, sample = rgb.parent.name, rgb.name[: -len(suffix)]
             if sources is not None and source not in sources:
-                continue
+                return None
             depth = rgb.with_name(f"{sample}_depth_0_{placement}_0.0.exr")
             meta = {"area": source, "sample": sample, "placement": placement}
-            meta["dataset"] = self.name
             files = {"rgb": rgb, "depth": depth}
-            self.entries.append(Entry(f"{source}/{sample}", sample_room(sample), files, meta))
-        if not self.entries:
-            raise BadFileError(
-                f"{root}: empty dataset, no {PLACEMENTS[placement]}/<source>/*{suffix} "
-                "(3D60 layout)"
-            )
+            return Entry(f"{source}/{sample}", sample_room(sample), files, meta)
 
-    def _read(self, entry: Entry):
-        image = read_rgb(entry.files["rgb"])
-        depth = read_depth_exr(entry.files["depth"], **self.depth_range)
-        return image, depth, {}
+        self._collect(
+            sorted(base.glob(f"*/*{suffix}")),
+            entry,
+            empty=f"{root}: empty dataset, no {PLACEMENTS[placement]}/<source>/*{suffix} "
+            "(3D60 layout)",
+        )
