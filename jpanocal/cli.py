@@ -31,8 +31,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 from pathlib import Path
+
+from jpanocal import _interrupt
 
 #: Exit statuses.
 EXIT_USER_ERROR, EXIT_UNEXPECTED, EXIT_FAILED_RUN, EXIT_INTERRUPTED = 2, 1, 3, 130
@@ -125,6 +126,13 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         )
         return EXIT_FAILED_RUN
     return 0
+
+
+def _typed_flags(p: argparse.ArgumentParser, *flags) -> None:
+    """``add_argument(flag, type=kind, default=default, help=text)`` for each
+    ``(flag, kind, default, text)``."""
+    for flag, kind, default, text in flags:
+        p.add_argument(flag, type=kind, default=default, help=text)
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -273,18 +281,21 @@ def build_parser() -> argparse.ArgumentParser:
             help="layout of --data: auto (recognised from the folder), stanford, omniscenes, "
             "pano3d (Matterport3D), 3d60, structured3d or folder",
         )
-        p.add_argument(
-            "--min-depth",
-            type=float,
-            default=data.min_depth,
-            help="ground-truth depth below this (m) is invalid, not scored",
-        )
-        p.add_argument(
-            "--max-depth",
-            type=float,
-            default=data.max_depth,
-            help="ground-truth depth above this (m) is invalid (hole codes such as 1e10); "
-            "the metrics still cap valid gt at 10 m as the original does",
+        _typed_flags(
+            p,
+            (
+                "--min-depth",
+                float,
+                data.min_depth,
+                "ground-truth depth below this (m) is invalid, not scored",
+            ),
+            (
+                "--max-depth",
+                float,
+                data.max_depth,
+                "ground-truth depth above this (m) is invalid (hole codes such as 1e10); "
+                "the metrics still cap valid gt at 10 m as the original does",
+            ),
         )
         p.add_argument(
             "--omniscenes-split",
@@ -326,17 +337,15 @@ def build_parser() -> argparse.ArgumentParser:
         if not ev:
             p.add_argument("--method", default=calib.method, help="a name of calibrate.METHODS")
             p.add_argument("--mode", default=job.mode, help="online | offline")
-            p.add_argument(
-                "--split",
-                type=float,
-                default=calib.split,
-                help="offline: training fraction per room",
-            )
-            p.add_argument(
-                "--n-aug",
-                type=int,
-                default=None,
-                help="offline: augmented copies (None: the supplement's, 20 at 5%%, else 10)",
+            _typed_flags(
+                p,
+                ("--split", float, calib.split, "offline: training fraction per room"),
+                (
+                    "--n-aug",
+                    int,
+                    None,
+                    "offline: augmented copies (None: the supplement's, 20 at 5%%, else 10)",
+                ),
             )
             p.add_argument(
                 "--steps", type=int, default=job.steps, help="stop after this many steps"
@@ -503,14 +512,14 @@ def main(argv: list[str] | None = None) -> int:
 
     Called with ``argv=None`` (the console script, ``python -m jpanocal.cli``) it owns
     the process: Ctrl-C then ends it at once, with status 130, even inside a compilation
-    (:func:`_exit_on_interrupt`). Called with a list (tests, other programs), Ctrl-C is
+    (:func:`jpanocal._interrupt.exit_on_interrupt`). Called with a list (tests, other programs), Ctrl-C is
     a ``KeyboardInterrupt`` caught here, and the status is returned.
     """
     args_list = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in args_list or os.environ.get("JPANOCAL_DEBUG", "") not in ("", "0")
     _current["command"] = next((a for a in args_list if not a.startswith("-")), None)
     if argv is None and not debug:
-        _exit_on_interrupt()
+        _interrupt.exit_on_interrupt(lambda: f"{_prog()}: interrupted", EXIT_INTERRUPTED)
     try:
         return _main(args_list, debug)
     except KeyboardInterrupt:
@@ -564,58 +573,6 @@ def _report(err: Exception) -> int:
         "JPANOCAL_DEBUG=1 for the traceback)"
     )
     return EXIT_UNEXPECTED
-
-
-def _exit_on_interrupt() -> None:
-    """Make Ctrl-C end the process at once with one line and status 130.
-
-    Python runs signal handlers in the main thread between bytecodes, so a Ctrl-C during
-    an XLA compilation (minutes, in C++) waits for it to finish, and the interpreter's
-    shutdown with XLA's threads still running then crashed (issue 18, case 11). Instead,
-    the C-level handler writes the signal to a pipe (``signal.set_wakeup_fd``) and a
-    watcher thread, which runs while the main thread is in C++ (jax releases the GIL
-    while compiling), prints the line and leaves with ``os._exit``: no cleanup runs, as
-    after SIGKILL, which the outputs are built to survive (``jpanocal.outputs``), and
-    ``--resume`` continues a calibration from its last saved state.
-    """
-    import signal
-
-    if threading.current_thread() is not threading.main_thread():
-        return
-    try:
-        r, w = os.pipe()
-        os.set_blocking(w, False)
-        signal.signal(signal.SIGINT, lambda *_: None)  # the watcher acts, not the main thread
-        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
-    except (AttributeError, OSError, ValueError):  # no pipes or wakeup fds here
-        return
-
-    def watch():
-        while True:
-            try:
-                data = os.read(r, 64)
-            except OSError:
-                return
-            if signal.SIGINT in data:
-                _flush_then_exit(EXIT_INTERRUPTED, f"{_prog()}: interrupted")
-
-    threading.Thread(target=watch, name="jpanocal-interrupt", daemon=True).start()
-
-
-def _flush_then_exit(status: int, line: str) -> None:
-    def flush():
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except Exception:  # noqa: BLE001, S110 - best effort before leaving
-                pass
-
-    t = threading.Thread(target=flush, daemon=True)
-    t.start()
-    t.join(timeout=1.0)  # never hang on a blocked stream
-    # A progress bar may have left the cursor mid-line: the message starts a line.
-    os.write(2, f"\n{line}\n".encode())
-    os._exit(status)
 
 
 if __name__ == "__main__":

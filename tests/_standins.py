@@ -36,6 +36,21 @@ def mini_model():
     return model
 
 
+def mini_with_room(h: int = 16, w: int = 32, *, cameras: int = 2, seed: int = 3):
+    """:func:`mini_model`, its variables (key 0) and one synthetic source room of
+    ``cameras`` panoramas at ``h × w`` (one ray sample per pixel: cheap to render)."""
+    import jax
+
+    from jpanocal.data import synthetic
+
+    model = mini_model()
+    variables = dict(model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)), train=False))
+    room = synthetic.make_panoramas(
+        "source", n_rooms=1, cameras_per_room=cameras, h=h, w=w, seed=seed, samples=1
+    )
+    return model, variables, room
+
+
 def pretrained_model_and_variables():
     """The bundled ``synthetic-small`` model and its variables.
 

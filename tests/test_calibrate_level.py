@@ -25,12 +25,7 @@ H, W = 16, 32
 
 @pytest.fixture(scope="module")
 def mini():
-    model = _standins.mini_model()
-    variables = dict(model.init(jax.random.key(0), jnp.zeros((1, H, W, 3)), train=False))
-    room = synthetic.make_panoramas(
-        "source", n_rooms=1, cameras_per_room=2, h=H, w=W, seed=3, samples=1
-    )
-    return model, variables, room
+    return _standins.mini_with_room(H, W)
 
 
 def _levels(pred):

@@ -23,18 +23,13 @@ import numpy as np
 import pytest
 
 from jpanocal import calibrate as C
-from jpanocal.data import synthetic
 
 H, W = 16, 32
 
 
 @pytest.fixture(scope="module")
 def setup():
-    model = _standins.mini_model()
-    variables = dict(model.init(jax.random.key(0), jnp.zeros((1, H, W, 3)), train=False))
-    room = synthetic.make_panoramas(
-        "source", n_rooms=1, cameras_per_room=2, h=H, w=W, seed=3, samples=1
-    )
+    model, variables, room = _standins.mini_with_room(H, W)
     batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
     return model, variables, batch
 

@@ -225,6 +225,17 @@ def _run_steps(
     return state, history, timings
 
 
+def _saving(checkpoint_dir, checkpoint_every, checkpoint_keep, resume, stop_after) -> dict:
+    """The checkpoint and resume arguments of :func:`_run_steps`, as keywords."""
+    return {
+        "checkpoint_dir": checkpoint_dir,
+        "checkpoint_every": checkpoint_every,
+        "checkpoint_keep": checkpoint_keep,
+        "resume": resume,
+        "stop_after": stop_after,
+    }
+
+
 def _revert_reason(s: int, metrics: dict) -> str:
     if not metrics.get("params_finite", 1.0):
         why = "the updated parameters hold NaN or Inf"
@@ -302,30 +313,24 @@ def calibrate_online(
         source=src,
         progress=progress,
         desc=f"calibrate online ({config.method})",
-        checkpoint_dir=checkpoint_dir,
-        checkpoint_every=checkpoint_every,
-        checkpoint_keep=checkpoint_keep,
-        resume=resume,
-        stop_after=stop_after,
         before_step=before_step,
         journal=journal,
+        **_saving(checkpoint_dir, checkpoint_every, checkpoint_keep, resume, stop_after),
     )
-    final = state_variables(state)
-    after, after_pred = evaluate(model, final, stream, batch_size=b, progress=progress)
-    timings["total_s"] = time.perf_counter() - t_start
-    return CalibResult(
-        variables=final,
+    res = _result(
+        model,
+        state,
+        history,
+        timings,
+        list(stream),
+        batch_size=b,
+        progress=progress,
         online=[journal["online"].get(str(i), {}) for i in range(len(stream))],
-        after=after,
-        history=history,
-        skipped=int(state.skipped),
-        reverted=int(state.reverted),
-        steps=int(state.step),
-        timings=timings,
         eval_indices=list(range(len(stream))),
         train_indices=list(range(len(stream))),
-        after_predictions=after_pred,
     )
+    timings["total_s"] = time.perf_counter() - t_start
+    return res
 
 
 def calibrate_offline(
@@ -464,27 +469,48 @@ def _offline_run(
         source=source,
         progress=progress,
         desc=f"calibrate offline ({config.method}){desc}",
-        checkpoint_dir=checkpoint_dir,
-        checkpoint_every=checkpoint_every,
-        checkpoint_keep=checkpoint_keep,
-        resume=resume,
-        stop_after=stop_after,
+        **_saving(checkpoint_dir, checkpoint_every, checkpoint_keep, resume, stop_after),
     )
+    return _result(
+        model,
+        state,
+        history,
+        timings,
+        [panoramas[i] for i in test],
+        batch_size=config.optim.batch_size,
+        progress=progress,
+        online=[],
+        eval_indices=test,
+        train_indices=train,
+    )
+
+
+def _result(
+    model,
+    state,
+    history,
+    timings,
+    held,
+    *,
+    batch_size,
+    progress,
+    online,
+    eval_indices,
+    train_indices,
+) -> CalibResult:
+    """The :class:`CalibResult` of one run: the final network evaluated on ``held``."""
     final = state_variables(state)
-    held = [panoramas[i] for i in test]
-    after, preds = evaluate(
-        model, final, held, batch_size=config.optim.batch_size, progress=progress
-    )
+    after, preds = evaluate(model, final, held, batch_size=batch_size, progress=progress)
     return CalibResult(
         variables=final,
-        online=[],
+        online=online,
         after=after,
         history=history,
         skipped=int(state.skipped),
         reverted=int(state.reverted),
         steps=int(state.step),
         timings=timings,
-        eval_indices=test,
-        train_indices=train,
+        eval_indices=eval_indices,
+        train_indices=train_indices,
         after_predictions=preds,
     )
