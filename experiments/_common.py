@@ -111,17 +111,20 @@ def domains_of(args) -> list[str]:
 def panoramas(args, domain: str) -> list:
     if args.quick:
         args.rooms, args.cameras = min(args.rooms, 1), min(args.cameras, 4)
-    data = pipeline.DataConfig(
-        synthetic=domain,
-        data=args.data,
-        fmt=args.format,
-        h=args.height,
-        w=args.width,
-        rooms=args.rooms,
-        cameras=args.cameras,
-        seed=args.seed + 1000 * (TARGETS.index(domain) if domain in TARGETS else 0),
-    )
-    return pipeline.load_panoramas(data, progress=False)
+    return pipeline.load_panoramas(data_config(args, domain), progress=False)
+
+
+def world_seed(args, domain: str) -> int:
+    """The seed of ``domain``'s synthetic world: each target domain has its own."""
+    return args.seed + 1000 * (TARGETS.index(domain) if domain in TARGETS else 0)
+
+
+def data_config(args, domain: str, *, seed: int | None = None) -> pipeline.DataConfig:
+    """Where ``domain``'s panoramas come from, at the flags' size and counts: ``--data``
+    when given, else the synthetic world of ``seed`` (default :func:`world_seed`)."""
+    seed = world_seed(args, domain) if seed is None else seed
+    data = pipeline.DataConfig(synthetic=domain, data=args.data, fmt=args.format, seed=seed)
+    return data.replace(h=args.height, w=args.width, rooms=args.rooms, cameras=args.cameras)
 
 
 def config(args, method: str, **kw) -> C.CalibConfig:
@@ -148,6 +151,22 @@ def timed(fn, *a, **kw):
     t = time.perf_counter()
     out = fn(*a, **kw)
     return out, time.perf_counter() - t
+
+
+def calibrate_offline_timed(model, variables, pans, cfg, *, seed: int, source=None):
+    """``calibrate_offline`` without progress bars, its key and room split from ``seed``:
+    ``(result, seconds)``."""
+    return timed(
+        C.calibrate_offline,
+        model,
+        variables,
+        pans,
+        cfg,
+        key=jax.random.key(seed),
+        progress=False,
+        source=source,
+        split_seed=seed,
+    )
 
 
 def write(out: Path, name: str, payload: dict, rows: list[dict]) -> None:

@@ -1,8 +1,11 @@
-"""What machine a benchmark ran on, without importing jax (some scripts set threads first)."""
+"""What the benchmarks share without importing jax (some scripts set threads first): the
+machine they ran on and a median timer."""
 
 from __future__ import annotations
 
 import platform
+import statistics
+import time
 from pathlib import Path
 
 
@@ -15,3 +18,15 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def median_seconds(fn, repeats: int, *, warmup: int = 0) -> float:
+    """The median wall time of ``repeats`` calls of ``fn``, after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)

@@ -20,10 +20,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+from _machine import median_seconds
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -48,13 +48,7 @@ def pano3d_convs(h: int = 256, w: int = 512) -> list[tuple[int, int, int, int, i
 
 
 def _median_ms(f, reps: int) -> float:
-    f()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts) * 1e3)
+    return 1e3 * median_seconds(f, reps, warmup=1)
 
 
 def _time_layer(B, h, w, ci, co, k, reps, xla, seed) -> list[float]:

@@ -11,22 +11,12 @@ sort-then-overwrite projection for ``depth_from_pointcloud``.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
 
 import jax
 import numpy as np
-from _machine import cpu_model
-
-
-def _median(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+from _machine import cpu_model, median_seconds
 
 
 def bench_render(rows, quick: bool):
@@ -41,7 +31,7 @@ def bench_render(rows, quick: bool):
             t = time.perf_counter()
             jax.block_until_ready(S.render_jit(spec, 0, h=h, w=w, samples=samples))
             compile_s = time.perf_counter() - t
-            run = _median(
+            run = median_seconds(
                 lambda s=samples, h=h, w=w: jax.block_until_ready(
                     S.render_jit(spec, 1, h=h, w=w, samples=s)
                 ),
@@ -60,7 +50,7 @@ def bench_render(rows, quick: bool):
         t = time.perf_counter()
         jax.block_until_ready(S.render_depth_jit(spec, 0, h=h, w=w))
         compile_s = time.perf_counter() - t
-        run = _median(
+        run = median_seconds(
             lambda h=h, w=w: jax.block_until_ready(S.render_depth_jit(spec, 1, h=h, w=w)), repeats
         )
         rows.append(
@@ -113,12 +103,12 @@ def bench_loader(rows, quick: bool):
                 pass
 
         pil_only()
-        base = _median(pil_only, 3)
+        base = median_seconds(pil_only, 3)
         rows.append(
             ("PIL decode rgb+depth (baseline)", f"{h}×{w}", f"{n / base:.0f} pano/s", "", "1.00")
         )
         for oh, ow in [(h, w), (h // 2, w // 2)]:
-            run = _median(lambda a=oh, b=ow: loader(a, b), 3)
+            run = median_seconds(lambda a=oh, b=ow: loader(a, b), 3)
             rows.append(
                 (
                     f"StanfordDataset → {oh}×{ow}",
@@ -150,7 +140,7 @@ def bench_pointcloud(rows, quick: bool):
     n = 200_000 if quick else 1_000_000
     pts = np.random.default_rng(0).uniform(-3, 3, (n, 3))
     h, w = 256, 512
-    base = _median(lambda: _original_style_depth(pts, h, w), 3)
+    base = median_seconds(lambda: _original_style_depth(pts, h, w), 3)
     rows.append(
         (
             f"original-style make_depth, {n:,} pts (baseline)",
@@ -160,7 +150,7 @@ def bench_pointcloud(rows, quick: bool):
             "1.00",
         )
     )
-    run = _median(lambda: depth_from_pointcloud(pts, np.eye(3), np.zeros(3), h, w), 3)
+    run = median_seconds(lambda: depth_from_pointcloud(pts, np.eye(3), np.zeros(3), h, w), 3)
     rows.append(
         (
             f"depth_from_pointcloud, {n:,} pts",

@@ -16,12 +16,11 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _machine import median_seconds
 
 
 def _cpu():
@@ -53,13 +52,7 @@ class _kdtree:
 
 
 def _median(fn, reps):
-    fn()  # warm-up (compile)
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return median_seconds(fn, reps, warmup=1)  # the warm-up call compiles
 
 
 def main():

@@ -90,16 +90,8 @@ def depths_by_method(args, model, variables, pans, methods, source):
     res0 = None
     for m in methods:
         cfg = E.config(args, m, split=args.split, aug=C.AugConfig(n_aug=args.n_aug))
-        res, dt = E.timed(
-            C.calibrate_offline,
-            model,
-            variables,
-            pans,
-            cfg,
-            key=E.key(args),
-            progress=False,
-            source=source,
-            split_seed=args.seed,
+        res, dt = E.calibrate_offline_timed(
+            model, variables, pans, cfg, seed=args.seed, source=source
         )
         out[m] = (list(res.eval_indices), np.asarray(res.after_predictions))
         times[m] = dt

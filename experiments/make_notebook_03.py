@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+import _notebook
+from nbformat.v4 import new_code_cell, new_markdown_cell
 
 CELLS = [
     new_markdown_cell(
@@ -94,17 +92,5 @@ CELLS = [
 ]
 
 
-def main() -> None:
-    nb = new_notebook(
-        cells=CELLS,
-        metadata={
-            "kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}
-        },
-    )
-    path = Path(__file__).resolve().parents[1] / "notebooks" / "03_synthetic_world.ipynb"
-    nbformat.write(nb, path)
-    print(f"wrote {path}")
-
-
 if __name__ == "__main__":
-    main()
+    _notebook.write(CELLS, "03_synthetic_world.ipynb")

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+import _notebook
+from nbformat.v4 import new_code_cell, new_markdown_cell
 
 CELLS = [
     new_markdown_cell(
@@ -24,14 +22,8 @@ CELLS = [
     ),
     new_code_cell(
         "import dataclasses\n"
-        "import os\n"
-        "from pathlib import Path\n\n"
-        "import jax\n"
-        "import matplotlib\n"
-        "matplotlib.use('Agg')\n"
-        "import matplotlib.pyplot as plt\n"
-        "import numpy as np\n\n"
-        "from jpanocal import calibrate as C\n"
+        + _notebook.HEADLESS_IMPORTS
+        + "from jpanocal import calibrate as C\n"
         "from jpanocal import metrics, models\n"
         "from jpanocal.apps import localization as L\n"
         "from jpanocal.data import io, synthetic\n\n"
@@ -168,17 +160,5 @@ CELLS = [
 ]
 
 
-def main() -> None:
-    nb = new_notebook(
-        cells=CELLS,
-        metadata={
-            "kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}
-        },
-    )
-    path = Path(__file__).resolve().parents[1] / "notebooks" / "07_map_free_localization.ipynb"
-    nbformat.write(nb, path)
-    print(f"wrote {path}")
-
-
 if __name__ == "__main__":
-    main()
+    _notebook.write(CELLS, "07_map_free_localization.ipynb")

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+import _notebook
+from nbformat.v4 import new_code_cell, new_markdown_cell
 
 CELLS = [
     new_markdown_cell(
@@ -22,14 +20,7 @@ CELLS = [
         "a CPU; the compile of the calibration step is most of it."
     ),
     new_code_cell(
-        "import os\n"
-        "from pathlib import Path\n\n"
-        "import jax\n"
-        "import matplotlib\n"
-        "matplotlib.use('Agg')\n"
-        "import matplotlib.pyplot as plt\n"
-        "import numpy as np\n\n"
-        "import jpanocal.apps.navigation as N\n"
+        _notebook.HEADLESS_IMPORTS + "import jpanocal.apps.navigation as N\n"
         "from jpanocal import models\n\n"
         "OUT = Path(os.environ.get('JPANOCAL_NB_OUT', '.'))\n"
         "OUT.mkdir(parents=True, exist_ok=True)\n"
@@ -103,17 +94,5 @@ CELLS = [
 ]
 
 
-def main() -> None:
-    nb = new_notebook(
-        cells=CELLS,
-        metadata={
-            "kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}
-        },
-    )
-    path = Path(__file__).resolve().parents[1] / "notebooks" / "08_navigation.ipynb"
-    nbformat.write(nb, path)
-    print(f"wrote {path}")
-
-
 if __name__ == "__main__":
-    main()
+    _notebook.write(CELLS, "08_navigation.ipynb")

@@ -37,16 +37,8 @@ def run(args, methods, splits, name, title):
             )
             for m in methods:
                 cfg = E.config(args, m, split=split, aug=C.AugConfig(n_aug=n_aug))
-                res, dt = E.timed(
-                    C.calibrate_offline,
-                    model,
-                    variables,
-                    pans,
-                    cfg,
-                    key=E.key(args),
-                    progress=False,
-                    source=source,
-                    split_seed=args.seed,
+                res, dt = E.calibrate_offline_timed(
+                    model, variables, pans, cfg, seed=args.seed, source=source
                 )
                 s = C.summarize(res.after)
                 table[label][m] = s["mae"]

@@ -42,7 +42,6 @@ import zlib
 
 import _common as E
 import _stats as S
-import jax
 import numpy as np
 from ablation import METHODS as ABLATION
 from tqdm import tqdm
@@ -93,27 +92,10 @@ def room_seed(args, domain: str, index: int) -> int:
 
 def rooms_of(args, domain: str) -> list[list]:
     """``args.rooms`` rooms of ``args.cameras`` panoramas each, one list per room."""
-    if args.data is not None:
-        pans = pipeline.load_panoramas(
-            pipeline.DataConfig(data=args.data, fmt=args.format, h=args.height, w=args.width),
-            progress=False,
-        )
-    else:
-        if domain == CONTROL:
-            seed = args.seed + CONTROL_SEED
-        else:  # the other experiments' worlds (_common.panoramas)
-            seed = args.seed + 1000 * (E.TARGETS.index(domain) if domain in E.TARGETS else 0)
-        pans = pipeline.load_panoramas(
-            pipeline.DataConfig(
-                synthetic=domain,
-                h=args.height,
-                w=args.width,
-                rooms=args.rooms,
-                cameras=args.cameras,
-                seed=seed,
-            ),
-            progress=False,
-        )
+    # The control domain's world is its own, the targets' are the other experiments'
+    # (seed None: _common.world_seed); with --data no seed is used.
+    seed = args.seed + CONTROL_SEED if domain == CONTROL else None
+    pans = pipeline.load_panoramas(E.data_config(args, domain, seed=seed), progress=False)
     rooms: dict = {}
     for p in pans:
         rooms.setdefault((p.meta.get("area"), p.room), []).append(p)
@@ -158,17 +140,7 @@ def room_rows(model, variables, room, configs, *, split, seed, source) -> list[d
     }
     out = []
     for method, cfg in configs.items():
-        res, dt = E.timed(
-            C.calibrate_offline,
-            model,
-            variables,
-            room,
-            cfg,
-            key=jax.random.key(seed),
-            progress=False,
-            source=source,
-            split_seed=seed,
-        )
+        res, dt = E.calibrate_offline_timed(model, variables, room, cfg, seed=seed, source=source)
         if res.eval_indices != test:
             raise RuntimeError(f"calibrate_offline held out {res.eval_indices}, expected {test}")
         a = C.summarize(res.after)
@@ -194,24 +166,26 @@ def room_rows(model, variables, room, configs, *, split, seed, source) -> list[d
     return out
 
 
+def _summary(counts: dict, avg, mean: float, lo: float, hi: float) -> dict:
+    """A summary's fields in their order: ``counts``, then the averages ``avg(column)``
+    around the relative change ``mean`` and its CI ``[lo, hi]``."""
+    return {
+        **counts,
+        "mae_before": avg("mae_before"),
+        "mae_after": avg("mae_after"),
+        "rel_change": mean,
+        "ci": [lo, hi],
+        **{k: avg(k) for k in ("sf_mae_before", "sf_mae_after", "sf_change", "drift")},
+    }
+
+
 def domain_summary(rows: list[dict], *, seed: int, n_resamples: int) -> dict:
     """Per-domain statistics of one method's per-room rows."""
     rel = [r["rel_change"] for r in rows]
     mean, lo, hi = S.bootstrap_mean(rel, seed=seed, n_resamples=n_resamples)
     improved, n = S.sign_count(rel)
     avg = lambda k: float(np.mean([r[k] for r in rows]))
-    return {
-        "rooms": n,
-        "improved": improved,
-        "mae_before": avg("mae_before"),
-        "mae_after": avg("mae_after"),
-        "rel_change": mean,
-        "ci": [lo, hi],
-        "sf_mae_before": avg("sf_mae_before"),
-        "sf_mae_after": avg("sf_mae_after"),
-        "sf_change": avg("sf_change"),
-        "drift": avg("drift"),
-    }
+    return _summary({"rooms": n, "improved": improved}, avg, mean, lo, hi)
 
 
 def grand_summary(per_domain: dict, rows: list[dict], *, seed: int, n_resamples: int) -> dict:
@@ -219,19 +193,12 @@ def grand_summary(per_domain: dict, rows: list[dict], *, seed: int, n_resamples:
     groups = {d: [r["rel_change"] for r in rows if r["domain"] == d] for d in per_domain}
     mean, lo, hi = S.nested_bootstrap_mean(groups, seed=seed, n_resamples=n_resamples)
     avg = lambda k: float(np.mean([s[k] for s in per_domain.values()]))
-    return {
+    counts = {
         "domains": len(per_domain),
         "rooms": sum(s["rooms"] for s in per_domain.values()),
         "improved": sum(s["improved"] for s in per_domain.values()),
-        "mae_before": avg("mae_before"),
-        "mae_after": avg("mae_after"),
-        "rel_change": mean,
-        "ci": [lo, hi],
-        "sf_mae_before": avg("sf_mae_before"),
-        "sf_mae_after": avg("sf_mae_after"),
-        "sf_change": avg("sf_change"),
-        "drift": avg("drift"),
     }
+    return _summary(counts, avg, mean, lo, hi)
 
 
 def summaries(rows: list[dict], methods, args) -> dict:

@@ -27,10 +27,11 @@ CFG_FLAGS = [
 ]
 
 
-def common(ckpt: str) -> list[str]:
+def common(*ckpts: str) -> list[str]:
+    """The common flags, ``--checkpoint`` with every one of ``ckpts``."""
     return [
         "--checkpoint",
-        ckpt,
+        *ckpts,
         "--height",
         str(H),
         "--width",

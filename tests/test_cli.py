@@ -7,65 +7,26 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
-import _standins
 import numpy as np
 import pytest
+from _cli_setup import CFG_FLAGS, ROOT, H, W, common, save_small_checkpoint
 
 from jpanocal import calibrate as C
 from jpanocal import cli, pipeline
 from jpanocal.models import checkpoint, onednn
 
-H, W = 32, 64
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
 def small_ckpt(tmp_path_factory):
-    model, variables = _standins.pretrained_model_and_variables()
-    path = tmp_path_factory.mktemp("ck") / "small"
-    checkpoint.save_checkpoint(
-        path, model=model, params=variables["params"], batch_stats=variables["batch_stats"]
-    )
-    return str(path)
-
-
-# The flags of test_calibrate.CFG: in one pytest process the compiled step is shared.
-CFG_FLAGS = [
-    "--method",
-    "ours",
-    "--split",
-    "0.5",
-    "--n-aug",
-    "2",
-    "--lr",
-    "1e-4",
-    "--batch-size",
-    "2",
-]
-
-
-def _common(ckpt):
-    return [
-        "--checkpoint",
-        ckpt,
-        "--height",
-        str(H),
-        "--width",
-        str(W),
-        "--rooms",
-        "1",
-        "--cameras",
-        "4",
-    ]
+    return save_small_checkpoint(tmp_path_factory.mktemp("ck") / "small")
 
 
 def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     out = tmp_path / "run"
     argv = [
         "calibrate",
-        *_common(small_ckpt),
+        *common(small_ckpt),
         *CFG_FLAGS,
         "--synthetic",
         "large",
@@ -131,7 +92,7 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
 
 def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, capsys):
     out = tmp_path / "off"
-    argv = ["calibrate", *_common(small_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
+    argv = ["calibrate", *common(small_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
     argv += ["--out", str(out)]
     assert cli.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -141,22 +102,7 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, ca
     assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 2
     ev = tmp_path / "ev"
     # --checkpoint takes several values: the tiny one and the calibrated one.
-    argv = [
-        "evaluate",
-        "--checkpoint",
-        small_ckpt,
-        str(out / "checkpoint"),
-        "--height",
-        str(H),
-        "--width",
-        str(W),
-        "--rooms",
-        "1",
-        "--cameras",
-        "4",
-        "--out",
-        str(ev),
-    ]
+    argv = ["evaluate", *common(small_ckpt, str(out / "checkpoint")), "--out", str(ev)]
     assert cli.main(argv) == 0
     rows = list(csv.DictReader(open(ev / "evaluate.csv")))
     assert len(rows) == 8 and {r["checkpoint"] for r in rows} == {
@@ -174,7 +120,7 @@ def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
     summaries = {}
     for conv in ("default", "onednn"):
         out = tmp_path / conv
-        argv = ["calibrate", *_common(small_ckpt), *CFG_FLAGS, "--mode", "offline"]
+        argv = ["calibrate", *common(small_ckpt), *CFG_FLAGS, "--mode", "offline"]
         argv += ["--steps", "1", "--conv", conv, "--out", str(out)]
         assert cli.main(argv) == 0
         summaries[conv] = json.loads((out / "summary.json").read_text())
@@ -214,7 +160,7 @@ def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
     ],
 )
 def test_bad_input_is_one_line(small_ckpt, tmp_path, capsys, extra, needle):
-    argv = ["calibrate", *_common(small_ckpt), "--out", str(tmp_path / "x"), *extra]
+    argv = ["calibrate", *common(small_ckpt), "--out", str(tmp_path / "x"), *extra]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1, err

@@ -40,6 +40,18 @@ def _data(shape=(2, 32, 64, 5), seed=0):
     return jax.random.normal(jax.random.key(seed), shape, jnp.float32)
 
 
+def _weight_grad_case(ks, padding, h, seeds):
+    """An input ``x`` (2×h×24×3), an output cotangent ``g`` (4 channels) for kernel ``ks``
+    and ``padding``, the normalised padding and the float64 weight gradient."""
+    x = _data((2, h, 24, 3), seed=seeds[0])
+    pads = normalise_padding(padding, ks)
+    ho = h + sum(pads[0]) - ks[0] + 1
+    wo = 24 + sum(pads[1]) - ks[1] + 1
+    g = _data((2, ho, wo, 4), seed=seeds[1])
+    want = oracles.conv2d_weight_grad(np.asarray(x), np.asarray(g), *ks, pads)
+    return x, g, pads, want
+
+
 def _loss(module):
     # A nonlinear, well-conditioned readout so that the cotangent varies over the pixels.
     def loss(v, x):
@@ -85,13 +97,8 @@ def test_gradients_equal_default_path(ks, padding, use_bias, maybe_jit):
 )
 @pytest.mark.parametrize("ks,padding", CASES)
 def test_weight_grad_matches_float64_definition(ks, padding, fn):
-    x = _data((2, 16, 24, 3), seed=2)
-    pads = normalise_padding(padding, ks)
-    ho = 16 + sum(pads[0]) - ks[0] + 1
-    wo = 24 + sum(pads[1]) - ks[1] + 1
-    g = _data((2, ho, wo, 4), seed=3)
+    x, g, pads, want = _weight_grad_case(ks, padding, 16, seeds=(2, 3))
     got = fn(x, g, ks, pads)
-    want = oracles.conv2d_weight_grad(np.asarray(x), np.asarray(g), *ks, pads)
     assert got.shape == want.shape
     assert _rel(got, want) < 1e-6
 
@@ -222,13 +229,8 @@ def test_both_weight_grad_branches_equal_default_path(hw):
 @pytest.mark.parametrize("ks,padding", CASES)
 def test_banded_weight_grad_any_band_height(ks, padding, rows):
     """Bands that do not divide the output height (a short last band) and one-band cases."""
-    x = _data((2, 17, 24, 3), seed=4)
-    pads = normalise_padding(padding, ks)
-    ho = 17 + sum(pads[0]) - ks[0] + 1
-    wo = 24 + sum(pads[1]) - ks[1] + 1
-    g = _data((2, ho, wo, 4), seed=5)
+    x, g, pads, want = _weight_grad_case(ks, padding, 17, seeds=(4, 5))
     got = fastconv.weight_grad_banded(x, g, ks, pads, rows=rows)
-    want = oracles.conv2d_weight_grad(np.asarray(x), np.asarray(g), *ks, pads)
     assert _rel(got, want) < 1e-6
 
 

@@ -41,6 +41,19 @@ def _expected(d):
     return np.where(np.isfinite(d), d, 0).astype(np.float32)
 
 
+def _assert_reads_back(ds, files, n, expected=_expected):
+    """``ds`` holds ``n`` panoramas, each with the image and depth written for it
+    (``files``: camera id -> (rgb, written depth); ``expected`` maps the written depth to
+    the loader's). Returns the panoramas."""
+    assert len(ds) == n
+    panos = list(ds)
+    for pano in panos:
+        rgb, d = files[pano.camera_id]
+        np.testing.assert_array_equal(pano.image, rgb / np.float32(255))
+        np.testing.assert_array_equal(pano.depth, expected(d))
+    return panos
+
+
 # ---------------------------------------------------------------- Pano3D
 
 
@@ -61,11 +74,7 @@ def _write_pano3d(root, part="M3D_high", buildings=("1LXtFkjw3qL", "2azQ1b91cZZ"
 def test_pano3d_reads_back_exactly(tmp_path):
     files = _write_pano3d(tmp_path)
     ds = Pano3DDataset(tmp_path, H, W)
-    assert len(ds) == 4
-    for pano in ds:
-        rgb, d = files[pano.camera_id]
-        np.testing.assert_array_equal(pano.image, rgb / np.float32(255))
-        np.testing.assert_array_equal(pano.depth, _expected(d))
+    for pano in _assert_reads_back(ds, files, 4):
         assert pano.room == pano.meta["building"] and pano.meta["area"] == "M3D_high"
     assert sorted({p.room for p in ds.entries}) == ["1LXtFkjw3qL", "2azQ1b91cZZ"]
     # root may be the part folder itself; buildings= selects.
@@ -112,11 +121,7 @@ def test_3d60_reads_back_exactly_and_groups_houses(tmp_path):
     files = _write_3d60(tmp_path)
     _write_3d60(tmp_path, placement_dir="Right", placement="Right")
     ds = ThreeD60Dataset(tmp_path, H, W)
-    assert len(ds) == 4
-    for pano in ds:
-        rgb, d = files[pano.camera_id]
-        np.testing.assert_array_equal(pano.image, rgb / np.float32(255))
-        np.testing.assert_array_equal(pano.depth, _expected(d))
+    _assert_reads_back(ds, files, 4)
     rooms = {e.camera_id: e.room for e in ds.entries}
     assert (
         rooms["Matterport3D/10_ed1e790a785e4b74b895e41682b2ae881"]
@@ -153,11 +158,7 @@ def _write_structured3d(root):
 def test_structured3d_reads_millimetres_exactly(tmp_path):
     files = _write_structured3d(tmp_path)
     ds = Structured3DDataset(tmp_path, H, W)
-    assert len(ds) == 3
-    for pano in ds:
-        rgb, raw = files[pano.camera_id]
-        np.testing.assert_array_equal(pano.image, rgb / np.float32(255))
-        np.testing.assert_array_equal(pano.depth, (raw / 1000.0).astype(np.float32))
+    for pano in _assert_reads_back(ds, files, 3, lambda raw: (raw / 1000.0).astype(np.float32)):
         assert pano.depth[0, 0] == 0
         np.testing.assert_array_equal(pano.meta["camera_location"], [1.2, -0.3505, 1.5])
         assert pano.room == pano.camera_id.split("/")[0]  # the scene: one panorama per room

@@ -6,16 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _clouds import moved_pair
 from _params import KNN_METHODS
 
-from jpanocal import losses, poses
+from jpanocal import losses
 
 RNG = np.random.default_rng(1)
-SRC = RNG.uniform(-2, 2, (300, 3)).astype(np.float32)
-R = np.asarray(poses.rotation_from_ypr(0.3, pitch=0.1, roll=0.0))
-T = np.asarray([0.1, 0.2, -0.1], np.float32)
-TGT = (SRC @ R.T + T + RNG.normal(0, 0.05, SRC.shape)).astype(np.float32)
-TMASK = RNG.uniform(size=300) > 0.2
+SRC, R, T, TGT, TMASK = moved_pair(RNG)
 SMASK = RNG.uniform(size=300) > 0.1
 
 

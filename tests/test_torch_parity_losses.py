@@ -77,19 +77,28 @@ def test_normals_match_torch(clouds, method):
     assert np.mean(cos > 0) > 0.99
 
 
+def _jax_and_torch(clouds, jax_loss, torch_loss, method, *, jit=False):
+    """A loss's value and its gradients in the source and target clouds, from jpanocal
+    (``jax_loss`` with every target point valid, under ``jax.jit`` when ``jit``) and from
+    the torch reference: ``(value, torch value, [(grad, torch grad), ...])``."""
+    src, R, t, tgt = clouds
+    f = lambda s, q: jax_loss(s, R, t, q, jnp.ones(len(q), bool), knn_method=method)
+    value_and_grad = jax.value_and_grad(f, argnums=(0, 1))
+    val, (gs, gq) = (jax.jit(value_and_grad) if jit else value_and_grad)(src, tgt)
+    ts, tq = _t(src, True), _t(tgt, True)
+    tval = torch_loss(ts, _t(R), _t(t), tq)
+    tval.backward()
+    grads = [(np.asarray(g), tg.numpy()) for g, tg in ((gs, ts.grad), (gq, tq.grad))]
+    return float(val), float(tval.detach()), grads
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_chamfer_value_and_grad_match_torch(clouds, method):
-    src, R, t, tgt = clouds
-    f = lambda s, q: losses.chamfer_loss(s, R, t, q, jnp.ones(len(q), bool), knn_method=method)
-    val, (gs, gq) = jax.value_and_grad(f, argnums=(0, 1))(src, tgt)
-    ts, tq = _t(src, True), _t(tgt, True)
-    tval = tr.chamfer_one_way(ts, _t(R), _t(t), tq)
-    tval.backward()
+    val, tval, grads = _jax_and_torch(clouds, losses.chamfer_loss, tr.chamfer_one_way, method)
     # A float32 mean over 2048 gated distances in two summation orders (√N·eps ≈ 3e-6 for
     # a sequential sum): measured 1.8e-7.
-    np.testing.assert_allclose(float(val), float(tval.detach()), rtol=1e-5)
-    for g, tg in ((gs, ts.grad), (gq, tq.grad)):
-        g, tg = np.asarray(g), tg.numpy()
+    np.testing.assert_allclose(val, tval, rtol=1e-5)
+    for g, tg in grads:
         # 2(p − q)/N with p − q ≈ 2 cm from coordinates of ~3 m: the cancellation
         # amplifies float32 rounding ~150× per entry. Measured 1.7e-6 (was 1e-4).
         assert np.linalg.norm(g - tg) / np.linalg.norm(tg) < 1e-5
@@ -97,17 +106,11 @@ def test_chamfer_value_and_grad_match_torch(clouds, method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_normal_loss_value_and_grad_match_torch(clouds, method):
-    src, R, t, tgt = clouds
-    f = lambda s, q: losses.normal_loss(s, R, t, q, jnp.ones(len(q), bool), knn_method=method)
-    val, (gs, gq) = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(src, tgt)
-    ts, tq = _t(src, True), _t(tgt, True)
-    tval = tr.normal_loss(ts, _t(R), _t(t), tq)
-    tval.backward()
+    val, tval, grads = _jax_and_torch(clouds, losses.normal_loss, tr.normal_loss, method, jit=True)
     # A float32 mean over 2048 × 15 residuals in two summation orders (√N·eps ≈ 1e-5 for
     # a sequential sum): measured 9.6e-8.
-    np.testing.assert_allclose(float(val), float(tval.detach()), rtol=1e-5)
-    for g, tg in ((gs, ts.grad), (gq, tq.grad)):
-        g, tg = np.asarray(g), tg.numpy()
+    np.testing.assert_allclose(val, tval, rtol=1e-5)
+    for g, tg in grads:
         # As for Chamfer, plus torch's eigh backward vs the custom JVP (regularised by
         # 1e-6·tr, a relative 1e-6 bias): measured 7.9e-6 (source), 3.6e-7 (target); was 1e-4.
         assert np.linalg.norm(g - tg) / np.linalg.norm(tg) < 5e-5
