@@ -30,7 +30,6 @@ from jpanocal import _validate as v
 from jpanocal import equirect, poses
 from jpanocal.apps.navigation.scene import MAX_FREE, FloorPlan
 from jpanocal.data.synthetic.raycast import _entry, _safe_dir
-from jpanocal.data.synthetic.rooms import RoomSpec
 from jpanocal.data.synthetic.shading import _albedo
 
 __all__ = ["render", "render_depth"]
@@ -90,33 +89,6 @@ def _cast(plan: FloorPlan, o, d):
     return t, surface.astype(jnp.int32), axis.astype(jnp.int32), j, closer
 
 
-def _textures(plan: FloorPlan) -> RoomSpec:
-    """The plan's textures as the synthetic world's ``RoomSpec`` that ``_albedo`` reads
-    (only its ``tex_*`` fields are used; the geometry fields are placeholders)."""
-    z3, z = jnp.zeros(3, jnp.float32), jnp.zeros((), jnp.float32)
-    return RoomSpec(
-        room_lo=z3,
-        room_hi=z3,
-        box_lo=z3[None],
-        box_hi=z3[None],
-        box_valid=jnp.zeros(1, bool),
-        open_lo=z3[None],
-        open_hi=z3[None],
-        open_valid=jnp.zeros(1, bool),
-        tex_family=plan.tex_family,
-        tex_c1=plan.tex_c1,
-        tex_c2=plan.tex_c2,
-        tex_scale=plan.tex_scale,
-        tex_param=plan.tex_param,
-        tex_seed=plan.tex_seed,
-        light_pos=z3[None],
-        light_intensity=z[None],
-        ambient=z,
-        cam_pos=z3[None],
-        cam_rot=jnp.eye(3)[None],
-    )
-
-
 def _shade(plan: FloorPlan, o, d):
     """Colour ``(n, 3)`` of the first hits along ``d``: each hit is lit by the light of
     the free box its ray leaves the union through (its room, seen through doorways)."""
@@ -124,7 +96,7 @@ def _shade(plan: FloorPlan, o, d):
     p = o[None] + t[:, None] * d
     sign = -jnp.sign(jnp.take_along_axis(d, axis[:, None], 1))
     normal = jax.nn.one_hot(axis, 3, dtype=jnp.float32) * sign
-    albedo, _ = _albedo(_textures(plan), surface, p, axis)
+    albedo, _ = _albedo(plan, surface, p, axis)  # a plan is an Appearance
     p_off = p + 1e-3 * normal  # off the surface, so that a shadow ray misses its own box
     vec = jnp.asarray(plan.light_pos)[box] - p_off
     dist = jnp.sqrt(jnp.sum(vec * vec, -1))

@@ -79,8 +79,12 @@ _DISC_POINTS = 72
 
 
 @dataclass(frozen=True, eq=False)
-class FloorPlan:
+class FloorPlan(R.Appearance):
     """A floor plan: free-space boxes, obstacles, textures and lights. Lengths in metres.
+
+    Its textures and lights are those of a synthetic room
+    (:class:`~jpanocal.data.synthetic.Appearance`, the first fields), so the synthetic
+    world's texturing reads a plan as it reads a ``RoomSpec``.
 
     Attributes:
         free_lo, free_hi: ``(MAX_FREE, 3)`` free-space boxes (z from 0 to the ceiling);
@@ -100,15 +104,6 @@ class FloorPlan:
     obs_lo: Any
     obs_hi: Any
     obs_valid: Any
-    tex_family: Any
-    tex_c1: Any
-    tex_c2: Any
-    tex_scale: Any
-    tex_param: Any
-    tex_seed: Any
-    light_pos: Any
-    light_intensity: Any
-    ambient: Any
     names: tuple[str, ...] = ()
 
     @property

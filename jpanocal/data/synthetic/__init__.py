@@ -28,8 +28,9 @@ to disk in the Stanford2D3D layout. Everything is deterministic given a seed.
 One concern per module, in dependency order (each imports only those above it); every
 public name is importable from ``jpanocal.data.synthetic`` itself:
 
-* :mod:`~jpanocal.data.synthetic.rooms`: the room description (:class:`RoomSpec`,
-  :func:`box_room`), the padded sizes, surface ids, texture families and domains;
+* :mod:`~jpanocal.data.synthetic.rooms`: the room description (:class:`RoomSpec` and
+  its textures and lights, :class:`Appearance`; :func:`box_room`), the padded sizes,
+  surface ids, texture families and domains;
 * :mod:`~jpanocal.data.synthetic.raycast`: ray casting and :func:`render_depth`;
 * :mod:`~jpanocal.data.synthetic.shading`: textures, shading, :func:`render` and the
   callers' jits ``render_jit`` / ``render_depth_jit`` (built on first use);
@@ -48,6 +49,7 @@ from jpanocal.data.synthetic.rooms import (
     MAX_BOXES,
     MAX_OPENINGS,
     PHOTOMETRIC_DOMAINS,
+    Appearance,
     RoomSpec,
     box_room,
 )
@@ -79,6 +81,7 @@ __all__ = [
     "MAX_OPENINGS",
     "LOG_DEPTH_RANGE",
     "PHOTOMETRIC_DOMAINS",
+    "Appearance",
     "RoomSpec",
     "box_room",
     "make_dataset",

@@ -7,8 +7,9 @@
   :mod:`~jpanocal.data.synthetic.shading`;
 * the domains (:data:`DOMAINS`: ``SOURCE``, :data:`PHOTOMETRIC_DOMAINS`,
   :data:`GEOMETRIC_DOMAINS`) and their log-depth bands :data:`LOG_DEPTH_RANGE`;
-* :class:`RoomSpec`, a JAX pytree with fixed padded shapes, and :func:`box_room`, a plain
-  room with grey textures (for tests).
+* :class:`Appearance`, the textures and lights that shading reads, and :class:`RoomSpec`
+  (a JAX pytree with fixed padded shapes, an :class:`Appearance` with a room's geometry
+  and cameras), and :func:`box_room`, a plain room with grey textures (for tests).
 
 Plain data: nothing here traces, renders or draws at random.
 """
@@ -41,6 +42,7 @@ __all__ = [
     "STRIPES",
     "TILES",
     "WOOD",
+    "Appearance",
     "RoomSpec",
     "box_room",
 ]
@@ -93,7 +95,30 @@ LOG_DEPTH_RANGE = {
 
 
 @dataclass(frozen=True, eq=False)
-class RoomSpec:
+class Appearance:
+    """What a scene looks like: a texture per surface id and the lights, the fields that
+    :mod:`~jpanocal.data.synthetic.shading` reads (``_albedo`` only the ``tex_*`` ones).
+
+    The base of :class:`RoomSpec` and of the navigation simulator's
+    :class:`~jpanocal.apps.navigation.scene.FloorPlan`, which each document their own
+    surface ids and padded sizes. Not a pytree by itself: each subclass registers one.
+    """
+
+    # Fields are NumPy arrays when built and jax arrays or tracers inside jit; JAX's
+    # pytree machinery also rebuilds the class with arbitrary leaves, hence ``Any``.
+    tex_family: Any
+    tex_c1: Any
+    tex_c2: Any
+    tex_scale: Any
+    tex_param: Any
+    tex_seed: Any
+    light_pos: Any
+    light_intensity: Any
+    ambient: Any
+
+
+@dataclass(frozen=True, eq=False)
+class RoomSpec(Appearance):
     """One procedural room. All lengths in metres, world frame Z up, floor at z = 0.
 
     Array fields have fixed padded shapes so that :func:`render` compiles once per
@@ -117,8 +142,7 @@ class RoomSpec:
         domain, room_type: metadata (static under ``jit``).
     """
 
-    # Fields are NumPy arrays when built and jax arrays or tracers inside jit; JAX's
-    # pytree machinery also rebuilds the class with arbitrary leaves, hence ``Any``.
+    # The texture and light fields are :class:`Appearance`'s (first in field order).
     room_lo: Any
     room_hi: Any
     box_lo: Any
@@ -127,15 +151,6 @@ class RoomSpec:
     open_lo: Any
     open_hi: Any
     open_valid: Any
-    tex_family: Any
-    tex_c1: Any
-    tex_c2: Any
-    tex_scale: Any
-    tex_param: Any
-    tex_seed: Any
-    light_pos: Any
-    light_intensity: Any
-    ambient: Any
     cam_pos: Any
     cam_rot: Any
     domain: str = SOURCE

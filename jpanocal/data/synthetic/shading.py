@@ -24,7 +24,7 @@ from jaxtyping import Array, Float, Int
 from jpanocal import _validate as v
 from jpanocal import equirect
 from jpanocal.data.synthetic.raycast import _cast, _entry, _world_rays, render_depth
-from jpanocal.data.synthetic.rooms import GLASS, N_LIGHTS, RoomSpec
+from jpanocal.data.synthetic.rooms import GLASS, N_LIGHTS, Appearance, RoomSpec
 
 __all__ = ["render", "render_depth_jit", "render_jit"]
 
@@ -65,8 +65,9 @@ def _surface_uv(p, axis):
     return u, v
 
 
-def _albedo(spec: RoomSpec, surface, p, axis):
-    """Texture colour ``(n, 3)`` of each hit, all families evaluated then selected."""
+def _albedo(spec: Appearance, surface, p, axis):
+    """Texture colour ``(n, 3)`` of each hit, all families evaluated then selected (only
+    the ``tex_*`` fields are read: a navigation floor plan is textured here too)."""
     fam = jnp.asarray(spec.tex_family)[surface]
     c1 = jnp.asarray(spec.tex_c1)[surface]
     c2 = jnp.asarray(spec.tex_c2)[surface]
