@@ -139,11 +139,11 @@ def test_freeze_scale_keeps_the_value_and_removes_the_scale_gradient():
     mask = jnp.asarray(rng.random((H, W)) > 0.2)
     for m in (None, mask):
         # exp(sg(l) - l) is exp(0) = 1 exactly: the same numbers, bit for bit.
-        np.testing.assert_array_equal(np.asarray(C.freeze_scale(d, m)), np.asarray(d))
+        np.testing.assert_array_equal(np.asarray(C.freeze_scale(d, mask=m)), np.asarray(d))
     w = jnp.asarray(rng.normal(size=(H, W)), jnp.float32)
 
     def loss(depth, frozen, m=None):
-        x = C.freeze_scale(depth, m) if frozen else depth
+        x = C.freeze_scale(depth, mask=m) if frozen else depth
         return jnp.sum(w * x**2)  # any loss with a scale component
 
     ok = np.asarray(d > 0)

@@ -272,7 +272,7 @@ def _anchor_loss(x, config):
 GEOMETRY_SCALES = ("learned", "frozen")
 
 
-def freeze_scale(depth, mask=None):
+def freeze_scale(depth, *, mask=None):
     """``depth`` with the same value and no gradient along its global scale.
 
     ``D · exp(sg(ℓ) − ℓ)`` with ``ℓ`` the mean of ``ln D`` over the valid pixels (and
@@ -297,7 +297,7 @@ def _clouds(x, config):
         )
     if config.geometry_scale == "frozen":
         pred = freeze_scale(pred)
-        warp_pred = freeze_scale(warp_pred, x["warp_mask"])
+        warp_pred = freeze_scale(warp_pred, mask=x["warp_mask"])
     src, src_mask = _points(pred)
     tgt, tgt_valid = _points(warp_pred)
     return src, src_mask, tgt, tgt_valid & x["warp_mask"].reshape(-1)
