@@ -115,6 +115,23 @@ def _bool(name, x):
         raise ValueError(f"expected {name} to have dtype bool, got {jnp.result_type(x)}")
 
 
+def _depth_mask(mask, name, depth, h, w):
+    """The optional ``(h, w)`` bool ``mask`` of the depth map ``name``; all True for None."""
+    if mask is None:
+        return jnp.ones((h, w), bool)
+    _same_shape("mask", mask, name, depth)
+    _bool("mask", mask)
+    return jnp.asarray(mask)
+
+
+def _stacked(name, x, h, w):
+    """``x`` as float32 ``(K, h, w)``: K depth predictions of one ``(h, w)`` panorama."""
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim != 3 or x.shape[1:] != (h, w):
+        raise ValueError(f"expected {name} of shape (K, {h}, {w}), got {x.shape}")
+    return x
+
+
 def _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate):
     """The checked inputs of a geometric loss: ``(T(src), src_ok, tgt, tgt_ok)``.
 
@@ -376,23 +393,16 @@ def stretch_terms(
     from jpanocal import equirect
 
     h, w = v.check_depth("depth", depth)
-    preds = jnp.asarray(stretched_predictions, jnp.float32)
-    if preds.ndim != 3 or preds.shape[1:] != (h, w):
-        raise ValueError(
-            f"expected stretched_predictions of shape (K, {h}, {w}), got {preds.shape}"
-        )
+    preds = _stacked("stretched_predictions", stretched_predictions, h, w)
     ks = jnp.asarray(ks, jnp.float32)
     if ks.shape != (preds.shape[0],):
         raise ValueError(f"expected ks of shape ({preds.shape[0]},), got {ks.shape}")
-    if mask is None:
-        mask = jnp.ones((h, w), bool)
-    _same_shape("mask", mask, "depth", depth)
-    _bool("mask", mask)
+    mask = _depth_mask(mask, "depth", depth, h, w)
     fn = unstretch or _default_unstretch
     targets = lax.stop_gradient(jnp.stack([fn(preds[i], ks[i]) for i in range(preds.shape[0])]))
     d, d_ok = equirect.valid_depth(depth)
     tg, t_ok = jax.vmap(equirect.valid_depth)(targets)
-    keep = d_ok[None] & t_ok & jnp.asarray(mask)[None]
+    keep = d_ok[None] & t_ok & mask[None]
     return jnp.where(keep, jnp.square(d[None] - tg), 0.0), keep
 
 
@@ -422,11 +432,7 @@ def _depth_pair(name_a, a, name_b, b, mask):
     h, w = v.check_depth(name_a, a)
     v.check_depth(name_b, b)
     _same_shape(name_b, b, name_a, a)
-    if mask is None:
-        mask = jnp.ones((h, w), bool)
-    _same_shape("mask", mask, name_a, a)
-    _bool("mask", mask)
-    return h, w, jnp.asarray(mask)
+    return h, w, _depth_mask(mask, name_a, a, h, w)
 
 
 def _depth_rmse(pred, target, mask):
@@ -505,23 +511,18 @@ def pseudo_label_loss(
     from jpanocal import equirect
 
     h, w = v.check_depth("pred", pred)
-    preds = jnp.asarray(preds_of_rolled, jnp.float32)
-    if preds.ndim != 3 or preds.shape[1:] != (h, w):
-        raise ValueError(f"expected preds_of_rolled of shape (K, {h}, {w}), got {preds.shape}")
+    preds = _stacked("preds_of_rolled", preds_of_rolled, h, w)
     shifts = jnp.asarray(shifts)
     if shifts.shape != (preds.shape[0],) or not jnp.issubdtype(shifts.dtype, jnp.integer):
         raise ValueError(
             f"expected integer shifts of shape ({preds.shape[0]},), got {shifts.shape} {shifts.dtype}"
         )
-    if mask is None:
-        mask = jnp.ones((h, w), bool)
-    _same_shape("mask", mask, "pred", pred)
-    _bool("mask", mask)
+    mask = _depth_mask(mask, "pred", pred, h, w)
     unrolled = jax.vmap(lambda p, s: jnp.roll(p, -s, axis=1))(preds, shifts)
     vals, oks = jax.vmap(equirect.valid_depth)(unrolled)
     count = jnp.sum(oks, axis=0)
     label = lax.stop_gradient(jnp.sum(vals, axis=0) / jnp.maximum(count, 1))
-    return _depth_rmse(pred, jnp.where(count > 0, label, 0.0), jnp.asarray(mask))
+    return _depth_rmse(pred, jnp.where(count > 0, label, 0.0), mask)
 
 
 def photometric_loss(

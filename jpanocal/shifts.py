@@ -105,6 +105,33 @@ def _skimage_noise(key, image, **kwargs) -> Array:
     return jnp.asarray(out, jnp.float32)
 
 
+def _normal(key, img, var) -> Array:
+    return jax.random.normal(key, img.shape, jnp.float32) * jnp.sqrt(var)
+
+
+def _jax_salt_pepper(key, img, amount) -> Array:
+    k_hit, k_salt = jax.random.split(key)
+    hit = jax.random.uniform(k_hit, img.shape) < amount
+    salt = jax.random.uniform(k_salt, img.shape) < 0.5
+    return jnp.where(hit, salt.astype(jnp.float32), img)
+
+
+# skimage's ``random_noise`` modes in jax.numpy: ``(key, image clipped to [0, 1], param)``.
+_JAX_NOISE = {
+    "speckle": lambda key, img, var: jnp.clip(img + img * _normal(key, img, var), 0.0, 1.0),
+    "gaussian": lambda key, img, var: jnp.clip(img + _normal(key, img, var), 0.0, 1.0),
+    "s&p": _jax_salt_pepper,
+}
+
+
+def _noise(key, image, mode: str, backend: str, **params) -> Array:
+    """The noise ``mode`` with ``params`` (``var`` or ``amount``) on ``backend``."""
+    _check_backend(backend)
+    if backend == "skimage":
+        return _skimage_noise(key, image, mode=mode, **params)
+    return _JAX_NOISE[mode](key, jnp.clip(_image(image), 0.0, 1.0), **params)
+
+
 def speckle(
     key: jax.Array,
     image: Float[ArrayLike, "h w 3"],
@@ -113,12 +140,7 @@ def speckle(
     backend: str = "skimage",
 ) -> Float[Array, "h w 3"]:
     """Multiplicative noise ``I + I·n``, ``n ~ N(0, var)`` per element, clipped to [0, 1]."""
-    _check_backend(backend)
-    if backend == "skimage":
-        return _skimage_noise(key, image, mode="speckle", var=var)
-    img = jnp.clip(_image(image), 0.0, 1.0)
-    n = jax.random.normal(key, img.shape, jnp.float32) * jnp.sqrt(var)
-    return jnp.clip(img + img * n, 0.0, 1.0)
+    return _noise(key, image, "speckle", backend, var=var)
 
 
 def gaussian(
@@ -129,12 +151,7 @@ def gaussian(
     backend: str = "skimage",
 ) -> Float[Array, "h w 3"]:
     """Additive noise ``I + n``, ``n ~ N(0, var)`` per element, clipped to [0, 1]."""
-    _check_backend(backend)
-    if backend == "skimage":
-        return _skimage_noise(key, image, mode="gaussian", var=var)
-    img = jnp.clip(_image(image), 0.0, 1.0)
-    n = jax.random.normal(key, img.shape, jnp.float32) * jnp.sqrt(var)
-    return jnp.clip(img + n, 0.0, 1.0)
+    return _noise(key, image, "gaussian", backend, var=var)
 
 
 def salt_pepper(
@@ -145,14 +162,7 @@ def salt_pepper(
     backend: str = "skimage",
 ) -> Float[Array, "h w 3"]:
     """A fraction ``amount`` of the elements set to 0 or 1 (half each), as skimage's ``s&p``."""
-    _check_backend(backend)
-    if backend == "skimage":
-        return _skimage_noise(key, image, mode="s&p", amount=amount)
-    img = jnp.clip(_image(image), 0.0, 1.0)
-    k_hit, k_salt = jax.random.split(key)
-    hit = jax.random.uniform(k_hit, img.shape) < amount
-    salt = jax.random.uniform(k_salt, img.shape) < 0.5
-    return jnp.where(hit, salt.astype(jnp.float32), img)
+    return _noise(key, image, "s&p", backend, amount=amount)
 
 
 def apply_shift(

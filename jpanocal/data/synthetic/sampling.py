@@ -157,29 +157,33 @@ def _seed_from_key(key) -> np.random.Generator:
     return np.random.default_rng(words)
 
 
+# The furniture kinds of each style (``_Style.furniture``): (smallest, largest) size
+# (x, y, z) in metres, drawn uniformly in between.
+_FURNITURE = {
+    "A": {
+        "table": ([0.8, 0.6, 0.7], [1.8, 1.2, 0.78]),
+        "bed": ([1.0, 1.8, 0.4], [1.6, 2.1, 0.6]),
+        "cabinet": ([0.5, 0.4, 0.8], [1.4, 0.6, 1.2]),
+        "sofa": ([1.4, 0.7, 0.7], [2.2, 0.9, 0.9]),
+    },
+    "B": {
+        "shelf": ([0.6, 0.3, 1.6], [1.2, 0.45, 2.1]),
+        "stool": ([0.3, 0.3, 0.4], [0.45, 0.45, 0.7]),
+        "locker": ([0.4, 0.4, 1.7], [0.6, 0.6, 2.0]),
+        "desk": ([1.0, 0.5, 0.72], [1.6, 0.7, 0.76]),
+    },
+}
+
+
 def _furniture(rng, style: _Style, lo, hi, n):
     """``n`` axis-aligned boxes against walls or free-standing, inside the room."""
     boxes = []
     size = hi - lo
+    kinds = _FURNITURE[style.furniture]
     for _ in range(n * 4):  # a few tries per item; overlapping boxes are allowed
         if len(boxes) == n:
             break
-        if style.furniture == "A":
-            kind = rng.choice(["table", "bed", "cabinet", "sofa"])
-            dims = {
-                "table": ([0.8, 0.6, 0.7], [1.8, 1.2, 0.78]),
-                "bed": ([1.0, 1.8, 0.4], [1.6, 2.1, 0.6]),
-                "cabinet": ([0.5, 0.4, 0.8], [1.4, 0.6, 1.2]),
-                "sofa": ([1.4, 0.7, 0.7], [2.2, 0.9, 0.9]),
-            }[kind]
-        else:
-            kind = rng.choice(["shelf", "stool", "locker", "desk"])
-            dims = {
-                "shelf": ([0.6, 0.3, 1.6], [1.2, 0.45, 2.1]),
-                "stool": ([0.3, 0.3, 0.4], [0.45, 0.45, 0.7]),
-                "locker": ([0.4, 0.4, 1.7], [0.6, 0.6, 2.0]),
-                "desk": ([1.0, 0.5, 0.72], [1.6, 0.7, 0.76]),
-            }[kind]
+        dims = kinds[rng.choice(list(kinds))]
         d = rng.uniform(dims[0], dims[1])
         d[2] = min(d[2], size[2] - 0.3)
         if rng.random() < 0.5:
