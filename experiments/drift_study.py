@@ -35,15 +35,18 @@ from jpanocal import calibrate as C
 from jpanocal import metrics
 
 #: name -> (method, LossConfig overrides)
+#: (The variants of the original's objective were named "ours" before issue 14's fix made
+#: the default ``ours`` leave the scale to the stretch loss; BENCHMARKS.md keeps the names.)
 VARIANTS = {
     "ours": ("ours", {}),
+    "ours-original": ("ours-original", {}),
     "stretch-only": ("stretch-only", {}),
     "chamfer-only": ("chamfer-only", {}),
     "normal-only": ("normal-only", {}),
-    "ours, geometry_grad=warped": ("ours", {"geometry_grad": "warped"}),
-    "ours, geometry_grad=original": ("ours", {"geometry_grad": "original"}),
-    "ours, scale_anchor=10": ("ours-anchored", {"scale_anchor": 10.0}),
-    "ours, warped + anchor=10": (
+    "ours-original, geometry_grad=warped": ("ours-original", {"geometry_grad": "warped"}),
+    "ours-original, geometry_grad=original": ("ours-original", {"geometry_grad": "original"}),
+    "ours-original, scale_anchor=10": ("ours-anchored", {"scale_anchor": 10.0}),
+    "ours-original, warped + anchor=10": (
         "ours-anchored",
         {"geometry_grad": "warped", "scale_anchor": 10.0},
     ),

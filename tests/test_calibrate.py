@@ -329,15 +329,23 @@ def test_skip_bad_filters_and_reports(room, caplog):
     )
 
 
-def _fixed_loss(model, variables, batch):
+def _fixed_loss(model, variables, batch, cfg=CFG):
     # The step reports the loss at the parameters it starts from: evaluate with it,
     # averaged over 6 fixed keys (each draws the Chamfer/normal poses, a noisy loss).
-    step = C.cached_step(model, CFG)
+    step = C.cached_step(model, cfg)
     losses = [
-        float(step(C.init_state(variables, CFG), batch, jax.random.key(100 + k))[1]["loss"])
+        float(step(C.init_state(variables, cfg), batch, jax.random.key(100 + k))[1]["loss"])
         for k in range(6)
     ]
     return float(np.mean(losses))
+
+
+# The loop's descent test runs the original's objective. The default ``ours`` re-levels
+# the network after every step (calibrate/level.py), which is not a descent step on the
+# raw loss: the Chamfer and normal values grow with the depth level that the re-level
+# restores (measured with the default: 0.630 → 0.742 over these 12 steps, while the
+# level stayed the reference's). Its own guarantees are in test_calibrate_level.py.
+CFG_ORIGINAL = CFG.replace(method="ours-original")
 
 
 def test_online_lowers_the_loss(net, room):
@@ -345,11 +353,14 @@ def test_online_lowers_the_loss(net, room):
     # Six passes over the room: 12 steps of 2 (a 15 % drop with training key 0; 5–25 %
     # with keys 0–5).
     stream = room * 6
-    res = C.calibrate_online(model, variables, stream, CFG, key=jax.random.key(0), progress=False)
+    res = C.calibrate_online(
+        model, variables, stream, CFG_ORIGINAL, key=jax.random.key(0), progress=False
+    )
     assert res.steps == 12 and res.skipped == 0 and len(res.online) == len(stream)
     assert all("mae" in r for r in res.online) and all("mae" in r for r in res.after)
     batch = C.make_batch(room, [0, 1], 2)
-    before, after = _fixed_loss(model, variables, batch), _fixed_loss(model, res.variables, batch)
+    before = _fixed_loss(model, variables, batch, CFG_ORIGINAL)
+    after = _fixed_loss(model, res.variables, batch, CFG_ORIGINAL)
     assert after < before, (before, after)
     # Not by collapsing: a network that predicts 0 everywhere has an empty mask and a
     # zero loss (from a random initialisation at lr 3e-3, training key 2 did this).

@@ -3,8 +3,9 @@
 * ``scale_head`` multiplies every prediction by ``s`` exactly (the head is conv → ReLU);
 * one ``relevel`` call restores the reference network's mean ``ln D̂`` on the panoramas
   where the stretch loss is silent, and leaves a batch where it fires everywhere alone;
-* the drift guard: on a source-domain room, ``ours-scale-free`` keeps mean ``ln D̂``
-  where it was, while the original's ``ours`` shrinks it (the failure the option fixes).
+* the drift guard: on a source-domain room, the default ``ours`` keeps mean ``ln D̂``
+  where it was, while the original's objective (``ours-original``, the default before
+  issue 14's fix) shrinks it.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def test_head_path_refuses_a_network_without_one_head():
 
 def _state_and_batch(mini, thresholds):
     model, variables, room = mini
-    cfg = C.CalibConfig(method="ours-scale-free", loss=C.LossConfig(stretch_thresholds=thresholds))
+    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(stretch_thresholds=thresholds))
     state = C.init_state(variables, cfg)
     # The network drifted: its head predicts 20 % nearer than the reference.
     state = state._replace(params=C.scale_head(state.params, jnp.float32(0.8)))
@@ -127,7 +128,7 @@ def _drift(source_room, method):
 
 
 def test_drift_guard_source_level_holds_on_a_source_room(source_room):
-    drift, res = _drift(source_room, "ours-scale-free")
+    drift, res = _drift(source_room, "ours")
     assert res.steps >= 2
     assert all(np.isfinite(h["level_shift"]) for h in res.history)
     # The training panorama: exact by construction, up to float32 rounding of the
@@ -141,12 +142,12 @@ def test_drift_guard_fails_for_the_original_objective(source_room):
     # The same run with the parity objective shrinks the prediction beyond the band:
     # the guard above tells the two apart (measured −0.05 to −0.2 at this lr,
     # BENCHMARKS.md "Drift study").
-    drift, _ = _drift(source_room, "ours")
+    drift, _ = _drift(source_room, "ours-original")
     assert drift["held"] < -0.02 and drift["train"] < -0.02, drift
 
 
 def test_resolve_is_idempotent_and_keeps_the_user_fields():
-    cfg = C.CalibConfig(method="ours-scale-free", loss=C.LossConfig(gate=0.3))
+    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(gate=0.3))
     once = C.resolve(cfg)
     assert C.resolve(once) == once
     assert once.loss.gate == 0.3 and once.loss.level == "source"

@@ -96,7 +96,8 @@ def test_anchor_value_and_gradient_are_analytic():
 
 def test_anchored_method_is_silent_where_stretch_speaks(setup, monkeypatch):
     model, variables, batch = setup
-    assert C.get_method("ours").terms == ("stretch", "chamfer", "normal")  # parity
+    assert C.get_method("ours-original").terms == ("stretch", "chamfer", "normal")  # parity
+    assert C.get_method("ours").terms == C.get_method("ours-original").terms
     assert C.get_method("ours-anchored").terms == ("stretch", "chamfer", "normal", "anchor")
     on = C.LossConfig(scale_anchor=5.0)
     assert on.weight("anchor") == 5.0 and C.LossConfig().weight("anchor") == 10.0
@@ -129,7 +130,7 @@ def test_anchored_method_is_silent_where_stretch_speaks(setup, monkeypatch):
 
 
 # ----------------------------------------------------------------------------
-# LossConfig.geometry_scale="frozen" (method ours-scale-free)
+# LossConfig.geometry_scale="frozen" (in the default ours; ours-original is parity)
 # ----------------------------------------------------------------------------
 
 
@@ -166,12 +167,12 @@ def test_freeze_scale_keeps_the_value_and_removes_the_scale_gradient():
         np.testing.assert_allclose(g_frozen, expect, rtol=1e-4, atol=1e-4 * np.abs(g).max())
 
 
-def test_scale_free_method_changes_only_the_geometric_gradient(setup):
+def test_default_ours_changes_only_the_geometric_gradient(setup):
     # The parity method is untouched by the new field; the new method only fixes it.
-    assert C.get_method("ours").loss == () and C.LossConfig().geometry_scale == "learned"
-    cfg = C.resolve(C.CalibConfig(method="ours-scale-free"))
+    assert C.get_method("ours-original").loss == () and C.LossConfig().geometry_scale == "learned"
+    cfg = C.resolve(C.CalibConfig(method="ours"))
     assert cfg.loss.geometry_scale == "frozen" and cfg.loss.gate == C.LossConfig().gate
-    assert C.resolve(C.CalibConfig(method="ours")) == C.CalibConfig(method="ours")
+    assert C.resolve(C.CalibConfig(method="ours-original")) == C.CalibConfig(method="ours-original")
     learned = _grads(setup, "chamfer-only")
     frozen = _grads(setup, "chamfer-only", geometry_scale="frozen")
     assert np.abs(frozen).max() > 1e-3 * np.abs(learned).max()

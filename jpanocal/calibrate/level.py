@@ -3,13 +3,16 @@
 The Chamfer and normal terms pull the prediction inwards (BENCHMARKS.md, "Drift study"),
 and even with their scale gradient removed (``geometry_scale="frozen"``) Adam's
 per-parameter step sizes and the coupled weight decay still move the global level
-(measured: ``ours-scale-free`` at lr 1e-4 drifts −0.003 to −0.10 in mean ln D̂ on the
-source control). With ``level="source"``, after every step the network's output is
+(measured: with only the geometric terms' scale frozen, at lr 1e-4, mean ln D̂ still
+drifted −0.003 to −0.10 on the source control). With ``level="source"``, after every step the network's output is
 rescaled so that, on that step's panoramas where the stretch loss is silent, its mean
 ``ln D̂`` equals the frozen reference network's (the source weights, or the network at
 the start of the epoch, which was itself re-levelled). Where the stretch loss fires the
 scale is the stretch loss's to set, and those panoramas are left out; a batch where it
-fires everywhere is not re-levelled.
+fires everywhere is not re-levelled. :func:`jpanocal.calibrate.step.make_step` applies
+:func:`relevel` inside the compiled step, after an accepted update, so every loop that
+drives the step (online, offline, navigation's calibration in the loop) gets it; its
+metrics report ``level_shift``. The cost is two inference passes on the batch.
 
 The rescaling is exact: the depth head is a convolution with one output channel
 followed by ReLU, which is positively homogeneous, so multiplying the head's kernel
@@ -31,10 +34,25 @@ from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.methods import resolve
 from jpanocal.calibrate.network import apply
 
-__all__ = ["LEVELS", "cached_relevel", "head_path", "image_levels", "make_relevel", "scale_head"]
+__all__ = [
+    "LEVELS",
+    "cached_relevel",
+    "check_level",
+    "head_path",
+    "image_levels",
+    "level_shift",
+    "make_relevel",
+    "relevel",
+    "scale_head",
+]
 
 #: ``LossConfig.level``: "learned" (parity: the losses set the level) or "source".
 LEVELS = ("learned", "source")
+
+
+def check_level(level: str) -> None:
+    if level not in LEVELS:
+        raise ValueError(f"expected level in {LEVELS}, got {level!r}")
 
 
 def head_path(params) -> str:
@@ -71,37 +89,44 @@ def image_levels(depth) -> tuple[jax.Array, jax.Array]:
     return jax.vmap(one)(depth)
 
 
-def make_relevel(model, config: CalibConfig) -> Callable:
-    """``relevel(state, batch) -> (state, shift)``: rescale the network's output so its
-    mean ``ln D̂`` on ``batch["image"]``'s valid panoramas where the stretch loss is
-    silent equals the reference network's; ``shift`` is the change of ``ln D̂`` applied
-    (0 when no panorama qualifies). Jitted: a step factory, like ``make_step``."""
-    lc = resolve(config).loss
-
-    def relevel(state, batch):
-        images, valid = batch["image"], batch["valid"]
-        ref = apply(model, state.ref_params, state.ref_batch_stats, images)
-        cur = apply(model, state.params, state.batch_stats, images)
-        l_ref, ok_ref = image_levels(ref)
-        l_cur, ok_cur = image_levels(cur)
-        _, fires = jax.vmap(
-            lambda d: losses.stretch_factors(
-                d,
-                trigger=lc.stretch_trigger,
-                thresholds=lc.stretch_thresholds,
-                delta=lc.stretch_delta,
-                sigma=lc.stretch_sigma,
-            )
-        )(ref)
-        use = valid & ok_ref & ok_cur & ~fires
-        n = jnp.sum(use)
-        shift = jnp.where(
-            n > 0, jnp.sum(jnp.where(use, l_ref - l_cur, 0.0)) / jnp.maximum(n, 1), 0.0
+def level_shift(model, config, state, batch) -> jax.Array:
+    """The change of ``ln D̂`` that brings the network's mean ``ln D̂`` on
+    ``batch["image"]``'s valid panoramas where the stretch loss is silent (on the
+    reference's prediction, with the trigger of ``config``, a ``LossConfig``) to the
+    reference network's; 0 when no panorama qualifies."""
+    images, valid = batch["image"], batch["valid"]
+    ref = apply(model, state.ref_params, state.ref_batch_stats, images)
+    cur = apply(model, state.params, state.batch_stats, images)
+    l_ref, ok_ref = image_levels(ref)
+    l_cur, ok_cur = image_levels(cur)
+    _, fires = jax.vmap(
+        lambda d: losses.stretch_factors(
+            d,
+            trigger=config.stretch_trigger,
+            thresholds=config.stretch_thresholds,
+            delta=config.stretch_delta,
+            sigma=config.stretch_sigma,
         )
-        shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
-        return state._replace(params=scale_head(state.params, jnp.exp(shift))), shift
+    )(ref)
+    use = valid & ok_ref & ok_cur & ~fires
+    n = jnp.sum(use)
+    shift = jnp.sum(jnp.where(use, l_ref - l_cur, 0.0)) / jnp.maximum(n, 1)
+    return jnp.where((n > 0) & jnp.isfinite(shift), shift, 0.0)
 
-    return jax.jit(relevel, donate_argnums=0)
+
+def relevel(model, config, state, batch, *, apply_if=True):
+    """``(state, shift)``: ``state`` with its depth head rescaled by ``exp(shift)``,
+    ``shift = level_shift(…)`` (0 where ``apply_if`` is False: a rejected update).
+    Pure: :func:`jpanocal.calibrate.step.make_step` calls it inside the compiled step."""
+    shift = jnp.where(apply_if, level_shift(model, config, state, batch), 0.0)
+    return state._replace(params=scale_head(state.params, jnp.exp(shift))), shift
+
+
+def make_relevel(model, config: CalibConfig) -> Callable:
+    """:func:`relevel` for ``config``'s method and loss settings, compiled:
+    ``relevel(state, batch) -> (state, shift)`` (a factory, like ``make_step``)."""
+    lc = resolve(config).loss
+    return jax.jit(lambda state, batch: relevel(model, lc, state, batch), donate_argnums=0)
 
 
 def cached_relevel(model, config: CalibConfig) -> Callable:

@@ -42,8 +42,7 @@ from jpanocal.calibrate.checkpoints import (
 )
 from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.evaluate import evaluate, image_metrics
-from jpanocal.calibrate.level import LEVELS, cached_relevel
-from jpanocal.calibrate.methods import get_method, resolve
+from jpanocal.calibrate.methods import get_method
 from jpanocal.calibrate.network import cached_predict
 from jpanocal.calibrate.step import (
     cached_step,
@@ -143,10 +142,6 @@ def _run_steps(
     journal = {} if journal is None else journal
     method = get_method(config.method)
     step_fn = cached_step(model, config)
-    level = resolve(config).loss.level
-    if level not in LEVELS:
-        raise ValueError(f"expected level in {LEVELS}, got {level!r}")
-    relevel_fn = cached_relevel(model, config) if level == "source" else None
     b = config.optim.batch_size
     src_rng_key = jax.random.fold_in(key, 2**20)
     start, history = 0, []
@@ -190,9 +185,6 @@ def _run_steps(
         )
         t0 = time.perf_counter()
         state, metrics = step_fn(state, batch, jax.random.fold_in(key, s))
-        if relevel_fn is not None:
-            state, shift = relevel_fn(state, batch)
-            metrics["level_shift"] = shift
         metrics = _floats(jax.device_get(metrics))
         dt = time.perf_counter() - t0
         if t_compile is None:

@@ -27,6 +27,14 @@ The paper's total loss (Eq. 1) for one panorama ``I`` with prediction ``D̂ = F(
 * ``L_normal`` (Eq. 6): point-to-plane distance between the same kind of pair, with a
   second, independent random pose.
 
+The default ``ours`` and the original. The original's Chamfer and normal terms pull
+``D̂`` inwards on every domain (BENCHMARKS.md, "Drift study"), so the default ``ours``
+leaves the global scale to the stretch loss: its geometric terms see scale-frozen clouds
+(``LossConfig.geometry_scale="frozen"``, :func:`freeze_scale`) and after each step the
+level is reset to the frozen network's where the stretch loss is silent
+(``LossConfig.level="source"``, ``calibrate/level.py``); :data:`OURS_LOSS`.
+``ours-original`` is the original's objective exactly (parity).
+
 Weights: ``LossConfig(weights="code")`` gives the original code's effective weights
 (1, 2, 2), the parity default; ``weights="paper"`` gives (1, 1, 1).
 
@@ -526,7 +534,7 @@ class Method:
     ``trains``: ``"all"``, ``"bn-affine"`` (BatchNorm scale/bias only) or ``"bn-stats"``
     (no loss; running statistics only). ``augment``: whether offline mode adds the
     N_aug augmented views. ``loss``: ``(field, value)`` pairs of :class:`LossConfig`
-    that the method fixes (``ours`` freezes the geometric terms' scale; its parity twin
+    that the method fixes (``ours`` fixes :data:`OURS_LOSS`; its parity twin
     ``ours-original`` fixes nothing), applied by :func:`resolve` inside the step.
     """
 
@@ -563,28 +571,49 @@ class Method:
 
 
 OURS = ("stretch", "chamfer", "normal")
+#: What the default ``ours`` changes against the original (``ours-original``, parity):
+#: the Chamfer and normal terms cannot move the global scale, and after each step the
+#: level is reset to the frozen network's where the stretch loss is silent (issue 14;
+#: docs/decisions.md, BENCHMARKS.md "Scale left to the stretch loss").
+OURS_LOSS: tuple[tuple[str, object], ...] = (("geometry_scale", "frozen"), ("level", "source"))
 #: Every method, by name.
 METHODS: dict[str, Method] = {
     m.name: m
     for m in [
-        Method("ours", OURS, description="stretch + Chamfer + normal (Eq. 1)"),
+        Method(
+            "ours",
+            OURS,
+            description="stretch + Chamfer + normal (Eq. 1); the stretch loss alone sets the "
+            "scale (scale-frozen geometric terms, the source level elsewhere)",
+            loss=OURS_LOSS,
+        ),
+        Method(
+            "ours-original",
+            OURS,
+            description="the PyTorch original's objective (Eq. 1 as its code runs it)",
+        ),
         Method(
             "ours-anchored",
             (*OURS, "anchor"),
-            description="ours + a log-depth anchor to the frozen network where stretch is silent",
+            description="ours-original + a log-depth anchor to the frozen network where "
+            "stretch is silent",
         ),
+        # The ablation (Table 1) removes one part of the default at a time.
+        Method("ours-no-stretch", ("chamfer", "normal"), loss=OURS_LOSS),
+        Method("ours-no-chamfer", ("stretch", "normal"), loss=OURS_LOSS),
+        Method("ours-no-normal", ("stretch", "chamfer"), loss=OURS_LOSS),
         Method(
-            "ours-scale-free",
+            "ours-no-aug",
             OURS,
-            description="ours; the stretch loss alone sets the scale (frozen-scale geometric "
-            "terms, source level elsewhere)",
-            loss=(("geometry_scale", "frozen"), ("level", "source")),
+            augment=False,
+            description="ours without augmented views",
+            loss=OURS_LOSS,
         ),
-        Method("ours-no-stretch", ("chamfer", "normal")),
-        Method("ours-no-chamfer", ("stretch", "normal")),
-        Method("ours-no-normal", ("stretch", "chamfer")),
-        Method("ours-no-aug", OURS, augment=False, description="ours without augmented views"),
-        Method("tent", OURS, trains="bn-affine", description="ours' loss, BN affine only"),
+        # tent keeps the original's objective: the source level rescales the depth head,
+        # which tent does not train.
+        Method(
+            "tent", OURS, trains="bn-affine", description="ours-original's loss, BN affine only"
+        ),
         Method("bn-stats", (), trains="bn-stats", description="BN running statistics only"),
         Method("flip", ("flip",), description="flip consistency (Li et al.)"),
         Method("mask", ("mask",), description="mask consistency (MATE-style)"),

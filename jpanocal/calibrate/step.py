@@ -34,6 +34,7 @@ import optax
 from flax.core import unfreeze
 
 from jpanocal import augment
+from jpanocal.calibrate import level
 from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.methods import (
     SYNTH_STREAM,
@@ -284,6 +285,8 @@ def make_step(model, config: CalibConfig) -> Callable:
     """
     method = get_method(config.method)
     tx = make_optimizer(config)
+    loss_config = resolve(config).loss
+    level.check_level(loss_config.level)
 
     def step(state: CalibState, batch, key):
         if method.trains == "bn-stats":
@@ -336,6 +339,12 @@ def make_step(model, config: CalibConfig) -> Callable:
             coverage0=coverage0,
         )
         metrics = {k: v for k, v in aux.items() if k != "per_panorama"}
+        if loss_config.level == "source":
+            # After the update (a rejected one left the network as it was, and the
+            # level with it): calibrate/level.py.
+            new, metrics["level_shift"] = level.relevel(
+                model, loss_config, new, batch, apply_if=accepted
+            )
         metrics.update(
             loss=loss,
             finite=finite,
