@@ -468,7 +468,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     summary = {
         "status": "failed" if failed else "ok",
         "failures": failed,
-        "config": dataclasses.asdict(config),
+        "config": dataclasses.asdict(C.resolve(config)),  # what ran: the method's fixed fields
         "job": dataclasses.asdict(job),
         "data_config": dataclasses.asdict(data),
         "mode": job.mode,

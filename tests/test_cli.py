@@ -45,6 +45,9 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert (
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )
+    # The summary records what ran: the default ours's fixed loss fields (OURS_LOSS).
+    loss = summary["config"]["loss"]
+    assert loss["level"] == "source" and loss["geometry_scale"] == "frozen"
     assert {"jax", "flax", "optax"} <= set(summary["versions"])
     assert summary["versions"]["kdtree"].startswith("pykdtree ")  # the test extra has it
     assert summary["timings"]["total_s"] > 0
