@@ -240,3 +240,13 @@ def test_band_rows():
     assert fastconv.band_rows(4, 256, 512, band_pixels=4096) == 2
     assert fastconv.band_rows(4, 256, 512, band_pixels=1024) == 1  # at least one row
     assert fastconv.band_rows(1, 4, 8, band_pixels=4096) == 4
+
+
+def test_fast_conv_is_deprecated():
+    # docs/decisions.md: slower than conv="default" at every measured size (BENCHMARKS.md,
+    # "fastconv's fate"), so the option warns until it is removed.
+    from jpanocal.models.unet import create_model
+
+    model = create_model("tiny", conv="fast")
+    with pytest.warns(DeprecationWarning, match='conv="fast" is deprecated'):
+        model.init(jax.random.key(0), jnp.zeros((1, 32, 64, 3)))

@@ -69,8 +69,18 @@ def _conv_cls(conv: str):
     if conv == "default":
         return nn.Conv
     if conv == "fast":
+        import warnings
+
         from jpanocal.models.fastconv import FastConv
 
+        # Measured in one process on the idle 2-core machine (BENCHMARKS.md, "fastconv's
+        # fate"): slower than "default" at every size, with 2-3x the compile time.
+        warnings.warn(
+            'conv="fast" is deprecated and will be removed: it is slower than conv="default" '
+            'at every measured size; use conv="onednn" for speed (docs/decisions.md)',
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return FastConv
     if conv == "onednn":
         from jpanocal.models.onednn import OneDNNConv
