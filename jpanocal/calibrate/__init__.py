@@ -40,7 +40,7 @@ from jpanocal.calibrate.config import (
 )
 from jpanocal.calibrate.evaluate import evaluate, image_metrics, predict_sharded, summarize
 from jpanocal.calibrate.guard import coverage, failure, tree_finite
-from jpanocal.calibrate.level import LEVELS, cached_relevel, make_relevel, scale_head
+from jpanocal.calibrate.level import LEVELS, make_relevel, scale_head
 from jpanocal.calibrate.loops import (
     CalibResult,
     calibrate_offline,
@@ -112,7 +112,6 @@ __all__ = [
     "failure",
     "evaluate",
     "filter_panoramas",
-    "cached_relevel",
     "freeze_scale",
     "get_method",
     "make_relevel",

@@ -22,7 +22,6 @@ convolution (the only parameter collection with a one-channel ``kernel``).
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import jax
@@ -36,7 +35,6 @@ from jpanocal.calibrate.network import apply
 
 __all__ = [
     "LEVELS",
-    "cached_relevel",
     "check_level",
     "head_path",
     "image_levels",
@@ -127,14 +125,3 @@ def make_relevel(model, config: CalibConfig) -> Callable:
     ``relevel(state, batch) -> (state, shift)`` (a factory, like ``make_step``)."""
     lc = resolve(config).loss
     return jax.jit(lambda state, batch: relevel(model, lc, state, batch), donate_argnums=0)
-
-
-def cached_relevel(model, config: CalibConfig) -> Callable:
-    """The compiled :func:`make_relevel` of ``(model, config)`` (only the loss config
-    enters it), shared across runs."""
-    return _relevel_for(model, CalibConfig(method=config.method, loss=config.loss))
-
-
-@functools.lru_cache(maxsize=16)
-def _relevel_for(model, config: CalibConfig) -> Callable:
-    return make_relevel(model, config)
