@@ -15,6 +15,22 @@ The bundled model is native at 64×128. At 128×256 it predicts valid (> 0) dept
 ~65 % of the pixels, at 256×512 on ~16–33 %, so there its clouds are mostly masked and the
 searches cheaper than with a model trained at that size. The ``coverage`` column gives
 the fraction. ``experiments/bench_neighbors.py`` times the losses on full clouds.
+
+``--torch`` (issue 19, part 3) times one full step of the torch twin of the original
+(``tests/torch_step_reference.py``: its losses, its augmentation, its per-sample loops,
+the same kd-tree as jpanocal in place of PyTorch3D; forward, losses, backward, Adam) against
+jpanocal's compiled step with ``ours-original`` (the same objective) and ``ours`` (the
+default, which adds 2 inference passes per step for its re-level), in one process, on the
+same images and weights, per ``--presets`` and ``--sizes``; ``--quick`` is a smoke test::
+
+    PYTHONPATH=. flock /tmp/cpu.lock python experiments/bench_calibrate.py --torch
+
+Both sides run the ``torch_unet_reference.randomize`` weights of the preset (the head's
+bias raised by 1 m, so that ``mean ln D̂`` ≈ 1.1 > 0.9: the stretch loss fires on every
+panorama) on uniform-noise images (what those weights' BN statistics were measured on;
+valid depth on every pixel, so the clouds are full), B panoramas of which all but the first
+are augmented views A(I, D̂) synthesised in the step. Both jpanocal steps also run the
+divergence guard's one-image probe, which the original has not.
 """
 
 from __future__ import annotations
@@ -91,6 +107,147 @@ def bench(model, variables, h, w, method, knn, repeats, batch, shared_pose=False
     return rows
 
 
+def _torch_case(preset, h, w, batch, seed=0):
+    """The randomised torch UNet of ``preset``, its jpanocal variables, and a batch."""
+    import numpy as np
+    import torch
+    import torch_unet_reference as tu
+
+    from jpanocal.models import torch_import as ti
+    from jpanocal.models.unet import PRESETS
+
+    tm = tu.randomize(tu.TorchUNet(*PRESETS[preset]), seed=seed, h=min(h, 128), w=min(w, 256))
+    with torch.no_grad():
+        tm.pred.conv.bias.add_(1.0)  # depth ≈ 3 m: a large scene, the stretch loss fires
+    variables = ti.state_dict_to_variables(tm.state_dict(), preset=preset)
+    rng = np.random.default_rng(seed)
+    images = rng.uniform(0, 1, (batch, h, w, 3)).astype("float32")
+    aug = [i > 0 for i in range(batch)]
+    return tm, variables, images, aug
+
+
+def bench_torch(preset, h, w, batch, repeats, conv, tree):
+    """Median seconds of one step: jpanocal ours-original and ours, and the torch twin."""
+    import copy
+
+    import torch
+    import torch_step_reference as twin
+
+    from jpanocal.models.unet import create_model
+
+    tm, variables, images, aug = _torch_case(preset, h, w, batch)
+    model = create_model(preset, conv=conv)
+    b = {
+        "image": jax.numpy.asarray(images),
+        "valid": jax.numpy.ones((batch,), bool),
+        "aug": jax.numpy.asarray(aug),
+    }
+    runners, compile_s, last = {}, {}, {}
+    for method in ("ours-original", "ours"):
+        cfg = C.CalibConfig(method=method, optim=C.OptimConfig(batch_size=batch))
+        step = C.make_step(model, cfg)
+        state = C.init_state(variables, cfg)
+        t = time.perf_counter()
+        state, m = step(state, b, jax.random.key(0))
+        jax.block_until_ready(m["loss"])
+        compile_s[method] = time.perf_counter() - t
+        holder = {"state": state, "i": 0}
+
+        def run(step=step, holder=holder, method=method):
+            holder["i"] += 1
+            holder["state"], m = step(holder["state"], b, jax.random.key(holder["i"]))
+            jax.block_until_ready(m["loss"])
+            last[method] = {k: float(m[k]) for k in ("loss", "stretch", "chamfer", "normal")}
+
+        runners[method] = run
+    ts = twin.TwinStep(copy.deepcopy(tm), tree=tree, channels_last=True)
+    x = torch.from_numpy(images)
+    t = time.perf_counter()
+    ts.step(x, aug)  # warm-up: torch's first call allocates and picks kernels
+    compile_s["torch"] = time.perf_counter() - t
+
+    def run_torch():
+        last["torch"] = ts.step(x, aug)
+
+    runners["torch"] = run_torch
+    times = {k: [] for k in runners}
+    for _ in range(repeats):
+        for k, fn in runners.items():  # interleaved: the machine's drift hits all alike
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    rows = []
+    for method in ("ours-original", "ours"):
+        rows.append(
+            {
+                "preset": preset,
+                "h": h,
+                "w": w,
+                "batch": batch,
+                "method": method,
+                "conv": conv,
+                "kdtree": tree,
+                "torch_threads": torch.get_num_threads(),
+                "compile_s": compile_s[method],
+                "torch_warmup_s": compile_s["torch"],
+                "step_s": med[method],
+                "torch_step_s": med["torch"],
+                "ratio": med[method] / med["torch"],
+                "times": times[method],
+                "torch_times": times["torch"],
+                "last": last[method],
+                "torch_last": last["torch"],
+            }
+        )
+    return rows
+
+
+def main_torch(args) -> int:
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import torch
+    import torch_step_reference as twin
+
+    tree = (args.kdtree or [twin.kdtree_backend()])[0]
+    os.environ["JPANOCAL_KDTREE"] = tree  # both sides search with the same tree
+    env = E.environment()
+    print(
+        f"device: {env['cpu']} ({jax.default_backend()}), jax {jax.__version__}, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads), kd-tree {tree}"
+    )
+    rows = []
+    for preset in args.presets:
+        for size in args.sizes:
+            h, w = (int(v) for v in size.split("x"))
+            for conv in args.conv or ["default"]:
+                for r in bench_torch(preset, h, w, args.batch, args.repeats, conv, tree):
+                    rows.append(r)
+                    print(
+                        {k: v for k, v in r.items() if k not in ("times", "torch_times")},
+                        flush=True,
+                    )
+    print(
+        "\n| preset | h×w | B | jpanocal method | conv | jpanocal compile [s] | jpanocal step [s] "
+        "| torch step [s] | jpanocal/torch |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['preset']} | {r['h']}×{r['w']} | {r['batch']} | {r['method']} | {r['conv']} "
+            f"| {r['compile_s']:.1f} | {r['step_s']:.2f} | {r['torch_step_s']:.2f} "
+            f"| {r['ratio']:.2f} |"
+        )
+    print(
+        f"\nmedians of {args.repeats} interleaved steps after one warm-up step each; kd-tree "
+        f"{tree} on both sides; ours adds 2 inference passes per step (its re-level); both "
+        "jpanocal steps include the guard's one-image probe."
+    )
+    E.write(Path(args.out), "bench_calibrate_torch", {"rows": rows, "env": env}, rows)
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default="synthetic-small")
@@ -118,11 +275,21 @@ def main(argv=None) -> int:
         choices=["default", "fast", "onednn"],
         help="time the step with each UNet convolution implementation (default: the model's)",
     )
+    p.add_argument(
+        "--torch",
+        action="store_true",
+        help="time one full step of the torch twin of the original against jpanocal's "
+        "(ours-original and ours), per --presets and --sizes",
+    )
+    p.add_argument("--presets", nargs="+", default=["pano3d", "small"], help="with --torch")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats, args.batch = ["64x128"], 1, 2
+        args.presets = ["small"]
+    if args.torch:
+        return main_torch(args)
     model, variables, meta = pipeline.load_model(args.checkpoint)
     env = E.environment()
     print(

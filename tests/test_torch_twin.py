@@ -7,7 +7,7 @@ jpanocal's own step inputs at a fixed key), its loss terms and parameter gradien
 must equal those of :func:`jpanocal.calibrate.step.batch_loss` for ``ours-original``.
 Three panoramas at 32×64 (small preset): the trigger thresholds are set between their
 ``mean ln D̂`` so that one is a large scene, one a small one and one medium: every
-branch of the stretch loss runs.
+branch of the stretch loss runs. About 45 s of CPU, most of it compiling jpanocal's step.
 """
 
 from __future__ import annotations

@@ -496,7 +496,7 @@ class TwinStep:
         )
         loss.backward()
         self.opt.step()
-        out = {name: float(v.mean()) for name, v in terms.items()}
+        out = {name: float(v.detach().mean()) for name, v in terms.items()}
         out["loss"] = float(loss.detach())
         out["stretch_on"] = sum(bool(kk) for kk in ks)
         return out
