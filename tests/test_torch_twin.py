@@ -235,3 +235,18 @@ def test_twin_warp_and_stretch_match_jpanocal(case):
         for k, (st_image, st_depth) in zip(ks, want[2], strict=True):
             np.testing.assert_allclose(twin.stretch_image(image, k), st_image[i], atol=1e-5)
             np.testing.assert_allclose(twin.stretch_depth(depth, k), st_depth[i], rtol=1e-5)
+
+
+def test_twin_step_updates_the_network():
+    """TwinStep (what the benchmark times): augmentation, losses, backward and Adam run."""
+    tm = tu.randomize(tu.TorchUNet(*PRESETS["tiny"]), seed=2, h=H, w=W, batch=2)
+    with torch.no_grad():
+        tm.pred.conv.bias.add_(1.0)  # depth ≈ 3 m: the stretch loss fires
+    before = [p.detach().clone() for p in tm.parameters()]
+    step = twin.TwinStep(tm, lr=1e-3)
+    images = torch.rand((2, H, W, 3), generator=torch.Generator().manual_seed(0))
+    out = step.step(images, aug=[False, True])
+    assert np.isfinite(out["loss"]) and out["stretch_on"] == 2
+    assert all(out[name] > 0 for name in TERMS)
+    moved = [not torch.equal(a, b) for a, b in zip(before, tm.parameters(), strict=True)]
+    assert all(moved)
