@@ -255,6 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--debug", action="store_true", help="show Python tracebacks (also JPANOCAL_DEBUG=1)"
     )
+    parser.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not store or reuse compiled programs on disk (default folder "
+        "~/.cache/jpanocal/xla; JPANOCAL_COMPILE_CACHE=0 or a folder)",
+    )
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("demo", help="geometry demo on a built-in box room")
     p.add_argument("--out", default="out/demo", help="output folder")
@@ -374,9 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument(
                 "--conv",
                 default=job.conv,
-                choices=("default", "fast", "onednn"),
-                help="convolution implementation (None: the checkpoint's); onednn runs "
-                "them in oneDNN on CPU (pip install 'jpanocal[onednn]')",
+                choices=("auto", "default", "fast", "onednn"),
+                help="convolution implementation; auto (the default): oneDNN's on CPU where "
+                "it is installed and builds (x86-64 Linux), else XLA's (default)",
             )
             p.add_argument(
                 "--resume",
@@ -551,6 +557,10 @@ def _main(args_list: list[str], debug: bool) -> int:
             parser.print_help()
             return 0
         _current["command"] = args.command
+        if not args.no_compile_cache:
+            from jpanocal import compile_cache
+
+            compile_cache.enable()
         return args.func(args)
     except Exception as err:  # noqa: BLE001 - the one place where errors become messages
         if debug:

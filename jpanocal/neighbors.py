@@ -27,7 +27,7 @@ contract:
   (BENCHMARKS.md, contended run). Two tree back ends give the same exact result
   (up to the order of exactly tied neighbours):
 
-  - ``pykdtree`` (the optional ``fast`` extra, ``pip install "jpanocal[fast]"``;
+  - ``pykdtree`` (a core dependency since issue 19; the ``fast`` extra is kept, empty;
     LGPL-3.0, imported, not bundled): OpenMP queries, 1.3–1.6× faster than SciPy
     for the losses' two k = 15 searches at 131k points (BENCHMARKS.md). Used when it is
     installed.
@@ -53,9 +53,11 @@ order among exactly tied distances is unspecified.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +68,17 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from jpanocal import _validate as v
 from jpanocal._openmp import passive_wait
 
-__all__ = ["knn", "knn_indices_many", "kdtree_backend", "KDTREE_BACKENDS", "METHODS", "TILE"]
+__all__ = [
+    "knn",
+    "knn_indices_many",
+    "kdtree_backend",
+    "host_search",
+    "record_searches",
+    "replay_searches",
+    "KDTREE_BACKENDS",
+    "METHODS",
+    "TILE",
+]
 
 METHODS = ("auto", "blockwise", "kdtree")
 TILE = 256  # reference tile: 256 keeps the (block, tile) product in cache (measured)
@@ -103,7 +115,7 @@ def kdtree_backend() -> str:
     if want == "pykdtree" and _pykdtree() is None:
         raise ImportError(
             f"${_KDTREE_ENV}=pykdtree but pykdtree is not installed: "
-            'pip install "jpanocal[fast]" (or pip install pykdtree)'
+            "pip install pykdtree (a jpanocal dependency; was the install incomplete?)"
         )
     return want
 
@@ -280,6 +292,107 @@ def _kdtree_many(searches):
     return jax.pure_callback(host, shapes, *flat, vmap_method="sequential")
 
 
+# ---------------------------------------------------------------- split searches
+#
+# A compiled function that contains a host callback cannot be stored in JAX's
+# persistent compilation cache (its executable holds a Python object). The calibration
+# step therefore runs its kd-tree searches *between* two compiled calls (issue 19):
+#
+# 1. ``record_searches(fn)`` traces ``fn`` with every :func:`knn_indices_many` call
+#    recorded instead of run: the prepared ``(query, ref, ref_ok)`` arrays come back as
+#    ``fn``'s outputs (``-1`` indices stand in, and XLA drops whatever only they feed);
+# 2. :func:`host_search` runs the recorded searches on concrete arrays (the same
+#    ``_kdtree_host`` as the fused path, so the indices are identical);
+# 3. ``replay_searches(indices, fn)`` traces ``fn`` again with each search, in call
+#    order, answered by the given indices.
+#
+# Both wrappers are pure functions of their arrays, so they work under ``jit`` and
+# ``vmap`` (call them inside the vmapped function: the recorded arrays are then
+# batched outputs like any other). The plan is thread-local trace-time state.
+
+_PLAN = threading.local()
+
+
+class _Plan:
+    def __init__(self, mode: str, indices=()):
+        self.mode, self.indices, self.recorded, self.ks = mode, list(indices), [], []
+
+    def take(self, q, r, ok, k: int, n: int):
+        if self.mode == "record":
+            self.recorded.append((q, r, ok))
+            self.ks.append(int(k))
+            return jnp.full((n, k), -1, jnp.int32)
+        if not self.indices:
+            raise RuntimeError("replay_searches: more searches than recorded indices")
+        idx = jnp.asarray(self.indices.pop(0))
+        if idx.shape != (n, k):
+            raise ValueError(
+                f"replay_searches: expected indices of shape ({n}, {k}) for this search, "
+                f"got {idx.shape} (was the function traced with different inputs?)"
+            )
+        return idx.astype(jnp.int32)
+
+
+@contextlib.contextmanager
+def _planned(plan: _Plan):
+    if getattr(_PLAN, "plan", None) is not None:
+        raise RuntimeError("record_searches/replay_searches do not nest")
+    _PLAN.plan = plan
+    try:
+        yield plan
+    finally:
+        _PLAN.plan = None
+
+
+def record_searches(fn: Callable, *args, **kwargs):
+    """``(fn(*args, **kwargs), searches, ks)`` with every k-NN search recorded, not run.
+
+    ``searches`` is a list of ``(query (n, 3), ref (m, 3), ref_ok (m,))`` arrays (the
+    prepared, gradient-free inputs of :func:`knn_indices_many`, in call order) and
+    ``ks`` the list of their static ``k``. ``fn``'s own result is computed with
+    ``-1`` (padding) indices and is meaningless; return ``searches`` from a compiled
+    function and XLA removes the rest. Only searches that would run on the kd-tree
+    back end are recorded: ``method="blockwise"`` runs as usual.
+    """
+    with _planned(_Plan("record")) as plan:
+        out = fn(*args, **kwargs)
+    return out, plan.recorded, plan.ks
+
+
+def replay_searches(indices: Sequence[ArrayLike], fn: Callable, *args, **kwargs):
+    """``fn(*args, **kwargs)`` with its k-NN searches answered by ``indices``, in order.
+
+    ``indices[i]`` is the ``(n, k)`` int32 answer to the ``i``-th recorded search
+    (:func:`host_search`); every search that would run on the kd-tree back end must
+    be answered, with the shape it asks for.
+    """
+    with _planned(_Plan("replay", indices)) as plan:
+        out = fn(*args, **kwargs)
+    if plan.indices:
+        raise RuntimeError(f"replay_searches: {len(plan.indices)} indices left unused")
+    return out
+
+
+def host_search(searches, ks: Sequence[int]) -> list[np.ndarray]:
+    """Run recorded searches on concrete arrays: ``(…, n, k)`` int32 indices each.
+
+    ``searches`` as returned by :func:`record_searches`, possibly with leading batch
+    axes (a vmapped record): each leading index is searched on its own, sequentially
+    (each search already uses every core). Exactly the kd-tree path of :func:`knn`.
+    """
+    out = []
+    for (q, r, ok), k in zip(searches, ks, strict=True):
+        q, r, ok = np.asarray(q), np.asarray(r), np.asarray(ok)
+        lead = q.shape[:-2]
+        qf = q.reshape((-1, *q.shape[-2:]))
+        rf = r.reshape((-1, *r.shape[-2:]))
+        okf = ok.reshape((-1, ok.shape[-1]))
+        res = [_kdtree_host(qf[i], rf[i], okf[i], k) for i in range(qf.shape[0])]
+        stacked = np.stack(res) if res else np.zeros((0, q.shape[-2], k), np.int32)
+        out.append(stacked.reshape((*lead, q.shape[-2], k)).astype(np.int32))
+    return out
+
+
 def knn_indices_many(
     searches: Sequence[tuple[ArrayLike, ArrayLike, ArrayLike | None, int]],
     *,
@@ -320,7 +433,10 @@ def knn_indices_many(
         q_s = lax.stop_gradient(jnp.where(q_ok[:, None], query, 0.0))
         r_s = lax.stop_gradient(jnp.where(ref_ok[:, None], ref, 0.0))
         prepared.append((q_s, r_s, ref_ok, int(k), q_ok, n))
-    if method == "kdtree":
+    plan = getattr(_PLAN, "plan", None)
+    if method == "kdtree" and plan is not None:
+        raw = [plan.take(q, r, ok, k, n) for q, r, ok, k, _, n in prepared]
+    elif method == "kdtree":
         live = [p for p in prepared if p[5] > 0]
         found = iter(_kdtree_many([p[:4] for p in live]) if live else ())
         raw = [next(found) if p[5] > 0 else jnp.zeros((0, p[3]), jnp.int32) for p in prepared]

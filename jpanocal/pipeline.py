@@ -107,7 +107,7 @@ class JobConfig:
     steps: int | None = None  # stop after this many steps (None: the whole schedule)
     seed: int = 0  # training keys and the offline split
     stretch_thresholds: str = "code"  # code | source | LO,HI (resolve_stretch_thresholds)
-    conv: str | None = None  # default | fast | onednn (None: the checkpoint's)
+    conv: str = "auto"  # auto | default | fast | onednn (unet.resolve_conv)
 
 
 def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
@@ -160,13 +160,15 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
     )
 
 
-def load_model(spec: str, *, conv: str | None = None):
+def load_model(spec: str, *, conv: str | None = "auto"):
     """``(model, variables, meta)`` of a bundled model name, a pretrained folder
     (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``).
     A checkpoint with a NaN or Inf weight is refused (``ValueError``).
 
-    ``conv`` (``"default"``, ``"fast"`` or ``"onednn"``, see ``UNet``) replaces the
-    convolution implementation the checkpoint recorded; the weights are the same for all.
+    ``conv`` (``"auto"``, ``"default"``, ``"fast"`` or ``"onednn"``, see ``UNet`` and
+    ``unet.resolve_conv``) sets the convolution implementation; the weights are the same
+    for all, so the one a checkpoint recorded is only the default of ``conv=None``.
+    ``"auto"``: oneDNN's where it runs here, else XLA's.
     """
     model, variables, meta = _load_model(spec)
     if not C.tree_finite(variables):
@@ -180,11 +182,11 @@ def load_model(spec: str, *, conv: str | None = None):
             f"Inf (first {bad[0]}); it is not a usable network"
         )
     if conv is not None:
-        from jpanocal.models.unet import CONVS
+        from jpanocal.models.unet import CONV_CHOICES, resolve_conv
 
-        if conv not in CONVS:
-            raise ValueError(f"expected --conv in {CONVS}, got {conv!r}")
-        model = model.clone(conv=conv)
+        if conv not in CONV_CHOICES:
+            raise ValueError(f"expected --conv in {CONV_CHOICES}, got {conv!r}")
+        model = model.clone(conv=resolve_conv(conv))
     return model, variables, meta
 
 

@@ -14,6 +14,13 @@ import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The jpanocal command stores compiled programs in ~/.cache/jpanocal/xla by default
+# (jpanocal.compile_cache); tests keep the user's folder clean unless asked.
+os.environ.setdefault("JPANOCAL_COMPILE_CACHE", "0")
+# conv="auto" (create_model, jpanocal calibrate) picks oneDNN where it builds; the suite
+# keeps XLA's convolutions so that its tolerances stay those of one implementation
+# (tests/test_onednn.py compares the two; tests/test_compile_cache.py the choice).
+os.environ.setdefault("JPANOCAL_CONV", "default")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

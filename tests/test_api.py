@@ -30,7 +30,10 @@ KNOWN = {
 #: The jitted step's own calling convention, ``step(state, batch, key)``, which the
 #: step factory's pieces share: the key goes last there on purpose (multinerf's
 #: ``train_step(model, config, state, batch, key)``).
-STEP_PIECES = {("calibrate/step.py", "batch_terms"), ("calibrate/step.py", "batch_loss")}
+STEP_PIECES = {
+    ("calibrate/step.py", name)
+    for name in ("batch_terms", "batch_loss", "batch_searches", "synthesized_images")
+}
 
 
 def _modules():

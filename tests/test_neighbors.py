@@ -189,7 +189,7 @@ def test_knn_indices_many_equals_knn(method):
 
 def test_kdtree_backend_choice(monkeypatch):
     monkeypatch.delenv("JPANOCAL_KDTREE", raising=False)
-    assert neighbors.kdtree_backend() == "pykdtree"  # the test extra installs it
+    assert neighbors.kdtree_backend() == "pykdtree"  # a core dependency
     monkeypatch.setenv("JPANOCAL_KDTREE", "SciPy ")
     assert neighbors.kdtree_backend() == "scipy"
     monkeypatch.setenv("JPANOCAL_KDTREE", "faiss")
@@ -197,7 +197,7 @@ def test_kdtree_backend_choice(monkeypatch):
         neighbors.kdtree_backend()
     monkeypatch.setenv("JPANOCAL_KDTREE", "pykdtree")
     monkeypatch.setattr(neighbors, "_pykdtree", lambda: None)  # as if not installed
-    with pytest.raises(ImportError, match=r"jpanocal\[fast\]"):
+    with pytest.raises(ImportError, match="pip install pykdtree"):
         neighbors.kdtree_backend()
     monkeypatch.delenv("JPANOCAL_KDTREE")
     assert neighbors.kdtree_backend() == "scipy"  # the fallback

@@ -272,7 +272,7 @@ def test_unet_onednn_without_onednn_raises_a_clear_error(tmp_path):
             print("RAISED", err)
         """
     out = _python(code, {**os.environ, "JPANOCAL_ONEDNN_ROOT": str(tmp_path)})
-    assert "RAISED" in out.stdout and "jpanocal[onednn]" in out.stdout
+    assert "RAISED" in out.stdout and "JPANOCAL_ONEDNN_ROOT" in out.stdout
 
 
 @needs_onednn

@@ -227,7 +227,15 @@ def _stretch_inputs(ctx: Context) -> dict:
     st = jax.vmap(lambda im, kk: jax.vmap(lambda k: stretch.stretch_image(im, k))(kk))(
         ctx.images, ks
     )
-    ref = ctx.reference(st.reshape(b * n_k, h, w, 3))
+    # The frozen network's 2B passes only when some panorama of the batch triggers: a
+    # silent batch (most batches of a source-like domain) skips them at run time; where
+    # the loss is off its targets are never read (stretch_loss returns 0 there).
+    ref = jax.lax.cond(
+        jnp.any(active),
+        lambda x: ctx.reference(x),
+        lambda x: jnp.zeros(x.shape[:3], jnp.float32),
+        st.reshape(b * n_k, h, w, 3),
+    )
     return {"pred": ctx.pred, "ref": _sg(ref.reshape(b, n_k, h, w)), "ks": ks, "active": active}
 
 

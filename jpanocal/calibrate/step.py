@@ -25,15 +25,17 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax.core import unfreeze
 
-from jpanocal import augment
+from jpanocal import augment, neighbors
 from jpanocal.calibrate import level
 from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.methods import (
@@ -49,8 +51,10 @@ from jpanocal.calibrate.network import apply
 
 __all__ = [
     "COLLAPSE_RATIO",
+    "SPLIT_ENV",
     "CalibState",
     "batch_loss",
+    "batch_searches",
     "batch_terms",
     "cached_step",
     "collapse_warning",
@@ -59,6 +63,7 @@ __all__ = [
     "make_step",
     "resync_reference",
     "state_variables",
+    "synthesized_images",
     "trainable_labels",
 ]
 
@@ -165,42 +170,60 @@ def resync_reference(state: CalibState) -> CalibState:
 # ----------------------------------------------------------------------------
 
 
-def batch_terms(model, config: CalibConfig, params, state: CalibState, batch, key) -> dict:
-    """Run the network on the batch and build every term's inputs ``{name: {…(B, …)}}``."""
+def synthesized_images(model, config: CalibConfig, params, state: CalibState, batch, key):
+    """The batch's images with its offline augmented views synthesised (no gradient).
+
+    ``batch["aug"]`` marks the views to re-render: ``A(I, D̂)`` with the current network
+    (DESIGN.md §3). Without ``"aug"`` the images are returned as they are.
+    """
     config = resolve(config)
-    method = get_method(config.method)
     ac = config.aug
     images = batch["image"]
-    b = images.shape[0]
-    sample_keys = jax.random.split(key, b)
+    if "aug" not in batch:
+        return images
     sg = jax.lax.stop_gradient
+    sample_keys = jax.random.split(key, images.shape[0])
 
-    if "aug" in batch:
-        # Offline augmentation A(I, D̂), online with the current network (no gradient).
-        # Under lax.cond a batch without augmented views (online mode, ours-no-aug)
-        # skips the extra forward pass at run time while sharing the compiled step.
-        def synthesize(images):
-            d0 = sg(apply(model, params, state.batch_stats, images))
-            keys = jax.vmap(lambda k: jax.random.fold_in(k, SYNTH_STREAM))(sample_keys)
-            synth = jax.vmap(
-                lambda k, im, d: augment.synthesize(
-                    k,
-                    im,
-                    d,
-                    sigma=ac.sigma,
-                    delta=ac.delta,
-                    trigger=ac.trigger,
-                    thresholds=ac.thresholds,
-                    direction=ac.direction,
-                    mode=ac.warp_mode,
-                    max_translation=ac.max_translation,
-                    yaw_range=ac.yaw_range,
-                )
-            )(keys, images, d0)
-            return sg(jnp.where(batch["aug"][:, None, None, None], synth, images))
+    # Offline augmentation A(I, D̂), online with the current network (no gradient).
+    # Under lax.cond a batch without augmented views (online mode, ours-no-aug)
+    # skips the extra forward pass at run time while sharing the compiled step.
+    def synthesize(images):
+        d0 = sg(apply(model, params, state.batch_stats, images))
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, SYNTH_STREAM))(sample_keys)
+        synth = jax.vmap(
+            lambda k, im, d: augment.synthesize(
+                k,
+                im,
+                d,
+                sigma=ac.sigma,
+                delta=ac.delta,
+                trigger=ac.trigger,
+                thresholds=ac.thresholds,
+                direction=ac.direction,
+                mode=ac.warp_mode,
+                max_translation=ac.max_translation,
+                yaw_range=ac.yaw_range,
+            )
+        )(keys, images, d0)
+        return sg(jnp.where(batch["aug"][:, None, None, None], synth, images))
 
-        images = jax.lax.cond(jnp.any(batch["aug"]), synthesize, lambda x: x, images)
+    return jax.lax.cond(jnp.any(batch["aug"]), synthesize, lambda x: x, images)
 
+
+def batch_terms(
+    model, config: CalibConfig, params, state: CalibState, batch, key, *, images=None
+) -> dict:
+    """Run the network on the batch and build every term's inputs ``{name: {…(B, …)}}``.
+
+    ``images``: the batch's images with the augmented views already synthesised
+    (:func:`synthesized_images` with the same ``key``); computed here when None.
+    """
+    config = resolve(config)
+    method = get_method(config.method)
+    b = batch["image"].shape[0]
+    sample_keys = jax.random.split(key, b)
+    if images is None:
+        images = synthesized_images(model, config, params, state, batch, key)
     names = term_names(method, config.loss)
     ctx = Context(
         model,
@@ -217,11 +240,57 @@ def batch_terms(model, config: CalibConfig, params, state: CalibState, batch, ke
     return terms, ctx.pred
 
 
-def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key):
-    """Mean over the valid panoramas of :func:`panorama_loss`, vmapped over the batch."""
+def batch_searches(model, config: CalibConfig, params, state: CalibState, batch, key):
+    """The step's k-NN searches, recorded, not run: ``(images, searches, ks)``.
+
+    ``images`` are the synthesised batch (:func:`synthesized_images`), ``searches`` the
+    batched ``(query, ref, ref_ok)`` arrays of every kd-tree search of the loss, in the
+    order the loss makes them, and ``ks`` their ``k`` (Python ints, known at trace
+    time). Compiled alone, this is the first half of the split step
+    (:func:`make_step`); XLA keeps only what the searches need.
+    """
     config = resolve(config)
-    terms, pred = batch_terms(model, config, params, state, batch, key)
-    per, values = jax.vmap(lambda t: panorama_loss(t, config.loss))(terms)
+    images = synthesized_images(model, config, params, state, batch, key)
+    terms, _ = batch_terms(model, config, params, state, batch, key, images=images)
+    searches, ks = _record_searches(config, terms)
+    return images, searches, ks
+
+
+def _record_searches(config: CalibConfig, terms):
+    """The batched, recorded k-NN searches of the loss on ``terms``, and their ``k``."""
+    ks_seen: list[int] = []
+
+    def one(t):
+        _, searches, ks = neighbors.record_searches(panorama_loss, t, config.loss)
+        ks_seen[:] = ks
+        return searches
+
+    searches = jax.vmap(one)(terms)
+    return searches, list(ks_seen)
+
+
+def batch_loss(
+    model, config: CalibConfig, params, state: CalibState, batch, key, *, images=None, indices=None
+):
+    """Mean over the valid panoramas of :func:`panorama_loss`, vmapped over the batch.
+
+    ``images``: as in :func:`batch_terms`. ``indices``: the answers ``(B, n, k)`` to the
+    loss's recorded k-NN searches (:func:`batch_searches`, then
+    :func:`jpanocal.neighbors.host_search`), in order; None runs the searches inside.
+    """
+    config = resolve(config)
+    terms, pred = batch_terms(model, config, params, state, batch, key, images=images)
+    return _mean_loss(config, batch, terms, pred, indices)
+
+
+def _mean_loss(config: CalibConfig, batch, terms, pred, indices=None):
+    """:func:`batch_loss` from the terms' inputs on: ``(mean loss, aux)``."""
+    if indices is None:
+        per, values = jax.vmap(lambda t: panorama_loss(t, config.loss))(terms)
+    else:
+        per, values = jax.vmap(
+            lambda t, ix: neighbors.replay_searches(ix, panorama_loss, t, config.loss)
+        )(terms, list(indices))
     valid = batch["valid"].astype(jnp.float32)
     n = jnp.maximum(jnp.sum(valid), 1.0)
     # where, not multiply: a padded panorama must not leak a NaN into the mean.
@@ -269,8 +338,36 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def make_step(model, config: CalibConfig) -> Callable:
-    """The jitted ``step(state, batch, key) -> (state, metrics)``; it donates ``state``.
+#: ``JPANOCAL_SPLIT_STEP=0`` compiles the step as one program with the k-NN searches
+#: inside (a host callback), as before issue 19; read by :func:`make_step`.
+SPLIT_ENV = "JPANOCAL_SPLIT_STEP"
+
+
+def _searches_on_host(config: CalibConfig) -> bool:
+    """Would this config's geometric losses search with the host kd-tree?"""
+    method = get_method(config.method)
+    geometric = {"chamfer", "normal", "chamfer+normal"} & set(term_names(method, config.loss))
+    knn = config.loss.knn_method
+    on_host = knn == "kdtree" or (knn == "auto" and jax.default_backend() == "cpu")
+    return bool(geometric) and on_host
+
+
+def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Callable:
+    """The compiled ``step(state, batch, key) -> (state, metrics)``; it donates ``state``.
+
+    **Split step** (issue 19). Where the geometric losses search with the host kd-tree
+    (``knn_method`` ``"kdtree"``, or ``"auto"`` on the CPU backend), the step is two
+    compiled programs with the searches between them: ``prepare`` synthesises the
+    augmented views, runs every forward pass of the loss under ``jax.vjp`` and records
+    the searches' inputs; :func:`jpanocal.neighbors.host_search` answers them on
+    concrete arrays; ``update`` evaluates the loss with those indices as inputs (the same
+    indices the fused program's callback would find), its gradient with respect to the
+    forward passes' outputs, and the parameters' gradient through ``prepare``'s pullback
+    (its residuals cross between the programs, so no forward pass runs twice), then the
+    update, the guard and the re-level. Neither program holds a host callback, so both
+    can be stored in JAX's persistent compilation cache (``jpanocal.compile_cache``).
+    ``split=False`` (or ``$JPANOCAL_SPLIT_STEP=0``) compiles one program with the
+    searches as a host callback; ``None`` splits exactly when the searches run on the host.
 
     ``batch`` is a dict of arrays with a leading batch axis ``B``: ``image (B, h, w, 3)``,
     ``valid (B,)`` bool (False for padding), optionally ``depth (B, h, w)`` ground truth
@@ -319,6 +416,10 @@ def make_step(model, config: CalibConfig) -> Callable:
             return batch_loss(model, config, params, state, batch, key)
 
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        return _apply(state, batch, loss, aux, grads)
+
+    def _apply(state: CalibState, batch, loss, aux, grads):
+        # The update, the divergence guard and the re-level, from the loss's gradient.
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         finite = jnp.isfinite(loss) & _all_finite(grads)
@@ -356,7 +457,85 @@ def make_step(model, config: CalibConfig) -> Callable:
         )
         return new, metrics
 
-    return jax.jit(step, donate_argnums=0)
+    if split is None:
+        split = os.environ.get(SPLIT_ENV, "1").strip() != "0" and _searches_on_host(config)
+    if not split or method.trains == "bn-stats":
+        return jax.jit(step, donate_argnums=0)
+
+    # Trace-time constants of the split, set whenever prepare is traced: the searches'
+    # k, and the structure of the forward pass's pullback (its leaves are the residuals).
+    ks: list[int] = []
+    pullback_tree: list = []
+    resolved = resolve(config)
+
+    def prepare(state: CalibState, batch, key):
+        # Every forward pass of the step's loss, with its VJP: update() runs only the
+        # loss (indices given) and the backward pass, no forward pass twice.
+        images = synthesized_images(model, config, state.params, state, batch, key)
+
+        def forward(params):
+            return batch_terms(model, config, params, state, batch, key, images=images)
+
+        (terms, pred), pullback = jax.vjp(forward, state.params)
+        searches, found = _record_searches(resolved, terms)
+        ks[:] = found
+        leaves, tree = jax.tree_util.tree_flatten(pullback)
+        pullback_tree[:] = [tree]
+        return terms, pred, searches, leaves
+
+    def update(state: CalibState, batch, terms, pred, leaves, indices):
+        pullback = jax.tree_util.tree_unflatten(pullback_tree[0], leaves)
+        floats, rebuild = _split_floats((terms, pred))
+
+        def loss_fn(floats):
+            t, p = rebuild(floats)
+            return _mean_loss(resolved, batch, t, p, indices)
+
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(floats)
+        (grads,) = pullback(_cotangents((terms, pred), g))
+        return _apply(state, batch, loss, aux, grads)
+
+    prepare = jax.jit(prepare)
+    update = jax.jit(update, donate_argnums=0)
+
+    def split_step(state: CalibState, batch, key):
+        terms, pred, searches, leaves = prepare(state, batch, key)
+        indices = neighbors.host_search(searches, ks)
+        return update(state, batch, terms, pred, leaves, indices)
+
+    # For benchmarks and tests: the two programs, and the searches' k (set on tracing).
+    split_step.prepare, split_step.update, split_step.ks = prepare, update, ks
+    return split_step
+
+
+def _split_floats(tree):
+    """The float leaves of ``tree`` (what a gradient can flow through) and a function that
+    puts them back among the others (masks, counts: closed over as constants)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    is_float = [jnp.issubdtype(jnp.result_type(x), jnp.floating) for x in leaves]
+    floats = [x for x, f in zip(leaves, is_float, strict=True) if f]
+
+    def rebuild(new_floats):
+        it = iter(new_floats)
+        return jax.tree_util.tree_unflatten(
+            treedef, [next(it) if f else x for x, f in zip(leaves, is_float, strict=True)]
+        )
+
+    return floats, rebuild
+
+
+def _cotangents(tree, float_grads):
+    """The cotangent of ``tree`` for a pullback: ``float_grads`` in the float leaves'
+    places, ``float0`` zeros in the others'."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    it = iter(float_grads)
+    out = [
+        next(it)
+        if jnp.issubdtype(jnp.result_type(x), jnp.floating)
+        else np.zeros(np.shape(x), jax.dtypes.float0)
+        for x in leaves
+    ]
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def cached_step(model, config: CalibConfig) -> Callable:

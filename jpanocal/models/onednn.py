@@ -21,14 +21,16 @@ How it is built: not at install time. The first use compiles ``_onednn_conv.cc``
 with the system C++ compiler (``$CXX``, else ``c++``/``g++``) against jaxlib's FFI headers
 (``jax.ffi.include_dir()``) and oneDNN, and caches the shared library under
 ``$JPANOCAL_CACHE_DIR`` (default ``~/.cache/jpanocal``), keyed by a hash of the source, the
-compiler command and the jaxlib and oneDNN versions. oneDNN comes from the ``onednn`` extra
-(``pip install "jpanocal[onednn]"``: Intel's ``onednn-cpu-gomp`` and
+compiler command and the jaxlib and oneDNN versions. oneDNN comes with the package on x86-64 Linux (core dependencies since
+issue 19; the ``onednn`` extra is kept, empty, for old install lines: Intel's ``onednn-cpu-gomp`` and
 ``onednn-devel-cpu-gomp`` wheels, oneDNN 3.2, Apache-2.0, ~40 MB download) or from
 ``$JPANOCAL_ONEDNN_ROOT`` (a prefix with ``include/oneapi/dnnl/dnnl.hpp`` and
 ``lib/libdnnl.so*``; Debian's ``libdnnl-dev`` under ``/usr`` is also found). When any piece
 is missing, :func:`available` is False, :func:`status` says which, and using
 ``conv="onednn"`` raises :class:`OneDNNUnavailable` with that reason. Nothing is compiled
-or loaded at import.
+or loaded at import. Since issue 19 the wheels are core dependencies on x86-64 Linux, and
+``conv="auto"`` (the default of ``create_model`` and ``jpanocal calibrate``) picks
+``"onednn"`` wherever :func:`available` is True (``unet.resolve_conv``).
 
 Semantics: forward values equal XLA's convolution up to float32 summation order (oneDNN
 and XLA accumulate in different orders; ``tests/test_onednn.py`` checks forward, input and
@@ -91,7 +93,9 @@ _SYMBOLS = {
     "pool_bwd": "JpanocalPoolBwd",
 }
 _INSTALL_HINT = (
-    'install the onednn extra (pip install "jpanocal[onednn]") or set $JPANOCAL_ONEDNN_ROOT'
+    "reinstall jpanocal on x86-64 Linux (pip install -e ., which brings Intel's oneDNN "
+    'wheels; the "jpanocal[onednn]" extra is kept for old install lines) or set '
+    "$JPANOCAL_ONEDNN_ROOT"
 )
 
 

@@ -35,7 +35,9 @@ the unbiased one (a (n−1)/n factor, irrelevant at inference).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -63,6 +65,49 @@ _BN_EPSILON = 1e-5
 
 #: The convolution implementations ``UNet.conv`` accepts (see the UNet docstring).
 CONVS = ("default", "fast", "onednn")
+#: What :func:`create_model` and ``jpanocal calibrate --conv`` accept: ``"auto"`` resolves
+#: to one of :data:`CONVS` (:func:`resolve_conv`).
+CONV_CHOICES = ("auto", *CONVS)
+#: ``JPANOCAL_CONV=default`` (or ``onednn``) fixes what ``"auto"`` resolves to.
+CONV_ENV = "JPANOCAL_CONV"
+
+_log = logging.getLogger("jpanocal")
+_fallback_said: list[str] = []
+
+
+def resolve_conv(conv: str | None) -> str:
+    """The convolution implementation ``conv`` stands for: one of :data:`CONVS`.
+
+    ``"auto"`` (or None) is the fastest correct path here (issue 19): ``"onednn"`` on the
+    CPU backend where oneDNN is installed and its extension builds
+    (``jpanocal.models.onednn.available``; the wheels come with ``pip install jpanocal`` on
+    x86-64 Linux), else ``"default"`` (XLA's convolutions), said once per process in one
+    log line with the reason. ``$JPANOCAL_CONV`` overrides what ``"auto"`` picks.
+    Measured: BENCHMARKS.md, "UNet training on CPU" (oneDNN 0.89-0.96x torch's Adam step,
+    XLA's about 2x); docs/decisions.md.
+    """
+    if conv is None or conv == "auto":
+        env = os.environ.get(CONV_ENV, "").strip()
+        if env:
+            if env not in CONVS:
+                raise ValueError(f"expected ${CONV_ENV} in {CONVS}, got {env!r}")
+            return env
+        if jax.default_backend() != "cpu":
+            return "default"  # a custom call has no GPU lowering
+        from jpanocal.models import onednn
+
+        if onednn.available():
+            return "onednn"
+        if not _fallback_said:
+            _fallback_said.append(onednn.status())
+            _log.warning(
+                "jpanocal: oneDNN convolutions %s; using XLA's (conv='default')",
+                _fallback_said[0],
+            )
+        return "default"
+    if conv not in CONVS:
+        raise ValueError(f"expected conv to be one of {CONV_CHOICES}, got {conv!r}")
+    return conv
 
 
 def _conv_cls(conv: str):
@@ -277,11 +322,16 @@ class UNet(nn.Module):
 
 
 def create_model(preset: str, **overrides: Any) -> UNet:
-    """A ``UNet`` from a preset name (``pano3d``, ``small``, ``tiny``); fields may be overridden."""
+    """A ``UNet`` from a preset name (``pano3d``, ``small``, ``tiny``); fields may be overridden.
+
+    ``conv`` defaults to ``"auto"``: oneDNN's convolutions where they run here, else
+    XLA's (:func:`resolve_conv`). The weights are the same for every ``conv``.
+    """
     if preset not in PRESETS:
         raise ValueError(f"expected preset to be one of {sorted(PRESETS)}, got {preset!r}")
     features, bottleneck = PRESETS[preset]
     fields = {"features": features, "bottleneck": bottleneck, **overrides}
+    fields["conv"] = resolve_conv(fields.get("conv", "auto"))
     unknown = set(fields) - {f.name for f in dataclasses.fields(UNet)} - {"parent", "name"}
     if unknown:
         raise ValueError(f"unknown UNet fields {sorted(unknown)}")
