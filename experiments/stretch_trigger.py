@@ -6,7 +6,10 @@ domain this script reports, per image, that statistic for the prediction and for
 ground truth, which images each threshold choice triggers on, and the MAE of the
 stretch *targets* ``T_k = S_dpt^{1/k}(F(S_img^k(I)))`` against the ground truth. The
 targets bound what the loss can teach: if ``T_k`` is no better than ``D̂``, regressing
-``D̂`` onto it cannot help.
+``D̂`` onto it cannot help. The *gap* ``mean ln T_k − mean ln D̂`` (averaged over the two
+``k`` of a side) is the most a fully fitted stretch loss can move the level, beside the
+move the truth needs, ``mean ln D − mean ln D̂``: a network that answers a contracted
+panorama consistently (as a scale-aware one should) leaves a small gap whatever its bias.
 
 Thresholds compared: ``code`` (0.1, 0.9) and ``source``, the 5th and 95th percentiles
 of the model's own ``mean(ln D̂)`` on held-out source panoramas. ``--write-meta`` stores
@@ -127,6 +130,10 @@ def main(argv=None) -> int:
                 "mae": _mae(pred[i], gts[i]),
                 "mae_targets_large": float(np.mean([_mae(t[i], gts[i]) for t in t_large])),
                 "mae_targets_small": float(np.mean([_mae(t[i], gts[i]) for t in t_small])),
+                # How far the targets sit from D̂ in the log (the most a fitted stretch
+                # loss can move the level): mean over the two k of mean ln T_k − ln D̂.
+                "gap_large": float(np.mean([_mean_ln(t[i]) for t in t_large])) - _mean_ln(pred[i]),
+                "gap_small": float(np.mean([_mean_ln(t[i]) for t in t_small])) - _mean_ln(pred[i]),
             }
             out.append(r)
         per_domain[d] = out
@@ -149,6 +156,8 @@ def main(argv=None) -> int:
             "mae": float(np.mean([r["mae"] for r in out])),
             "mae_targets_large": float(np.mean([r["mae_targets_large"] for r in out])),
             "mae_targets_small": float(np.mean([r["mae_targets_small"] for r in out])),
+            "gap_large": float(np.mean([r["gap_large"] for r in out])),
+            "gap_small": float(np.mean([r["gap_small"] for r in out])),
         }
         for name, (lo, hi) in thresholds.items():
             s[f"fires_large_{name}"] = float(np.mean([r["ln_pred"] > hi for r in out]))
@@ -157,15 +166,17 @@ def main(argv=None) -> int:
 
     print(
         "\n| domain | mean ln D̂ | mean ln D | MAE D̂ | MAE T(large k) | MAE T(small k) "
-        "| fires, code (L/S) | fires, source (L/S) |"
+        "| fires, code (L/S) | fires, source (L/S) | gap ln T − ln D̂ (large k / small k) "
+        "| needed ln D − ln D̂ |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for d, s in summary.items():
         print(
             f"| {d} | {s['ln_pred']:.2f} | {s['ln_gt']:.2f} | {s['mae']:.3f} | "
             f"{s['mae_targets_large']:.3f} | {s['mae_targets_small']:.3f} | "
             f"{s['fires_large_code']:.0%} / {s['fires_small_code']:.0%} | "
-            f"{s['fires_large_source']:.0%} / {s['fires_small_source']:.0%} |"
+            f"{s['fires_large_source']:.0%} / {s['fires_small_source']:.0%} | "
+            f"{s['gap_large']:+.3f} / {s['gap_small']:+.3f} | {s['ln_gt'] - s['ln_pred']:+.3f} |"
         )
     print(
         f"\nsource thresholds (5th, 95th percentile of source mean ln D̂): "
