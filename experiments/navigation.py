@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import _common as E
+import _stats as S
 import jax
 import numpy as np
 
@@ -147,8 +148,36 @@ def _mean(values) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
+def _interval(values) -> list[float]:
+    """``[lo, hi]``: the bootstrap 95 % interval of the mean over the finite values (NaN
+    when there are none)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return list(S.bootstrap_mean(v)[1:]) if v.size else [float("nan")] * 2
+
+
+def _paired(rows, task, method, name) -> list[float]:
+    """``[mean, lo, hi]`` of ``method − none`` in ``name`` over the episodes that both ran
+    from the same scene and start (the bootstrap 95 % interval of the paired mean)."""
+    base = {
+        (r["scene"], r["start"]): r[name]
+        for r in rows
+        if r["task"] == task and r["method"] == "none"
+    }
+    d = [
+        r[name] - base[r["scene"], r["start"]]
+        for r in rows
+        if r["task"] == task and r["method"] == method and (r["scene"], r["start"]) in base
+    ]
+    d = np.asarray(d, float)
+    d = d[np.isfinite(d)]
+    return list(S.bootstrap_mean(d)) if d.size else [float("nan")] * 3
+
+
 def summarize(rows, methods):
-    """Per task and method: the mean of each metric over episodes (collisions: the total)."""
+    """Per task and method: the mean of each metric over episodes (collisions: the total),
+    with ``ci`` (the bootstrap 95 % interval of the mean of each headline metric, TOP)
+    and ``vs_none`` (the paired difference from no adaptation, its mean and interval)."""
     tables = {}
     for task in N.TASKS:
         for method in methods:
@@ -163,6 +192,10 @@ def summarize(rows, methods):
             entry = {k: _mean([r[k] for r in sel]) for k in keys}
             entry["collisions_total"] = float(sum(r["collisions"] for r in sel))
             entry["episodes"] = len(sel)
+            names = [n for n in TOP[task] if n != "collisions"]
+            entry["ci"] = {n: _interval([r[n] for r in sel]) for n in names}
+            if method != "none":
+                entry["vs_none"] = {n: _paired(rows, task, method, n) for n in names}
             tables.setdefault(task, {})[method] = entry
     top = {}
     for task, names in TOP.items():
@@ -207,7 +240,25 @@ def markdown(tables: dict) -> str:
         lines.append(f"\n{task}\n\n| method | " + " | ".join(cols) + " |")
         lines.append("|---|" + "---|" * len(cols))
         for method, v in by_method.items():
-            lines.append(f"| {method} | " + " | ".join(f"{v[c]:.3f}" for c in cols) + " |")
+            cells = [
+                f"{v[c]:.3f} [{v['ci'][c][0]:.3f}, {v['ci'][c][1]:.3f}]"
+                if c in v["ci"]
+                else f"{v[c]:.3f}"
+                for c in cols
+            ]
+            lines.append(f"| {method} (n={v['episodes']}) | " + " | ".join(cells) + " |")
+        paired = [(m, v["vs_none"]) for m, v in by_method.items() if "vs_none" in v]
+        if paired:
+            names = list(paired[0][1])
+            lines.append(f"\n{task}, method − none (paired by start; mean [95 % CI])\n")
+            lines.append("| method | " + " | ".join(names) + " |")
+            lines.append("|---|" + "---|" * len(names))
+            for m, d in paired:
+                lines.append(
+                    f"| {m} | "
+                    + " | ".join(f"{d[n][0]:+.3f} [{d[n][1]:+.3f}, {d[n][2]:+.3f}]" for n in names)
+                    + " |"
+                )
     return "\n".join(lines)
 
 

@@ -240,3 +240,32 @@ def test_map_metrics_of_perfect_and_shifted_maps():
     shifted = np.roll(perfect, 2, axis=1)
     m2 = N.map_metrics(shifted, grid_free, surface, seen, resolution=0.1)
     assert 0.05 < m2["chamfer"] <= 0.2 + 1e-9 and m2["mae"] > m["mae"]
+
+
+def test_experiment_summary_intervals_and_paired_differences():
+    # experiments/navigation.py's table: per method the mean with its bootstrap interval,
+    # and the difference from no adaptation paired by (scene, start).
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import navigation as X
+
+    rows = []
+    for j, (a, b) in enumerate([(0.4, 0.5), (0.6, 0.6), (0.2, 0.4)]):
+        for method, explored in (("none", a), ("ours", b)):
+            rows.append(
+                {"scene": 0, "start": j, "task": "exploration", "method": method,
+                 "explored": explored, "explored_m2": 10 * explored, "collisions": 1.0,
+                 "collision_rate": 0.01, "success": float("nan"), "seconds": 1.0}
+            )  # fmt: skip
+    tables, top = X.summarize(rows, ["none", "ours"])
+    ours = tables["exploration"]["ours"]
+    assert ours["episodes"] == 3 and top["collisions"]["ours"] == 3.0
+    lo, hi = ours["ci"]["explored"]
+    assert lo <= ours["explored"] <= hi and 0.4 <= lo and hi <= 0.6
+    mean, lo, hi = ours["vs_none"]["explored"]
+    assert mean == pytest.approx(0.1) and 0.0 <= lo <= mean <= hi <= 0.2 + 1e-12
+    assert ours["ci"]["collision_rate"] == pytest.approx([0.01, 0.01])
+    assert "vs_none" not in tables["exploration"]["none"]
+    assert "ours (n=3)" in X.markdown(tables)
