@@ -48,6 +48,13 @@ def parse(argv=None):
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--samples", type=int, default=4, help="rays per pixel (1 or 4)")
     p.add_argument("--scenes", type=int, default=1, help="floor plans (N in 4 starts × N scenes)")
+    p.add_argument(
+        "--first-scene",
+        type=int,
+        default=0,
+        help="index of the first floor plan: runs of --first-scene K --scenes M hold the "
+        "episodes of scenes K..K+M-1 of one longer run (to split it over processes)",
+    )
     p.add_argument("--starts", type=int, default=4, help="starting points per scene")
     p.add_argument("--rooms", type=int, default=3, help="rooms per floor plan")
     p.add_argument("--style", default="source", help="synthetic-world style of the plans")
@@ -63,6 +70,14 @@ def parse(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="one short episode per task and method")
     p.add_argument("--out", type=Path, default=E.RESULTS / "navigation")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="runs nothing: the episodes of these --out folders (disjoint --first-scene "
+        "ranges, the same settings otherwise) summarised together into --out",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.scenes, args.starts, args.rooms = 1, 1, 2
@@ -76,7 +91,7 @@ def episodes(args, model, variables, config):
     root = jax.random.key(args.seed)
     net = N.DepthNet(model, variables)
     rows, maps = [], {}
-    for i in range(args.scenes):
+    for i in range(args.first_scene, args.first_scene + args.scenes):
         k_scene = jax.random.fold_in(root, i)
         plan = N.sample_floorplan(k_scene, n_rooms=args.rooms, style=args.style)
         starts = N.spawn_poses(jax.random.fold_in(k_scene, 1), plan, args.starts)
@@ -136,7 +151,7 @@ def episodes(args, model, variables, config):
                         f"success {m['success']} end {ep.end} ({ep.seconds:.1f} s)",
                         flush=True,
                     )
-                    if task == "slam" and i == 0 and j == 0:
+                    if task == "slam" and i == args.first_scene and j == 0:
                         maps[method] = (ep, plan)
     return rows, maps
 
@@ -262,8 +277,45 @@ def markdown(tables: dict) -> str:
     return "\n".join(lines)
 
 
+# Settings that may differ between the runs that --merge combines.
+_SPLIT = ("first_scene", "scenes", "out", "merge")
+
+
+def merge(args) -> int:
+    """--merge: one summary of the episodes of several runs of one setting."""
+    import json
+
+    runs = [json.loads((d / "navigation.json").read_text()) for d in args.merge]
+    same = [{k: v for k, v in r["args"].items() if k not in _SPLIT} for r in runs]
+    if any(a != same[0] for a in same[1:]):
+        raise SystemExit(f"--merge: the runs' settings differ: {same}")
+    rows = [row for r in runs for row in r["episodes"]]
+    keys = [(r["scene"], r["start"], r["task"], r["method"]) for r in rows]
+    if len(set(keys)) != len(keys):
+        raise SystemExit("--merge: an episode occurs twice (overlapping --first-scene ranges)")
+    methods = [m for m in same[0]["methods"] if any(r["method"] == m for r in rows)]
+    tables, top = summarize(rows, methods)
+    payload = {
+        **top,
+        "tables": tables,
+        "episodes": rows,
+        "seconds_total": sum(r["seconds_total"] for r in runs),
+        "seconds_per_episode": float(np.mean([r["seconds"] for r in rows])),
+        "config": runs[0]["config"],
+        "env": runs[0]["env"],
+        "args": runs[0]["args"] | {"scenes": len({r["scene"] for r in rows})},
+        "merged_from": [str(d) for d in args.merge],
+    }
+    E.write(args.out, "navigation", payload, rows)
+    print(markdown(tables))
+    print(f"{len(rows)} episodes of {len(runs)} runs; wrote {args.out}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse(argv)
+    if args.merge:
+        return merge(args)
     t0 = time.perf_counter()
     model, variables, meta = models.load_pretrained(args.checkpoint)
     h, w = args.height or int(meta["h"]), args.width or int(meta["w"])

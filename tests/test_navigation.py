@@ -242,24 +242,33 @@ def test_map_metrics_of_perfect_and_shifted_maps():
     assert 0.05 < m2["chamfer"] <= 0.2 + 1e-9 and m2["mae"] > m["mae"]
 
 
-def test_experiment_summary_intervals_and_paired_differences():
-    # experiments/navigation.py's table: per method the mean with its bootstrap interval,
-    # and the difference from no adaptation paired by (scene, start).
+def _experiment():
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import navigation as X
+    import navigation
 
+    return navigation
+
+
+def _summary_rows(scene=0, pairs=((0.4, 0.5), (0.6, 0.6), (0.2, 0.4))):
     rows = []
-    for j, (a, b) in enumerate([(0.4, 0.5), (0.6, 0.6), (0.2, 0.4)]):
+    for j, (a, b) in enumerate(pairs):
         for method, explored in (("none", a), ("ours", b)):
             rows.append(
-                {"scene": 0, "start": j, "task": "exploration", "method": method,
+                {"scene": scene, "start": j, "task": "exploration", "method": method,
                  "explored": explored, "explored_m2": 10 * explored, "collisions": 1.0,
                  "collision_rate": 0.01, "success": float("nan"), "seconds": 1.0}
             )  # fmt: skip
-    tables, top = X.summarize(rows, ["none", "ours"])
+    return rows
+
+
+def test_experiment_summary_intervals_and_paired_differences():
+    # experiments/navigation.py's table: per method the mean with its bootstrap interval,
+    # and the difference from no adaptation paired by (scene, start).
+    X = _experiment()
+    tables, top = X.summarize(_summary_rows(), ["none", "ours"])
     ours = tables["exploration"]["ours"]
     assert ours["episodes"] == 3 and top["collisions"]["ours"] == 3.0
     lo, hi = ours["ci"]["explored"]
@@ -269,3 +278,25 @@ def test_experiment_summary_intervals_and_paired_differences():
     assert ours["ci"]["collision_rate"] == pytest.approx([0.01, 0.01])
     assert "vs_none" not in tables["exploration"]["none"]
     assert "ours (n=3)" in X.markdown(tables)
+
+
+def test_experiment_merge_summarises_runs_of_disjoint_scenes(tmp_path):
+    # --merge: the episodes of runs over scenes 0 and 1 give the table of both scenes;
+    # the same scene twice is refused.
+    import json
+
+    X = _experiment()
+    args = vars(X.parse(["--methods", "none", "ours", "--tasks", "exploration"]))
+    for name, scene, pairs in (("a", 0, ((0.4, 0.5),)), ("b", 1, ((0.2, 0.5),))):
+        rows = _summary_rows(scene, pairs)
+        payload = {"episodes": rows, "seconds_total": 2.0, "config": {}, "env": {},
+                   "args": args | {"first_scene": scene, "out": name, "merge": None}}  # fmt: skip
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "navigation.json").write_text(json.dumps(payload, default=str))
+    out = tmp_path / "merged"
+    assert X.main(["--merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    merged = json.loads((out / "navigation.json").read_text())
+    assert len(merged["episodes"]) == 4 and merged["args"]["scenes"] == 2
+    assert merged["tables"]["exploration"]["ours"]["vs_none"]["explored"][0] == pytest.approx(0.2)
+    with pytest.raises(SystemExit, match="twice"):
+        X.main(["--merge", str(tmp_path / "b"), str(tmp_path / "b"), "--out", str(out)])
