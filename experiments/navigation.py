@@ -277,8 +277,9 @@ def markdown(tables: dict) -> str:
     return "\n".join(lines)
 
 
-# Settings that may differ between the runs that --merge combines.
-_SPLIT = ("first_scene", "scenes", "out", "merge")
+# Settings that may differ between the runs that --merge combines. (--starts too: the
+# first n of a scene's starts do not depend on how many are drawn, scene.spawn_poses.)
+_SPLIT = ("first_scene", "scenes", "starts", "out", "merge")
 
 
 def merge(args) -> int:
@@ -294,6 +295,7 @@ def merge(args) -> int:
     if len(set(keys)) != len(keys):
         raise SystemExit("--merge: an episode occurs twice (overlapping --first-scene ranges)")
     methods = [m for m in same[0]["methods"] if any(r["method"] == m for r in rows)]
+    scenes = sorted({r["scene"] for r in rows})
     tables, top = summarize(rows, methods)
     payload = {
         **top,
@@ -303,7 +305,11 @@ def merge(args) -> int:
         "seconds_per_episode": float(np.mean([r["seconds"] for r in rows])),
         "config": runs[0]["config"],
         "env": runs[0]["env"],
-        "args": runs[0]["args"] | {"scenes": len({r["scene"] for r in rows})},
+        "args": runs[0]["args"]
+        | {
+            "scenes": len({r["scene"] for r in rows}),
+            "starts": {s: len({r["start"] for r in rows if r["scene"] == s}) for s in scenes},
+        },
         "merged_from": [str(d) for d in args.merge],
     }
     E.write(args.out, "navigation", payload, rows)

@@ -290,13 +290,15 @@ def test_experiment_merge_summarises_runs_of_disjoint_scenes(tmp_path):
     for name, scene, pairs in (("a", 0, ((0.4, 0.5),)), ("b", 1, ((0.2, 0.5),))):
         rows = _summary_rows(scene, pairs)
         payload = {"episodes": rows, "seconds_total": 2.0, "config": {}, "env": {},
-                   "args": args | {"first_scene": scene, "out": name, "merge": None}}  # fmt: skip
+                   "args": args | {"first_scene": scene, "starts": 1 + scene, "out": name,
+                            "merge": None}}  # fmt: skip
         (tmp_path / name).mkdir()
         (tmp_path / name / "navigation.json").write_text(json.dumps(payload, default=str))
     out = tmp_path / "merged"
     assert X.main(["--merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
     merged = json.loads((out / "navigation.json").read_text())
     assert len(merged["episodes"]) == 4 and merged["args"]["scenes"] == 2
+    assert merged["args"]["starts"] == {"0": 1, "1": 1}
     assert merged["tables"]["exploration"]["ours"]["vs_none"]["explored"][0] == pytest.approx(0.2)
     with pytest.raises(SystemExit, match="twice"):
         X.main(["--merge", str(tmp_path / "b"), str(tmp_path / "b"), "--out", str(out)])
