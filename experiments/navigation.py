@@ -15,6 +15,11 @@ tables; every episode), navigation.csv and navigation_maps.png (the true map in 
 under each method's SLAM map in blue, as Figure B.1) to --out.
 
     PYTHONPATH=. python experiments/navigation.py [--quick] [--out DIR]
+
+Each table entry has ``ci`` (bootstrap 95 % interval of the mean over episodes) and, for
+a calibration method, ``vs_none`` (the paired difference from no adaptation). A long run
+can be split over processes with ``--first-scene K --scenes M`` and summarised with
+``--merge DIR DIR ... --out DIR``.
 """
 
 from __future__ import annotations
