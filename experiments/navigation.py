@@ -15,6 +15,11 @@ tables; every episode), navigation.csv and navigation_maps.png (the true map in 
 under each method's SLAM map in blue, as Figure B.1) to --out.
 
     PYTHONPATH=. python experiments/navigation.py [--quick] [--out DIR]
+
+Each table entry has ``ci`` (bootstrap 95 % interval of the mean over episodes) and, for
+a calibration method, ``vs_none`` (the paired difference from no adaptation). A long run
+can be split over processes with ``--first-scene K --scenes M`` and summarised with
+``--merge DIR DIR ... --out DIR``.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import time
 from pathlib import Path
 
 import _common as E
+import _stats as S
 import jax
 import numpy as np
 
@@ -47,6 +53,13 @@ def parse(argv=None):
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--samples", type=int, default=4, help="rays per pixel (1 or 4)")
     p.add_argument("--scenes", type=int, default=1, help="floor plans (N in 4 starts × N scenes)")
+    p.add_argument(
+        "--first-scene",
+        type=int,
+        default=0,
+        help="index of the first floor plan: runs of --first-scene K --scenes M hold the "
+        "episodes of scenes K..K+M-1 of one longer run (to split it over processes)",
+    )
     p.add_argument("--starts", type=int, default=4, help="starting points per scene")
     p.add_argument("--rooms", type=int, default=3, help="rooms per floor plan")
     p.add_argument("--style", default="source", help="synthetic-world style of the plans")
@@ -62,6 +75,14 @@ def parse(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="one short episode per task and method")
     p.add_argument("--out", type=Path, default=E.RESULTS / "navigation")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="runs nothing: the episodes of these --out folders (disjoint --first-scene "
+        "ranges, the same settings otherwise) summarised together into --out",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.scenes, args.starts, args.rooms = 1, 1, 2
@@ -75,7 +96,7 @@ def episodes(args, model, variables, config):
     root = jax.random.key(args.seed)
     net = N.DepthNet(model, variables)
     rows, maps = [], {}
-    for i in range(args.scenes):
+    for i in range(args.first_scene, args.first_scene + args.scenes):
         k_scene = jax.random.fold_in(root, i)
         plan = N.sample_floorplan(k_scene, n_rooms=args.rooms, style=args.style)
         starts = N.spawn_poses(jax.random.fold_in(k_scene, 1), plan, args.starts)
@@ -135,7 +156,7 @@ def episodes(args, model, variables, config):
                         f"success {m['success']} end {ep.end} ({ep.seconds:.1f} s)",
                         flush=True,
                     )
-                    if task == "slam" and i == 0 and j == 0:
+                    if task == "slam" and i == args.first_scene and j == 0:
                         maps[method] = (ep, plan)
     return rows, maps
 
@@ -147,8 +168,36 @@ def _mean(values) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
+def _interval(values) -> list[float]:
+    """``[lo, hi]``: the bootstrap 95 % interval of the mean over the finite values (NaN
+    when there are none)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return list(S.bootstrap_mean(v)[1:]) if v.size else [float("nan")] * 2
+
+
+def _paired(rows, task, method, name) -> list[float]:
+    """``[mean, lo, hi]`` of ``method − none`` in ``name`` over the episodes that both ran
+    from the same scene and start (the bootstrap 95 % interval of the paired mean)."""
+    base = {
+        (r["scene"], r["start"]): r[name]
+        for r in rows
+        if r["task"] == task and r["method"] == "none"
+    }
+    d = [
+        r[name] - base[r["scene"], r["start"]]
+        for r in rows
+        if r["task"] == task and r["method"] == method and (r["scene"], r["start"]) in base
+    ]
+    d = np.asarray(d, float)
+    d = d[np.isfinite(d)]
+    return list(S.bootstrap_mean(d)) if d.size else [float("nan")] * 3
+
+
 def summarize(rows, methods):
-    """Per task and method: the mean of each metric over episodes (collisions: the total)."""
+    """Per task and method: the mean of each metric over episodes (collisions: the total),
+    with ``ci`` (the bootstrap 95 % interval of the mean of each headline metric, TOP)
+    and ``vs_none`` (the paired difference from no adaptation, its mean and interval)."""
     tables = {}
     for task in N.TASKS:
         for method in methods:
@@ -163,6 +212,10 @@ def summarize(rows, methods):
             entry = {k: _mean([r[k] for r in sel]) for k in keys}
             entry["collisions_total"] = float(sum(r["collisions"] for r in sel))
             entry["episodes"] = len(sel)
+            names = [n for n in TOP[task] if n != "collisions"]
+            entry["ci"] = {n: _interval([r[n] for r in sel]) for n in names}
+            if method != "none":
+                entry["vs_none"] = {n: _paired(rows, task, method, n) for n in names}
             tables.setdefault(task, {})[method] = entry
     top = {}
     for task, names in TOP.items():
@@ -207,12 +260,73 @@ def markdown(tables: dict) -> str:
         lines.append(f"\n{task}\n\n| method | " + " | ".join(cols) + " |")
         lines.append("|---|" + "---|" * len(cols))
         for method, v in by_method.items():
-            lines.append(f"| {method} | " + " | ".join(f"{v[c]:.3f}" for c in cols) + " |")
+            cells = [
+                f"{v[c]:.3f} [{v['ci'][c][0]:.3f}, {v['ci'][c][1]:.3f}]"
+                if c in v["ci"]
+                else f"{v[c]:.3f}"
+                for c in cols
+            ]
+            lines.append(f"| {method} (n={v['episodes']}) | " + " | ".join(cells) + " |")
+        paired = [(m, v["vs_none"]) for m, v in by_method.items() if "vs_none" in v]
+        if paired:
+            names = list(paired[0][1])
+            lines.append(f"\n{task}, method − none (paired by start; mean [95 % CI])\n")
+            lines.append("| method | " + " | ".join(names) + " |")
+            lines.append("|---|" + "---|" * len(names))
+            for m, d in paired:
+                lines.append(
+                    f"| {m} | "
+                    + " | ".join(f"{d[n][0]:+.3f} [{d[n][1]:+.3f}, {d[n][2]:+.3f}]" for n in names)
+                    + " |"
+                )
     return "\n".join(lines)
+
+
+# Settings that may differ between the runs that --merge combines. (--starts too: the
+# first n of a scene's starts do not depend on how many are drawn, scene.spawn_poses.)
+_SPLIT = ("first_scene", "scenes", "starts", "out", "merge")
+
+
+def merge(args) -> int:
+    """--merge: one summary of the episodes of several runs of one setting."""
+    import json
+
+    runs = [json.loads((d / "navigation.json").read_text()) for d in args.merge]
+    same = [{k: v for k, v in r["args"].items() if k not in _SPLIT} for r in runs]
+    if any(a != same[0] for a in same[1:]):
+        raise SystemExit(f"--merge: the runs' settings differ: {same}")
+    rows = [row for r in runs for row in r["episodes"]]
+    keys = [(r["scene"], r["start"], r["task"], r["method"]) for r in rows]
+    if len(set(keys)) != len(keys):
+        raise SystemExit("--merge: an episode occurs twice (overlapping --first-scene ranges)")
+    methods = [m for m in same[0]["methods"] if any(r["method"] == m for r in rows)]
+    scenes = sorted({r["scene"] for r in rows})
+    tables, top = summarize(rows, methods)
+    payload = {
+        **top,
+        "tables": tables,
+        "episodes": rows,
+        "seconds_total": sum(r["seconds_total"] for r in runs),
+        "seconds_per_episode": float(np.mean([r["seconds"] for r in rows])),
+        "config": runs[0]["config"],
+        "env": runs[0]["env"],
+        "args": runs[0]["args"]
+        | {
+            "scenes": len({r["scene"] for r in rows}),
+            "starts": {s: len({r["start"] for r in rows if r["scene"] == s}) for s in scenes},
+        },
+        "merged_from": [str(d) for d in args.merge],
+    }
+    E.write(args.out, "navigation", payload, rows)
+    print(markdown(tables))
+    print(f"{len(rows)} episodes of {len(runs)} runs; wrote {args.out}")
+    return 0
 
 
 def main(argv=None) -> int:
     args = parse(argv)
+    if args.merge:
+        return merge(args)
     t0 = time.perf_counter()
     model, variables, meta = models.load_pretrained(args.checkpoint)
     h, w = args.height or int(meta["h"]), args.width or int(meta["w"])
