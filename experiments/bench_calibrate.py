@@ -20,7 +20,9 @@ the fraction. ``experiments/bench_neighbors.py`` times the losses on full clouds
 (``tests/torch_step_reference.py``: its losses, its augmentation, its per-sample loops,
 the same kd-tree as jpanocal in place of PyTorch3D; forward, losses, backward, Adam) against
 jpanocal's compiled step with ``ours-original`` (the same objective) and ``ours`` (the
-default, which adds 2 inference passes per step for its re-level), in one process, on the
+default, which adds 2 inference passes per step for its re-level), both as the split step
+(issue 19: the k-NN search between two compiled programs) and ``ours`` as one program with
+the search as a host callback inside (``make_step(split=False)``), in one process, on the
 same images and weights, per ``--presets`` and ``--sizes``; ``--quick`` is a smoke test::
 
     PYTHONPATH=. flock /tmp/cpu.lock python experiments/bench_calibrate.py --torch
@@ -126,6 +128,16 @@ def _torch_case(preset, h, w, batch, seed=0):
     return tm, variables, images, aug
 
 
+#: jpanocal's steps timed against the twin: label -> (method, make_step's split). The
+#: default split step (issue 19) for both objectives, and the one-program step (the
+#: k-NN search as a host callback inside, as before the split) for the default method.
+VARIANTS = {
+    "ours-original": ("ours-original", None),
+    "ours": ("ours", None),
+    "ours (one program)": ("ours", False),
+}
+
+
 def bench_torch(preset, h, w, batch, repeats, conv, tree):
     """Median seconds of one step: jpanocal ours-original and ours, and the torch twin."""
     import copy
@@ -143,23 +155,23 @@ def bench_torch(preset, h, w, batch, repeats, conv, tree):
         "aug": jax.numpy.asarray(aug),
     }
     runners, compile_s, last = {}, {}, {}
-    for method in ("ours-original", "ours"):
+    for label, (method, split) in VARIANTS.items():
         cfg = C.CalibConfig(method=method, optim=C.OptimConfig(batch_size=batch))
-        step = C.make_step(model, cfg)
+        step = C.make_step(model, cfg, split=split)
         state = C.init_state(variables, cfg)
         t = time.perf_counter()
         state, m = step(state, b, jax.random.key(0))
         jax.block_until_ready(m["loss"])
-        compile_s[method] = time.perf_counter() - t
+        compile_s[label] = time.perf_counter() - t
         holder = {"state": state, "i": 0}
 
-        def run(step=step, holder=holder, method=method):
+        def run(step=step, holder=holder, method=label):
             holder["i"] += 1
             holder["state"], m = step(holder["state"], b, jax.random.key(holder["i"]))
             jax.block_until_ready(m["loss"])
             last[method] = {k: float(m[k]) for k in ("loss", "stretch", "chamfer", "normal")}
 
-        runners[method] = run
+        runners[label] = run
     ts = twin.TwinStep(copy.deepcopy(tm), tree=tree, channels_last=True)
     x = torch.from_numpy(images)
     t = time.perf_counter()
@@ -178,7 +190,7 @@ def bench_torch(preset, h, w, batch, repeats, conv, tree):
             times[k].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
     rows = []
-    for method in ("ours-original", "ours"):
+    for method in VARIANTS:
         rows.append(
             {
                 "preset": preset,
