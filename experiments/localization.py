@@ -18,21 +18,38 @@ Writes ``localization.json`` (summary, per-query rows, timings, environment),
 ``localization.png`` (a query, its best synthetic view with the inlier matches, and the
 estimated against the true pose).
 
+``--data FOLDER`` (``--format``, as every experiment) runs the same protocol on a real
+dataset: one domain named ``data``, its rooms as the loader groups them (``(area,
+room)``; rooms with at least 2 panoramas with depth, the first ``--rooms``, at most
+``--cameras`` panoramas each). The loaders give no common pose convention, so a
+reference's queries are rendered from the reference itself at known poses, with its
+*ground-truth* depth (z-buffer ``warp``, the same free-space rule as in the synthetic
+world: reference height ± 0.15 m, 0.3 m in front of the surface the reference sees in
+that direction and from every ground-truth point); the database is rendered the same
+way from each method's depth. Such queries have the reference's own photometry and
+holes where the reference sees nothing, so the ground-truth-depth row is a near-trivial
+ceiling there; the methods differ only through their depth. Panoramas without depth
+are left out (a query needs ground truth).
+
     PYTHONPATH=. python experiments/localization.py [--quick] [--domains small ...]
+    PYTHONPATH=. python experiments/localization.py --data FOLDER [--format F]
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import sys
 import time
 
 import _common as E
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jpanocal import calibrate as C
-from jpanocal import pipeline, shifts
+from jpanocal import equirect, pipeline, shifts
 from jpanocal.apps import localization as L
 from jpanocal.data import io
 from jpanocal.data import synthetic as S
@@ -82,6 +99,141 @@ def room_data(args, domain: str, i: int, h: int, w: int):
         li, ld = S.render_jit(spec, c, h=args.loc_height, w=args.loc_width)
         loc.append((_shift(jax.random.fold_in(k_shift, 100 + c), li, domain), np.asarray(ld)))
     return spec, k_shift, pans, loc
+
+
+def synthetic_rooms(args, domains):
+    """``(domain, panoramas, localization-size (image, depth) pairs, queries(ref, band))``
+    per synthetic room: the queries are rendered in the room (:func:`L.sample_queries`)
+    with the domain's shift."""
+    for domain in domains:
+        for i in range(args.rooms):
+            spec, k_shift, pans, loc = room_data(args, domain, i, args.height, args.width)
+
+            def queries(ref, band, spec=spec, k_shift=k_shift, domain=domain):
+                key = jax.random.fold_in(jax.random.fold_in(k_shift, 1000 + ref), int(band * 10))
+                q = L.sample_queries(
+                    key,
+                    spec,
+                    ref,
+                    n=args.queries,
+                    max_distance=band,
+                    h=args.loc_height,
+                    w=args.loc_width,
+                )
+                images = [
+                    _shift(jax.random.fold_in(key, 7 + j), q.images[j], domain)
+                    for j in range(len(q.images))
+                ]
+                return q._replace(images=np.stack(images) if images else q.images)
+
+            yield domain, pans, loc, queries
+
+
+@functools.cache
+def _warp():
+    from jpanocal import warp
+
+    return jax.jit(functools.partial(warp.warp, mode="zbuffer"))
+
+
+def warped_queries(
+    key,
+    image,
+    depth,
+    *,
+    n: int,
+    max_distance: float,
+    height_jitter: float = 0.15,
+    margin: float = 0.3,
+    tries: int = 2000,
+) -> L.Queries:
+    """``n`` upright queries within ``max_distance`` m of a real reference, rendered from
+    its image and ground-truth ``depth`` (z-buffer ``warp``) at known poses.
+
+    As :func:`L.sample_queries` in a synthetic room: centres uniform over the disc's area
+    at the reference's height ± ``height_jitter``, any yaw, at most ``tries`` draws; a
+    centre is free when it is ``margin`` in front of the surface the reference sees in
+    its direction and ``margin`` from every ground-truth point. Poses are relative to the
+    reference (the reference frame is the world)."""
+    from scipy.spatial import cKDTree
+
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    rng = np.random.default_rng(np.asarray(key, np.uint32).ravel().tolist())
+    h, w = depth.shape
+    d = np.asarray(equirect.valid_depth(jnp.asarray(depth, jnp.float32))[0])
+    pts = np.asarray(equirect.backproject(jnp.asarray(d)))[d > 0]
+    # All draws at once (deterministic in key), the first n free ones kept.
+    rad = np.sqrt(rng.uniform(0.0, max_distance**2, tries))
+    ang = rng.uniform(-math.pi, math.pi, tries)
+    z = rng.uniform(-height_jitter, height_jitter, tries)
+    yaw = rng.uniform(-math.pi, math.pi, tries)
+    cand = np.stack([rad * np.cos(ang), rad * np.sin(ang), z], axis=-1).astype(np.float32)
+    ok = np.linalg.norm(cand, axis=-1) <= max_distance
+    if len(pts) >= 4:
+        row, col, rg = (np.asarray(a) for a in equirect.project(jnp.asarray(cand), h, w))
+        r = np.clip(np.round(row).astype(int), 0, h - 1)
+        surface = d[r, np.mod(np.round(col).astype(int), w)]
+        ok &= surface > rg + margin
+        ok &= cKDTree(pts).query(cand, k=1)[0] > margin
+    else:
+        ok[:] = False
+    sel = np.flatnonzero(ok)[:n]
+    centres = list(cand[sel])
+    rots = [
+        np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0, 0, 1.0]])
+        for y in yaw[sel]
+    ]
+    Cs = np.asarray(centres, np.float32).reshape(-1, 3)
+    Qs = np.asarray(rots, np.float32).reshape(-1, 3, 3)
+    poses = [L.relative_pose(np.zeros(3), np.eye(3), c, q) for c, q in zip(Cs, Qs, strict=True)]
+    R = np.stack([p[0] for p in poses]) if poses else np.zeros((0, 3, 3), np.float32)
+    t = np.stack([p[1] for p in poses]) if poses else np.zeros((0, 3), np.float32)
+    views = [_warp()(image, d, R[j], t[j]) for j in range(len(R))]
+    images = np.stack([np.asarray(v.image) for v in views]) if views else np.zeros((0, h, w, 3))
+    depths = np.stack([np.asarray(v.depth) for v in views]) if views else np.zeros((0, h, w))
+    dist = np.linalg.norm(Cs, axis=-1).astype(np.float32)
+    return L.Queries(images.astype(np.float32), depths.astype(np.float32), R, t, Cs, Qs, dist)
+
+
+def data_rooms(args):
+    """The rooms of ``--data`` as :func:`synthetic_rooms` gives them: panoramas at the
+    model size and at the localization size (the same files, read twice), queries
+    rendered from each reference with its ground-truth depth (:func:`warped_queries`)."""
+    data = E.data_config(args, "data")
+    pans = pipeline.load_panoramas(data, progress=False)
+    loc_pans = pipeline.load_panoramas(
+        data.replace(h=args.loc_height, w=args.loc_width), progress=False
+    )
+    by_id = {(p.meta.get("area"), p.room, p.camera_id): p for p in loc_pans}
+    rooms: dict = {}
+    dropped = 0
+    for p in pans:
+        if p.depth is None or not np.any(p.depth > 0):
+            dropped += 1
+            continue
+        rooms.setdefault((p.meta.get("area"), p.room), []).append(p)
+    usable = [r[: args.cameras] for r in rooms.values() if len(r) >= 2]
+    print(
+        f"data: {len(pans)} panoramas, {dropped} without depth left out, "
+        f"{len(usable)} room(s) with at least 2 (using {min(len(usable), args.rooms)})",
+        flush=True,
+    )
+    if not usable:
+        raise SystemExit("localization: --data has no room with 2 or more panoramas with depth")
+    root = jax.random.key(args.seed)
+    for i, room in enumerate(usable[: args.rooms]):
+        loc = []
+        for p in room:
+            lp = by_id[(p.meta.get("area"), p.room, p.camera_id)]
+            loc.append((np.asarray(lp.image, np.float32), np.asarray(lp.depth, np.float32)))
+
+        def queries(ref, band, loc=loc, k_room=jax.random.fold_in(root, i)):
+            key = jax.random.fold_in(jax.random.fold_in(k_room, 1000 + ref), int(band * 10))
+            image, depth = loc[ref]
+            return warped_queries(key, image, depth, n=args.queries, max_distance=band)
+
+        yield "data", room, loc, queries
 
 
 def depths_by_method(args, model, variables, pans, methods, source):
@@ -197,8 +349,6 @@ def _finite(x):
 def main(argv=None) -> int:
     p = add_flags(E.parser("localization", __doc__.splitlines()[0]))
     args = p.parse_args(argv)
-    if args.data is not None:
-        raise SystemExit("localization: real data is not wired yet; run on the synthetic world")
     args.out.mkdir(parents=True, exist_ok=True)
     model, variables, meta = pipeline.load_model(args.checkpoint)
     # Calibration and prediction run at the model's native size, whatever --height says.
@@ -206,7 +356,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.rooms, args.cameras, args.queries = 1, 3, 2
         args.bands, args.n_translations, args.n_aug = [1.0], 8, 2
-    domains = list(args.domains) if args.domains else ["small"]
+    domains = E.domains_of(args) if args.data is not None or args.domains else ["small"]
     methods = list(args.methods) if args.methods is not None else list(METHODS)
     if args.quick and args.methods is None:
         methods = ["ours"]
@@ -218,82 +368,64 @@ def main(argv=None) -> int:
     names = [NONE, *methods] + ([] if args.no_gt else [GT])
     rows, db_times, calib_times, fig_done = [], [], {}, False
     t_start = time.perf_counter()
-    for domain in domains:
-        for i in range(args.rooms):
-            spec, k_shift, pans, loc = room_data(args, domain, i, args.height, args.width)
-            preds, times = depths_by_method(args, model, variables, pans, methods, source)
-            for m, dt in times.items():
-                calib_times.setdefault(m, []).append(dt)
-            held = preds[NONE][0]
-            for ref in held[: args.refs]:
-                ref_img, ref_gt = loc[ref]
-                qs, labels = [], []
-                for band in args.bands:
-                    key = jax.random.fold_in(
-                        jax.random.fold_in(k_shift, 1000 + ref), int(band * 10)
-                    )
-                    q = L.sample_queries(
-                        key,
-                        spec,
-                        ref,
-                        n=args.queries,
-                        max_distance=band,
-                        h=args.loc_height,
-                        w=args.loc_width,
-                    )
-                    images = [
-                        _shift(jax.random.fold_in(key, 7 + j), q.images[j], domain)
-                        for j in range(len(q.images))
-                    ]
-                    qs.append(q._replace(images=np.stack(images) if images else q.images))
-                    labels += [
-                        {
-                            "domain": domain,
-                            "room": pans[ref].room,
-                            "ref": ref,
-                            "band_m": band,
-                            "query": j,
-                            "distance_m": float(q.distances[j]),
-                        }
-                        for j in range(len(q.images))
-                    ]
-                queries = L.Queries(
-                    *(np.concatenate([getattr(q, f) for q in qs]) for f in L.Queries._fields)
+    rooms = data_rooms(args) if args.data is not None else synthetic_rooms(args, domains)
+    for domain, pans, loc, make_queries in rooms:
+        preds, times = depths_by_method(args, model, variables, pans, methods, source)
+        for m, dt in times.items():
+            calib_times.setdefault(m, []).append(dt)
+        held = preds[NONE][0]
+        for ref in held[: args.refs]:
+            ref_img, ref_gt = loc[ref]
+            qs, labels = [], []
+            for band in args.bands:
+                q = make_queries(ref, band)
+                qs.append(q)
+                labels += [
+                    {
+                        "domain": domain,
+                        "room": pans[ref].room,
+                        "ref": ref,
+                        "band_m": band,
+                        "query": j,
+                        "distance_m": float(q.distances[j]),
+                    }
+                    for j in range(len(q.images))
+                ]
+            queries = L.Queries(
+                *(np.concatenate([getattr(q, f) for q in qs]) for f in L.Queries._fields)
+            )
+            for name in names:
+                if name == GT:
+                    depth = ref_gt
+                else:
+                    idx, pred = preds[name]
+                    depth = io.resize_depth(pred[idx.index(ref)], args.loc_height, args.loc_width)
+                keep = not fig_done and name == (methods[-1] if methods else NONE)
+                dcfg = dataclasses.replace(db_cfg, keep_images=keep)
+                db = L.build_database(ref_img, depth, config=dcfg)
+                db_times.append(db.timings["total_s"])
+                rr, results = localize_all(db, queries, cfg, labels)
+                rows += [{**r, "method": name} for r in rr]
+                ok = sum(r["success"] and r["t_err_m"] < 0.1 and r["r_err_deg"] < 5 for r in rr)
+                print(
+                    f"{domain} {pans[ref].room} ref {ref} {name:20s} db {db.size} views "
+                    f"{db.timings['total_s']:.1f} s, {ok}/{len(rr)} at (0.1 m, 5°)",
+                    flush=True,
                 )
-                for name in names:
-                    if name == GT:
-                        depth = ref_gt
-                    else:
-                        idx, pred = preds[name]
-                        depth = io.resize_depth(
-                            pred[idx.index(ref)], args.loc_height, args.loc_width
-                        )
-                    keep = not fig_done and name == (methods[-1] if methods else NONE)
-                    dcfg = dataclasses.replace(db_cfg, keep_images=keep)
-                    db = L.build_database(ref_img, depth, config=dcfg)
-                    db_times.append(db.timings["total_s"])
-                    rr, results = localize_all(db, queries, cfg, labels)
-                    rows += [{**r, "method": name} for r in rr]
-                    ok = sum(r["success"] and r["t_err_m"] < 0.1 and r["r_err_deg"] < 5 for r in rr)
-                    print(
-                        f"{domain} {pans[ref].room} ref {ref} {name:20s} db {db.size} views "
-                        f"{db.timings['total_s']:.1f} s, {ok}/{len(rr)} at (0.1 m, 5°)",
-                        flush=True,
+                if keep and len(results):
+                    fig_done = True
+                    figure(
+                        args.out / "localization.png",
+                        ref_img,
+                        depth,
+                        db,
+                        queries.images[0],
+                        results[0],
+                        queries.R[0],
+                        queries.t[0],
+                        f"{domain}, {pans[ref].room}, reference {ref}, map from {name}: "
+                        f"query 0 ({queries.distances[0]:.2f} m away)",
                     )
-                    if keep and len(results):
-                        fig_done = True
-                        figure(
-                            args.out / "localization.png",
-                            ref_img,
-                            depth,
-                            db,
-                            queries.images[0],
-                            results[0],
-                            queries.R[0],
-                            queries.t[0],
-                            f"{domain}, {pans[ref].room}, reference {ref}, map from {name}: "
-                            f"query 0 ({queries.distances[0]:.2f} m away)",
-                        )
     summary, table = [], {}
     for name in names:
         for band in args.bands:
