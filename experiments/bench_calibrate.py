@@ -284,7 +284,7 @@ def main(argv=None) -> int:
         "--conv",
         nargs="+",
         default=None,
-        choices=["default", "fast", "onednn"],
+        choices=["default", "onednn"],
         help="time the step with each UNet convolution implementation (default: the model's)",
     )
     p.add_argument(

@@ -1,11 +1,11 @@
-"""UNet training speed on CPU: jpanocal (default conv, fast conv) vs the torch reference.
+"""UNet training speed on CPU: jpanocal (XLA and oneDNN convolutions) vs the torch reference.
 
 In ONE process, for each (preset, batch, h, w): forward, forward+backward (loss.backward /
 jax.grad) and a full Adam step (Adam lr 1e-5 with coupled L2 weight decay 1e-4, as in the
 original calibration; BatchNorm in inference mode, all parameters trained) for
 
-* jpanocal ``UNet(conv="default")`` (``nn.Conv``), ``UNet(conv="fast")`` (``FastConv``)
-  and ``UNet(conv="onednn")`` (oneDNN custom calls, the ``onednn`` extra), each step jitted
+* jpanocal ``UNet(conv="default")`` (``nn.Conv``) and ``UNet(conv="onednn")`` (oneDNN
+  custom calls; ``conv="fast"``, timed in BENCHMARKS.md, was removed), each step jitted
   once, with the optimiser state donated;
 * ``tests/torch_unet_reference.TorchUNet`` (same architecture) in NCHW and channels_last,
   ``torch.set_num_threads(2)``.
@@ -225,7 +225,7 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", default="small,pano3d")
     ap.add_argument("--batches", default="1,4")
     ap.add_argument(
-        "--impls", default="jpanocal:default,jpanocal:fast,torch:nchw,torch:channels_last"
+        "--impls", default="jpanocal:default,jpanocal:onednn,torch:nchw,torch:channels_last"
     )
     args = ap.parse_args(argv)
 

@@ -380,7 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument(
                 "--conv",
                 default=job.conv,
-                choices=("auto", "default", "fast", "onednn"),
+                choices=("auto", "default", "onednn"),
                 help="convolution implementation; auto (the default): oneDNN's on CPU where "
                 "it is installed and builds (x86-64 Linux), else XLA's (default)",
             )

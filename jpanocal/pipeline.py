@@ -165,7 +165,7 @@ def load_model(spec: str, *, conv: str | None = "auto"):
     (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``).
     A checkpoint with a NaN or Inf weight is refused (``ValueError``).
 
-    ``conv`` (``"auto"``, ``"default"``, ``"fast"`` or ``"onednn"``, see ``UNet`` and
+    ``conv`` (``"auto"``, ``"default"`` or ``"onednn"``, see ``UNet`` and
     ``unet.resolve_conv``) sets the convolution implementation; the weights are the same
     for all, so the one a checkpoint recorded is only the default of ``conv=None``.
     ``"auto"``: oneDNN's where it runs here, else XLA's.

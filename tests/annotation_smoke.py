@@ -26,7 +26,6 @@ MODULES = [
     "jpanocal.shifts",
     "jpanocal.data.synthetic",
     "jpanocal.models.unet",
-    "jpanocal.models.fastconv",
     "jpanocal.predict",
     "jpanocal.apps.localization",
     "jpanocal.apps.navigation",
@@ -182,18 +181,6 @@ def smoke_losses():
     losses.mask_loss(DEPTH, DEPTH, pm)
     losses.pseudo_label_loss(DEPTH, jnp.stack([DEPTH] * 4), jnp.arange(4))
     losses.photometric_loss(IMAGE, IMAGE, pm)
-
-
-def smoke_fastconv():
-    from jpanocal.models import fastconv
-
-    x = jnp.ones((2, H, W, 3), jnp.float32)
-    k = jnp.ones((3, 3, 3, 4), jnp.float32)
-    y = fastconv.conv2d(x, k, padding="SAME")
-    fastconv.weight_grad(x, y, (3, 3), ((1, 1), (1, 1)))
-    jax.grad(lambda k_: fastconv.conv2d(x, k_).sum())(k)
-    m = fastconv.FastConv(4)
-    m.apply(m.init(jax.random.key(0), x), x)
 
 
 def smoke_predict():

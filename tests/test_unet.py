@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jpanocal.models.unet import PRESETS, create_model, init_variables, model_config
+from jpanocal.models.unet import PRESETS, UNet, create_model, init_variables, model_config
 
 
 @pytest.fixture(scope="module")
@@ -81,26 +81,13 @@ def test_batchnorm_modes(tiny):
     assert float(jnp.abs(g["enc4_0"]["bn"]["scale"]).sum()) > 0
 
 
-def test_fast_conv_is_a_drop_in_or_reports_its_absence(tiny):
-    import importlib.util
-
-    model, variables = tiny
-    fast = create_model("tiny", conv="fast")
-    x = jnp.asarray(np.random.default_rng(2).uniform(0, 1, (1, 32, 64, 3)), jnp.float32)
-    if importlib.util.find_spec("jpanocal.models.fastconv") is None:
-        with pytest.raises(ValueError, match="fastconv"):
-            fast.apply(variables, x)
-        return
-    # Same parameter tree, same numbers.
-    v_fast = init_variables(jax.random.key(0), fast)
-    same = jax.tree_util.tree_map(lambda a, b: a.shape == b.shape, v_fast, variables)
-    assert all(jax.tree_util.tree_leaves(same))
-    # FastConv's forward is lax.conv_general_dilated itself (only its weight gradient
-    # differs): measured bitwise equal; float32 rounding of outputs ≤ 0.05 allows another
-    # fusion (was rtol 1e-5, atol 1e-5).
-    np.testing.assert_allclose(
-        jax.jit(fast.apply)(variables, x), jax.jit(model.apply)(variables, x), rtol=1e-6, atol=1e-7
-    )
+def test_the_removed_fast_conv_says_so(tiny):
+    _, variables = tiny
+    x = jnp.zeros((1, 32, 64, 3), jnp.float32)
+    with pytest.raises(ValueError, match='conv="fast" was removed'):
+        create_model("tiny", conv="fast")
+    with pytest.raises(ValueError, match='conv="fast" was removed'):
+        UNet(*PRESETS["tiny"], conv="fast").apply(variables, x)
 
 
 @pytest.mark.parametrize("shape", [(2, 8, 16, 3), (1, 32, 64, 5)])

@@ -1,11 +1,10 @@
-"""What the custom convolutions share: the padding spec and the ``nn.Conv``-shaped module.
+"""The ``nn.Conv``-shaped module of the custom convolutions, and its padding spec.
 
-``fastconv.FastConv`` (XLA convolutions with a faster weight gradient) and
-``onednn.OneDNNConv`` (oneDNN custom calls) both subclass :class:`Conv2D`, which owns the
+``onednn.OneDNNConv`` (oneDNN custom calls) subclasses :class:`Conv2D`, which owns the
 parameters (``kernel`` (kh, kw, ci, features) HWIO, ``bias`` (features,)), the
 initialisers and the call convention of ``flax.linen.Conv`` (stride 1, no dilation, no
-groups), so checkpoints and the torch weight bridge do not depend on the choice. Neither
-implementation imports the other.
+groups), so checkpoints and the torch weight bridge do not depend on the choice. (The
+removed ``fastconv.FastConv`` was the other subclass.)
 """
 
 from __future__ import annotations

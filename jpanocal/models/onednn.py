@@ -1,7 +1,7 @@
 """oneDNN convolutions inside XLA:CPU programs: ``UNet(conv="onednn")``.
 
 Why: on XLA:CPU (jax 0.10.2) the weight gradient of a 3×3 convolution at high resolution
-runs at ~25 GFLOP/s; even after ``fastconv``'s banded rewrite, the full-parameter Adam step
+runs at ~25 GFLOP/s; even after the (since removed) ``fastconv`` banded rewrite, the full-parameter Adam step
 of the Pano3D UNet at 256×512, B=4, took 2.05× torch's (BENCHMARKS.md "UNet training on
 CPU"). torch's CPU convolutions are oneDNN's. The remaining gap was in the convolutions
 themselves (forward, input gradient and weight gradient), which no rewrite in terms of XLA
@@ -10,7 +10,7 @@ operations closed.
 What: the three convolution operations (forward, input gradient, weight gradient) as XLA
 FFI custom calls (``jax.ffi.ffi_call``) implemented with oneDNN, in
 ``_onednn_conv.cc``. :func:`conv2d` is a ``jax.custom_vjp`` over them with the signature and
-values of ``fastconv.conv2d`` (stride 1, NHWC input, HWIO kernel, zero padding, float32),
+values of ``lax.conv_general_dilated`` with SAME/VALID padding (stride 1, NHWC input, HWIO kernel, zero padding, float32),
 and :class:`OneDNNConv` is the ``nn.Conv`` drop-in (same parameters, so checkpoints and the
 torch bridge are unaffected). :func:`max_pool3` is the dense 3×3 max-pool of the UNet's
 antialiased downsampling in oneDNN, with a ``custom_vjp`` that reads the winning window cell
@@ -310,7 +310,7 @@ def conv2d(
 ) -> Float[Array, "n ho wo co"]:
     """Stride-1 convolution (NHWC input, HWIO kernel, zero padding) run by oneDNN.
 
-    Same arguments and values as :func:`jpanocal.models.fastconv.conv2d` (up to float32
+    Same values as XLA's convolution, ``lax.conv_general_dilated`` (up to float32
     summation order); float32 only. Raises :class:`OneDNNUnavailable` when the extension
     cannot be built here, and ``ValueError`` for other ranks, dtypes or a padding that leaves
     no output.

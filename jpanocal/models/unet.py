@@ -64,7 +64,7 @@ _BN_EPSILON = 1e-5
 
 
 #: The convolution implementations ``UNet.conv`` accepts (see the UNet docstring).
-CONVS = ("default", "fast", "onednn")
+CONVS = ("default", "onednn")
 #: What :func:`create_model` and ``jpanocal calibrate --conv`` accept: ``"auto"`` resolves
 #: to one of :data:`CONVS` (:func:`resolve_conv`).
 CONV_CHOICES = ("auto", *CONVS)
@@ -105,6 +105,8 @@ def resolve_conv(conv: str | None) -> str:
                 _fallback_said[0],
             )
         return "default"
+    if conv == "fast":
+        _conv_cls(conv)  # the removed "fast" says so
     if conv not in CONVS:
         raise ValueError(f"expected conv to be one of {CONV_CHOICES}, got {conv!r}")
     return conv
@@ -114,19 +116,12 @@ def _conv_cls(conv: str):
     if conv == "default":
         return nn.Conv
     if conv == "fast":
-        import warnings
-
-        from jpanocal.models.fastconv import FastConv
-
-        # Measured in one process on the idle 2-core machine (BENCHMARKS.md, "fastconv's
-        # fate"): slower than "default" at every size, with 2-3x the compile time.
-        warnings.warn(
-            'conv="fast" is deprecated and will be removed: it is slower than conv="default" '
-            'at every measured size; use conv="onednn" for speed (docs/decisions.md)',
-            DeprecationWarning,
-            stacklevel=2,
+        # Removed (issue 13): slower than "default" at every measured size, with 2-3x the
+        # compile time (BENCHMARKS.md, "fastconv's fate"; docs/decisions.md).
+        raise ValueError(
+            'conv="fast" was removed: it was slower than conv="default" at every measured '
+            'size; use conv="auto" (oneDNN where it runs) or "default" (docs/decisions.md)'
         )
-        return FastConv
     if conv == "onednn":
         from jpanocal.models.onednn import OneDNNConv
 
@@ -263,23 +258,23 @@ class UNet(nn.Module):
     Attributes:
       features: encoder channels per level, shallow to deep (Pano3D: 32…512).
       bottleneck: bottleneck channels (Pano3D: 1024).
-      conv: which implementation runs the convolutions; all three have the same
-        parameters and compute the same function (gradients within float32 summation
-        order, ``tests/test_fastconv.py``, ``tests/test_onednn.py``):
+      conv: which implementation runs the convolutions; both have the same parameters
+        and compute the same function (gradients within float32 summation order,
+        ``tests/test_onednn.py``):
 
         * ``"default"``: ``nn.Conv`` (XLA's convolutions; every backend);
-        * ``"fast"``: ``jpanocal.models.fastconv.FastConv`` for the 3×3 convs, whose
-          weight gradient is rewritten in XLA operations (banded above 64×128 pixels,
-          flat-shift GEMMs below);
         * ``"onednn"``: ``jpanocal.models.onednn.OneDNNConv`` for every conv (3×3 and
           1×1), forward, input and weight gradients, and ``onednn.max_pool3`` for the
           dense max-pool, as oneDNN custom calls. CPU and float32 only, reverse-mode
-          autodiff only; needs the ``onednn`` extra and a C++ compiler (built on first
-          use).
+          autodiff only; needs Intel's oneDNN wheels (core dependencies on x86-64 Linux)
+          and a C++ compiler (built on first use).
 
-        Measured on the 2-core Xeon (jax 0.10.2, BENCHMARKS.md "UNet training on CPU"),
-        the pano3d B=4 256×512 Adam step relative to torch channels_last in the same
-        process: about 2.1 (default), 2.0–2.7 (fast) and 0.89–0.96 (onednn).
+        ``create_model`` resolves ``"auto"`` to one of them (:func:`resolve_conv`). The
+        former ``"fast"`` (an XLA rewrite of the 3×3 weight gradient) was removed: slower
+        than ``"default"`` at every measured size. Measured on the 2-core Xeon (jax
+        0.10.2, BENCHMARKS.md "UNet training on CPU"), the pano3d B=4 256×512 Adam step
+        relative to torch channels_last in the same process: about 2.1 (default) and
+        0.89–0.96 (onednn).
       dtype: computation dtype (float32; float64 only to prove exact parity in tests).
 
     ``x`` is NHWC RGB in [0, 1], float, with ``h`` and ``w`` divisible by 32
@@ -294,11 +289,9 @@ class UNet(nn.Module):
     @nn.compact
     def __call__(self, x: Float[Array, "b h w 3"], train: bool = False) -> Float[Array, "b h w"]:
         _check_input(x)
-        if self.conv not in CONVS:
-            raise ValueError(f"expected conv to be one of {CONVS}, got {self.conv!r}")
-        # conv="onednn" also runs the 1×1 convolutions in oneDNN; "fast" only rewrites the
-        # 3×3 ones (its weight-gradient rewrite is for 3×3 kernels).
-        conv1 = _conv_cls(self.conv) if self.conv == "onednn" else nn.Conv
+        # Raises for an unknown (or the removed "fast") conv; conv="onednn" runs the 1×1
+        # convolutions in oneDNN too.
+        conv1 = _conv_cls(self.conv)
         dense_max = None
         if self.conv == "onednn":  # its dense max-pool too (same values and tie rule)
             from jpanocal.models.onednn import max_pool3 as dense_max
