@@ -9,7 +9,8 @@ processes, one after the other:
 * ``cold``: today's defaults (split step, ``conv="auto"``) with an empty compilation
   cache folder;
 * ``warm``: the same again, the folder now filled by ``cold``;
-* ``warm, conv default``: warm with XLA's convolutions, to separate the two changes.
+* ``conv default``: the same with XLA's convolutions, twice (the cache holds programs
+  per implementation, so the first of the two is cold for them), to separate the changes.
 
 For each: the process's wall time, the first step (compile + run), the median of the
 later steps (``summary.json``'s ``timings``) and their ratio, which issue 19's targets
@@ -39,6 +40,9 @@ RUNS = (
     ("before (one program, no cache, conv default)", {"JPANOCAL_SPLIT_STEP": "0"}, "nocache"),
     ("cold (split, empty cache, conv auto)", {}, "cache"),
     ("warm (split, cache, conv auto)", {}, "cache"),
+    # The cache holds programs per convolution implementation: the first --conv default
+    # run is cold for XLA's convolutions, the second warm.
+    ("cold for conv default (split, cache of oneDNN programs)", {}, "cache-default"),
     ("warm (split, cache, conv default)", {}, "cache-default"),
 )
 
