@@ -51,6 +51,22 @@ def mini_with_room(h: int = 16, w: int = 32, *, cameras: int = 2, seed: int = 3)
     return model, variables, room
 
 
+def native_checkpoint(path, h: int, w: int) -> str:
+    """The bundled weights saved at ``path`` as a checkpoint whose meta records a native
+    size of ``h``×``w`` (tests that run the CLI or an experiment at a small size)."""
+    from jpanocal.models import checkpoint
+
+    model, variables = pretrained_model_and_variables()
+    checkpoint.save_checkpoint(
+        path,
+        model=model,
+        params=variables["params"],
+        batch_stats=variables["batch_stats"],
+        extra={"h": h, "w": w},
+    )
+    return str(path)
+
+
 def pretrained_model_and_variables():
     """The bundled ``synthetic-small`` model and its variables.
 

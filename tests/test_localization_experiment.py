@@ -29,7 +29,6 @@ import pytest
 from jpanocal import calibrate as C
 from jpanocal.data import io
 from jpanocal.data import synthetic as S
-from jpanocal.models import checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
@@ -40,16 +39,8 @@ H, W = 32, 64
 
 @pytest.fixture(scope="module")
 def ck(tmp_path_factory):
-    model, variables = _standins.pretrained_model_and_variables()
-    path = tmp_path_factory.mktemp("ck") / "native32"
-    checkpoint.save_checkpoint(
-        path,
-        model=model,
-        params=variables["params"],
-        batch_stats=variables["batch_stats"],
-        extra={"h": H, "w": W},
-    )
-    return str(path)
+    """The bundled weights as a checkpoint whose meta records a native size of 32×64."""
+    return _standins.native_checkpoint(tmp_path_factory.mktemp("ck") / "native32", H, W)
 
 
 @pytest.fixture(scope="module")

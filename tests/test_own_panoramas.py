@@ -36,16 +36,7 @@ CFG = ["--method", "ours", "--split", "0.5", "--n-aug", "2", "--lr", "1e-4", "--
 @pytest.fixture(scope="module")
 def ck(tmp_path_factory):
     """The bundled weights as a checkpoint whose meta records a native size of 32×64."""
-    model, variables = _standins.pretrained_model_and_variables()
-    path = tmp_path_factory.mktemp("ck") / "native32"
-    checkpoint.save_checkpoint(
-        path,
-        model=model,
-        params=variables["params"],
-        batch_stats=variables["batch_stats"],
-        extra={"h": H, "w": W},
-    )
-    return str(path)
+    return _standins.native_checkpoint(tmp_path_factory.mktemp("ck") / "native32", H, W)
 
 
 @pytest.fixture(scope="module")

@@ -54,7 +54,6 @@ __all__ = [
     "SPLIT_ENV",
     "CalibState",
     "batch_loss",
-    "batch_searches",
     "batch_terms",
     "cached_step",
     "collapse_warning",
@@ -240,22 +239,6 @@ def batch_terms(
     return terms, ctx.pred
 
 
-def batch_searches(model, config: CalibConfig, params, state: CalibState, batch, key):
-    """The step's k-NN searches, recorded, not run: ``(images, searches, ks)``.
-
-    ``images`` are the synthesised batch (:func:`synthesized_images`), ``searches`` the
-    batched ``(query, ref, ref_ok)`` arrays of every kd-tree search of the loss, in the
-    order the loss makes them, and ``ks`` their ``k`` (Python ints, known at trace
-    time). Compiled alone, this is the first half of the split step
-    (:func:`make_step`); XLA keeps only what the searches need.
-    """
-    config = resolve(config)
-    images = synthesized_images(model, config, params, state, batch, key)
-    terms, _ = batch_terms(model, config, params, state, batch, key, images=images)
-    searches, ks = _record_searches(config, terms)
-    return images, searches, ks
-
-
 def _record_searches(config: CalibConfig, terms):
     """The batched, recorded k-NN searches of the loss on ``terms``, and their ``k``."""
     ks_seen: list[int] = []
@@ -269,22 +252,17 @@ def _record_searches(config: CalibConfig, terms):
     return searches, list(ks_seen)
 
 
-def batch_loss(
-    model, config: CalibConfig, params, state: CalibState, batch, key, *, images=None, indices=None
-):
-    """Mean over the valid panoramas of :func:`panorama_loss`, vmapped over the batch.
-
-    ``images``: as in :func:`batch_terms`. ``indices``: the answers ``(B, n, k)`` to the
-    loss's recorded k-NN searches (:func:`batch_searches`, then
-    :func:`jpanocal.neighbors.host_search`), in order; None runs the searches inside.
-    """
+def batch_loss(model, config: CalibConfig, params, state: CalibState, batch, key):
+    """Mean over the valid panoramas of :func:`panorama_loss`, vmapped over the batch."""
     config = resolve(config)
-    terms, pred = batch_terms(model, config, params, state, batch, key, images=images)
-    return _mean_loss(config, batch, terms, pred, indices)
+    terms, pred = batch_terms(model, config, params, state, batch, key)
+    return _mean_loss(config, batch, terms, pred)
 
 
 def _mean_loss(config: CalibConfig, batch, terms, pred, indices=None):
-    """:func:`batch_loss` from the terms' inputs on: ``(mean loss, aux)``."""
+    """:func:`batch_loss` from the terms' inputs on: ``(mean loss, aux)``. ``indices``: the
+    answers ``(B, n, k)`` to the loss's recorded k-NN searches (``_record_searches``, then
+    :func:`jpanocal.neighbors.host_search`), in order; None runs the searches inside."""
     if indices is None:
         per, values = jax.vmap(lambda t: panorama_loss(t, config.loss))(terms)
     else:
