@@ -224,11 +224,7 @@ def main_torch(args) -> int:
 
     tree = (args.kdtree or [twin.kdtree_backend()])[0]
     os.environ["JPANOCAL_KDTREE"] = tree  # both sides search with the same tree
-    env = E.environment()
-    print(
-        f"device: {env['cpu']} ({jax.default_backend()}), jax {jax.__version__}, "
-        f"torch {torch.__version__} ({torch.get_num_threads()} threads), kd-tree {tree}"
-    )
+    env = _header(f"torch {torch.__version__} ({torch.get_num_threads()} threads), kd-tree {tree}")
     rows = []
     for preset in args.presets:
         for size in args.sizes:
@@ -260,6 +256,14 @@ def main_torch(args) -> int:
     return 0
 
 
+def _header(what: str) -> dict:
+    """Print the device line (CPU, backend, devices, jax, then ``what``); the environment."""
+    env = E.environment()
+    devices = f"{jax.default_backend()}, {len(jax.devices())} device(s)"
+    print(f"device: {env['cpu']} ({devices}), jax {jax.__version__}, {what}")
+    return env
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default="synthetic-small")
@@ -268,31 +272,32 @@ def main(argv=None) -> int:
     p.add_argument("--knn", default="auto")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batch", type=int, default=4)
-    p.add_argument(
-        "--shared-pose",
-        action="store_true",
-        help="also time LossConfig(shared_pose=True) (one pose for Chamfer and normal)",
-    )
-    p.add_argument(
-        "--kdtree",
-        nargs="+",
-        default=None,
-        choices=["pykdtree", "scipy"],
-        help="time the step under each kd-tree back end (same compiled step, interleaved)",
-    )
-    p.add_argument(
-        "--conv",
-        nargs="+",
-        default=None,
-        choices=["default", "onednn"],
-        help="time the step with each UNet convolution implementation (default: the model's)",
-    )
-    p.add_argument(
-        "--torch",
-        action="store_true",
-        help="time one full step of the torch twin of the original against jpanocal's "
-        "(ours-original and ours), per --presets and --sizes",
-    )
+    # Switches (time one more variant) and lists (time each choice, interleaved).
+    for flag, text in (
+        (
+            "--shared-pose",
+            "also time LossConfig(shared_pose=True) (one pose for Chamfer and normal)",
+        ),
+        (
+            "--torch",
+            "time one full step of the torch twin of the original against jpanocal's "
+            "(ours-original and ours), per --presets and --sizes",
+        ),
+    ):
+        p.add_argument(flag, action="store_true", help=text)
+    for flag, choices, text in (
+        (
+            "--kdtree",
+            ["pykdtree", "scipy"],
+            "time the step under each kd-tree back end (same compiled step, interleaved)",
+        ),
+        (
+            "--conv",
+            ["default", "onednn"],
+            "time the step with each UNet convolution implementation (default: the model's)",
+        ),
+    ):
+        p.add_argument(flag, nargs="+", default=None, choices=choices, help=text)
     p.add_argument("--presets", nargs="+", default=["pano3d", "small"], help="with --torch")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(E.RESULTS / "bench_calibrate"))
@@ -303,11 +308,7 @@ def main(argv=None) -> int:
     if args.torch:
         return main_torch(args)
     model, variables, meta = pipeline.load_model(args.checkpoint)
-    env = E.environment()
-    print(
-        f"device: {env['cpu']} ({jax.default_backend()}, {len(jax.devices())} device(s)), "
-        f"jax {jax.__version__}, checkpoint {args.checkpoint} {meta.get('preset', '') if meta else ''}"
-    )
+    env = _header(f"checkpoint {args.checkpoint} {meta.get('preset', '') if meta else ''}")
     rows = []
     for size in args.sizes:
         h, w = (int(x) for x in size.split("x"))

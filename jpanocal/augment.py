@@ -17,6 +17,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jpanocal import _validate as v
 from jpanocal import poses, stretch, warp
+from jpanocal._signature import forwards_to
 
 # The scene-scale trigger and its thresholds are defined once, in jpanocal.stretch
 # (below both this module and jpanocal.losses); re-exported here as augment's API.
@@ -88,28 +89,22 @@ def synthesis_params(
     return SynthesisParams(large | small, k.astype(jnp.float32), R, t)
 
 
+@forwards_to(synthesis_params)
 def synthesize(
     key: jax.Array,
     image: Float[ArrayLike, "h w c"],
     depth: Float[ArrayLike, "h w"],
     *,
-    sigma: float = 0.8,
-    delta: tuple[float, float] = MEAN_THRESHOLDS,
-    trigger: str = "log",
-    thresholds: tuple[float, float] = LOG_THRESHOLDS,
-    direction: str = "code",
     mode: str = "soft",
-    max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5),
-    yaw_range: tuple[float, float] = (0.0, 2 * math.pi),
-    pitch_range: tuple[float, float] = (0.0, 0.0),
-    roll_range: tuple[float, float] = (0.0, 0.0),
+    **draw,
 ) -> Float[Array, "h w c"]:
     """The paper's augmentation A(I, D̂) (Eq. 7): one new panorama ``(h, w, C)``.
 
     A medium scene (:func:`scene_scale` says neither large nor small) is rendered at
     a random pose ``W(I, D̂; R, t)`` (``warp`` in ``mode``, holes black); a large or
     small one is stretched, ``S_img^k(I)`` with k from :func:`stretch_range`.
-    Pose ranges default to the paper's: yaw U[0, 2π), ``t ∈ [−0.5, 0.5]³`` m.
+    Pose ranges default to the paper's: yaw U[0, 2π), ``t ∈ [−0.5, 0.5]³`` m. The
+    keyword arguments besides ``mode`` are :func:`synthesis_params`'s (the draw).
 
     Both branches are computed and the result is selected with ``jnp.where``, so a
     ``jax.vmap`` over a batch whose images take different branches is exact (and a
@@ -119,19 +114,7 @@ def synthesize(
     h, w, _ = v.check_image("image", image)
     if v.check_depth("depth", depth) != (h, w):
         raise ValueError(f"expected depth of shape {(h, w)} to match image, got {jnp.shape(depth)}")
-    p = synthesis_params(
-        key,
-        depth,
-        sigma=sigma,
-        delta=delta,
-        trigger=trigger,
-        thresholds=thresholds,
-        direction=direction,
-        max_translation=max_translation,
-        yaw_range=yaw_range,
-        pitch_range=pitch_range,
-        roll_range=roll_range,
-    )
+    p = synthesis_params(key, depth, **draw)
     warped = warp.warp(image, depth, p.R, p.t, mode=mode).image
     stretched = stretch.stretch_image(image, p.k)
     return jnp.where(p.stretched, stretched, warped)

@@ -39,6 +39,13 @@ from jpanocal import _interrupt
 EXIT_USER_ERROR, EXIT_UNEXPECTED, EXIT_FAILED_RUN, EXIT_INTERRUPTED = 2, 1, 3, 130
 
 
+def _from_args(args: argparse.Namespace, *same: str, **renamed: str) -> dict:
+    """Keyword arguments from flags: ``name=args.name`` for each of ``same`` and
+    ``param=args.<flag>`` for each ``param="flag"`` of ``renamed``."""
+    names = {**{k: k for k in same}, **renamed}
+    return {param: getattr(args, flag) for param, flag in names.items()}
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from jpanocal import demo
 
@@ -138,17 +145,9 @@ def _typed_flags(p: argparse.ArgumentParser, *flags) -> None:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from jpanocal.data import synthetic
 
+    sizes = _from_args(args, "seed", "area", "samples", n_rooms="rooms", h="height", w="width")
     paths = synthetic.make_dataset(
-        Path(args.out),
-        args.domain,
-        n_rooms=args.rooms,
-        cameras_per_room=args.cameras,
-        h=args.height,
-        w=args.width,
-        seed=args.seed,
-        area=args.area,
-        samples=args.samples,
-        progress=True,
+        Path(args.out), args.domain, cameras_per_room=args.cameras, progress=True, **sizes
     )
     print(f"wrote {len(paths)} panoramas of domain {args.domain!r} to {args.out}")
     return 0
@@ -183,12 +182,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
     predict.run_predict(
         args.data,
-        checkpoint=args.checkpoint,
-        out=args.out,
-        h=args.height,
-        w=args.width,
-        batch_size=args.batch_size,
-        ply=args.ply,
+        **_from_args(args, "checkpoint", "out", "batch_size", "ply", h="height", w="width"),
     )
     return 0
 

@@ -30,6 +30,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jpanocal import _validate as v
 from jpanocal import neighbors, normals, poses, stretch
+from jpanocal._signature import bind, forwards_to
 
 __all__ = [
     "chamfer_and_normal_loss",
@@ -132,6 +133,10 @@ def _stacked(name, x, h, w):
     return x
 
 
+#: The arguments of :func:`_moved_pair` before the gate, by name.
+_PAIR = ("src_points", "R", "t", "tgt_points", "tgt_mask", "src_mask")
+
+
 def _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate):
     """The checked inputs of a geometric loss: ``(T(src), src_ok, tgt, tgt_ok)``.
 
@@ -175,38 +180,29 @@ def chamfer_terms(
     return jnp.where(keep, d, 0.0), keep
 
 
-def chamfer_loss(
-    src_points: Float[ArrayLike, "n 3"],
-    R: Float[ArrayLike, "3 3"],
-    t: Float[ArrayLike, "3"],
-    tgt_points: Float[ArrayLike, "m 3"],
-    tgt_mask: Bool[ArrayLike, " m"],
-    *,
-    src_mask: Bool[ArrayLike, " n"] | None = None,
-    gate: float = 0.5,
-    direction: str = "one-way",
-    knn_method: str = "auto",
-    block_size: int | None = None,
-) -> Float[Array, ""]:
+@forwards_to(chamfer_terms)
+def chamfer_loss(*args, direction: str = "one-way", **kwargs) -> Float[Array, ""]:
     """The Chamfer loss (Eq. 5): gated mean of :func:`chamfer_terms`.
 
     ``direction="one-way"`` (parity default) matches every transformed source point to
     the target cloud. ``"symmetric"`` adds the target-to-source term (the sum of the
-    two gated means, as PyTorch3D's ``chamfer_distance``).
+    two gated means, as PyTorch3D's ``chamfer_distance``). The other arguments are
+    :func:`chamfer_terms`'s.
     """
     if direction not in ("one-way", "symmetric"):
         raise ValueError(f"expected direction in ('one-way', 'symmetric'), got {direction!r}")
-    kw = dict(gate=gate, knn_method=knn_method, block_size=block_size)
-    loss = masked_mean(
-        *chamfer_terms(src_points, R, t, tgt_points, tgt_mask, src_mask=src_mask, **kw)
-    )
+    loss = masked_mean(*chamfer_terms(*args, **kwargs))
     if direction == "symmetric":
-        src, n = _points("src_points", src_points, "(n, 3)")
-        moved = poses.transform(src, R, t)
-        src_mask = _mask("src_mask", src_mask, n, "(n,)")
+        a = bind(chamfer_terms, args, kwargs)
+        src, n = _points("src_points", a["src_points"], "(n, 3)")
+        moved = poses.transform(src, a["R"], a["t"])
+        src_mask = _mask("src_mask", a["src_mask"], n, "(n,)")
         eye, zero = jnp.eye(3, dtype=jnp.float32), jnp.zeros((3,), jnp.float32)
+        kw = {k: a[k] for k in ("gate", "knn_method", "block_size")}
         loss = loss + masked_mean(
-            *chamfer_terms(tgt_points, eye, zero, moved, src_mask, src_mask=tgt_mask, **kw)
+            *chamfer_terms(
+                a["tgt_points"], eye, zero, moved, src_mask, src_mask=a["tgt_mask"], **kw
+            )
         )
     return loss
 
@@ -214,19 +210,8 @@ def chamfer_loss(
 # ---------------------------------------------------------------- point-to-plane (Eq. 6)
 
 
-def normal_terms(
-    src_points: Float[ArrayLike, "n 3"],
-    R: Float[ArrayLike, "3 3"],
-    t: Float[ArrayLike, "3"],
-    tgt_points: Float[ArrayLike, "m 3"],
-    tgt_mask: Bool[ArrayLike, " m"],
-    *,
-    src_mask: Bool[ArrayLike, " n"] | None = None,
-    k: int = 15,
-    gate: float = 0.5,
-    knn_method: str = "auto",
-    block_size: int | None = None,
-) -> tuple[Float[Array, "n k"], Bool[Array, "n k"]]:
+@forwards_to(chamfer_terms)
+def normal_terms(*args, k: int = 15, **kwargs) -> tuple[Float[Array, "n k"], Bool[Array, "n k"]]:
     """Point-to-plane residuals ``|n_p · (q_j − p)|`` (m), ``(n, k)``, and their mask.
 
     ``p`` runs over the transformed source cloud ``T(src)``, ``n_p`` is its PCA normal
@@ -234,11 +219,15 @@ def normal_terms(
     and ``q_j`` are the ``k`` nearest valid target points. A row is kept where ``p`` is
     valid and the first neighbour's squared distance is ``< gate``; padded neighbours
     (fewer than ``k`` valid targets) are masked out. Gradients flow through ``p``,
-    ``q_j`` and the normals.
+    ``q_j`` and the normals. The other arguments are :func:`chamfer_terms`'s.
     """
-    moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
+    a = bind(chamfer_terms, args, kwargs)
+    gate, knn_method = a["gate"], a["knn_method"]
+    moved, src_ok, tgt, tgt_ok = _moved_pair(*(a[n] for n in _PAIR), gate)
     _check_k(k)
-    d, idx = neighbors.knn(moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
+    d, idx = neighbors.knn(
+        moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=a["block_size"]
+    )
     return _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method)
 
 
@@ -257,52 +246,20 @@ def _dot_xyz(vec, xyz):
     return vec[:, 0, None] * xyz[0] + vec[:, 1, None] * xyz[1] + vec[:, 2, None] * xyz[2]
 
 
-def normal_loss(
-    src_points: Float[ArrayLike, "n 3"],
-    R: Float[ArrayLike, "3 3"],
-    t: Float[ArrayLike, "3"],
-    tgt_points: Float[ArrayLike, "m 3"],
-    tgt_mask: Bool[ArrayLike, " m"],
-    *,
-    src_mask: Bool[ArrayLike, " n"] | None = None,
-    k: int = 15,
-    gate: float = 0.5,
-    knn_method: str = "auto",
-    block_size: int | None = None,
-) -> Float[Array, ""]:
-    """The point-to-plane loss (Eq. 6): mean of :func:`normal_terms` over all kept ``(p, j)``."""
-    return masked_mean(
-        *normal_terms(
-            src_points,
-            R,
-            t,
-            tgt_points,
-            tgt_mask,
-            src_mask=src_mask,
-            k=k,
-            gate=gate,
-            knn_method=knn_method,
-            block_size=block_size,
-        )
-    )
+@forwards_to(normal_terms)
+def normal_loss(*args, **kwargs) -> Float[Array, ""]:
+    """The point-to-plane loss (Eq. 6): mean of :func:`normal_terms` over all kept ``(p, j)``.
+
+    Takes exactly :func:`normal_terms`'s arguments.
+    """
+    return masked_mean(*normal_terms(*args, **kwargs))
 
 
-def chamfer_and_normal_loss(
-    src_points: Float[ArrayLike, "n 3"],
-    R: Float[ArrayLike, "3 3"],
-    t: Float[ArrayLike, "3"],
-    tgt_points: Float[ArrayLike, "m 3"],
-    tgt_mask: Bool[ArrayLike, " m"],
-    *,
-    src_mask: Bool[ArrayLike, " n"] | None = None,
-    k: int = 15,
-    gate: float = 0.5,
-    knn_method: str = "auto",
-    block_size: int | None = None,
-) -> tuple[Float[Array, ""], Float[Array, ""]]:
+@forwards_to(normal_terms)
+def chamfer_and_normal_loss(*args, **kwargs) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """``(chamfer_loss, normal_loss)`` (Eq. 5 and 6, one-way) from one shared search.
 
-    Equal to ``(chamfer_loss(...), normal_loss(...))`` with the same arguments (up to
+    Takes exactly :func:`normal_terms`'s arguments. Equal to ``(chamfer_loss(...), normal_loss(...))`` with the same arguments (up to
     the order of exactly tied neighbours), but cheaper: both losses match the same
     transformed source cloud against the same target cloud, so one ``k``-NN search
     serves both, its first column being the Chamfer 1-NN. Two searches remain (that
@@ -311,7 +268,9 @@ def chamfer_and_normal_loss(
     (:func:`jpanocal.neighbors.knn_indices_many`), and the target neighbours are
     gathered once for both losses.
     """
-    moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
+    a = bind(normal_terms, args, kwargs)
+    k, gate, knn_method, block_size = a["k"], a["gate"], a["knn_method"], a["block_size"]
+    moved, src_ok, tgt, tgt_ok = _moved_pair(*(a[n] for n in _PAIR), gate)
     n, m = moved.shape[0], tgt.shape[0]
     _check_k(k)
     if k > m:

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from jpanocal._signature import bind, forwards_to
+
 __all__ = [
     "calibration_report",
     "calibration_line",
@@ -172,25 +174,18 @@ def calibration_line(report: Mapping[str, Any]) -> str:
     return text
 
 
-def predictions_and_report(
-    out: Path,
-    model: Any,
-    variables: Mapping[str, Any],
-    result: Any,
-    panoramas: Sequence,
-    *,
-    before_eval: np.ndarray,
-    batch_size: int = 4,
-) -> dict[str, Any]:
+@forwards_to(predict_every_panorama)
+def predictions_and_report(out: Path, *args, **kwargs) -> dict[str, Any]:
     """Write ``out/predictions/`` (:func:`predict_every_panorama`, :func:`write_predictions`)
     and return a calibrate summary's entries that need no ground truth: ``ground_truth``
     (how many panoramas have some, how many evaluated ones, and the note that no metric
     could be computed when none does), ``calibration`` (:func:`calibration_report`) and
-    ``predictions`` (the CSV, relative to ``out``)."""
+    ``predictions`` (the CSV, relative to ``out``). The arguments after ``out`` are
+    :func:`predict_every_panorama`'s."""
     out = Path(out)
-    before, after = predict_every_panorama(
-        model, variables, result, panoramas, before_eval=before_eval, batch_size=batch_size
-    )
+    before, after = predict_every_panorama(*args, **kwargs)
+    a = bind(predict_every_panorama, args, kwargs)
+    result, panoramas = a["result"], a["panoramas"]
     csv_path = write_predictions(
         out / "predictions",
         panoramas,

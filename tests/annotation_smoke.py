@@ -284,11 +284,14 @@ def smoke_navigation():
 
 
 def main() -> int:
+    import time
+
     for module in PRESENT:
         fn = globals().get("smoke_" + module.rsplit(".", 1)[1])
         if fn is not None:
+            t = time.perf_counter()
             fn()
-            print("checked", module)
+            print("checked", module, f"({time.perf_counter() - t:.1f} s)")
     return 0
 
 

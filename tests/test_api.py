@@ -94,3 +94,72 @@ def test_nothing_is_jitted_at_import():
                     if isinstance(call, ast.Call) and _is_jit(call):
                         offenders.append(f"{mod}:{node.lineno} {ast.unparse(node)[:60]}")
     assert not offenders, f"jitted at import (DESIGN.md §3): {offenders}"
+
+
+# The thin wrappers that forward their arguments (``jpanocal._signature.forwards_to``):
+# each must show every parameter of what it forwards to, once, with the same default,
+# and no ``*args``/``**kwargs`` left over, or ``help()`` and the docs would hide them.
+_CLOUD = ("src_points", "R", "t", "tgt_points", "tgt_mask")
+
+
+def _forwarding():
+    from jpanocal import augment, losses, results
+    from jpanocal.data import synthetic
+
+    # (wrapper, target, the wrapper's own parameters, its positional parameters in order)
+    return [
+        (losses.chamfer_loss, losses.chamfer_terms, {"direction"}, _CLOUD),
+        (losses.normal_terms, losses.chamfer_terms, {"k"}, _CLOUD),
+        (losses.normal_loss, losses.normal_terms, set(), _CLOUD),
+        (losses.chamfer_and_normal_loss, losses.normal_terms, set(), _CLOUD),
+        (
+            augment.synthesize,
+            augment.synthesis_params,
+            {"image", "mode"},
+            ("key", "image", "depth"),
+        ),
+        (
+            synthetic.make_dataset,
+            synthetic.make_panoramas,
+            {"root", "n_rooms", "seed", "area"},
+            ("root", "domain"),
+        ),
+        (
+            results.predictions_and_report,
+            results.predict_every_panorama,
+            {"out"},
+            ("out", "model", "variables", "result", "panoramas"),
+        ),
+    ]
+
+
+def test_forwarding_wrappers_show_every_parameter():
+    import inspect
+
+    for wrapper, target, own, positional in _forwarding():
+        shown = inspect.signature(wrapper).parameters
+        forwarded = inspect.signature(target).parameters
+        name = wrapper.__qualname__
+        assert not [p for p in shown.values() if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+        assert set(shown) == set(forwarded) | own, name
+        for p in set(forwarded) - own:
+            assert shown[p].default == forwarded[p].default, (name, p)
+            assert shown[p].kind == forwarded[p].kind, (name, p)
+        pos = [p.name for p in shown.values() if p.kind is p.POSITIONAL_OR_KEYWORD]
+        assert tuple(pos) == positional, name
+
+
+def test_forwarding_wrappers_still_reject_unknown_arguments():
+    import jax.numpy as jnp
+    import pytest
+
+    from jpanocal import losses
+
+    pts = jnp.zeros((4, 3))
+    ok = jnp.ones((4,), bool)
+    eye, zero = jnp.eye(3), jnp.zeros(3)
+    for fn in (losses.chamfer_loss, losses.normal_loss, losses.chamfer_and_normal_loss):
+        with pytest.raises(TypeError):
+            fn(pts, eye, zero, pts, ok, gat=0.5)
+    with pytest.raises(TypeError):  # a sixth positional argument
+        losses.normal_loss(pts, eye, zero, pts, ok, ok)

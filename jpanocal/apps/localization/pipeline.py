@@ -142,22 +142,11 @@ def _compiled(which: str, *static):
     # Host-side jits, built on first use (never at import).
     if which == "global":
         return jax.jit(lambda image: global_descriptor(image))
-    solver, hypotheses, min_inliers, rounds, iterations = static
+    fixed = dict(static)  # ransac_pose's static options, as (name, value) pairs
 
     def solve(key, b, p, mask, threshold):
         # The threshold is traced: one compilation serves every image width.
-        return ransac_pose(
-            key,
-            b,
-            p,
-            mask=mask,
-            solver=solver,
-            hypotheses=hypotheses,
-            threshold=threshold,
-            min_inliers=min_inliers,
-            refine_rounds=rounds,
-            iterations=iterations,
-        )
+        return ransac_pose(key, b, p, mask=mask, threshold=threshold, **fixed)
 
     return jax.jit(solve)
 
@@ -275,9 +264,8 @@ def _solve(database, qf, cand, all_matches, used, cfg):
     bp[:n], pp[:n] = b, p
     mask = np.arange(size) < n
     threshold = float(cfg.inlier_px * 2 * math.pi / w)
-    solve = _compiled(
-        "ransac", cfg.solver, cfg.hypotheses, cfg.min_inliers, cfg.refine_rounds, cfg.iterations
-    )
+    names = ("solver", "hypotheses", "min_inliers", "refine_rounds", "iterations")
+    solve = _compiled("ransac", *((k, getattr(cfg, k)) for k in names))
     est = solve(jax.random.key(cfg.seed), bp, pp, mask, np.float32(threshold))
     out = _Estimate(
         np.asarray(est.R, np.float32),

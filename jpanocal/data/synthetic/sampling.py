@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpanocal import _validate as v
+from jpanocal._signature import forwards_to
 from jpanocal.data.io import Panorama, write_depth_png, write_rgb
 from jpanocal.data.synthetic.rooms import (
     _ROOM_FACES,
@@ -475,18 +476,15 @@ def make_panoramas(
     return out
 
 
+@forwards_to(make_panoramas)
 def make_dataset(
     root: str | Path,
     domain: str,
     *,
     n_rooms: int = 10,
-    cameras_per_room: int = 4,
-    h: int = 256,
-    w: int = 512,
     seed: int = 0,
     area: str = "area_1",
-    samples: int = 4,
-    progress: bool = False,
+    **kwargs,
 ) -> list[Path]:
     """Write :func:`make_panoramas` to ``root`` in the Stanford2D3D layout; returns the RGB paths.
 
@@ -498,7 +496,8 @@ def make_dataset(
 
     ``<uuid>`` is a deterministic 32-hex-digit id of (domain, seed, room, camera); ``<k>``
     is the room index, so rooms are ``<roomtype>_<k>``. RGB is rounded to 8 bits and
-    depth to 1/512 m, as in the real dataset.
+    depth to 1/512 m, as in the real dataset. The other arguments are
+    :func:`make_panoramas`'s.
     """
     import hashlib
     import json
@@ -508,16 +507,7 @@ def make_dataset(
     root = Path(root)
     pano = root / area / "pano"
     written = []
-    for p in make_panoramas(
-        domain,
-        n_rooms=n_rooms,
-        cameras_per_room=cameras_per_room,
-        h=h,
-        w=w,
-        seed=seed,
-        samples=samples,
-        progress=progress,
-    ):
+    for p in make_panoramas(domain, n_rooms=n_rooms, seed=seed, **kwargs):
         uuid = hashlib.md5(f"{domain}/{seed}/{p.camera_id}".encode()).hexdigest()
         stem = file_stem(uuid, p.meta["room_type"], p.meta["room_index"])
         write_rgb(pano / "rgb" / f"{stem}_rgb.png", p.image)
