@@ -29,7 +29,7 @@ CELLS = [
         "# convolutional).\n"
         "H, W = min(meta['h'], 64), min(meta['w'], 128)\n"
         "plan = N.sample_floorplan(jax.random.key(0), n_rooms=2)\n"
-        "start = N.spawn_poses(jax.random.key(4), plan, 1)[0]\n"
+        "start = N.spawn_poses(jax.random.key(6), plan, 1)[0]\n"
         "config = N.AgentConfig(h=H, w=W, shift='low_light')\n"
         "print(plan.names, 'start', np.round(start, 2), f'panoramas {H}x{W}')"
     ),

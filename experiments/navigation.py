@@ -73,6 +73,13 @@ def parse(argv=None):
     p.add_argument("--calib-steps", type=int, default=300, help="optimizer steps at most")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--floor",
+        default=N.MapConfig().floor,
+        choices=["camera", "estimate"],
+        help="mapping's floor level (MapConfig.floor): the known camera height, or each "
+        "panorama's own floor",
+    )
     p.add_argument("--quick", action="store_true", help="one short episode per task and method")
     p.add_argument("--out", type=Path, default=E.RESULTS / "navigation")
     p.add_argument(
@@ -330,7 +337,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     model, variables, meta = models.load_pretrained(args.checkpoint)
     h, w = args.height or int(meta["h"]), args.width or int(meta["w"])
-    config = N.AgentConfig(h=h, w=w, samples=args.samples, shift=args.shift)
+    config = N.AgentConfig(
+        h=h, w=w, samples=args.samples, shift=args.shift, map=N.MapConfig(floor=args.floor)
+    )
     rows, maps = episodes(args, model, variables, config)
     tables, top = summarize(rows, args.methods)
     total = time.perf_counter() - t0

@@ -117,6 +117,38 @@ def test_mapping_true_depth_reproduces_the_true_occupancy():
     np.testing.assert_array_equal(surface_lib, surface)
 
 
+@pytest.mark.parametrize("s", [0.6, 1.5])
+def test_an_estimated_floor_maps_a_scaled_depth_as_if_the_scale_were_known(s):
+    # Depth s × the truth (a network wrong in scale; the bundled model's floor sits at
+    # 0.5–0.65×, issue 17). With floor="estimate" the local map equals the map that a
+    # camera of height s · 1.25 m, with the height band scaled by s, makes of it: the
+    # heights are right, while the ranges keep the prediction's scale.
+    plan = _room_plan()
+    depth = s * _depth(plan, (1.5, 1.4, 0.4))
+    lm = jax.jit(N.local_map, static_argnames=("config",))
+    est = N.MapConfig(resolution=0.05, floor="estimate")
+    known = N.MapConfig(
+        resolution=0.05,
+        cam_height=s * est.cam_height,
+        floor_margin=s * est.floor_margin,
+        agent_height=s * est.agent_height,
+    )
+    for x, y in zip(lm(depth, config=est), lm(depth, config=known), strict=True):
+        assert np.asarray(y).any()
+        assert np.mean(np.asarray(x) != np.asarray(y)) < 0.002
+    # On the true depth the estimate finds the true floor: the same map as "camera".
+    true = s**-1 * depth
+    for x, y in zip(
+        lm(true, config=est), lm(true, config=N.MapConfig(resolution=0.05)), strict=True
+    ):
+        assert np.mean(np.asarray(x) != np.asarray(y)) < 0.002
+
+
+def test_floor_option_is_checked():
+    with pytest.raises(ValueError, match="floor"):
+        N.MapConfig(floor="ceiling")
+
+
 def test_all_invalid_depth_gives_an_unknown_local_map():
     fn = jax.jit(N.local_map, static_argnames=("config",))
     occ, free = fn(jnp.zeros((16, 32)), config=N.MapConfig(resolution=0.1))

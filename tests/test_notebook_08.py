@@ -45,9 +45,11 @@ def test_notebook_08_metrics_match_its_episodes(tmp_path):
     # The same plan, start and agent as the notebook's first cell.
     _, variables, meta = models.load_pretrained("synthetic-small")
     # Key 0, not 3: with the 128×256 bundled model, plan 3's first map showed no reachable
-    # frontier, so both episodes ended at step 0 and "ours" never calibrated.
+    # frontier, so both episodes ended at step 0 and "ours" never calibrated. Start key 6,
+    # not 4, since the mapping's floor is estimated per panorama (MapConfig.floor): at
+    # 64×128 start 4 then sees no reachable frontier either, start 6 runs all 40 actions.
     plan = N.sample_floorplan(jax.random.key(0), n_rooms=2)
-    start = N.spawn_poses(jax.random.key(4), plan, 1)[0]
+    start = N.spawn_poses(jax.random.key(6), plan, 1)[0]
     h, w = got["hw"]
     assert (h, w) == (min(meta["h"], 64), min(meta["w"], 128))
     grid = N.GridSpec.centred(start[:2], N.AgentConfig(h=h, w=w).map_size, 0.05)

@@ -52,6 +52,19 @@ class MapConfig:
     ``cam_height``: the camera above the floor. ``floor_margin``: points lower than this
     are floor. ``agent_height``: points higher than this are above the agent (ceilings,
     door lintels) and ignored. ``max_range``: horizontal range of the local map.
+
+    ``floor``: where heights are measured from. ``"camera"``: ``cam_height`` below the
+    camera, in the predicted depth's own scale. ``"estimate"`` (the default): the
+    panorama's own floor, the median height of its valid points seen more than
+    ``floor_elevation`` below the horizon (straight down a room's floor fills those
+    rows), and heights in units of ``cam_height`` (a point's height is
+    ``(z − z_floor) · cam_height / |z_floor|``). A depth network that is wrong in scale
+    by a factor ``s`` puts the floor ``s · cam_height`` below the camera: with
+    ``"camera"`` a shrunk prediction (s ≈ 0.6) lifts the floor into the obstacle band
+    and walls the agent in; with ``"estimate"`` the obstacle band stays at the floor's
+    true heights. Only heights use the estimate: horizontal ranges stay the
+    prediction's, so a scale error still shows in the map (what calibration is
+    measured on). Without a valid point below ``floor_elevation``, ``"camera"``'s level.
     """
 
     resolution: float = 0.05
@@ -65,6 +78,12 @@ class MapConfig:
     l_occ: float = 0.85  # log-odds of one hit (p = 0.70)
     l_free: float = -0.4  # log-odds of one free observation (p = 0.40)
     l_clamp: float = 6.0
+    floor: str = "estimate"  # or "camera": heights from cam_height in the depth's scale
+    floor_elevation: float = 50.0  # degrees below the horizon that see the floor
+
+    def __post_init__(self):
+        if self.floor not in ("estimate", "camera"):
+            raise ValueError(f"expected floor in ('estimate', 'camera'), got {self.floor!r}")
 
     @property
     def local_cells(self) -> int:
@@ -89,12 +108,22 @@ def _stacked(rho, candidate, config: MapConfig):
     return candidate & (support >= config.min_stack)
 
 
+def _heights(z_cam, d, valid, config: MapConfig):
+    """Heights above the floor of points ``z_cam`` (m, camera frame, up) (``MapConfig.floor``)."""
+    if config.floor == "camera":
+        return z_cam + config.cam_height
+    below = valid & (z_cam < -math.sin(math.radians(config.floor_elevation)) * d)
+    z_floor = jnp.nanmedian(jnp.where(below, z_cam, jnp.nan))
+    z_floor = jnp.where(jnp.any(below) & (z_floor < 0), z_floor, -config.cam_height)
+    return (z_cam - z_floor) * (config.cam_height / -z_floor)
+
+
 def _column_ranges(depth, config: MapConfig):
     """Per column: nearest obstacle range (inf if none), farthest floor range (0 if none);
     the points ``(h, w, 2)`` on the floor plane, their obstacle and floor masks."""
     d, valid = equirect.valid_depth(depth)
     p = equirect.backproject(d)
-    z = p[..., 2] + config.cam_height
+    z = _heights(p[..., 2], d, valid, config)
     rho = jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
     seen = valid & (rho < config.max_range)
     band = seen & (z > config.floor_margin) & (z < config.agent_height)
