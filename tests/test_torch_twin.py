@@ -27,7 +27,7 @@ import torch_unet_reference as tu  # noqa: E402
 
 from jpanocal import calibrate as C  # noqa: E402
 from jpanocal import losses, pipeline  # noqa: E402
-from jpanocal.calibrate.methods import CHAMFER_STREAM, NORMAL_STREAM  # noqa: E402
+from jpanocal.calibrate.terms import CHAMFER_STREAM, NORMAL_STREAM  # noqa: E402
 from jpanocal.models import torch_import as ti  # noqa: E402
 from jpanocal.models.unet import PRESETS  # noqa: E402
 

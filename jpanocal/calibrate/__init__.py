@@ -51,19 +51,7 @@ from jpanocal.calibrate.loops import (
     room_folder,
     split_rooms,
 )
-from jpanocal.calibrate.methods import (
-    METHODS,
-    TERMS,
-    Context,
-    Method,
-    Term,
-    adain,
-    freeze_scale,
-    get_method,
-    panorama_loss,
-    resolve,
-    term_names,
-)
+from jpanocal.calibrate.methods import METHODS, Method, get_method, resolve, term_names
 from jpanocal.calibrate.network import make_predict
 from jpanocal.calibrate.step import (
     COLLAPSE_RATIO,
@@ -79,6 +67,7 @@ from jpanocal.calibrate.step import (
     state_variables,
     trainable_labels,
 )
+from jpanocal.calibrate.terms import TERMS, Context, Term, adain, freeze_scale, panorama_loss
 
 __all__ = [
     "AugConfig",

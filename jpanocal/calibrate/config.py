@@ -86,7 +86,7 @@ class LossConfig:
     geometry_grad: str = "both"
     # Whether the Chamfer and normal terms may move the global depth scale: "learned"
     # (parity: they may, and they pull the prediction inwards, BENCHMARKS "Drift study")
-    # or "frozen" (each cloud's mean ln D is a stop-gradient, methods.freeze_scale: the
+    # or "frozen" (each cloud's mean ln D is a stop-gradient, terms.freeze_scale: the
     # values are unchanged, the gradient changes the shape only; the stretch loss alone
     # sets the scale).
     geometry_scale: str = "learned"
@@ -95,7 +95,7 @@ class LossConfig:
     # step's panoramas where the stretch loss is silent equals the frozen reference
     # network's; calibrate/level.py).
     level: str = "learned"
-    # Weight of the scale anchor term (methods.TERMS["anchor"], in the "ours-anchored"
+    # Weight of the scale anchor term (terms.TERMS["anchor"], in the "ours-anchored"
     # method): the squared difference of mean ln D̂ from the frozen reference network's,
     # on panoramas where the stretch loss is silent, so that only the stretch loss moves
     # the global scale.

@@ -1,7 +1,7 @@
 """The calibration state, the optimizer and the jitted step factory.
 
 One step (:func:`make_step`) runs the network on the whole batch (original and
-augmented views alike), builds each term's inputs (``methods.TERMS``), evaluates the
+augmented views alike), builds each term's inputs (``terms.TERMS``), evaluates the
 per-panorama loss under ``jax.vmap``, averages it over the valid panoramas of the batch
 and applies one optax update. A step whose loss or gradients are non-finite is not
 applied and is counted in ``CalibState.skipped``.
@@ -38,16 +38,9 @@ from flax.core import unfreeze
 from jpanocal import augment, neighbors
 from jpanocal.calibrate import level
 from jpanocal.calibrate.config import CalibConfig
-from jpanocal.calibrate.methods import (
-    SYNTH_STREAM,
-    TERMS,
-    Context,
-    get_method,
-    panorama_loss,
-    resolve,
-    term_names,
-)
+from jpanocal.calibrate.methods import get_method, resolve, term_names
 from jpanocal.calibrate.network import apply
+from jpanocal.calibrate.terms import SYNTH_STREAM, TERMS, Context, panorama_loss
 
 __all__ = [
     "COLLAPSE_RATIO",
