@@ -290,10 +290,8 @@ def main(argv=None) -> int:
         f"{len(cases)} cases, one process each; budget {args.budget_gib} GiB"
     )
     rows = []
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = lambda x, **_: x  # noqa: E731
+    from tqdm import tqdm
+
     for case in tqdm(cases, desc="cases"):
         row = _child(case, args)
         rows.append(row)

@@ -157,9 +157,7 @@ def warped_queries(
     reference (the reference frame is the world)."""
     from scipy.spatial import cKDTree
 
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    rng = np.random.default_rng(np.asarray(key, np.uint32).ravel().tolist())
+    rng = L.key_generator(key)
     h, w = depth.shape
     d = np.asarray(equirect.valid_depth(jnp.asarray(depth, jnp.float32))[0])
     pts = np.asarray(equirect.backproject(jnp.asarray(d)))[d > 0]
@@ -179,20 +177,11 @@ def warped_queries(
     else:
         ok[:] = False
     sel = np.flatnonzero(ok)[:n]
-    centres = list(cand[sel])
-    rots = [
-        np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0, 0, 1.0]])
-        for y in yaw[sel]
-    ]
-    Cs = np.asarray(centres, np.float32).reshape(-1, 3)
-    Qs = np.asarray(rots, np.float32).reshape(-1, 3, 3)
-    poses = [L.relative_pose(np.zeros(3), np.eye(3), c, q) for c, q in zip(Cs, Qs, strict=True)]
-    R = np.stack([p[0] for p in poses]) if poses else np.zeros((0, 3, 3), np.float32)
-    t = np.stack([p[1] for p in poses]) if poses else np.zeros((0, 3), np.float32)
+    Cs = cand[sel]
+    Qs, R, t, dist = L.query_poses(np.zeros(3), np.eye(3), Cs, yaw[sel])
     views = [_warp()(image, d, R[j], t[j]) for j in range(len(R))]
     images = np.stack([np.asarray(v.image) for v in views]) if views else np.zeros((0, h, w, 3))
     depths = np.stack([np.asarray(v.depth) for v in views]) if views else np.zeros((0, h, w))
-    dist = np.linalg.norm(Cs, axis=-1).astype(np.float32)
     return L.Queries(images.astype(np.float32), depths.astype(np.float32), R, t, Cs, Qs, dist)
 
 

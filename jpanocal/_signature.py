@@ -18,7 +18,7 @@ def forwards_to(fn: Callable) -> Callable:
     kept. Nothing changes at call time: an argument ``fn`` does not take still raises
     ``TypeError`` (from ``fn``, or from :func:`bind`).
     """
-    inner = [p for p in inspect.signature(fn).parameters.values()]
+    inner = list(inspect.signature(fn).parameters.values())
 
     def decorate(wrapper: Callable) -> Callable:
         sig = inspect.signature(wrapper)

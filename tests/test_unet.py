@@ -81,8 +81,14 @@ def test_batchnorm_modes(tiny):
     assert float(jnp.abs(g["enc4_0"]["bn"]["scale"]).sum()) > 0
 
 
-def test_the_removed_fast_conv_says_so(tiny):
+def test_the_removed_fast_conv_says_so(tiny, monkeypatch):
+    from jpanocal.models import unet
+
     _, variables = tiny
+    monkeypatch.setenv(unet.CONV_ENV, "fast")
+    with pytest.raises(ValueError, match='conv="fast" was removed'):
+        unet.resolve_conv("auto")
+    monkeypatch.delenv(unet.CONV_ENV)
     x = jnp.zeros((1, 32, 64, 3), jnp.float32)
     with pytest.raises(ValueError, match='conv="fast" was removed'):
         create_model("tiny", conv="fast")

@@ -75,6 +75,24 @@ _log = logging.getLogger("jpanocal")
 _fallback_said: list[str] = []
 
 
+#: Implementations that were removed, and what their name now says (issue 13).
+_REMOVED = {
+    # Slower than "default" at every measured size, with 2-3x the compile time
+    # (BENCHMARKS.md, "fastconv's fate"; docs/decisions.md).
+    "fast": 'conv="fast" was removed: it was slower than conv="default" at every measured '
+    'size; use conv="auto" (oneDNN where it runs) or "default" (docs/decisions.md)',
+}
+
+
+def _checked(conv: str, choices: tuple[str, ...], what: str = "conv") -> str:
+    """``conv`` if it is one of ``choices``; a removed name says so, any other raises."""
+    if conv in _REMOVED:
+        raise ValueError(_REMOVED[conv])
+    if conv not in choices:
+        raise ValueError(f"expected {what} to be one of {choices}, got {conv!r}")
+    return conv
+
+
 def resolve_conv(conv: str | None) -> str:
     """The convolution implementation ``conv`` stands for: one of :data:`CONVS`.
 
@@ -89,9 +107,7 @@ def resolve_conv(conv: str | None) -> str:
     if conv is None or conv == "auto":
         env = os.environ.get(CONV_ENV, "").strip()
         if env:
-            if env not in CONVS:
-                raise ValueError(f"expected ${CONV_ENV} in {CONVS}, got {env!r}")
-            return env
+            return _checked(env, CONVS, f"${CONV_ENV}")
         if jax.default_backend() != "cpu":
             return "default"  # a custom call has no GPU lowering
         from jpanocal.models import onednn
@@ -105,28 +121,15 @@ def resolve_conv(conv: str | None) -> str:
                 _fallback_said[0],
             )
         return "default"
-    if conv == "fast":
-        _conv_cls(conv)  # the removed "fast" says so
-    if conv not in CONVS:
-        raise ValueError(f"expected conv to be one of {CONV_CHOICES}, got {conv!r}")
-    return conv
+    return _checked(conv, CONV_CHOICES)
 
 
 def _conv_cls(conv: str):
-    if conv == "default":
+    if _checked(conv, CONVS) == "default":
         return nn.Conv
-    if conv == "fast":
-        # Removed (issue 13): slower than "default" at every measured size, with 2-3x the
-        # compile time (BENCHMARKS.md, "fastconv's fate"; docs/decisions.md).
-        raise ValueError(
-            'conv="fast" was removed: it was slower than conv="default" at every measured '
-            'size; use conv="auto" (oneDNN where it runs) or "default" (docs/decisions.md)'
-        )
-    if conv == "onednn":
-        from jpanocal.models.onednn import OneDNNConv
+    from jpanocal.models.onednn import OneDNNConv
 
-        return OneDNNConv
-    raise ValueError(f"expected conv to be one of {CONVS}, got {conv!r}")
+    return OneDNNConv
 
 
 class Block(nn.Module):

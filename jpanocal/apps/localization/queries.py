@@ -22,7 +22,15 @@ from jaxtyping import ArrayLike, Float
 
 from jpanocal.data.synthetic import RoomSpec, render_jit
 
-__all__ = ["Queries", "free_in_room", "relative_pose", "render_at", "sample_queries"]
+__all__ = [
+    "Queries",
+    "free_in_room",
+    "key_generator",
+    "query_poses",
+    "relative_pose",
+    "render_at",
+    "sample_queries",
+]
 
 
 class Queries(NamedTuple):
@@ -51,6 +59,41 @@ def relative_pose(
     cr = np.asarray(ref_centre, np.float64)
     cq = np.asarray(centre, np.float64)
     return (Rq.T @ Rr).astype(np.float32), (Rq.T @ (cr - cq)).astype(np.float32)
+
+
+def key_generator(key: jax.Array) -> np.random.Generator:
+    """A NumPy generator seeded by the data of a JAX ``key`` (typed, or a raw uint32 key)."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # a typed key; a raw uint32 key is its own data
+    return np.random.default_rng(np.asarray(key, np.uint32).ravel().tolist())
+
+
+def query_poses(
+    ref_centre: Float[ArrayLike, "3"],
+    ref_rotation: Float[ArrayLike, "3 3"],
+    centres: Float[ArrayLike, "n 3"],
+    yaws: Float[ArrayLike, " n"],
+) -> tuple[
+    Float[np.ndarray, "n 3 3"],
+    Float[np.ndarray, "n 3 3"],
+    Float[np.ndarray, "n 3"],
+    Float[np.ndarray, " n"],
+]:
+    """Upright query cameras at ``centres`` with ``yaws`` (radians) near a reference:
+    ``(Q, R, t, distances)``, float32: each query's rotation ``Rz(yaw)`` (camera → world),
+    its pose relative to the reference (:func:`relative_pose`) and its distance to it."""
+    C = np.asarray(centres, np.float32).reshape(-1, 3)
+    rots = []
+    for y in np.asarray(yaws, np.float64).ravel():
+        cy, sy = math.cos(y), math.sin(y)
+        rots.append(np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]))
+    Q = np.asarray(rots, np.float32).reshape(-1, 3, 3)
+    poses = [relative_pose(ref_centre, ref_rotation, c, q) for c, q in zip(C, Q, strict=True)]
+    R = np.stack([p[0] for p in poses]) if poses else np.zeros((0, 3, 3), np.float32)
+    t = np.stack([p[1] for p in poses]) if poses else np.zeros((0, 3), np.float32)
+    c_ref = np.asarray(ref_centre, np.float64).astype(np.float32)
+    dist = np.linalg.norm(C - c_ref[None], axis=-1).astype(np.float32)
+    return Q, R, t, dist
 
 
 def free_in_room(spec: RoomSpec, point: Float[ArrayLike, "3"], *, margin: float = 0.3) -> bool:
@@ -111,12 +154,10 @@ def sample_queries(
     [−π, π) (any yaw). At most ``tries`` draws: a room too small for the band gives fewer
     queries. Deterministic in ``key`` (NumPy generator seeded by its data).
     """
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)  # a typed key; a raw uint32 key is its own data
-    rng = np.random.default_rng(np.asarray(key, np.uint32).ravel().tolist())
+    rng = key_generator(key)
     c_ref = np.asarray(spec.cam_pos, np.float64)[reference]
     R_ref = np.asarray(spec.cam_rot, np.float64)[reference]
-    centres, rots = [], []
+    centres, yaws = [], []
     for _ in range(tries):
         if len(centres) == n:
             break
@@ -128,15 +169,9 @@ def sample_queries(
         dist = float(np.linalg.norm(c - c_ref))
         if not (min_distance <= dist <= max_distance) or not free_in_room(spec, c, margin=margin):
             continue
-        yaw = rng.uniform(-math.pi, math.pi)
-        cy, sy = math.cos(yaw), math.sin(yaw)
         centres.append(c)
-        rots.append(np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]))
+        yaws.append(rng.uniform(-math.pi, math.pi))
     C = np.asarray(centres, np.float32).reshape(-1, 3)
-    Q = np.asarray(rots, np.float32).reshape(-1, 3, 3)
+    Q, R, t, dist = query_poses(c_ref, R_ref, C, np.asarray(yaws, np.float64))
     images, depths = render_at(spec, C, Q, h=h, w=w, samples=samples)
-    poses = [relative_pose(c_ref, R_ref, c, q) for c, q in zip(C, Q, strict=True)]
-    R = np.stack([p[0] for p in poses]) if poses else np.zeros((0, 3, 3), np.float32)
-    t = np.stack([p[1] for p in poses]) if poses else np.zeros((0, 3), np.float32)
-    dist = np.linalg.norm(C - c_ref[None].astype(np.float32), axis=-1).astype(np.float32)
     return Queries(images, depths, R, t, C, Q, dist)
