@@ -5,6 +5,7 @@ boxes, known offsets, hand-made grids)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -255,6 +256,54 @@ def test_planner_finds_the_gap_and_the_frontier():
         N.shortest_path(N.cost_map(g2, radius=0.1, resolution=0.1), (5, 5), front, radius_cells=1)
         is None
     )
+
+
+def test_nearest_reachable_cell_stops_at_the_wall_before_an_enclosed_target():
+    # Free 20 × 20 map with a wall at column 10: from (5, 2) nothing beyond it is
+    # reachable, so the reachable cell nearest the target (5, 15) is (5, 9), the last
+    # before the wall on the target's row (straight-line distance 6 cells).
+    from jpanocal.apps.navigation import planning
+
+    g = np.full((20, 20), -2.0, np.float32)
+    g[:, 10] = 3.0
+    cost = N.cost_map(g, radius=0.0, resolution=0.1, config=N.PlanConfig(inflate=0.0))
+    cell = planning.nearest_cell(cost, (5, 2), (5.0, 15.0), radius_cells=0)
+    assert cell == (5, 9)
+    # A target off the map: the nearest reachable cell is on the border it faces.
+    assert planning.nearest_cell(cost, (5, 2), (5.0, -30.0), radius_cells=0) == (5, 0)
+    g[:, 10] = -2.0  # no wall: the target's own cell
+    cost = N.cost_map(g, radius=0.0, resolution=0.1, config=N.PlanConfig(inflate=0.0))
+    assert planning.nearest_cell(cost, (5, 2), (5.0, 15.0), radius_cells=0) == (5, 15)
+
+
+def test_point_goal_inside_a_false_obstacle_is_still_pursued():
+    # Known free 4 × 4 m (0.1 m cells), the agent at (2.3, 2.0) facing +x and the goal
+    # at (3.0, 2.0), which the map marks occupied for 0.2 m around it (a doorway the
+    # network filled in). Goals are navigable, so the policy drives on (forward). With
+    # goal_clear = 0 there is no path; the reachable cell nearest the goal lies within
+    # `reached` of the agent, so it turns in place to look again, and after
+    # PlanConfig.patience such turns it ends as unreachable.
+    from jpanocal.apps.navigation import agent
+
+    grid = N.GridSpec((0.0, 0.0), (40, 40), 0.1)
+    g = np.full((40, 40), -2.0, np.float32)
+    yy, xx = np.mgrid[:40, :40]
+    g[np.hypot(xx + 0.5 - 30, yy + 0.5 - 20) <= 2.0] = 3.0
+    blocked = np.zeros((40, 40), bool)
+    est, goal = np.array([2.3, 2.0, 0.0]), np.array([3.0, 2.0])
+    config = N.AgentConfig(h=32, w=64)
+    assert agent._policy("pointgoal", g, blocked, est, goal, grid, config, {"t": 0}) == (
+        N.FORWARD,
+        None,
+    )
+    blind = dataclasses.replace(
+        config, planner=dataclasses.replace(config.planner, goal_clear=0.0, patience=3)
+    )
+    memory = {"t": 0}
+    steps = [
+        agent._policy("pointgoal", g, blocked, est, goal, grid, blind, memory) for _ in range(4)
+    ]
+    assert steps == [(N.LEFT, None)] * 3 + [(None, "unreachable")]
 
 
 def test_map_metrics_of_perfect_and_shifted_maps():

@@ -87,8 +87,16 @@ def test_corner_spawn_escapes_and_a_start_in_a_wall_fails_cleanly():
 
 
 def test_unreachable_goal_ends_the_episode_with_the_failure_recorded():
-    ep = _run("pointgoal", goal=(8.0, 1.25))  # beyond room B's far wall
+    # Beyond room B's far wall (x = 6): the agent drives to the reachable place nearest
+    # the goal (17 forward steps, measured), looks around there for PlanConfig.patience
+    # turns (a full turn), then gives up: 55 steps, measured.
+    ep = _run("pointgoal", goal=(8.0, 1.25), max_steps=80)
     assert ep.failure == "unreachable" and ep.success is False
+    assert ep.true_poses[-1, 0] > 5.0  # it went as near as it could first
+    assert (
+        ep.steps < 80
+        and ep.actions[-CONFIG.planner.patience :].count(N.LEFT) == CONFIG.planner.patience
+    )
     m = N.episode_metrics(ep, PLAN)
     assert m["success"] == 0.0 and np.isfinite(m["explored"])
 

@@ -302,7 +302,7 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     SLAM likewise keeps a long-term goal for 25 steps). With no reachable frontier it patrols: it drives to the known free cell
     farthest from it along a path and looks again, until its steps run out (the paper's
     exploration has a fixed number of steps); with nowhere to go it ends (``explored``).
-    A point goal without a path ends as ``unreachable``.
+    A point goal is pursued by :func:`_toward_goal`.
     """
     pc = config.planner
     res = grid.resolution
@@ -322,7 +322,7 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     radius_cells = int(math.ceil(config.radius / res))
     blocked = collisions[rs, cs]
 
-    def plan(goals, levels):
+    def plan(goals, levels, g=g):
         for inflate, occupied in levels:
             level = dataclasses.replace(pc, inflate=inflate, occupied=occupied)
             cost = planning.cost_map(
@@ -338,8 +338,7 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     levels = [(pc.inflate, pc.occupied), *pc.relax]
     act = lambda path: (planning.next_action(est, path, grid=sub, config=pc), None)
     if task == "pointgoal":
-        path = plan(_disc(centres, goal, max(config.stop_radius - res, res)), levels)
-        return act(path) if path is not None else (None, "unreachable")
+        return _toward_goal(g, blocked, sub, local_start, est, goal, plan, levels, config, memory)
     frontier = _frontier_goals(g, centres, est, config)
     if target is not None:
         # Keep a goal for ``commit`` steps, then only while it is still near a frontier;
@@ -367,6 +366,33 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     memory["target"] = (float(end[0]), float(end[1]), "patrol", memory["t"])
     path = plan(_disc(centres, end, res), levels[:1])
     return act(path) if path is not None else (LEFT, None)
+
+
+def _toward_goal(g, blocked, sub: GridSpec, start, est, goal, plan, levels, config, memory):
+    """The point-goal policy: a path to the goal, where the map's obstacles within
+    ``PlanConfig.goal_clear`` of the goal are ignored (goals are navigable); without one,
+    drive to the reachable cell nearest the goal and turn there to look again, and end as
+    ``unreachable`` after ``PlanConfig.patience`` turns there without a path (a path
+    found resets the count)."""
+    pc, res = config.planner, sub.resolution
+    centres = _centres(sub)
+    g = np.where(_disc(centres, goal, pc.goal_clear) & (g > 0), 0.0, g)
+    path = plan(_disc(centres, goal, max(config.stop_radius - res, res)), levels, g)
+    if path is not None:
+        memory["stuck"] = 0
+        return planning.next_action(est, path, grid=sub, config=pc), None
+    radius_cells = int(math.ceil(config.radius / res))
+    cost = planning.cost_map(g, radius=config.radius, resolution=res, collisions=blocked, config=pc)
+    target = ((goal[1] - sub.origin[1]) / res - 0.5, (goal[0] - sub.origin[0]) / res - 0.5)
+    cell = planning.nearest_cell(cost, start, target, radius_cells=radius_cells, config=pc)
+    if cell is not None and np.hypot(*(centres[cell] - np.asarray(est[:2]))) > pc.reached:
+        path = plan(_disc(centres, centres[cell], res), levels[:1], g)
+        if path is not None:
+            return planning.next_action(est, path, grid=sub, config=pc), None
+    memory["stuck"] = memory.get("stuck", 0) + 1
+    if memory["stuck"] > pc.patience:
+        return None, "unreachable"
+    return LEFT, None
 
 
 def _mark_collision(collisions: np.ndarray, est, grid: GridSpec, config: AgentConfig) -> None:

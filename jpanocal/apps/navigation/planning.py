@@ -55,6 +55,14 @@ class PlanConfig:
     min_trip: float = 0.5  # and at least this far from the agent
     reached: float = 0.4  # an exploration goal this close is reached
     commit: int = 10  # steps an explorer keeps its goal whatever the map says
+    # Point goals are navigable (``sample_goal`` keeps the agent's radius + 0.1 m of
+    # clearance around them, as Habitat's are), so the map's obstacles this close to the
+    # goal are ignored: a doorway the depth network fills in does not hide the goal.
+    goal_clear: float = 0.25
+    # Turns a point-goal agent without a path to its goal makes at the reachable cell
+    # nearest the goal, looking again, before it ends as ``unreachable``: 36 is a full
+    # turn of 10° steps.
+    patience: int = 36
     # Fallbacks (inflate, occupied) when no path exists: no extra clearance, then only
     # obstacles seen about twice net (a single spurious hit adds 0.85).
     relax: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, 1.5))
@@ -162,6 +170,18 @@ def _escape(cost, start, radius_cells: int, config: PlanConfig):
     return cost
 
 
+def _reachable(cost, start, radius_cells: int, config: PlanConfig):
+    """Geodesic distances from ``start`` and the mask of passable cells that it reaches,
+    or None when the start lies off the map."""
+    from skimage.graph import MCP_Geometric
+
+    cost = _escape(cost, start, radius_cells, config)
+    if cost is None:
+        return None
+    dist, _ = MCP_Geometric(cost).find_costs([tuple(start)])
+    return dist, np.isfinite(dist) & np.isfinite(cost) & (cost > 0)
+
+
 def farthest_cell(
     cost: np.ndarray,
     start: tuple[int, int],
@@ -172,17 +192,41 @@ def farthest_cell(
 ) -> tuple[int, int] | None:
     """The candidate cell farthest from ``start`` along a path (geodesic), or None when
     none is reachable: where an explorer without a reachable frontier goes to look again."""
-    from skimage.graph import MCP_Geometric
-
-    cost = _escape(cost, start, radius_cells, config)
-    if cost is None:
+    found = _reachable(cost, start, radius_cells, config)
+    if found is None:
         return None
-    dist, _ = MCP_Geometric(cost).find_costs([tuple(start)])
-    ok = np.asarray(candidates, bool) & np.isfinite(dist) & np.isfinite(cost) & (cost > 0)
+    dist, ok = found
+    ok = ok & np.asarray(candidates, bool)
     if not ok.any():
         return None
     flat = np.where(ok, dist, -1.0)
     return tuple(int(i) for i in np.unravel_index(np.argmax(flat), flat.shape))
+
+
+def nearest_cell(
+    cost: np.ndarray,
+    start: tuple[int, int],
+    target: tuple[float, float],
+    *,
+    radius_cells: int,
+    config: PlanConfig = PlanConfig(),
+) -> tuple[int, int] | None:
+    """The reachable cell nearest (in a straight line) to ``target``, a (row, column)
+    position that may lie off the map or inside an obstacle; of the cells within ¾ of a
+    cell of that distance, the one nearest ``start`` along a path (so that a ring of equally
+    near cells around an obstacle does not send the agent round it). None when ``start``
+    is off the map. Where a point-goal agent without a path to its goal goes to look
+    again."""
+    found = _reachable(cost, start, radius_cells, config)
+    if found is None:
+        return None
+    dist, ok = found
+    cells = np.argwhere(ok)
+    if not len(cells):
+        return None
+    d = np.hypot(cells[:, 0] - target[0], cells[:, 1] - target[1])
+    near = cells[d <= d.min() + 0.75]
+    return tuple(int(i) for i in near[int(np.argmin(dist[near[:, 0], near[:, 1]]))])
 
 
 def next_action(
