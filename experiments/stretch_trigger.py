@@ -17,6 +17,14 @@ the latter in the checkpoint's ``meta.json`` (key ``stretch_thresholds_source``)
 ``jpanocal calibrate --stretch-thresholds source`` reads them.
 
     PYTHONPATH=. python experiments/stretch_trigger.py [--quick] [--write-meta]
+    PYTHONPATH=. python experiments/stretch_trigger.py --response 0.25 0.4 0.64 1 1.56 2.5 4
+
+``--response K ...`` adds the *stretch response*: for every ``k`` the level error of the
+targets, ``mean ln T_k − mean ln D`` (``k = 1`` is ``D̂``'s own error), and their MAE. A
+network whose error does not change with ``k`` answers every stretched room consistently
+(stretch-equivariant), and the stretch loss can teach it nothing at any factor; one whose
+error falls towards zero at some ``k`` is range-bound, and ``σ`` with ``σ^2`` near that
+``k`` gives the loss its reach. Written to ``stretch_response.{json,csv,png}``.
 
 Writes JSON, CSV and ``stretch_trigger.png`` to ``experiments/results/stretch_trigger/``.
 """
@@ -53,6 +61,73 @@ def _targets(model, variables, images: np.ndarray, k: float) -> np.ndarray:
     st = np.asarray(jax.vmap(lambda im: stretch.stretch_image(im, k))(images))
     pk = C.predict_sharded(model, variables, st, batch_size=8)
     return np.asarray(jax.vmap(lambda d: stretch.stretch_depth(d, 1.0 / k))(pk))
+
+
+def _response(model, variables, images, gts, ks) -> list[dict]:
+    """Per ``k``: the targets' mean level error ``mean ln T_k − mean ln D`` over the images
+    (with its standard error) and their MAE."""
+    out = []
+    for k in ks:
+        t = _targets(model, variables, images, k) if k != 1 else None
+        if t is None:
+            t = C.predict_sharded(model, variables, images, batch_size=8)
+        err = np.asarray([_mean_ln(t[i]) - _mean_ln(gts[i]) for i in range(len(images))])
+        mae = np.asarray([_mae(t[i], gts[i]) for i in range(len(images))])
+        out.append(
+            {
+                "k": float(k),
+                "level_error": float(np.mean(err)),
+                "level_error_se": float(np.std(err, ddof=1) / np.sqrt(len(err)))
+                if len(err) > 1
+                else float("nan"),
+                "mae": float(np.mean(mae)),
+            }
+        )
+    return out
+
+
+def _report_response(args, response: dict) -> None:
+    ks = [r["k"] for r in next(iter(response.values()))]
+    print("\nstretch response: mean ln T_k − mean ln D (MAE of T_k) per domain and k")
+    print("| domain | " + " | ".join(f"k = {k:g}" for k in ks) + " |")
+    print("|---|" + "---|" * len(ks))
+    for d, rs in response.items():
+        cells = [f"{r['level_error']:+.2f} ({r['mae']:.2f})" for r in rs]
+        print(f"| {d} | " + " | ".join(cells) + " |")
+    rows = [{"domain": d, **r} for d, rs in response.items() for r in rs]
+    E.write(
+        args.out, "stretch_response", {"environment": E.environment(), "response": response}, rows
+    )
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for d, rs in response.items():
+        k = [r["k"] for r in rs]
+        ax.errorbar(
+            k,
+            [r["level_error"] for r in rs],
+            yerr=[1.96 * r["level_error_se"] for r in rs],
+            marker="o",
+            ms=3,
+            capsize=2,
+            label=d,
+        )
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xscale("log")
+    ax.minorticks_off()
+    ax.set_xticks(ks, [f"{k:g}" for k in ks])
+    ax.set_xlabel("stretch factor k (< 1 contracts the room)")
+    ax.set_ylabel("mean ln T_k − mean ln D (95 % CI)")
+    ax.set_title("Stretch response: the targets' level error at each factor")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(args.out / "stretch_response.png", dpi=110)
+    plt.close(fig)
+    print(f"wrote {args.out}/stretch_response.{{json,csv,png}}")
 
 
 def _figure(path: Path, per_domain: dict, thresholds: dict) -> None:
@@ -99,7 +174,32 @@ def main(argv=None) -> int:
     p = E.parser("stretch_trigger", __doc__.splitlines()[0])
     p.add_argument("--source-rooms", type=int, default=6, help="held-out source rooms")
     p.add_argument("--write-meta", action="store_true", help="store the source thresholds")
+    p.add_argument(
+        "--response",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="K",
+        help="also measure the targets' level error and MAE at these stretch factors",
+    )
+    p.add_argument(
+        "--large-height",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="diagnostic: draw the `large` domain's ceilings from [LO, HI] m in this run "
+        "(default: the world's 5-9 m), to test whether its error comes from the ceiling",
+    )
     args = p.parse_args(argv)
+    if args.large_height:
+        import dataclasses
+
+        from jpanocal.data.synthetic import sampling
+
+        sampling._STYLES["large"] = dataclasses.replace(
+            sampling._STYLES["large"], height=tuple(args.large_height)
+        )
     if args.quick:
         args.source_rooms = min(args.source_rooms, 1)
     model, variables, meta = pipeline.load_model(args.checkpoint)
@@ -112,7 +212,7 @@ def main(argv=None) -> int:
     sets = {"source": held_out}
     for d in E.domains_of(args):
         sets[d] = E.panoramas(args, d)
-    per_domain, rows = {}, []
+    per_domain, rows, response = {}, [], {}
     for d, pans in sets.items():
         images = np.stack([p.image for p in pans]).astype(np.float32)
         gts = np.stack([p.depth for p in pans])
@@ -138,6 +238,8 @@ def main(argv=None) -> int:
             out.append(r)
         per_domain[d] = out
         rows.extend(out)
+        if args.response:
+            response[d] = _response(model, variables, images, gts, args.response)
         print(
             f"{d:14s} ln D̂ {np.mean([r['ln_pred'] for r in out]):5.2f}  ln D "
             f"{np.mean([r['ln_gt'] for r in out]):5.2f}  MAE {np.mean([r['mae'] for r in out]):.3f}",
@@ -207,6 +309,8 @@ def main(argv=None) -> int:
         "precondition": checks,
     }
     E.write(args.out, "stretch_trigger", payload, rows)
+    if response:
+        _report_response(args, response)
     _figure(args.out / "stretch_trigger.png", per_domain, thresholds)
     print(f"wrote {args.out}/stretch_trigger.{{json,csv,png}}")
 
