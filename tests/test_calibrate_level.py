@@ -151,4 +151,17 @@ def test_resolve_is_idempotent_and_keeps_the_user_fields():
     once = C.resolve(cfg)
     assert C.resolve(once) == once
     assert once.loss.gate == 0.3 and once.loss.level == "source"
-    assert dataclasses.replace(once.loss, level="learned", geometry_scale="learned") == cfg.loss
+    assert dataclasses.replace(once.loss, level=None, geometry_scale=None) == cfg.loss
+    # A method that fixes nothing gets the original's values.
+    orig = C.resolve(dataclasses.replace(cfg, method="ours-original"))
+    assert (orig.loss.level, orig.loss.geometry_scale) == ("learned", "learned")
+
+
+@pytest.mark.parametrize("field,value", [("level", "learned"), ("geometry_scale", "learned")])
+def test_resolve_refuses_a_setting_the_method_would_overwrite(field, value):
+    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(**{field: value}))
+    with pytest.raises(ValueError, match=rf"'ours' fixes .*{field}={value!r}"):
+        C.resolve(cfg)
+    # A method that fixes nothing takes the same setting as it is.
+    free = C.resolve(dataclasses.replace(cfg, method="ours-original"))
+    assert getattr(free.loss, field) == value and C.resolve(free) == free

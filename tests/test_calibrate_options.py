@@ -169,10 +169,11 @@ def test_freeze_scale_keeps_the_value_and_removes_the_scale_gradient():
 
 def test_default_ours_changes_only_the_geometric_gradient(setup):
     # The parity method is untouched by the new field; the new method only fixes it.
-    assert C.get_method("ours-original").loss == () and C.LossConfig().geometry_scale == "learned"
+    assert C.get_method("ours-original").loss == () and C.LossConfig().geometry_scale is None
     cfg = C.resolve(C.CalibConfig(method="ours"))
     assert cfg.loss.geometry_scale == "frozen" and cfg.loss.gate == C.LossConfig().gate
-    assert C.resolve(C.CalibConfig(method="ours-original")) == C.CalibConfig(method="ours-original")
+    orig = C.resolve(C.CalibConfig(method="ours-original"))
+    assert orig.loss == C.LossConfig(geometry_scale="learned", level="learned")
     learned = _grads(setup, "chamfer-only")
     frozen = _grads(setup, "chamfer-only", geometry_scale="frozen")
     assert np.abs(frozen).max() > 1e-3 * np.abs(learned).max()

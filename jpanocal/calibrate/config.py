@@ -88,13 +88,14 @@ class LossConfig:
     # (parity: they may, and they pull the prediction inwards, BENCHMARKS "Drift study")
     # or "frozen" (each cloud's mean ln D is a stop-gradient, terms.freeze_scale: the
     # values are unchanged, the gradient changes the shape only; the stretch loss alone
-    # sets the scale).
-    geometry_scale: str = "learned"
+    # sets the scale). None: the method's choice (Method.loss; "learned" where the
+    # method fixes nothing), filled in by methods.resolve.
+    geometry_scale: str | None = None
     # Who sets the global level of D̂: "learned" (parity: the losses and the optimiser)
     # or "source" (after every step the depth head is rescaled so that mean ln D̂ on the
     # step's panoramas where the stretch loss is silent equals the frozen reference
-    # network's; calibrate/level.py).
-    level: str = "learned"
+    # network's; calibrate/level.py). None: the method's choice, as geometry_scale.
+    level: str | None = None
     # Weight of the scale anchor term (terms.TERMS["anchor"], in the "ours-anchored"
     # method): the squared difference of mean ln D̂ from the frozen reference network's,
     # on panoramas where the stretch loss is silent, so that only the stretch loss moves

@@ -25,6 +25,7 @@ from jpanocal.calibrate.terms import TERMS
 
 __all__ = [
     "METHODS",
+    "METHOD_FIELDS",
     "OURS_LOSS",
     "Method",
     "get_method",
@@ -159,12 +160,39 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
+#: :class:`LossConfig` fields whose ``None`` means "the method's choice", and the value
+#: they take where the method fixes nothing (the original's behaviour).
+METHOD_FIELDS = {"geometry_scale": "learned", "level": "learned"}
+
+
 def resolve(config):
-    """``config`` (a ``CalibConfig``) with its method's :attr:`Method.loss` settings applied."""
-    fixed = get_method(config.method).loss
-    if not fixed:
+    """``config`` (a ``CalibConfig``) with its method's :attr:`Method.loss` settings
+    applied, and every :data:`METHOD_FIELDS` field left ``None`` filled in (idempotent).
+
+    A field the method fixes must be left ``None`` (or hold the method's value): any
+    other setting raises a ``ValueError`` that names it, instead of being overwritten
+    without a word (``ours`` with ``level="learned"`` is ``ours-original``'s behaviour,
+    asked for under the wrong name).
+    """
+    method = get_method(config.method)
+    fixed = dict(method.loss)
+    clash = [
+        f"{k}={getattr(config.loss, k)!r} (the method's: {v!r})"
+        for k, v in fixed.items()
+        if getattr(config.loss, k, None) not in (None, v)
+    ]
+    if clash:
+        raise ValueError(
+            f"method {method.name!r} fixes these LossConfig fields, which were set otherwise: "
+            + ", ".join(clash)
+            + "; leave them None, or use a method that leaves them free (e.g. "
+            "'ours-original', or the single-term methods) to set them yourself"
+        )
+    filled = {k: d for k, d in METHOD_FIELDS.items() if getattr(config.loss, k) is None}
+    updates = {**filled, **fixed}
+    if all(getattr(config.loss, k) == v for k, v in updates.items()):
         return config
-    return dataclasses.replace(config, loss=dataclasses.replace(config.loss, **dict(fixed)))
+    return dataclasses.replace(config, loss=dataclasses.replace(config.loss, **updates))
 
 
 def term_names(method: Method, config: LossConfig) -> tuple[str, ...]:

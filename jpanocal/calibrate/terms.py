@@ -295,11 +295,10 @@ def freeze_scale(depth, *, mask=None):
 
 def _clouds(x, config):
     pred, warp_pred = x["pred"], x["warp_pred"]
-    if config.geometry_scale not in GEOMETRY_SCALES:
-        raise ValueError(
-            f"expected geometry_scale in {GEOMETRY_SCALES}, got {config.geometry_scale!r}"
-        )
-    if config.geometry_scale == "frozen":
+    scale = config.geometry_scale or "learned"  # None: unresolved, the original's
+    if scale not in GEOMETRY_SCALES:
+        raise ValueError(f"expected geometry_scale in {GEOMETRY_SCALES}, got {scale!r}")
+    if scale == "frozen":
         pred = freeze_scale(pred)
         warp_pred = freeze_scale(warp_pred, mask=x["warp_mask"])
     src, src_mask = _points(pred)
