@@ -38,6 +38,7 @@ __all__ = [
     "chamfer_terms",
     "flip_loss",
     "mask_loss",
+    "masked_log_mean",
     "masked_mean",
     "normal_loss",
     "normal_terms",
@@ -62,6 +63,14 @@ def masked_mean(values: Float[ArrayLike, "*s"], mask: Bool[ArrayLike, "*s"]) -> 
         raise ValueError(f"expected mask of shape {values.shape}, got {mask.shape}")
     total = jnp.sum(jnp.where(mask, values, 0.0))
     return total / jnp.maximum(jnp.sum(mask), 1).astype(values.dtype)
+
+
+def masked_log_mean(depth: Float[ArrayLike, "*s"], mask: Bool[ArrayLike, "*s"]) -> Float[Array, ""]:
+    """Mean of ``ln depth`` where ``mask`` (the level of a depth map); 0 for an empty
+    mask. Pixels outside ``mask`` never reach the log, so their values (0, NaN) give no
+    NaN in the value or the gradient."""
+    depth, mask = jnp.asarray(depth), jnp.asarray(mask)
+    return masked_mean(jnp.log(jnp.where(mask, depth, 1.0)), mask)
 
 
 def _safe_sqrt(x):

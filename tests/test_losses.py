@@ -459,3 +459,16 @@ def test_normal_loss_gradient_finite_on_a_collapsed_prediction():
     # float32 rounding of a handful of operations on numbers ≤ 1
     np.testing.assert_allclose(float(value), abs(s), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g), want, rtol=1e-6, atol=1e-7)
+
+
+def test_masked_log_mean_matches_numpy_and_ignores_masked_zeros():
+    rng = np.random.default_rng(3)
+    d = rng.uniform(0.5, 6.0, (8, 16)).astype(np.float32)
+    mask = rng.random((8, 16)) > 0.3
+    d[~mask] = 0.0  # invalid pixels: no log(0) may reach the value or the gradient
+    got = losses.masked_log_mean(d, mask)
+    np.testing.assert_allclose(got, np.log(d[mask]).mean(), rtol=1e-6)
+    g = jax.grad(lambda x: losses.masked_log_mean(x, mask))(jnp.asarray(d))
+    assert np.all(np.isfinite(g)) and np.all(np.asarray(g)[~mask] == 0)
+    np.testing.assert_allclose(np.asarray(g)[mask], 1.0 / (mask.sum() * d[mask]), rtol=1e-5)
+    assert float(losses.masked_log_mean(d, np.zeros_like(mask))) == 0.0

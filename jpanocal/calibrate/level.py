@@ -82,7 +82,7 @@ def image_levels(depth) -> tuple[jax.Array, jax.Array]:
 
     def one(d):
         v, ok = equirect.valid_depth(d)
-        return losses.masked_mean(jnp.log(jnp.where(ok, v, 1.0)), ok), jnp.any(ok)
+        return losses.masked_log_mean(v, ok), jnp.any(ok)
 
     return jax.vmap(one)(depth)
 

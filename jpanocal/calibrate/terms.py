@@ -268,8 +268,7 @@ def _anchor_loss(x, config):
     d, ok = equirect.valid_depth(x["pred"])
     r, ok_r = equirect.valid_depth(x["ref"])
     both = ok & ok_r
-    level = losses.masked_mean(jnp.log(jnp.where(both, d, 1.0)), both)
-    ref_level = losses.masked_mean(jnp.log(jnp.where(both, r, 1.0)), both)
+    level, ref_level = losses.masked_log_mean(d, both), losses.masked_log_mean(r, both)
     return {"anchor": jnp.where(x["active"], jnp.square(level - ref_level), 0.0)}
 
 
@@ -289,7 +288,7 @@ def freeze_scale(depth, *, mask=None):
     d, ok = equirect.valid_depth(depth)
     if mask is not None:
         ok = ok & mask
-    level = losses.masked_mean(jnp.log(jnp.where(ok, d, 1.0)), ok)
+    level = losses.masked_log_mean(d, ok)
     return depth * jnp.exp(_sg(level) - level)
 
 
