@@ -182,7 +182,12 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
     predict.run_predict(
         args.data,
-        **_from_args(args, "checkpoint", "out", "batch_size", "ply", h="height", w="width"),
+        **_from_args(
+            args,
+            *("checkpoint", "out", "batch_size", "ply", "allow_aspect", "overwrite"),
+            h="height",
+            w="width",
+        ),
     )
     return 0
 
@@ -219,6 +224,12 @@ def _add_predict_parser(sub) -> None:
     p.add_argument(
         "--ply", action="store_true", help="also write <stem>.ply, the coloured point cloud"
     )
+    p.add_argument(
+        "--allow-aspect",
+        action="store_true",
+        help="resample a panorama that is not 2:1 to the model's size instead of refusing it",
+    )
+    _safety_flags(p, overwrite="write into an --out that holds an earlier predict run")
     p.set_defaults(func=_cmd_predict)
 
 

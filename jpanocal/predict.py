@@ -101,11 +101,14 @@ def list_images(path: _PathLike) -> list[Path]:
     return images
 
 
-def check_panoramas(paths: Sequence[_PathLike]) -> list[tuple[int, int]]:
+def check_panoramas(
+    paths: Sequence[_PathLike], *, allow_aspect: bool = False
+) -> list[tuple[int, int]]:
     """``(H, W)`` of each image, read from its header only (nothing is decoded).
 
     Raises ``BadFileError`` (a ``ValueError``) naming the first file that is unreadable
-    or is not a 2:1 equirectangular panorama (``W == 2 H``).
+    or, unless ``allow_aspect``, is not a 2:1 equirectangular panorama (``W == 2 H``);
+    with ``allow_aspect`` such an image is resampled to the model's 2:1 size.
     """
     from PIL import Image, UnidentifiedImageError
 
@@ -116,10 +119,10 @@ def check_panoramas(paths: Sequence[_PathLike]) -> list[tuple[int, int]]:
                 width, height = im.size
         except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as err:
             raise BadFileError(f"{p}: unreadable image ({type(err).__name__})") from None
-        if width != 2 * height:
+        if width != 2 * height and not allow_aspect:
             raise BadFileError(
                 f"{p}: expected a 2:1 equirectangular panorama (width = 2 × height), "
-                f"got {height}×{width} (h×w)"
+                f"got {height}×{width} (h×w); --allow-aspect resamples it"
             )
         sizes.append((height, width))
     return sizes
@@ -191,6 +194,7 @@ def predict_folder(
     ply: bool = False,
     progress: bool = True,
     devices: Sequence[Any] | None = None,
+    allow_aspect: bool = False,
 ) -> list[dict[str, Any]]:
     """Predict and write the depth of every image of ``paths`` into ``out``.
 
@@ -205,7 +209,7 @@ def predict_folder(
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"expected batch_size to be a positive int, got {batch_size!r}")
     paths = [Path(p) for p in paths]
-    sizes = check_panoramas(paths)
+    sizes = check_panoramas(paths, allow_aspect=allow_aspect)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"expected --out to be a folder, got the file {out}")
@@ -261,16 +265,29 @@ def run_predict(
     ply: bool = False,
     progress: bool = True,
     printer: Any = print,
+    allow_aspect: bool = False,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """List, check, predict and write (:func:`predict_folder`), then ``predict.json``;
-    returns its contents. Errors in the input are found before the model runs."""
+    returns its contents. Errors in the input are found before the model runs.
+
+    ``allow_aspect``: resample images that are not 2:1 instead of refusing them.
+    ``overwrite``: write into an ``out`` that holds an earlier run (its ``predict.json``);
+    without it such a folder is refused before anything is read.
+    """
     import jax
 
     from jpanocal import pipeline
 
     t0 = time.perf_counter()
+    earlier = Path(out) / "predict.json"
+    if earlier.exists() and not overwrite:
+        raise ValueError(
+            f"{out} holds an earlier predict run ({earlier.name}); pass --overwrite to "
+            "replace its files, or choose another --out"
+        )
     paths = list_images(data)
-    check_panoramas(paths)
+    check_panoramas(paths, allow_aspect=allow_aspect)
     model, variables, meta = pipeline.load_model(checkpoint)
     h, w = job_size(meta, h=h, w=w, doing="predicting")
     native = native_size(meta)
@@ -286,6 +303,7 @@ def run_predict(
         batch_size=batch_size,
         ply=ply,
         progress=progress,
+        allow_aspect=allow_aspect,
     )
     total = time.perf_counter() - t0
     summary = {

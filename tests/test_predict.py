@@ -159,6 +159,29 @@ def test_single_image_is_resized_to_the_model_size(world, tmp_path):
     ]
 
 
+def test_allow_aspect_resamples_and_overwrite_guards_an_earlier_run(world, tmp_path, capsys):
+    # A 48×64 image (not 2:1) is refused without --allow-aspect (test below) and, with
+    # it, resampled to the checkpoint's 32×64 exactly as io.resize_rgb does.
+    odd = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=1, h=H, w=W, seed=2)[0]
+    path = tmp_path / "odd.png"
+    io.write_rgb(path, io.resize_rgb(odd.image, 48, W))
+    out = tmp_path / "out"
+    argv = ["predict", "--data", str(path), "--checkpoint", world["ck"], "--out", str(out)]
+    assert cli.main([*argv, "--allow-aspect"]) == 0
+    _, ref = _reference(world, [path], batch_size=4)
+    np.testing.assert_array_equal(np.load(out / "odd_depth.npy"), ref[0])
+    assert json.loads((out / "predict.json").read_text())["files"][0]["input_size"] == [48, W]
+    # The same --out again: refused in one line, nothing rewritten; --overwrite replaces.
+    before = (out / "predict.json").stat().st_mtime_ns
+    capsys.readouterr()
+    assert cli.main([*argv, "--allow-aspect"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds an earlier predict run" in err and len(err.splitlines()) == 1, err
+    assert (out / "predict.json").stat().st_mtime_ns == before
+    assert cli.main([*argv, "--allow-aspect", "--overwrite"]) == 0
+    np.testing.assert_array_equal(np.load(out / "odd_depth.npy"), ref[0])
+
+
 def test_list_images_layouts(tmp_path):
     flat = tmp_path / "flat"
     flat.mkdir()
