@@ -55,6 +55,14 @@ class _Parser(argparse.ArgumentParser):
                 ns.height = ns.width // 2
             else:
                 ns.width = 2 * ns.height
+        if getattr(ns, "large_height", None):
+            # A diagnostic world: the `large` domain's ceilings drawn from this range, in
+            # this process only (the world's own are 5-9 m).
+            from jpanocal.data.synthetic import sampling
+
+            sampling._STYLES["large"] = dataclasses.replace(
+                sampling._STYLES["large"], height=tuple(ns.large_height)
+            )
         return ns
 
 
@@ -86,6 +94,22 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
         default=C.LossConfig().geometry_grad,
         choices=("both", "warped", "original"),
         help="which cloud of the Chamfer/normal terms carries gradient (LossConfig)",
+    )
+    p.add_argument(
+        "--stretch-sigma",
+        type=float,
+        default=C.LossConfig().stretch_sigma,
+        help="the stretch loss's σ: factors {σ, σ²} for large scenes, their inverses for "
+        "small ones (LossConfig.stretch_sigma; the paper's 0.8)",
+    )
+    p.add_argument(
+        "--large-height",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="diagnostic: draw the `large` domain's ceilings from [LO, HI] m in this run "
+        "(default: the world's 5-9 m), to test whether its error comes from the ceiling",
     )
     p.add_argument("--quick", action="store_true", help="smoke run: 2 domains, 2 methods, tiny")
     p.add_argument("--out", type=Path, default=RESULTS / name)
@@ -134,7 +158,10 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     )
     meta = pipeline.load_model(args.checkpoint)[2] if job.stretch_thresholds == "source" else None
     grad = getattr(args, "geometry_grad", C.LossConfig().geometry_grad)
-    loss = dataclasses.replace(kw.pop("loss", C.LossConfig()), geometry_grad=grad)
+    sigma = getattr(args, "stretch_sigma", C.LossConfig().stretch_sigma)
+    loss = dataclasses.replace(
+        kw.pop("loss", C.LossConfig()), geometry_grad=grad, stretch_sigma=sigma
+    )
     calib = C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), loss=loss, **kw)
     return pipeline.calibration_config(job, calib, meta)
 

@@ -51,6 +51,11 @@ def _mean_ln(d: np.ndarray) -> float:
     return float(np.mean(np.log(d[ok]))) if ok.any() else float("nan")
 
 
+def _p99(d: np.ndarray) -> float:
+    ok = np.isfinite(d) & (d > 0)
+    return float(np.percentile(d[ok], 99)) if ok.any() else float("nan")
+
+
 def _mae(pred: np.ndarray, gt: np.ndarray) -> float:
     ok = (gt > 0) & np.isfinite(pred) & (pred > 0)
     return float(np.mean(np.abs(pred[ok] - gt[ok]))) if ok.any() else float("nan")
@@ -182,24 +187,7 @@ def main(argv=None) -> int:
         metavar="K",
         help="also measure the targets' level error and MAE at these stretch factors",
     )
-    p.add_argument(
-        "--large-height",
-        type=float,
-        nargs=2,
-        default=None,
-        metavar=("LO", "HI"),
-        help="diagnostic: draw the `large` domain's ceilings from [LO, HI] m in this run "
-        "(default: the world's 5-9 m), to test whether its error comes from the ceiling",
-    )
     args = p.parse_args(argv)
-    if args.large_height:
-        import dataclasses
-
-        from jpanocal.data.synthetic import sampling
-
-        sampling._STYLES["large"] = dataclasses.replace(
-            sampling._STYLES["large"], height=tuple(args.large_height)
-        )
     if args.quick:
         args.source_rooms = min(args.source_rooms, 1)
     model, variables, meta = pipeline.load_model(args.checkpoint)
@@ -228,6 +216,7 @@ def main(argv=None) -> int:
                 "ln_pred": _mean_ln(pred[i]),
                 "ln_gt": _mean_ln(gts[i]),
                 "mae": _mae(pred[i], gts[i]),
+                "p99_pred": _p99(pred[i]),
                 "mae_targets_large": float(np.mean([_mae(t[i], gts[i]) for t in t_large])),
                 "mae_targets_small": float(np.mean([_mae(t[i], gts[i]) for t in t_small])),
                 # How far the targets sit from D̂ in the log (the most a fitted stretch
@@ -240,8 +229,10 @@ def main(argv=None) -> int:
         rows.extend(out)
         if args.response:
             response[d] = _response(model, variables, images, gts, args.response)
+        lv, p99 = [r["ln_pred"] for r in out], [r["p99_pred"] for r in out]
         print(
-            f"{d:14s} ln D̂ {np.mean([r['ln_pred'] for r in out]):5.2f}  ln D "
+            f"{d:14s} ln D̂ {np.mean(lv):5.2f} (images {min(lv):.2f} to {max(lv):.2f}, "
+            f"99th percentile of D̂ {min(p99):.2f}-{max(p99):.2f} m)  ln D "
             f"{np.mean([r['ln_gt'] for r in out]):5.2f}  MAE {np.mean([r['mae'] for r in out]):.3f}",
             flush=True,
         )
