@@ -287,7 +287,18 @@ def run_predict(
             "replace its files, or choose another --out"
         )
     paths = list_images(data)
-    check_panoramas(paths, allow_aspect=allow_aspect)
+    odd = [
+        p
+        for p, (ih, iw) in zip(
+            paths, check_panoramas(paths, allow_aspect=allow_aspect), strict=True
+        )
+        if iw != 2 * ih
+    ]
+    if odd:
+        printer(
+            f"warning: {len(odd)} panorama(s) are not 2:1 and are resampled to the model's "
+            f"size (--allow-aspect), the first {odd[0]}"
+        )
     model, variables, meta = pipeline.load_model(checkpoint)
     h, w = job_size(meta, h=h, w=w, doing="predicting")
     native = native_size(meta)

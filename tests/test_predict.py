@@ -168,6 +168,7 @@ def test_allow_aspect_resamples_and_overwrite_guards_an_earlier_run(world, tmp_p
     out = tmp_path / "out"
     argv = ["predict", "--data", str(path), "--checkpoint", world["ck"], "--out", str(out)]
     assert cli.main([*argv, "--allow-aspect"]) == 0
+    assert "1 panorama(s) are not 2:1 and are resampled" in capsys.readouterr().out
     _, ref = _reference(world, [path], batch_size=4)
     np.testing.assert_array_equal(np.load(out / "odd_depth.npy"), ref[0])
     assert json.loads((out / "predict.json").read_text())["files"][0]["input_size"] == [48, W]
