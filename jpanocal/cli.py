@@ -531,6 +531,11 @@ def main(argv: list[str] | None = None) -> int:
     _current["command"] = next((a for a in args_list if not a.startswith("-")), None)
     if argv is None and not debug:
         _interrupt.exit_on_interrupt(lambda: f"{_prog()}: interrupted", EXIT_INTERRUPTED)
+    import warnings
+
+    shown = warnings.showwarning
+    if not debug:
+        warnings.showwarning = _one_line_warning
     try:
         return _main(args_list, debug)
     except KeyboardInterrupt:
@@ -538,6 +543,15 @@ def main(argv: list[str] | None = None) -> int:
             raise
         _say(f"{_prog()}: interrupted")
         return EXIT_INTERRUPTED
+    finally:
+        warnings.showwarning = shown
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line, ``jpanocal <command>: warning: …`` (``--debug``: Python's
+    own form, with the file and the source line)."""
+    text = str(message).removeprefix("jpanocal: ")
+    print(f"{_prog()}: warning: {text}", file=file or sys.stderr, flush=True)
 
 
 _current: dict[str, str | None] = {"command": None}

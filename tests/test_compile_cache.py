@@ -10,6 +10,10 @@
 from __future__ import annotations
 
 import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +21,8 @@ import pytest
 
 from jpanocal import cli, compile_cache
 from jpanocal.models import onednn, unet
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -69,6 +75,21 @@ def test_unwritable_folder_leaves_the_cache_off(tmp_path, no_cache_after):
     blocker.write_text("not a folder")
     with pytest.warns(UserWarning, match="compilation cache left off"):
         assert compile_cache.enable(path=blocker / "xla") is None
+
+
+def test_the_commands_warning_for_an_unwritable_folder_is_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    env = {**os.environ, compile_cache.ENV: str(blocker / "xla"), "JAX_PLATFORMS": "cpu"}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    cmd = [sys.executable, "-m", "jpanocal.cli", "demo", "--out", str(tmp_path / "d")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if "compilation cache" in ln]
+    assert lines == [lines[0]] and lines[0].startswith(
+        "jpanocal demo: warning: compilation cache left off, cannot create"
+    ), proc.stderr
+    assert "UserWarning" not in proc.stderr and "compile_cache.enable()" not in proc.stderr
 
 
 def test_the_command_enables_the_cache_unless_told_not_to(monkeypatch, tmp_path, no_cache_after):
