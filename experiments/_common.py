@@ -156,7 +156,7 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     job = pipeline.JobConfig(
         checkpoint=args.checkpoint, stretch_thresholds=getattr(args, "stretch_thresholds", "code")
     )
-    meta = pipeline.load_model(args.checkpoint)[2] if job.stretch_thresholds == "source" else None
+    meta = pipeline.load_model(args.checkpoint)[2]  # thresholds, the camera-height band
     grad = getattr(args, "geometry_grad", C.LossConfig().geometry_grad)
     sigma = getattr(args, "stretch_sigma", C.LossConfig().stretch_sigma)
     loss = dataclasses.replace(

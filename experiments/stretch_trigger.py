@@ -200,7 +200,7 @@ def main(argv=None) -> int:
     sets = {"source": held_out}
     for d in E.domains_of(args):
         sets[d] = E.panoramas(args, d)
-    per_domain, rows, response = {}, [], {}
+    per_domain, rows, response, preds = {}, [], {}, {}
     for d, pans in sets.items():
         images = np.stack([p.image for p in pans]).astype(np.float32)
         gts = np.stack([p.depth for p in pans])
@@ -217,6 +217,8 @@ def main(argv=None) -> int:
                 "ln_gt": _mean_ln(gts[i]),
                 "mae": _mae(pred[i], gts[i]),
                 "p99_pred": _p99(pred[i]),
+                "cam_pred": float(stretch.camera_height(pred[i])[0]),
+                "cam_gt": float(stretch.camera_height(gts[i])[0]),
                 "mae_targets_large": float(np.mean([_mae(t[i], gts[i]) for t in t_large])),
                 "mae_targets_small": float(np.mean([_mae(t[i], gts[i]) for t in t_small])),
                 # How far the targets sit from D̂ in the log (the most a fitted stretch
@@ -226,6 +228,7 @@ def main(argv=None) -> int:
             }
             out.append(r)
         per_domain[d] = out
+        preds[d] = pred
         rows.extend(out)
         if args.response:
             response[d] = _response(model, variables, images, gts, args.response)
@@ -240,6 +243,17 @@ def main(argv=None) -> int:
     src = np.asarray([r["ln_pred"] for r in per_domain["source"]])
     source_thr = (float(np.percentile(src, 5)), float(np.percentile(src, 95)))
     thresholds = {"code": C.CODE_THRESHOLDS, "source": source_thr}
+    cams = np.asarray([r["cam_pred"] for r in per_domain["source"]])
+    height_band = (float(np.percentile(cams, 5)), float(np.percentile(cams, 95)))
+    # trigger="floor" (the camera height the prediction implies first, then the level),
+    # with the model's own source thresholds and height band.
+    floor = jax.jit(
+        jax.vmap(
+            lambda d: stretch.scene_scale(
+                d, trigger="floor", thresholds=source_thr, height_band=height_band
+            )
+        )
+    )
     summary = {}
     for d, out in per_domain.items():
         s = {
@@ -255,6 +269,10 @@ def main(argv=None) -> int:
         for name, (lo, hi) in thresholds.items():
             s[f"fires_large_{name}"] = float(np.mean([r["ln_pred"] > hi for r in out]))
             s[f"fires_small_{name}"] = float(np.mean([r["ln_pred"] < lo for r in out]))
+        large, small = (np.asarray(x) for x in floor(preds[d]))
+        s["fires_large_floor"], s["fires_small_floor"] = float(large.mean()), float(small.mean())
+        s["cam_pred"] = float(np.median([r["cam_pred"] for r in out]))
+        s["cam_gt"] = float(np.median([r["cam_gt"] for r in out]))
         summary[d] = s
 
     print(
@@ -273,8 +291,22 @@ def main(argv=None) -> int:
         )
     print(
         f"\nsource thresholds (5th, 95th percentile of source mean ln D̂): "
-        f"({source_thr[0]:.3f}, {source_thr[1]:.3f})"
+        f"({source_thr[0]:.3f}, {source_thr[1]:.3f}); camera-height band (5th, 95th "
+        f"percentile of the camera height source predictions imply): "
+        f"({height_band[0]:.3f}, {height_band[1]:.3f}) m"
     )
+    print(
+        "\ntrigger='floor' (camera height first, then the level; the model's own band "
+        "and thresholds):\n| domain | camera height, predicted / true (median, m) "
+        "| fires, floor (L/S) | the side the truth asks |\n|---|---|---|---|"
+    )
+    for d, s in summary.items():
+        want = "large" if s["ln_gt"] > s["ln_pred"] else "small"
+        print(
+            f"| {d} | {s['cam_pred']:.2f} / {s['cam_gt']:.2f} | "
+            f"{s['fires_large_floor']:.0%} / {s['fires_small_floor']:.0%} | {want} "
+            f"({s['ln_gt'] - s['ln_pred']:+.2f}) |"
+        )
     # Issue 14's precondition for any calibration claim: with the model's own (source)
     # thresholds the trigger fires on ≥ 80 % of large and small images, and the
     # stretch targets are closer to the truth than D̂ there.
@@ -284,10 +316,16 @@ def main(argv=None) -> int:
             s = summary[d]
             fires = s[f"fires_{side}_source"]
             better = s[f"mae_targets_{side}"] < s["mae"]
-            checks[d] = {"fires_source": fires, "targets_better": bool(better)}
+            fires_floor = s[f"fires_{side}_floor"]
+            checks[d] = {
+                "fires_source": fires,
+                "fires_floor": fires_floor,
+                "targets_better": bool(better),
+            }
             verdict = "met" if fires >= 0.8 and better else "MISSED"
             print(
                 f"precondition on {d}: fires {fires:.0%} (source thresholds; ≥ 80 % needed), "
+                f"{fires_floor:.0%} with trigger='floor', "
                 f"targets MAE {s[f'mae_targets_{side}']:.3f} vs D̂ {s['mae']:.3f}: {verdict}"
             )
 
@@ -296,6 +334,7 @@ def main(argv=None) -> int:
         "environment": E.environment(),
         "args": vars(args),
         "thresholds": thresholds,
+        "height_band": height_band,
         "summary": summary,
         "precondition": checks,
     }
@@ -318,12 +357,16 @@ def main(argv=None) -> int:
             )
         m = json.loads(path.read_text())
         m[C.SOURCE_THRESHOLDS_KEY] = [round(source_thr[0], 4), round(source_thr[1], 4)]
+        m[C.HEIGHT_BAND_KEY] = [round(height_band[0], 4), round(height_band[1], 4)]
         m["stretch_thresholds_source_command"] = (
             "python experiments/stretch_trigger.py --write-meta "
             f"--source-rooms {args.source_rooms} --cameras {args.cameras} --seed {args.seed}"
         )
         path.write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
-        print(f"wrote {C.SOURCE_THRESHOLDS_KEY} = {m[C.SOURCE_THRESHOLDS_KEY]} to {path}")
+        print(
+            f"wrote {C.SOURCE_THRESHOLDS_KEY} = {m[C.SOURCE_THRESHOLDS_KEY]} and "
+            f"{C.HEIGHT_BAND_KEY} = {m[C.HEIGHT_BAND_KEY]} to {path}"
+        )
     return 0
 
 

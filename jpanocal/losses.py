@@ -313,12 +313,15 @@ def stretch_factors(
     thresholds: tuple[float, float] = stretch.LOG_THRESHOLDS,
     delta: tuple[float, float] = stretch.MEAN_THRESHOLDS,
     sigma: float = 0.8,
+    height_band: tuple[float, float] = stretch.HEIGHT_BAND,
 ) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
     """The stretch factors ``ks (2,)`` for a prediction ``depth`` and whether the loss is on.
 
     The trigger is :func:`jpanocal.stretch.scene_scale` (shared with the augmentation):
     ``trigger="log"`` (parity: the original) compares ``mean(ln D̂)`` over valid pixels
-    with ``thresholds``; ``"mean"`` (the paper) compares ``mean(D̂)`` with ``delta`` (m).
+    with ``thresholds``; ``"mean"`` (the paper) compares ``mean(D̂)`` with ``delta`` (m);
+    ``"floor"`` reads the camera height the prediction implies against ``height_band``
+    (m) first (:func:`jpanocal.stretch.scene_scale`).
     Above the upper threshold the scene is large and ``ks = (σ, σ²)`` (shrink it,
     0.8 and 0.64); below the lower one it is small and ``ks = (1/σ, 1/σ²)`` (1.25 and
     1.5625); in between (or with no valid pixel) ``active`` is False and ``ks = (1, 1)``.
@@ -328,7 +331,9 @@ def stretch_factors(
         raise ValueError(f"expected 0 < sigma < 1, got {sigma!r}")
     d = lax.stop_gradient(jnp.asarray(depth))  # a trigger, not a loss term
     # scene_scale checks the trigger name.
-    large, small = stretch.scene_scale(d, trigger=trigger, thresholds=thresholds, delta=delta)
+    large, small = stretch.scene_scale(
+        d, trigger=trigger, thresholds=thresholds, delta=delta, height_band=height_band
+    )
     ks = jnp.where(
         large,
         jnp.asarray([sigma, sigma**2], jnp.float32),

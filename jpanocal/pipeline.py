@@ -310,10 +310,12 @@ def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
 
 def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) -> C.CalibConfig:
     """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
-    model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint)."""
+    model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint), and the
+    ``"floor"`` trigger's camera-height band from the meta (its default without one)."""
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
+    band = C.resolve_height_band(meta)
     return calib.replace(
-        loss=dataclasses.replace(calib.loss, stretch_thresholds=thr),
+        loss=dataclasses.replace(calib.loss, stretch_thresholds=thr, stretch_height_band=band),
         aug=dataclasses.replace(calib.aug, thresholds=thr),
     )
 

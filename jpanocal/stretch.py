@@ -53,8 +53,12 @@ from jpanocal import _validate as v
 from jpanocal import equirect
 
 __all__ = [
+    "FLOOR_ELEVATION",
+    "HEIGHT_BAND",
     "LOG_THRESHOLDS",
     "MEAN_THRESHOLDS",
+    "TRIGGERS",
+    "camera_height",
     "range_factor",
     "scene_scale",
     "source_rows",
@@ -67,6 +71,14 @@ __all__ = [
 LOG_THRESHOLDS: tuple[float, float] = (0.1, 0.9)
 #: The paper's bounds δ on ``mean(D̂)`` (m) for small / large scenes, ``trigger="mean"``.
 MEAN_THRESHOLDS: tuple[float, float] = (1.0, 2.5)
+#: Degrees below the horizon from which a level camera sees the floor in most rooms.
+FLOOR_ELEVATION: float = 50.0
+#: ``trigger="floor"``'s default band (m) of the predicted camera height: the synthetic
+#: source world's cameras (1.0–1.7 m). A model's own band (the 5th/95th percentiles of its
+#: predictions on source panoramas) is in its meta (``calibrate.HEIGHT_BAND_KEY``).
+HEIGHT_BAND: tuple[float, float] = (1.0, 1.7)
+#: The scene-scale triggers of :func:`scene_scale`.
+TRIGGERS = ("log", "mean", "floor")
 
 
 def _check_k(k) -> jnp.ndarray:
@@ -176,12 +188,33 @@ def stretch_depth(
     return jnp.where(ok, value * range_factor(h, k, parity=parity)[:, None], 0.0)
 
 
+def camera_height(
+    depth: Float[ArrayLike, "h w"], *, elevation: float = FLOOR_ELEVATION
+) -> tuple[Float[Array, ""], Bool[Array, ""]]:
+    """The camera's height above the floor that ``depth`` implies, and whether it has one.
+
+    The median of ``D · sin(−e)`` (a point's drop below the camera) over the valid
+    pixels seen more than ``elevation`` degrees below the horizon, where a level camera
+    sees its floor in most rooms. It scales with the depth: a prediction ``k`` times too
+    near puts the camera ``k`` times too low. No valid pixel there: ``(0, False)``.
+    """
+    v.check_depth("depth", depth)
+    h, w = jnp.shape(depth)
+    e, _ = equirect.angles(h, w)
+    d, mask = equirect.valid_depth(jnp.asarray(depth, jnp.float32))
+    sel = mask & (e < -jnp.deg2rad(elevation))[:, None]
+    drop = jnp.where(sel, d * -jnp.sin(e)[:, None], jnp.nan)
+    some = jnp.any(sel)
+    return jnp.where(some, jnp.nanmedian(drop), 0.0), some
+
+
 def scene_scale(
     depth: Float[ArrayLike, "h w"],
     *,
     trigger: str = "log",
     thresholds: tuple[float, float] = LOG_THRESHOLDS,
     delta: tuple[float, float] = MEAN_THRESHOLDS,
+    height_band: tuple[float, float] = HEIGHT_BAND,
 ) -> tuple[Bool[Array, ""], Bool[Array, ""]]:
     """Is the scene large, is it small? The trigger of Eq. 4 (stretch loss) and Eq. 7.
 
@@ -190,6 +223,12 @@ def scene_scale(
     geometric-mean depth below 1.105 m or above 2.460 m).
     ``trigger="mean"`` (the paper's text): ``m = avg(D̂)``; large if ``m > delta[1]``,
     small if ``m < delta[0]``.
+    ``trigger="floor"`` (jpanocal, issue 14): the camera height the prediction implies
+    (:func:`camera_height`) first, since cameras stand at about the same height in rooms
+    of every size: large (the prediction too near) if it lies below ``height_band[0]``,
+    small if above ``height_band[1]``; inside the band (or with no floor in view) the
+    ``"log"`` rule with ``thresholds`` decides. A low camera (a robot's) reads as
+    "large" unless ``height_band`` is its own.
 
     Valid pixels have depth > 0 and finite (the original averages over the pixels
     whose *image* is not black; for a network prediction, which is positive, the two
@@ -198,14 +237,20 @@ def scene_scale(
     (callers that trace a gradient stop it on ``depth``).
     """
     v.check_depth("depth", depth)
-    if trigger not in ("log", "mean"):
-        raise ValueError(f"expected trigger in ('log', 'mean'), got {trigger!r}")
+    if trigger not in TRIGGERS:
+        raise ValueError(f"expected trigger in {TRIGGERS}, got {trigger!r}")
     d, mask = equirect.valid_depth(jnp.asarray(depth, jnp.float32))
-    if trigger == "log":
-        values, (lo, hi) = jnp.log(jnp.where(mask, d, 1.0)), thresholds
-    else:
+    if trigger == "mean":
         values, (lo, hi) = d, delta
+    else:
+        values, (lo, hi) = jnp.log(jnp.where(mask, d, 1.0)), thresholds
     count = jnp.sum(mask)
     m = jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(count, 1).astype(jnp.float32)
     some = count > 0
-    return some & (m > hi), some & (m < lo)
+    large, small = some & (m > hi), some & (m < lo)
+    if trigger == "floor":
+        cam, seen = camera_height(d)
+        low, high = seen & (cam < height_band[0]), seen & (cam > height_band[1])
+        in_band = ~(low | high)
+        large, small = low | (in_band & large), high | (in_band & small)
+    return large, small

@@ -165,3 +165,23 @@ def test_resolve_refuses_a_setting_the_method_would_overwrite(field, value):
     # A method that fixes nothing takes the same setting as it is.
     free = C.resolve(dataclasses.replace(cfg, method="ours-original"))
     assert getattr(free.loss, field) == value and C.resolve(free) == free
+
+
+def test_ours_floor_fixes_the_floor_trigger_and_the_band_comes_from_the_meta():
+    from jpanocal import pipeline
+
+    cfg = C.resolve(C.CalibConfig(method="ours-floor"))
+    assert cfg.loss.stretch_trigger == "floor" and cfg.loss.level == "source"
+    assert C.resolve(C.CalibConfig(method="ours")).loss.stretch_trigger == "log"
+    with pytest.raises(ValueError, match="stretch_trigger='log'"):
+        C.resolve(C.CalibConfig(method="ours-floor", loss=C.LossConfig(stretch_trigger="log")))
+    meta = {C.HEIGHT_BAND_KEY: [1.1, 1.6]}
+    job = pipeline.JobConfig()
+    got = pipeline.calibration_config(job, C.CalibConfig(method="ours-floor"), meta)
+    assert got.loss.stretch_height_band == (1.1, 1.6)
+    assert pipeline.calibration_config(job, C.CalibConfig(), None).loss.stretch_height_band == (
+        1.0,
+        1.7,
+    )
+    with pytest.raises(ValueError, match="0 < LO < HI"):
+        C.resolve_height_band({C.HEIGHT_BAND_KEY: [1.6, 1.1]})

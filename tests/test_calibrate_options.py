@@ -173,7 +173,9 @@ def test_default_ours_changes_only_the_geometric_gradient(setup):
     cfg = C.resolve(C.CalibConfig(method="ours"))
     assert cfg.loss.geometry_scale == "frozen" and cfg.loss.gate == C.LossConfig().gate
     orig = C.resolve(C.CalibConfig(method="ours-original"))
-    assert orig.loss == C.LossConfig(geometry_scale="learned", level="learned")
+    assert orig.loss == C.LossConfig(
+        geometry_scale="learned", level="learned", stretch_trigger="log"
+    )
     learned = _grads(setup, "chamfer-only")
     frozen = _grads(setup, "chamfer-only", geometry_scale="frozen")
     assert np.abs(frozen).max() > 1e-3 * np.abs(learned).max()

@@ -9,7 +9,7 @@ import pytest
 
 import oracles
 from jpanocal import equirect as eq
-from jpanocal import stretch
+from jpanocal import losses, stretch
 
 LO = np.array([-2.0, -1.5, -1.2])
 HI = np.array([3.0, 2.5, 1.4])
@@ -262,3 +262,45 @@ def test_bad_image_raises():
         stretch.stretch_image(np.ones((8, 16), np.float32), 1.2)
     with pytest.raises(ValueError, match="floating"):
         stretch.stretch_image(np.ones((8, 16, 3), np.uint8), 1.2)
+
+
+@pytest.mark.parametrize("k", [0.5, 1.0, 1.7])
+def test_camera_height_of_the_box_is_its_floor_drop_and_scales_with_depth(k):
+    # The box's floor lies 1.2 m below the camera, and every ray more than 50° below the
+    # horizon meets it (horizontal reach ≤ 1.2 / tan 50° ≈ 1.0 m, inside the walls).
+    d = jnp.asarray(box(64, 128) * k, jnp.float32)
+    cam, seen = stretch.camera_height(d)
+    assert bool(seen)
+    np.testing.assert_allclose(float(cam), 1.2 * k, rtol=1e-5)
+    # No valid pixel below 50°: no height.
+    blind = d.at[50:].set(0.0)
+    assert stretch.camera_height(blind) == (0.0, False)
+
+
+@pytest.mark.parametrize(
+    "k, band, thresholds, want",
+    [
+        (0.7, (1.0, 1.5), (-10.0, 10.0), (True, False)),  # camera 0.84 m: too near, large
+        (1.5, (1.0, 1.5), (-10.0, 10.0), (False, True)),  # camera 1.8 m: small
+        (1.5, (1.0, 1.5), (10.0, 20.0), (False, True)),  # the height wins over the level
+        (1.0, (1.0, 1.5), (-10.0, 10.0), (False, False)),  # in the band, level silent
+        (1.0, (1.0, 1.5), (-10.0, 0.0), (True, False)),  # in the band: the "log" rule
+    ],
+)
+def test_floor_trigger_reads_the_camera_height_first(k, band, thresholds, want):
+    d = jnp.asarray(box(64, 128) * k, jnp.float32)
+    assert float(jnp.mean(jnp.log(d))) > 0.0  # the level rule's case above fires "large"
+    got = stretch.scene_scale(d, trigger="floor", thresholds=thresholds, height_band=band)
+    assert tuple(bool(x) for x in got) == want
+    # The stretch loss's factors follow: contract a large scene, enlarge a small one.
+    ks, on = losses.stretch_factors(
+        d, trigger="floor", thresholds=thresholds, height_band=band, sigma=0.8
+    )
+    expect = [0.8, 0.64] if want[0] else [1.25, 1.5625] if want[1] else [1.0, 1.0]
+    np.testing.assert_allclose(np.asarray(ks), expect, rtol=1e-6)
+    assert bool(on) == any(want)
+    # With no floor in view the level alone decides, as trigger="log" does.
+    blind = d.at[50:].set(0.0)
+    got = stretch.scene_scale(blind, trigger="floor", thresholds=thresholds, height_band=band)
+    ref = stretch.scene_scale(blind, trigger="log", thresholds=thresholds)
+    assert tuple(bool(x) for x in got) == tuple(bool(x) for x in ref)

@@ -25,6 +25,7 @@ from jpanocal.calibrate.checkpoints import (
 )
 from jpanocal.calibrate.config import (
     CODE_THRESHOLDS,
+    HEIGHT_BAND_KEY,
     LR_PRESETS,
     MEAN_THRESHOLDS,
     OFFLINE_SPLIT,
@@ -35,6 +36,7 @@ from jpanocal.calibrate.config import (
     CalibConfig,
     LossConfig,
     OptimConfig,
+    resolve_height_band,
     resolve_stretch_thresholds,
     supplement_n_aug,
 )
@@ -72,6 +74,7 @@ from jpanocal.calibrate.terms import TERMS, Context, Term, adain, freeze_scale, 
 __all__ = [
     "AugConfig",
     "CODE_THRESHOLDS",
+    "HEIGHT_BAND_KEY",
     "COLLAPSE_RATIO",
     "CalibConfig",
     "CalibResult",
@@ -117,6 +120,7 @@ __all__ = [
     "prune_checkpoints",
     "read_journal",
     "resolve",
+    "resolve_height_band",
     "resolve_stretch_thresholds",
     "scale_head",
     "restore_state",

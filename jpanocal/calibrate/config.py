@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jpanocal.stretch import LOG_THRESHOLDS, MEAN_THRESHOLDS
+from jpanocal.stretch import HEIGHT_BAND, LOG_THRESHOLDS, MEAN_THRESHOLDS
 
 __all__ = [
     "AugConfig",
     "CODE_THRESHOLDS",
     "CalibConfig",
+    "HEIGHT_BAND_KEY",
     "LR_PRESETS",
     "LossConfig",
     "MEAN_THRESHOLDS",
@@ -29,6 +30,7 @@ __all__ = [
     "SIGMA",
     "SOURCE_THRESHOLDS_KEY",
     "WEIGHT_PRESETS",
+    "resolve_height_band",
     "resolve_stretch_thresholds",
     "supplement_n_aug",
 ]
@@ -73,10 +75,16 @@ class LossConfig:
     # view, as the original does. True: they share one, which saves a network pass
     # on the warped view and one of the three neighbour searches per panorama.
     shared_pose: bool = False
-    stretch_trigger: str = "log"
+    # The stretch loss's scene-scale trigger (stretch.TRIGGERS: "log", the original's;
+    # "mean", the paper's text; "floor", the camera height first). None: the method's
+    # choice ("log" unless the method fixes it), filled in by methods.resolve.
+    stretch_trigger: str | None = None
     stretch_thresholds: tuple[float, float] = CODE_THRESHOLDS
     stretch_sigma: float = SIGMA
     stretch_delta: tuple[float, float] = MEAN_THRESHOLDS  # m, for stretch_trigger="mean"
+    # m, for stretch_trigger="floor": the camera heights the source model predicts
+    # (stretch.scene_scale; a model's own band: resolve_height_band, HEIGHT_BAND_KEY).
+    stretch_height_band: tuple[float, float] = HEIGHT_BAND
     mask_patches: tuple[int, int] = (4, 8)  # N_h × N_w patches of the mask baseline
     mask_drop: float = 0.1
     pseudo_rotations: int = 4  # K of the pseudo-label baseline
@@ -154,6 +162,22 @@ class AugConfig:
 
 #: Key of a model's ``meta.json`` holding its own source-domain thresholds.
 SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
+#: Key of a model's ``meta.json`` holding its own band of predicted camera heights (m).
+HEIGHT_BAND_KEY = "camera_height_source"
+
+
+def resolve_height_band(meta: dict | None = None) -> tuple[float, float]:
+    """``trigger="floor"``'s band of camera heights: the model's own (the 5th and 95th
+    percentiles of the camera height its predictions on held-out source panoramas imply,
+    ``meta[HEIGHT_BAND_KEY]``, written by ``experiments/stretch_trigger.py --write-meta``),
+    else :data:`jpanocal.stretch.HEIGHT_BAND`."""
+    got = (meta or {}).get(HEIGHT_BAND_KEY)
+    if got is None:
+        return HEIGHT_BAND
+    lo, hi = (float(x) for x in got)
+    if not (0 < lo < hi and np.isfinite(hi)):
+        raise ValueError(f"{HEIGHT_BAND_KEY} in the model's meta: expected 0 < LO < HI, got {got}")
+    return lo, hi
 
 
 def resolve_stretch_thresholds(spec, *, meta: dict | None = None) -> tuple[float, float]:

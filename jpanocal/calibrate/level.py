@@ -100,10 +100,11 @@ def level_shift(model, config, state, batch) -> jax.Array:
     _, fires = jax.vmap(
         lambda d: losses.stretch_factors(
             d,
-            trigger=config.stretch_trigger,
+            trigger=config.stretch_trigger or "log",
             thresholds=config.stretch_thresholds,
             delta=config.stretch_delta,
             sigma=config.stretch_sigma,
+            height_band=config.stretch_height_band,
         )
     )(ref)
     use = valid & ok_ref & ok_cur & ~fires

@@ -100,6 +100,13 @@ METHODS: dict[str, Method] = {
             loss=OURS_LOSS,
         ),
         Method(
+            "ours-floor",
+            OURS,
+            description="ours with the stretch trigger read from the camera height the "
+            "prediction implies (stretch.scene_scale trigger='floor'), then the level",
+            loss=(*OURS_LOSS, ("stretch_trigger", "floor")),
+        ),
+        Method(
             "ours-original",
             OURS,
             description="the PyTorch original's objective (Eq. 1 as its code runs it)",
@@ -162,7 +169,7 @@ def get_method(name: str) -> Method:
 
 #: :class:`LossConfig` fields whose ``None`` means "the method's choice", and the value
 #: they take where the method fixes nothing (the original's behaviour).
-METHOD_FIELDS = {"geometry_scale": "learned", "level": "learned"}
+METHOD_FIELDS = {"geometry_scale": "learned", "level": "learned", "stretch_trigger": "log"}
 
 
 def resolve(config):

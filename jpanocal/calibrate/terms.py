@@ -198,10 +198,11 @@ def _stretch_factors(ctx: Context):
         return jax.vmap(
             lambda d: losses.stretch_factors(
                 d,
-                trigger=lc.stretch_trigger,
+                trigger=lc.stretch_trigger or "log",
                 thresholds=lc.stretch_thresholds,
                 delta=lc.stretch_delta,
                 sigma=lc.stretch_sigma,
+                height_band=lc.stretch_height_band,
             )
         )(ctx.pred_sg)
 
