@@ -313,7 +313,7 @@ def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) 
     model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint), and the
     ``"floor"`` trigger's camera-height band from the meta (its default without one)."""
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
-    band = C.resolve_height_band(meta)
+    band = C.resolve_height_band(meta=meta)
     return calib.replace(
         loss=dataclasses.replace(calib.loss, stretch_thresholds=thr, stretch_height_band=band),
         aug=dataclasses.replace(calib.aug, thresholds=thr),

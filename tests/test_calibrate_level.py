@@ -151,7 +151,8 @@ def test_resolve_is_idempotent_and_keeps_the_user_fields():
     once = C.resolve(cfg)
     assert C.resolve(once) == once
     assert once.loss.gate == 0.3 and once.loss.level == "source"
-    assert dataclasses.replace(once.loss, level=None, geometry_scale=None) == cfg.loss
+    unset = dataclasses.replace(once.loss, level=None, geometry_scale=None, stretch_trigger=None)
+    assert unset == cfg.loss
     # A method that fixes nothing gets the original's values.
     orig = C.resolve(dataclasses.replace(cfg, method="ours-original"))
     assert (orig.loss.level, orig.loss.geometry_scale) == ("learned", "learned")
@@ -184,4 +185,4 @@ def test_ours_floor_fixes_the_floor_trigger_and_the_band_comes_from_the_meta():
         1.7,
     )
     with pytest.raises(ValueError, match="0 < LO < HI"):
-        C.resolve_height_band({C.HEIGHT_BAND_KEY: [1.6, 1.1]})
+        C.resolve_height_band(meta={C.HEIGHT_BAND_KEY: [1.6, 1.1]})

@@ -166,7 +166,7 @@ SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
 HEIGHT_BAND_KEY = "camera_height_source"
 
 
-def resolve_height_band(meta: dict | None = None) -> tuple[float, float]:
+def resolve_height_band(*, meta: dict | None = None) -> tuple[float, float]:
     """``trigger="floor"``'s band of camera heights: the model's own (the 5th and 95th
     percentiles of the camera height its predictions on held-out source panoramas imply,
     ``meta[HEIGHT_BAND_KEY]``, written by ``experiments/stretch_trigger.py --write-meta``),
