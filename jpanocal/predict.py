@@ -287,13 +287,8 @@ def run_predict(
             "replace its files, or choose another --out"
         )
     paths = list_images(data)
-    odd = [
-        p
-        for p, (ih, iw) in zip(
-            paths, check_panoramas(paths, allow_aspect=allow_aspect), strict=True
-        )
-        if iw != 2 * ih
-    ]
+    sizes = check_panoramas(paths, allow_aspect=allow_aspect)
+    odd = [p for p, (ih, iw) in zip(paths, sizes, strict=True) if iw != 2 * ih]
     if odd:
         printer(
             f"warning: {len(odd)} panorama(s) are not 2:1 and are resampled to the model's "

@@ -32,6 +32,7 @@ from jpanocal import equirect, losses
 from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.methods import resolve
 from jpanocal.calibrate.network import apply
+from jpanocal.calibrate.terms import batch_stretch_factors
 
 __all__ = [
     "LEVELS",
@@ -97,16 +98,7 @@ def level_shift(model, config, state, batch) -> jax.Array:
     cur = apply(model, state.params, state.batch_stats, images)
     l_ref, ok_ref = image_levels(ref)
     l_cur, ok_cur = image_levels(cur)
-    _, fires = jax.vmap(
-        lambda d: losses.stretch_factors(
-            d,
-            trigger=config.stretch_trigger or "log",
-            thresholds=config.stretch_thresholds,
-            delta=config.stretch_delta,
-            sigma=config.stretch_sigma,
-            height_band=config.stretch_height_band,
-        )
-    )(ref)
+    _, fires = batch_stretch_factors(ref, config)
     use = valid & ok_ref & ok_cur & ~fires
     n = jnp.sum(use)
     shift = jnp.sum(jnp.where(use, l_ref - l_cur, 0.0)) / jnp.maximum(n, 1)

@@ -188,25 +188,27 @@ def _points(depth):
     return pts, mask.reshape(h * w)
 
 
+def batch_stretch_factors(depth, config):
+    """``losses.stretch_factors`` of every map of ``depth (B, h, w)`` with the trigger,
+    thresholds, σ and height band of ``config`` (a ``LossConfig``; an unresolved trigger
+    is the original's ``"log"``): ``ks (B, 2)`` and whether the stretch loss fires. The
+    stretch term, the anchor and the re-level (``level.py``) all read it."""
+    return jax.vmap(
+        lambda d: losses.stretch_factors(
+            d,
+            trigger=config.stretch_trigger or "log",
+            thresholds=config.stretch_thresholds,
+            delta=config.stretch_delta,
+            sigma=config.stretch_sigma,
+            height_band=config.stretch_height_band,
+        )
+    )(depth)
+
+
 def _stretch_factors(ctx: Context):
-    """Per panorama, the stretch factors ``ks (B, 2)`` and whether the stretch loss fires
-    (``losses.stretch_factors`` on ``D̂`` with the config's trigger), shared by the
-    stretch term and the anchor."""
-
-    def run():
-        lc = ctx.config.loss
-        return jax.vmap(
-            lambda d: losses.stretch_factors(
-                d,
-                trigger=lc.stretch_trigger or "log",
-                thresholds=lc.stretch_thresholds,
-                delta=lc.stretch_delta,
-                sigma=lc.stretch_sigma,
-                height_band=lc.stretch_height_band,
-            )
-        )(ctx.pred_sg)
-
-    return ctx.once("stretch factors", run)
+    """Per panorama, the stretch factors and whether the stretch loss fires
+    (:func:`batch_stretch_factors` on ``D̂``), shared by the stretch term and the anchor."""
+    return ctx.once("stretch factors", lambda: batch_stretch_factors(ctx.pred_sg, ctx.config.loss))
 
 
 def _stretch_inputs(ctx: Context) -> dict:

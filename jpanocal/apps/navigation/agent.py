@@ -338,7 +338,9 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     levels = [(pc.inflate, pc.occupied), *pc.relax]
     act = lambda path: (planning.next_action(est, path, grid=sub, config=pc), None)
     if task == "pointgoal":
-        return _toward_goal(g, blocked, sub, local_start, est, goal, plan, levels, config, memory)
+        return _toward_goal(
+            g, blocked, centres, sub, local_start, est, goal, plan, levels, config, memory
+        )
     frontier = _frontier_goals(g, centres, est, config)
     if target is not None:
         # Keep a goal for ``commit`` steps, then only while it is still near a frontier;
@@ -368,14 +370,15 @@ def _policy(task, log_odds, collisions, est, goal, grid: GridSpec, config: Agent
     return act(path) if path is not None else (LEFT, None)
 
 
-def _toward_goal(g, blocked, sub: GridSpec, start, est, goal, plan, levels, config, memory):
+def _toward_goal(
+    g, blocked, centres, sub: GridSpec, start, est, goal, plan, levels, config, memory
+):
     """The point-goal policy: a path to the goal, where the map's obstacles within
     ``PlanConfig.goal_clear`` of the goal are ignored (goals are navigable); without one,
     drive to the reachable cell nearest the goal and turn there to look again, and end as
     ``unreachable`` after ``PlanConfig.patience`` turns there without a path (a path
     found resets the count)."""
     pc, res = config.planner, sub.resolution
-    centres = _centres(sub)
     g = np.where(_disc(centres, goal, pc.goal_clear) & (g > 0), 0.0, g)
     path = plan(_disc(centres, goal, max(config.stop_radius - res, res)), levels, g)
     if path is not None:
