@@ -90,6 +90,13 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
         help="stretch trigger: code (0.1,0.9), source (the checkpoint's meta) or LO,HI",
     )
     p.add_argument(
+        "--camera-height",
+        default=None,
+        metavar="H|LO,HI",
+        help="the camera's known height (m) for the floor trigger (ours-floor): H "
+        "(H/1.1 to 1.1H) or LO,HI; default: the model's own band (its meta)",
+    )
+    p.add_argument(
         "--geometry-grad",
         default=C.LossConfig().geometry_grad,
         choices=("both", "warped", "original"),
@@ -154,7 +161,9 @@ def data_config(args, domain: str, *, seed: int | None = None) -> pipeline.DataC
 def config(args, method: str, **kw) -> C.CalibConfig:
     """The experiments' CalibConfig: the paper's lr, thresholds resolved as the CLI does."""
     job = pipeline.JobConfig(
-        checkpoint=args.checkpoint, stretch_thresholds=getattr(args, "stretch_thresholds", "code")
+        checkpoint=args.checkpoint,
+        stretch_thresholds=getattr(args, "stretch_thresholds", "code"),
+        camera_height=getattr(args, "camera_height", None),
     )
     meta = pipeline.load_model(args.checkpoint)[2]  # thresholds, the camera-height band
     grad = getattr(args, "geometry_grad", C.LossConfig().geometry_grad)

@@ -99,6 +99,16 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
         from jpanocal.calibrate import resolve_stretch_thresholds
 
         resolve_stretch_thresholds(job.stretch_thresholds)
+    if getattr(job, "camera_height", None) is not None:
+        from jpanocal.calibrate import resolve, resolve_height_band
+
+        resolve_height_band(camera_height=job.camera_height)
+        trigger = resolve(calib).loss.stretch_trigger
+        if trigger != "floor":
+            raise ValueError(
+                f"--camera-height is read by the floor trigger only; method {calib.method!r} "
+                f"triggers the stretch loss with {trigger!r} (use --method ours-floor)"
+            )
     o = calib.optim
     check_positive("--lr", o.learning_rate)
     wd = o.weight_decay

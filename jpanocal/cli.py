@@ -87,6 +87,7 @@ def calibrate_configs(args: argparse.Namespace):
         steps=args.steps,
         seed=args.seed,
         stretch_thresholds=args.stretch_thresholds,
+        camera_height=args.camera_height,
         conv=args.conv,
     )
     n_aug = args.n_aug if args.n_aug is not None else C.supplement_n_aug(args.split)
@@ -376,6 +377,14 @@ def build_parser() -> argparse.ArgumentParser:
                 default=job.stretch_thresholds,
                 help="stretch trigger on mean(ln D): code (0.1,0.9), source (the model's "
                 "own source-domain 5-95%% range, from its meta.json) or LO,HI",
+            )
+            p.add_argument(
+                "--camera-height",
+                default=job.camera_height,
+                metavar="H|LO,HI",
+                help="the camera's known height above the floor in metres (a robot's "
+                "mount: H, read as H/1.1 to 1.1H; or a range LO,HI), for the floor trigger "
+                "of --method ours-floor (default: the model's own band, from its meta.json)",
             )
             p.add_argument(
                 "--shared-pose",

@@ -107,6 +107,8 @@ class JobConfig:
     steps: int | None = None  # stop after this many steps (None: the whole schedule)
     seed: int = 0  # training keys and the offline split
     stretch_thresholds: str = "code"  # code | source | LO,HI (resolve_stretch_thresholds)
+    # the floor trigger's band: None (the model's own) | "H" | "LO,HI" m (resolve_height_band)
+    camera_height: str | None = None
     conv: str = "auto"  # auto | default | fast | onednn (unet.resolve_conv)
 
 
@@ -311,9 +313,10 @@ def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
 def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) -> C.CalibConfig:
     """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
     model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint), and the
-    ``"floor"`` trigger's camera-height band from the meta (its default without one)."""
+    ``"floor"`` trigger's camera-height band: ``job.camera_height`` when the camera's
+    height is known, else the meta's (its default without one)."""
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
-    band = C.resolve_height_band(meta=meta)
+    band = C.resolve_height_band(meta=meta, camera_height=job.camera_height)
     return calib.replace(
         loss=dataclasses.replace(calib.loss, stretch_thresholds=thr, stretch_height_band=band),
         aug=dataclasses.replace(calib.aug, thresholds=thr),

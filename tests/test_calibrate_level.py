@@ -186,3 +186,62 @@ def test_ours_floor_fixes_the_floor_trigger_and_the_band_comes_from_the_meta():
     )
     with pytest.raises(ValueError, match="0 < LO < HI"):
         C.resolve_height_band(meta={C.HEIGHT_BAND_KEY: [1.6, 1.1]})
+
+
+@pytest.mark.parametrize(
+    "spec, want",
+    [
+        (0.55, (0.5, 0.605)),  # a known height H: H / 1.1 to 1.1 H
+        ("0.55", (0.5, 0.605)),
+        ("0.4,0.7", (0.4, 0.7)),  # a known range
+        ((0.4, 0.7), (0.4, 0.7)),
+    ],
+)
+def test_a_known_camera_height_replaces_the_models_band(spec, want):
+    from jpanocal import pipeline
+
+    got = C.resolve_height_band(meta={C.HEIGHT_BAND_KEY: [1.1, 1.6]}, camera_height=spec)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    job = pipeline.JobConfig(camera_height=spec)
+    cfg = pipeline.calibration_config(job, C.CalibConfig(method="ours-floor"), None)
+    np.testing.assert_allclose(cfg.loss.stretch_height_band, want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("spec", ["abc", "0.7,0.4", "-1", "1,2,3", "0,1", (0.5, float("inf"))])
+def test_a_bad_camera_height_raises(spec):
+    with pytest.raises(ValueError, match="camera height"):
+        C.resolve_height_band(camera_height=spec)
+
+
+def test_camera_height_flag_needs_the_floor_trigger():
+    from jpanocal import arguments, pipeline
+
+    data = pipeline.DataConfig()
+    job = pipeline.JobConfig(camera_height="0.55")
+    with pytest.raises(ValueError, match="floor trigger only.*ours-floor"):
+        arguments.check_calibrate(job, C.CalibConfig(method="ours"), data)
+    arguments.check_calibrate(job, C.CalibConfig(method="ours-floor"), data)
+    with pytest.raises(ValueError, match="camera height"):
+        arguments.check_calibrate(
+            pipeline.JobConfig(camera_height="tall"), C.CalibConfig(method="ours-floor"), data
+        )
+
+
+def test_a_known_low_camera_is_not_read_as_a_large_room():
+    # A correct prediction of a room seen from a robot's 0.55 m camera: against the
+    # model's source band the floor trigger calls it "large" (the prediction too near)
+    # and the stretch loss would contract it; told the robot's height, it sees a
+    # camera where it should be and leaves the decision to the level rule.
+    import oracles
+
+    from jpanocal import stretch
+
+    # A 4 m × 5 m room, 2.5 m high, the camera 0.55 m above its floor (z up).
+    d = oracles.box_depth(oracles.rays(64, 128), [-2.0, -2.5, -0.55], [2.0, 2.5, 1.95])
+    d = jnp.asarray(d, jnp.float32)
+    assert abs(float(stretch.camera_height(d)[0]) - 0.55) < 1e-4
+    kw = dict(trigger="floor", thresholds=(-10.0, 10.0))
+    default = stretch.scene_scale(d, height_band=C.resolve_height_band(meta=None), **kw)
+    known = stretch.scene_scale(d, height_band=C.resolve_height_band(camera_height=0.55), **kw)
+    assert tuple(bool(x) for x in default) == (True, False)
+    assert tuple(bool(x) for x in known) == (False, False)

@@ -26,6 +26,7 @@ from jpanocal.calibrate.checkpoints import (
 from jpanocal.calibrate.config import (
     CODE_THRESHOLDS,
     HEIGHT_BAND_KEY,
+    HEIGHT_TOLERANCE,
     LR_PRESETS,
     MEAN_THRESHOLDS,
     OFFLINE_SPLIT,
@@ -75,6 +76,7 @@ __all__ = [
     "AugConfig",
     "CODE_THRESHOLDS",
     "HEIGHT_BAND_KEY",
+    "HEIGHT_TOLERANCE",
     "COLLAPSE_RATIO",
     "CalibConfig",
     "CalibResult",

@@ -22,6 +22,7 @@ __all__ = [
     "CODE_THRESHOLDS",
     "CalibConfig",
     "HEIGHT_BAND_KEY",
+    "HEIGHT_TOLERANCE",
     "LR_PRESETS",
     "LossConfig",
     "MEAN_THRESHOLDS",
@@ -166,11 +167,47 @@ SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
 HEIGHT_BAND_KEY = "camera_height_source"
 
 
-def resolve_height_band(*, meta: dict | None = None) -> tuple[float, float]:
-    """``trigger="floor"``'s band of camera heights: the model's own (the 5th and 95th
-    percentiles of the camera height its predictions on held-out source panoramas imply,
-    ``meta[HEIGHT_BAND_KEY]``, written by ``experiments/stretch_trigger.py --write-meta``),
-    else :data:`jpanocal.stretch.HEIGHT_BAND`."""
+#: A known camera height ``H`` (``resolve_height_band(camera_height=H)``) is the band
+#: ``(H / (1 + tol), H · (1 + tol))``: a predicted height within 10 % of it is "right".
+HEIGHT_TOLERANCE = 0.1
+
+
+def resolve_height_band(
+    *, meta: dict | None = None, camera_height=None
+) -> tuple[float, float]:
+    """``trigger="floor"``'s band of camera heights (m).
+
+    * ``camera_height`` given: the camera's height is *known* (a robot's mount, a tripod):
+      a number ``H`` (or the string ``"H"``) is the band ``(H / 1.1, H · 1.1)``
+      (:data:`HEIGHT_TOLERANCE`); a pair ``(LO, HI)`` (or ``"LO,HI"``) is the band itself,
+      for a camera known to stand somewhere in that range;
+    * else the model's own band: the 5th and 95th percentiles of the camera height its
+      predictions on held-out source panoramas imply (``meta[HEIGHT_BAND_KEY]``, written
+      by ``experiments/stretch_trigger.py --write-meta``);
+    * else :data:`jpanocal.stretch.HEIGHT_BAND`.
+    """
+    if camera_height is not None:
+        spec = camera_height
+        if isinstance(spec, str):
+            try:
+                spec = [float(x) for x in spec.split(",")]
+            except ValueError:
+                spec = []
+            if len(spec) not in (1, 2):
+                raise ValueError(
+                    f"expected a camera height 'H' or 'LO,HI' in metres, got {camera_height!r}"
+                )
+        elif isinstance(spec, (int, float, np.floating, np.integer)):
+            spec = [spec]
+        spec = [float(x) for x in spec]
+        if len(spec) == 1:
+            spec = [spec[0] / (1 + HEIGHT_TOLERANCE), spec[0] * (1 + HEIGHT_TOLERANCE)]
+        lo, hi = spec
+        if not (0 < lo < hi and np.isfinite(hi)):
+            raise ValueError(
+                f"expected a camera height H > 0 or LO,HI with 0 < LO < HI (m), got {camera_height!r}"
+            )
+        return lo, hi
     got = (meta or {}).get(HEIGHT_BAND_KEY)
     if got is None:
         return HEIGHT_BAND
