@@ -408,6 +408,25 @@ def test_sharded_prediction_equals_unsharded(net, room):
     np.testing.assert_allclose(sharded, direct, rtol=1e-5, atol=1e-5)
 
 
+def test_repeated_prediction_reuses_one_compiled_program(mini):
+    """``predict_sharded`` called again on the same model (other weights, same shapes)
+    reuses one jitted function: one compilation, and the answers are the new weights'."""
+    from jpanocal.calibrate import network
+
+    model, variables, room, _ = mini
+    images = np.stack([p.image for p in room[:2]])
+    devices = tuple(jax.devices())
+    fn = network.sharded_apply(model, devices)[0]
+    assert network.sharded_apply(model, devices)[0] is fn  # cached per (model, devices)
+    a = C.predict_sharded(model, variables, images, batch_size=2)
+    other = jax.tree_util.tree_map(lambda x: x * 1.01, variables)
+    b = C.predict_sharded(model, other, images, batch_size=2)
+    assert fn._cache_size() == 1  # one trace and compilation for both calls
+    direct = np.asarray(jax.jit(model.apply)(other, jnp.asarray(images)))
+    np.testing.assert_allclose(b, direct, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(a, b)
+
+
 def test_shared_pose_shares_one_view_and_matches_the_separate_losses(mini):
     """``shared_pose``: one warped view for both terms, and the shared search agrees."""
     model, variables, room, _ = mini  # the cheap-to-compile network, 16×32

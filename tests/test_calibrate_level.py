@@ -233,7 +233,6 @@ def test_a_known_low_camera_is_not_read_as_a_large_room():
     # and the stretch loss would contract it; told the robot's height, it sees a
     # camera where it should be and leaves the decision to the level rule.
     import oracles
-
     from jpanocal import stretch
 
     # A 4 m × 5 m room, 2.5 m high, the camera 0.55 m above its floor (z up).
