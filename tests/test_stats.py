@@ -143,3 +143,56 @@ def test_scale_drift_of_a_global_rescale_is_its_log():
     ) == pytest.approx(np.log(1.5))
     # Mean over images: ln 2 and ln ½ cancel.
     assert S.scale_drift(before[:2], [before[0] * 2, before[1] / 2], gts[:2]) == pytest.approx(0)
+
+
+# ----------------------------------------------------------------------------
+# compare_tables.py: method against method, paired per room across runs
+# ----------------------------------------------------------------------------
+
+
+def _run(tmp_path, name, method, deltas, *, seeds=None, before=1.0):
+    rows = [
+        {
+            "domain": dom,
+            "room_index": i,
+            "seed": (seeds or {}).get((dom, i), 100 + i),
+            "mae_before": before,
+            "method": method,
+            "rel_change": d,
+        }
+        for dom, ds in deltas.items()
+        for i, d in enumerate(ds)
+    ]
+    path = tmp_path / f"{name}.json"
+    path.write_text(__import__("json").dumps({"rows": rows}))
+    return path
+
+
+def test_compare_tables_pairs_rooms_across_runs(tmp_path):
+    import compare_tables as T
+
+    a = {"large": [-0.10, -0.20, -0.30], "small": [0.0, 0.1, 0.2], "source": [0.0, 0.0, 0.0]}
+    b = {"large": [0.00, -0.10, -0.10], "small": [0.0, 0.0, 0.0], "source": [0.1, 0.1, 0.1]}
+    rows = T.load_rows([_run(tmp_path, "a", "ours", a), _run(tmp_path, "b", "tent", b)])
+    res = T.compare(rows, "ours")
+    m, lo, hi = res["large"]["tent"]["diff"]
+    # The paired differences are −0.1, −0.1, −0.2: every resample's mean lies below 0.
+    assert m == pytest.approx(np.mean([-0.1, -0.1, -0.2])) and hi < 0
+    assert res["small"]["tent"]["diff"][0] == pytest.approx(0.1)
+    text = T.markdown(res, "ours")
+    # One target domain (large) beaten, significantly; the control is not counted.
+    assert "beats every other method on the mean in 1 of 2 target domains (large)" in text
+    assert "significantly in 1 (large)" in text and "source (control)" in text
+
+
+def test_compare_tables_refuses_runs_of_other_rooms(tmp_path):
+    import compare_tables as T
+
+    a = _run(tmp_path, "a", "ours", {"large": [0.0, 0.1]})
+    other = _run(tmp_path, "b", "tent", {"large": [0.0, 0.1]}, seeds={("large", 1): 7})
+    with pytest.raises(ValueError, match="not the same room"):
+        T.load_rows([a, other])
+    with pytest.raises(ValueError, match="already read"):
+        T.load_rows([a, a])
+    with pytest.raises(ValueError, match="in none of the runs"):
+        T.compare(T.load_rows([a]), "tent")

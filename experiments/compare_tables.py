@@ -1,0 +1,124 @@
+"""Method against method, paired per room, across ``paper_tables.py`` runs.
+
+``paper_tables.py`` pairs every method with the unadapted model on the same rooms. Runs
+made separately (another ``--table``, other ``--methods``) use the same rooms, splits and
+seeds for the same ``--seed``, ``--rooms-per-domain`` and ``--cameras``, so their rows can
+be paired room by room. This script reads the JSON of several runs, checks that the
+pairs match (room, seed and "before" MAE), and for ``--method`` A against every other
+method B gives, per domain, the mean of ``Δ_A − Δ_B`` (``Δ`` = relative MAE change) with
+its 95 % percentile-bootstrap CI over rooms (negative = A better), and counts the
+domains where A is significantly better than, or beats on the mean, *every* B (issue
+14's "ours beats every test-time baseline in at least 8 domains"). The control domain
+(``source``) is reported, not counted.
+
+    PYTHONPATH=. python experiments/compare_tables.py RUN.json [RUN.json ...] --method ours
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import _stats as S
+import numpy as np
+
+CONTROL = "source"
+
+
+def load_rows(paths) -> dict:
+    """``{method: {(domain, room_index): row}}`` over the runs; a method in two runs, or
+    two runs whose rooms differ, is an error."""
+    out: dict = defaultdict(dict)
+    before: dict = {}
+    for p in paths:
+        data = json.loads(Path(p).read_text())
+        for r in data["rows"]:
+            key = (r["domain"], r["room_index"])
+            if key in out[r["method"]]:
+                raise ValueError(f"{p}: method {r['method']!r} already read for room {key}")
+            ref = before.setdefault(key, (r["seed"], r["mae_before"]))
+            if ref[0] != r["seed"] or not np.isclose(ref[1], r["mae_before"], rtol=1e-6):
+                raise ValueError(
+                    f"{p}: room {key} is not the same room as in an earlier run (seed "
+                    f"{r['seed']} vs {ref[0]}, MAE before {r['mae_before']:.4f} vs {ref[1]:.4f})"
+                )
+            out[r["method"]][key] = r
+    return dict(out)
+
+
+def compare(rows: dict, a: str, *, seed: int = 0, n_resamples: int = 2000) -> dict:
+    """Per domain and other method B: ``(mean, lo, hi)`` of ``Δ_a − Δ_b`` over the rooms
+    both have, and the two methods' mean Δ."""
+    if a not in rows:
+        raise ValueError(f"method {a!r} is in none of the runs; there are {sorted(rows)}")
+    res: dict = defaultdict(dict)
+    for b in sorted(m for m in rows if m != a):
+        keys = sorted(set(rows[a]) & set(rows[b]))
+        for dom in sorted({k[0] for k in keys}):
+            ks = [k for k in keys if k[0] == dom]
+            da = np.array([rows[a][k]["rel_change"] for k in ks])
+            db = np.array([rows[b][k]["rel_change"] for k in ks])
+            m, lo, hi = S.bootstrap_mean(da - db, seed=seed, n_resamples=n_resamples)
+            res[dom][b] = {"diff": (m, lo, hi), "a": da.mean(), "b": db.mean(), "n": len(ks)}
+    return dict(res)
+
+
+def markdown(res: dict, a: str) -> str:
+    others = sorted({b for d in res.values() for b in d})
+    head = "| domain | `" + a + "` Δ | " + " | ".join(f"− `{b}`" for b in others) + " |"
+    lines = [head, "|---|---:|" + "---:|" * len(others)]
+    beats_mean, beats_sig = [], []
+    for dom in sorted(res, key=lambda d: (d == CONTROL, d)):
+        cells = []
+        for b in others:
+            c = res[dom].get(b)
+            if c is None:
+                cells.append("—")
+                continue
+            m, lo, hi = c["diff"]
+            txt = f"{100 * m:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+            cells.append(f"**{txt}**" if hi < 0 or lo > 0 else txt)
+        da = next(iter(res[dom].values()))["a"]
+        name = f"{dom} (control)" if dom == CONTROL else dom
+        lines.append(f"| {name} | {100 * da:+.1f} % | " + " | ".join(cells) + " |")
+        if dom != CONTROL and all(b in res[dom] for b in others):
+            if all(res[dom][b]["diff"][0] < 0 for b in others):
+                beats_mean.append(dom)
+            if all(res[dom][b]["diff"][2] < 0 for b in others):
+                beats_sig.append(dom)
+    n = sum(1 for d in res if d != CONTROL)
+    lines += [
+        "",
+        f"Δ_A − Δ_B in percentage points, mean over rooms [95 % CI]; negative: `{a}` better; "
+        "bold: the interval excludes zero.",
+        f"`{a}` beats every other method on the mean in {len(beats_mean)} of {n} target "
+        f"domains ({', '.join(beats_mean) or 'none'}), significantly in {len(beats_sig)} "
+        f"({', '.join(beats_sig) or 'none'}).",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="experiments/compare_tables.py", description=__doc__)
+    p.add_argument("runs", nargs="+", help="paper_tables.py JSON outputs")
+    p.add_argument("--method", default="ours", help="the method A compared with the others")
+    p.add_argument("--against", nargs="+", default=None, help="only these methods B")
+    p.add_argument("--out", default=None, help="also write the table to this .md file")
+    args = p.parse_args(argv)
+    rows = load_rows(args.runs)
+    if args.against:
+        missing = [m for m in args.against if m not in rows]
+        if missing:
+            raise SystemExit(f"compare_tables: methods {missing} are in none of the runs")
+        rows = {m: r for m, r in rows.items() if m == args.method or m in args.against}
+    text = markdown(compare(rows, args.method), args.method)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
