@@ -9,9 +9,13 @@ method B gives, per domain, the mean of ``Δ_A − Δ_B`` (``Δ`` = relative MAE
 its 95 % percentile-bootstrap CI over rooms (negative = A better), and counts the
 domains where A is significantly better than, or beats on the mean, *every* B (issue
 14's "ours beats every test-time baseline in at least 8 domains"). The control domain
-(``source``) is reported, not counted.
+(``source``) is reported, not counted. ``--wide`` prints instead one column per method
+(in ``--order``): each domain's mean Δ against no adaptation (bold: its CI excludes 0),
+the grand mean with its CI, the rooms improved, the domains significantly better and
+worse, the scale-free change and the drift, all read from the runs' own summaries.
 
     PYTHONPATH=. python experiments/compare_tables.py RUN.json [RUN.json ...] --method ours
+    PYTHONPATH=. python experiments/compare_tables.py RUN.json [RUN.json ...] --wide
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import _stats as S
 import numpy as np
 
 CONTROL = "source"
+MEAN = "mean (targets)"
 
 
 def load_rows(paths) -> dict:
@@ -100,13 +105,76 @@ def markdown(res: dict, a: str) -> str:
     return "\n".join(lines)
 
 
+def load_summaries(paths) -> dict:
+    """``{method: {domain: summary}}`` of the runs (``paper_tables.py``'s ``summary``)."""
+    out: dict = {}
+    for p in paths:
+        for m, per in json.loads(Path(p).read_text())["summary"].items():
+            if m in out:
+                raise ValueError(f"{p}: method {m!r} already read from another run")
+            out[m] = per
+    return out
+
+
+def wide(summaries: dict, order=None) -> str:
+    """One column per method: Δ per domain against no adaptation, then the grand rows."""
+    methods = list(order or summaries)
+    missing = [m for m in methods if m not in summaries]
+    if missing:
+        raise ValueError(f"methods {missing} are in none of the runs")
+    first = summaries[methods[0]]
+    doms = [d for d in first if d not in (MEAN, CONTROL)]
+
+    def cell(v):
+        lo, hi = v["ci"]
+        t = f"{100 * v['rel_change']:+.1f}"
+        return f"**{t}**" if hi < 0 or lo > 0 else t
+
+    def row(name, fn):
+        return f"| {name} | " + " | ".join(fn(summaries[m]) for m in methods) + " |"
+
+    lines = ["| domain | " + " | ".join(f"`{m}`" for m in methods) + " |"]
+    lines.append("|---|" + "---:|" * len(methods))
+    for d in doms:
+        lines.append(row(d, lambda s, d=d: cell(s[d])))
+    if all(CONTROL in summaries[m] for m in methods):
+        lines.append(row(f"{CONTROL} (control)", lambda s: cell(s[CONTROL])))
+
+    def ci(s):
+        v = s[MEAN]
+        return f"{100 * v['rel_change']:+.1f} [{100 * v['ci'][0]:+.1f}, {100 * v['ci'][1]:+.1f}]"
+
+    lines.append(row(f"mean, {len(doms)} targets [95 % CI]", ci))
+    lines.append(row("rooms improved", lambda s: f"{s[MEAN]['improved']}/{s[MEAN]['rooms']}"))
+    lines.append(
+        row(
+            "domains better / worse",
+            lambda s: (
+                f"{sum(s[d]['ci'][1] < 0 for d in doms)} / {sum(s[d]['ci'][0] > 0 for d in doms)}"
+            ),
+        )
+    )
+    lines.append(row("mean Δ scale-free", lambda s: f"{100 * s[MEAN]['sf_change']:+.1f}"))
+    lines.append(row("mean drift Δ ln D̂", lambda s: f"{s[MEAN]['drift']:+.3f}"))
+    lines += ["", "Δ MAE in %, mean over rooms; bold: the 95 % CI over rooms excludes zero."]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="experiments/compare_tables.py", description=__doc__)
     p.add_argument("runs", nargs="+", help="paper_tables.py JSON outputs")
     p.add_argument("--method", default="ours", help="the method A compared with the others")
     p.add_argument("--against", nargs="+", default=None, help="only these methods B")
     p.add_argument("--out", default=None, help="also write the table to this .md file")
+    p.add_argument("--wide", action="store_true", help="one column per method (see above)")
+    p.add_argument("--order", nargs="+", default=None, help="--wide: these methods, in order")
     args = p.parse_args(argv)
+    if args.wide:
+        text = wide(load_summaries(args.runs), args.order)
+        print(text)
+        if args.out:
+            Path(args.out).write_text(text + "\n")
+        return 0
     rows = load_rows(args.runs)
     if args.against:
         missing = [m for m in args.against if m not in rows]

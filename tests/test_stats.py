@@ -196,3 +196,25 @@ def test_compare_tables_refuses_runs_of_other_rooms(tmp_path):
         T.load_rows([a, a])
     with pytest.raises(ValueError, match="in none of the runs"):
         T.compare(T.load_rows([a]), "tent")
+
+
+def test_compare_tables_wide_reads_the_summaries(tmp_path):
+    import json
+
+    import compare_tables as T
+
+    def summ(d_large, ci_large, d_small):
+        v = lambda d, ci: {"rel_change": d, "ci": ci, "improved": 1, "rooms": 2,
+                           "sf_change": 0.0, "drift": 0.0}  # fmt: skip
+        return {"large": v(d_large, ci_large), "small": v(d_small, [-0.1, 0.1]),
+                "mean (targets)": v((d_large + d_small) / 2, [-0.1, 0.1])}  # fmt: skip
+
+    p = tmp_path / "run.json"
+    p.write_text(json.dumps({"summary": {"ours": summ(-0.05, [-0.08, -0.02], 0.01),
+                                         "tent": summ(0.02, [0.01, 0.03], 0.0)}}))  # fmt: skip
+    text = T.wide(T.load_summaries([p]), ["tent", "ours"])
+    assert "| large | **+2.0** | **-5.0** |" in text  # both CIs exclude zero
+    assert "| small | +0.0 | +1.0 |" in text
+    assert "| domains better / worse | 0 / 1 | 1 / 0 |" in text
+    with pytest.raises(ValueError, match="in none of the runs"):
+        T.wide(T.load_summaries([p]), ["mask"])
