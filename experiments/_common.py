@@ -171,7 +171,8 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     loss = dataclasses.replace(
         kw.pop("loss", C.LossConfig()), geometry_grad=grad, stretch_sigma=sigma
     )
-    calib = C.CalibConfig(method=method, optim=C.OptimConfig(lr=args.lr), loss=loss, **kw)
+    optim = C.OptimConfig(lr=args.lr, epochs=getattr(args, "epochs", 1))
+    calib = C.CalibConfig(method=method, optim=optim, loss=loss, **kw)
     return pipeline.calibration_config(job, calib, meta)
 
 

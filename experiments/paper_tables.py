@@ -69,6 +69,12 @@ def parse(argv):
         "--rooms-per-domain", dest="rooms", type=int, help="rooms per domain (default 10; quick 2)"
     )
     p.add_argument("--split", type=float, default=0.1, help="training fraction of each room")
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=1,
+        help="passes over each room's training entries (1, the paper's: 3 steps a room)",
+    )
     p.add_argument("--table", choices=sorted(TABLES), default="main")
     p.add_argument("--resamples", type=int, default=S.N_RESAMPLES, help="bootstrap resamples")
     p.set_defaults(rooms=None, cameras=None)

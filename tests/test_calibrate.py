@@ -419,9 +419,10 @@ def test_repeated_prediction_reuses_one_compiled_program(mini):
     fn = network.sharded_apply(model, devices)[0]
     assert network.sharded_apply(model, devices)[0] is fn  # cached per (model, devices)
     a = C.predict_sharded(model, variables, images, batch_size=2)
+    compiled = fn._cache_size()  # ≥ 1: other tests of this file may have used it too
     other = jax.tree_util.tree_map(lambda x: x * 1.01, variables)
     b = C.predict_sharded(model, other, images, batch_size=2)
-    assert fn._cache_size() == 1  # one trace and compilation for both calls
+    assert fn._cache_size() == compiled  # the second call traced and compiled nothing
     direct = np.asarray(jax.jit(model.apply)(other, jnp.asarray(images)))
     np.testing.assert_allclose(b, direct, rtol=1e-5, atol=1e-5)
     assert not np.allclose(a, b)
