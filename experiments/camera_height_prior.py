@@ -39,6 +39,7 @@ def main(argv=None) -> int:
 
     from jpanocal import calibrate as C
     from jpanocal import models, stretch
+    from jpanocal.calibrate import level
     from jpanocal.data import synthetic as syn
 
     model, variables, meta = models.load_pretrained(args.checkpoint)
@@ -60,8 +61,8 @@ def main(argv=None) -> int:
         pred = C.predict_sharded(model, variables, np.stack([x.image for x in panos]))
         cam_p = np.array([float(stretch.camera_height(d)[0]) for d in pred])
         cam_t = np.array([float(stretch.camera_height(x.depth)[0]) for x in panos])
-        lv_p = np.array([np.mean(np.log(d[d > 0])) for d in pred])
-        lv_t = np.array([np.mean(np.log(x.depth[x.depth > 0])) for x in panos])
+        lv_p = np.asarray(level.image_levels(pred)[0])  # mean ln D̂ over valid pixels
+        lv_t = np.asarray(level.image_levels(np.stack([x.depth for x in panos]))[0])
         need = lv_t - lv_p
         fixed, true = np.log(args.prior / cam_p), np.log(cam_t / cam_p)
         print(

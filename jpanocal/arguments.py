@@ -99,7 +99,7 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
         from jpanocal.calibrate import resolve_stretch_thresholds
 
         resolve_stretch_thresholds(job.stretch_thresholds)
-    if getattr(job, "camera_height", None) is not None:
+    if job.camera_height is not None:
         from jpanocal.calibrate import resolve, resolve_height_band
 
         resolve_height_band(camera_height=job.camera_height)

@@ -167,14 +167,20 @@ SOURCE_THRESHOLDS_KEY = "stretch_thresholds_source"
 HEIGHT_BAND_KEY = "camera_height_source"
 
 
+def _numbers(text: str) -> list[float] | None:
+    """``"a,b,…"`` as floats, or None if a part is not a number (the flags' ``LO,HI``)."""
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        return None
+
+
 #: A known camera height ``H`` (``resolve_height_band(camera_height=H)``) is the band
 #: ``(H / (1 + tol), H · (1 + tol))``: a predicted height within 10 % of it is "right".
 HEIGHT_TOLERANCE = 0.1
 
 
-def resolve_height_band(
-    *, meta: dict | None = None, camera_height=None
-) -> tuple[float, float]:
+def resolve_height_band(*, meta: dict | None = None, camera_height=None) -> tuple[float, float]:
     """``trigger="floor"``'s band of camera heights (m).
 
     * ``camera_height`` given: the camera's height is *known* (a robot's mount, a tripod):
@@ -189,11 +195,8 @@ def resolve_height_band(
     if camera_height is not None:
         spec = camera_height
         if isinstance(spec, str):
-            try:
-                spec = [float(x) for x in spec.split(",")]
-            except ValueError:
-                spec = []
-            if len(spec) not in (1, 2):
+            spec = _numbers(spec)
+            if spec is None or len(spec) not in (1, 2):
                 raise ValueError(
                     f"expected a camera height 'H' or 'LO,HI' in metres, got {camera_height!r}"
                 )
@@ -241,10 +244,7 @@ def resolve_stretch_thresholds(spec, *, meta: dict | None = None) -> tuple[float
                 )
             spec = got
         else:
-            try:
-                spec = [float(x) for x in spec.split(",")]
-            except ValueError:
-                spec = None
+            spec = _numbers(spec)
             if spec is None or len(spec) != 2:
                 raise ValueError(
                     "expected stretch thresholds 'code', 'source' or 'LO,HI' (two numbers)"
