@@ -104,7 +104,7 @@ def main(argv=None) -> int:
         args.rooms_per_domain, args.cameras, args.epochs = 1, 4, 1
     variants = args.variants or (list(VARIANTS)[:2] if args.quick else list(VARIANTS))
     domains = args.domains or (DOMAINS[:2] if args.quick else DOMAINS)
-    model, variables, _ = E.pipeline.load_model(args.checkpoint)
+    model, variables, _ = E.pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     predict = C.make_predict(model)
     rows, t0 = [], time.perf_counter()
     for name in variants:

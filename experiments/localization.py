@@ -339,7 +339,7 @@ def main(argv=None) -> int:
     p = add_flags(E.parser("localization", __doc__.splitlines()[0]))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    model, variables, meta = pipeline.load_model(args.checkpoint)
+    model, variables, meta = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     # Calibration and prediction run at the model's native size, whatever --height says.
     args.height, args.width = int(meta["h"]), int(meta["w"])
     if args.quick:

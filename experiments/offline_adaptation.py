@@ -20,7 +20,7 @@ SPLITS = {0.05: 20, 0.1: 10}
 
 
 def run(args, methods, splits, name, title):
-    model, variables, _ = pipeline.load_model(args.checkpoint)
+    model, variables, _ = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     source = E.source_set(args) if any(C.get_method(m).source for m in methods) else None
     table: dict[str, dict[str, float]] = {}
     rows, full = [], {}

@@ -19,7 +19,7 @@ from jpanocal import pipeline
 
 def main(argv=None) -> int:
     args = E.parser("online_adaptation", __doc__.splitlines()[0]).parse_args(argv)
-    model, variables, _ = pipeline.load_model(args.checkpoint)
+    model, variables, _ = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     methods = args.methods or (["ours", "flip"] if args.quick else ["ours", *E.BASELINES])
     need_source = any(C.get_method(m).source for m in methods)
     source = E.source_set(args) if need_source else None

@@ -8,7 +8,13 @@ keep a panorama a panorama: horizontal flips, yaw rolls and a mild colour jitter
 With ``--multiscale N`` every N-th step trains on a batch at twice the native size
 (``batch / 4`` panoramas, the same pixel count), so that the model also predicts
 depth everywhere at 2× (its coverage there). Evaluation runs periodically on held-out
-source rooms at both sizes.
+source rooms at both sizes. After training, the BatchNorm statistics are re-estimated
+at the native size (``--bn-rooms``) and, separately, at twice it (``--bn-rooms-2x``);
+the folder keeps both sets (``models.pretrained``, "BatchNorm statistics per input
+size"), since no single set serves both sizes. ``--add-2x-stats DIR`` adds the 2× set
+to an existing folder without training:
+
+    python experiments/pretrain_source.py --add-2x-stats jpanocal/assets/synthetic-small --out jpanocal/assets/synthetic-small
 
     python experiments/pretrain_source.py --out jpanocal/assets/synthetic-small
 
@@ -162,6 +168,48 @@ def reestimate_batch_stats(model, variables, images, *, batch=12, momentum=0.9):
     return {"params": variables["params"], "batch_stats": jax.tree.map(lambda t: t / n, total)}
 
 
+def reestimate_2x(args, model, variables, val2_x, val2_y):
+    """BatchNorm statistics at twice the native size from the first ``--bn-rooms-2x``
+    training rooms, and their held-out metrics at that size (``*_2x`` keys):
+    ``({(2h, 2w): batch_stats}, metrics)``."""
+    h2, w2 = 2 * args.height, 2 * args.width
+    x, _ = render_split("source", args.bn_rooms_2x, args.cameras, h2, w2, args.seed, "render bn 2x")
+    v2 = reestimate_batch_stats(model, variables, x)
+    m = evaluate(model, v2, val2_x, val2_y, batch=8)
+    tqdm.write(f"BN re-estimated at {h2}×{w2} on {len(x)} panoramas: {m}")
+    keys = ("mae", "abs_rel", "delta1", "coverage", "ln_slope", "mean_ln_pred", "mean_ln_gt")
+    return {(h2, w2): v2["batch_stats"]}, {f"{k}_2x": m[k] for k in keys}
+
+
+def add_2x_stats(args, argv) -> int:
+    """``--add-2x-stats DIR``: the folder's network with statistics at 2× added."""
+    from jpanocal.models import load_pretrained
+
+    t0 = time.time()
+    model, variables, meta = load_pretrained(args.add_2x_stats)
+    args.height, args.width = meta["h"], meta["w"]
+    h2, w2 = 2 * args.height, 2 * args.width
+    val2_x, val2_y = render_split(
+        "source", args.val_rooms // 2, 1, h2, w2, args.seed + 10_000, "render val 2x"
+    )
+    before = evaluate(model, variables, val2_x, val2_y, batch=8)
+    stats_2x, m2 = reestimate_2x(args, model, variables, val2_x, val2_y)
+    meta = {k: v for k, v in meta.items() if k != "batch_stats_size"}
+    meta["source_val_metrics"] = {**meta.get("source_val_metrics", {}), **m2}
+    meta["batch_stats_2x"] = {
+        "command": "python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])]),
+        "bn_rooms_2x": args.bn_rooms_2x,
+        "val_panoramas_2x": int(len(val2_x)),
+        "seconds": round(time.time() - t0, 1),
+        "native_stats_at_2x": {k: before[k] for k in ("mae", "delta1", "coverage")},
+    }
+    # The folder's recorded convolution stays (create_model's "auto" may resolve otherwise).
+    model = model.clone(conv=meta["config"].get("conv", "default"))
+    save_pretrained(args.out, model, variables, meta, batch_stats_at=stats_2x)
+    print(json.dumps({"native_stats_at_2x": before, "2x_stats_at_2x": m2}, indent=2))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="jpanocal/assets/synthetic-small")
@@ -190,10 +238,27 @@ def main(argv=None) -> int:
         "statistics at the native size after training; 0: keep the running averages",
     )
     ap.add_argument(
+        "--bn-rooms-2x",
+        type=int,
+        default=30,
+        help="training rooms (the first ones) whose panoramas, rendered at twice the native "
+        "size, give the BatchNorm statistics stored for that size "
+        "(models.pretrained: 'BatchNorm statistics per input size'); 0: none",
+    )
+    ap.add_argument(
         "--from-variables",
         help="skip training: package and evaluate the variables.msgpack of an earlier run",
     )
+    ap.add_argument(
+        "--add-2x-stats",
+        metavar="DIR",
+        help="skip training: add BatchNorm statistics at twice the native size "
+        "(--bn-rooms-2x rooms) to the pretrained folder DIR, evaluate them on the held-out "
+        "rooms at that size and write the folder to --out (DIR itself is allowed)",
+    )
     args = ap.parse_args(argv)
+    if args.add_2x_stats:
+        return add_2x_stats(args, argv)
 
     t0 = time.time()
     h, w = args.height, args.width
@@ -277,6 +342,7 @@ def main(argv=None) -> int:
     t_train = time.time() - t_train
 
     variables = {"params": state[0], "batch_stats": state[1]}
+    stats_2x = {}
     if args.bn_rooms:
         # The first training rooms (same seed: room i is fold_in(seed, i)) at 1×.
         bn_x, _ = render_split("source", args.bn_rooms, args.cameras, h, w, args.seed, "render bn")
@@ -288,7 +354,10 @@ def main(argv=None) -> int:
             }
         )
         tqdm.write(f"BN re-estimated on {len(bn_x)} panoramas: {evals[-1]}")
-    final = evals[-1]
+    if args.bn_rooms_2x:
+        stats_2x, m2 = reestimate_2x(args, eval_model, variables, val2_x, val2_y)
+        evals.append({"step": "bn re-estimated at 2x", **m2})
+    final = {**evals[-2], **evals[-1]} if stats_2x else evals[-1]
     targets = {}
     if args.target_domains:
         for domain in [d for d in synthetic.DOMAINS if d != synthetic.SOURCE]:
@@ -322,7 +391,7 @@ def main(argv=None) -> int:
     }
     # A raw copy first, so that a failure in the packaging step loses no training.
     raw.write_bytes(flax.serialization.to_bytes(variables))
-    save_pretrained(out, eval_model, variables, meta)
+    save_pretrained(out, eval_model, variables, meta, batch_stats_at=stats_2x)
     if not args.from_variables:
         raw.unlink()
     log = {**meta, "curve": curve, "evals": evals, "target_domains": targets}

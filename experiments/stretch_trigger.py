@@ -190,7 +190,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.quick:
         args.source_rooms = min(args.source_rooms, 1)
-    model, variables, meta = pipeline.load_model(args.checkpoint)
+    model, variables, meta = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     pipeline.check_compatible(model, variables, args.height, args.width)
 
     # Held out from pretraining (its rooms come from seed 0) and from the UDA source set.

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import shutil
 import time
 from collections.abc import Sequence
@@ -162,7 +163,7 @@ def load_panoramas(data: DataConfig, *, progress: bool = True) -> list:
     )
 
 
-def load_model(spec: str, *, conv: str | None = "auto"):
+def load_model(spec: str, *, conv: str | None = "auto", size: tuple[int, int] | None = None):
     """``(model, variables, meta)`` of a bundled model name, a pretrained folder
     (``meta.json`` + ``weights.npz``) or an orbax checkpoint folder (``save_checkpoint``).
     A checkpoint with a NaN or Inf weight is refused (``ValueError``).
@@ -170,9 +171,17 @@ def load_model(spec: str, *, conv: str | None = "auto"):
     ``conv`` (``"auto"``, ``"default"`` or ``"onednn"``, see ``UNet`` and
     ``unet.resolve_conv``) sets the convolution implementation; the weights are the same
     for all, so the one a checkpoint recorded is only the default of ``conv=None``.
-    ``"auto"``: oneDNN's where it runs here, else XLA's.
+    ``"auto"``: oneDNN's where it runs here, else XLA's. ``size`` ``(h, w)``: the input
+    size the job runs at, for :func:`at_size`.
     """
+    if not isinstance(spec, (str, os.PathLike)):
+        raise TypeError(
+            f"expected a checkpoint: a bundled model name (e.g. 'synthetic-small') or a "
+            f"folder, got {spec!r}"
+        )
     model, variables, meta = _load_model(spec)
+    if size is not None:
+        variables, meta = at_size(spec, variables, meta, size)
     if not C.tree_finite(variables):
         bad = [
             jax.tree_util.keystr(p)
@@ -190,6 +199,22 @@ def load_model(spec: str, *, conv: str | None = "auto"):
             raise ValueError(f"expected --conv in {CONV_CHOICES}, got {conv!r}")
         model = model.clone(conv=resolve_conv(conv))
     return model, variables, meta
+
+
+def at_size(spec, variables, meta: dict, size: tuple[int, int]) -> tuple[dict, dict]:
+    """``(variables, meta)`` with the BatchNorm statistics that ``spec`` (a pretrained
+    folder or bundled name) holds for input ``size`` ``(h, w)``, when it holds some
+    (``models.pretrained``, "BatchNorm statistics per input size"); unchanged otherwise.
+    ``meta["batch_stats_size"]`` names the statistics in use."""
+    from jpanocal.models import pretrained
+
+    size = (int(size[0]), int(size[1]))
+    have = pretrained.batch_stats_sizes(meta) if meta.get("batch_stats_sizes") else []
+    if size not in have or tuple(meta.get("batch_stats_size", ())) == size:
+        return variables, meta
+    stats = pretrained.load_batch_stats(spec, size)
+    log.info("BatchNorm statistics for %d×%d from %s", *size, spec)
+    return {**variables, "batch_stats": stats}, {**meta, "batch_stats_size": list(size)}
 
 
 def _load_model(spec: str):
@@ -262,8 +287,13 @@ def failures(res, eval_pans, before, after) -> dict[str, str]:
 
 
 def save_model(path: Path, model, variables, meta: dict) -> Path:
-    """The calibrated network as an orbax checkpoint (float32; ``meta`` in its manifest)."""
+    """The calibrated network as an orbax checkpoint (float32; ``meta`` in its manifest).
+
+    The checkpoint holds one set of BatchNorm statistics, the one in use
+    (``meta["batch_stats_size"]``): the source folder's other sizes are not carried."""
     from jpanocal.models import checkpoint
+
+    meta = {k: v for k, v in meta.items() if k != "batch_stats_sizes"}
 
     return checkpoint.save_checkpoint(
         Path(path).absolute(),
@@ -412,6 +442,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     model, variables, meta = load_model(job.checkpoint, conv=job.conv)
     data = data.sized(meta, doing="calibrating")
     h, w = data.h, data.w
+    variables, meta = at_size(job.checkpoint, variables, meta, (h, w))
     check_compatible(model, variables, h, w)
     config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
     pans = load_panoramas(data, progress=progress)
@@ -561,18 +592,22 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
     for spec in checkpoints:
         model, variables, meta = load_model(spec)
         data = data.sized(meta, doing=f"evaluating {spec}")
+        variables, meta = at_size(spec, variables, meta, (data.h, data.w))
         check_compatible(model, variables, data.h, data.w)
-        loaded.append((spec, model, variables))
+        loaded.append((spec, model, variables, meta.get("batch_stats_size")))
     pans = load_panoramas(data, progress=progress)
     skip_bad = data.skip_bad
     pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]
     if not pans:
         raise ValueError("no panoramas with ground-truth depth to evaluate")
     results, rows = {}, []
-    for spec, model, variables in loaded:
+    for spec, model, variables, stats_size in loaded:
         t0 = time.perf_counter()
-        per, _ = C.evaluate(model, variables, pans, batch_size=batch_size, progress=progress)
-        results[spec] = {**C.summarize(per), "seconds": time.perf_counter() - t0}
+        per, preds = C.evaluate(model, variables, pans, batch_size=batch_size, progress=progress)
+        per = with_scale_free_mae(per, preds, pans)
+        results[spec] = {**summarize(per), "seconds": time.perf_counter() - t0}
+        if stats_size is not None:  # which BatchNorm statistics ran (models.pretrained)
+            results[spec]["batch_stats_size"] = list(stats_size)
         rows += [
             {"checkpoint": spec, "index": i, "room": p.room, "camera_id": p.camera_id, **m}
             for i, (p, m) in enumerate(zip(pans, per, strict=True))

@@ -296,6 +296,7 @@ def run_predict(
         )
     model, variables, meta = pipeline.load_model(checkpoint)
     h, w = job_size(meta, h=h, w=w, doing="predicting")
+    variables, meta = pipeline.at_size(checkpoint, variables, meta, (h, w))
     native = native_size(meta)
     pipeline.check_compatible(model, variables, h, w)
     t_load = time.perf_counter() - t0

@@ -76,7 +76,17 @@ def job_size(
     the checkpoint records (``doing`` names the job: ``"calibrating"``, ...)."""
     h, w = resolve_size(meta, h=h, w=w)
     native = recorded_size(meta)
-    if native is not None and (h, w) != native:
+    own = [tuple(s) for s in (meta or {}).get("batch_stats_sizes", [])]
+    if native is not None and (h, w) != native and (h, w) in own:
+        # models.pretrained: statistics fitted at this size, so no warning.
+        log.info(
+            "%s at %d×%d with the checkpoint's BatchNorm statistics for that size (native %d×%d)",
+            doing,
+            h,
+            w,
+            *native,
+        )
+    elif native is not None and (h, w) != native:
         log.warning(
             "%s at %d×%d, but the checkpoint's native size is %d×%d (leave out "
             "--height/--width to run at it)",

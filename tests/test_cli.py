@@ -114,6 +114,13 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, ca
     }
     res = json.loads((ev / "evaluate.json").read_text())["results"]
     assert all(res[k]["mae"] > 0 for k in res)
+    # The scale-free MAE is scored too (it was printed as nan): the mean of the per-image
+    # values that evaluate.csv lists, finite and positive for every image.
+    for k in res:
+        mine = [float(r["scale_free_mae"]) for r in rows if r["checkpoint"] == k]
+        assert len(mine) == 4 and all(np.isfinite(mine)) and min(mine) > 0
+        assert res[k]["scale_free_mae"] == pytest.approx(np.mean(mine), rel=1e-9)
+    assert "nan" not in capsys.readouterr().out
 
 
 @pytest.mark.skipif(not onednn.available(), reason=onednn.status())

@@ -47,3 +47,142 @@ def test_missing_asset_is_a_clear_error(tmp_path):
         load_pretrained("nope")
     with pytest.raises(ValueError, match="'h' and 'w'"):
         save_pretrained(tmp_path, create_model("tiny"), {}, {})
+
+
+# ----------------------------------------------------------------------------
+# BatchNorm statistics per input size
+# ----------------------------------------------------------------------------
+
+
+def _scaled_stats(stats, factor):
+    """Other statistics of the same layers: every mean and variance times ``factor``."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a) * factor, stats)
+
+
+def _as_f16(tree):
+    return jax.tree_util.tree_map(
+        lambda a: np.asarray(a).astype(np.float16).astype(np.float32), tree
+    )
+
+
+def _equal(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_stats_per_size_round_trip_and_selection(tmp_path):
+    from jpanocal import models, pipeline
+
+    model = create_model("tiny")
+    v = init_variables(jax.random.key(2), model)
+    other = _scaled_stats(v["batch_stats"], 1.5)
+    save_pretrained(tmp_path / "m", model, v, {"h": 32, "w": 64}, batch_stats_at={(64, 128): other})
+    _, native, meta = load_pretrained(tmp_path / "m")
+    assert meta["batch_stats_sizes"] == [[64, 128]] and meta["batch_stats_size"] == [32, 64]
+    assert models.batch_stats_sizes(meta) == [(32, 64), (64, 128)]
+    _equal(native["batch_stats"], _as_f16(v["batch_stats"]))
+    # The size with its own statistics gets them; the parameters are the same.
+    _, at2, meta2 = load_pretrained(tmp_path / "m", size=(64, 128))
+    assert meta2["batch_stats_size"] == [64, 128]
+    _equal(at2["batch_stats"], _as_f16(other))
+    _equal(at2["params"], native["params"])
+    _equal(models.load_batch_stats(tmp_path / "m", (64, 128)), _as_f16(other))
+    _equal(models.load_batch_stats(tmp_path / "m", (32, 64)), native["batch_stats"])
+    # A size without statistics of its own runs on the native ones.
+    _, at4, meta4 = load_pretrained(tmp_path / "m", size=(128, 256))
+    assert meta4["batch_stats_size"] == [32, 64]
+    _equal(at4["batch_stats"], native["batch_stats"])
+    with pytest.raises(KeyError, match=r"32×64, 64×128, not 128×256"):
+        models.load_batch_stats(tmp_path / "m", (128, 256))
+    # The pipeline's loader picks them by the job's size, and says which it picked; the
+    # network's output at 64×128 is the one with the 2× statistics.
+    _, pv, pmeta = pipeline.load_model(str(tmp_path / "m"), conv="default", size=(64, 128))
+    assert pmeta["batch_stats_size"] == [64, 128]
+    x = np.random.default_rng(0).uniform(0, 1, (1, 64, 128, 3)).astype(np.float32)
+    apply = jax.jit(model.apply)
+    np.testing.assert_array_equal(np.asarray(apply(pv, x)), np.asarray(apply(at2, x)))
+    assert not np.array_equal(np.asarray(apply(pv, x)), np.asarray(apply(native, x)))
+    same, same_meta = pipeline.at_size(str(tmp_path / "m"), native, meta, (32, 64))
+    assert same is native and same_meta is meta
+
+
+def test_stats_per_size_bad_input(tmp_path):
+    model = create_model("tiny")
+    v = init_variables(jax.random.key(2), model)
+    meta = {"h": 32, "w": 64}
+    with pytest.raises(ValueError, match="repeats the native size"):
+        save_pretrained(tmp_path / "a", model, v, meta, batch_stats_at={(32, 64): v["batch_stats"]})
+    wrong = {"only_one_layer": {"mean": np.zeros(3), "var": np.ones(3)}}
+    with pytest.raises(ValueError, match="does not have the model's BatchNorm layers"):
+        save_pretrained(tmp_path / "b", model, v, meta, batch_stats_at={(64, 128): wrong})
+    with pytest.raises(ValueError, match=r"as \(h, w\)"):
+        save_pretrained(tmp_path / "c", model, v, meta, batch_stats_at={"64x128": v["batch_stats"]})
+    save_pretrained(tmp_path / "d", model, v, meta)
+    with pytest.raises(ValueError, match="positive"):
+        load_pretrained(tmp_path / "d", size=(0, 64))
+
+
+def test_calibrated_checkpoint_keeps_only_the_statistics_in_use(tmp_path):
+    """``save_model`` writes one set (the one in use) and drops the folder's size list, so
+    the calibrated checkpoint does not claim statistics it does not hold."""
+    from jpanocal import pipeline
+
+    model = create_model("tiny")
+    v = init_variables(jax.random.key(2), model)
+    save_pretrained(
+        tmp_path / "m",
+        model,
+        v,
+        {"h": 32, "w": 64},
+        batch_stats_at={(64, 128): _scaled_stats(v["batch_stats"], 2.0)},
+    )
+    _, at2, meta = pipeline.load_model(str(tmp_path / "m"), conv="default", size=(64, 128))
+    pipeline.save_model(tmp_path / "ck", model, at2, meta)
+    _, back, back_meta = pipeline.load_model(str(tmp_path / "ck"), conv="default", size=(64, 128))
+    assert "batch_stats_sizes" not in back_meta and back_meta["batch_stats_size"] == [64, 128]
+    _equal(back["batch_stats"], at2["batch_stats"])
+
+
+def test_bundled_model_has_statistics_at_twice_its_size():
+    """The bundled network at 2× its native size predicts depth almost everywhere with its
+    2× statistics (issue 14: coverage ≥ 0.99 at the native size and at twice it)."""
+    from jpanocal import models
+
+    model, variables, meta = load_pretrained("synthetic-small", size=(256, 512))
+    assert meta["batch_stats_size"] == [256, 512]
+    assert models.batch_stats_sizes(meta) == [(128, 256), (256, 512)]
+    assert meta["source_val_metrics"]["coverage_2x"] >= 0.99
+    from jpanocal.data import synthetic
+
+    pans = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=1, h=256, w=512, seed=77)
+    pred = np.asarray(jax.jit(model.apply)(variables, pans[0].image[None]))[0]
+    _, native, _ = load_pretrained("synthetic-small")
+    pred_native = np.asarray(jax.jit(model.apply)(native, pans[0].image[None]))[0]
+    # Measured on this panorama: coverage 0.99+ with the 2× statistics, about 0.85 with
+    # the native ones (BENCHMARKS.md, "Coverage at twice the native size").
+    assert np.mean(pred > 0) >= 0.98
+    assert np.mean(pred > 0) > np.mean(pred_native > 0)
+
+
+def test_a_size_with_its_own_statistics_is_not_warned_about(caplog):
+    import logging
+
+    from jpanocal import resolution
+
+    meta = {"h": 32, "w": 64, "batch_stats_sizes": [[64, 128]]}
+    with caplog.at_level(logging.INFO, logger="jpanocal"):
+        assert resolution.job_size(meta, h=64, w=None, doing="predicting") == (64, 128)
+        assert resolution.job_size(meta, h=128, w=None, doing="predicting") == (128, 256)
+    got = [(r.levelno, r.getMessage()) for r in caplog.records]
+    assert got == [
+        (
+            logging.INFO,
+            "predicting at 64×128 with the checkpoint's BatchNorm statistics for that size "
+            "(native 32×64)",
+        ),
+        (
+            logging.WARNING,
+            "predicting at 128×256, but the checkpoint's native size is 32×64 (leave out "
+            "--height/--width to run at it)",
+        ),
+    ]
