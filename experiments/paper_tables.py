@@ -31,7 +31,21 @@ once) and revised after the second.
 
 ``--quick``: ``large`` and the control, 2 rooms × 4 cameras, the table's first method
 (flags given explicitly win, e.g. ``--quick --cameras 10``).
+
     PYTHONPATH=. python experiments/paper_tables.py --data PATH --format stanford
+
+``--mode online`` (Figure 6, top, with the same statistics): each domain is one
+*stream*, its N rooms in turn (C cameras each), from the source weights:
+``calibrate_online`` in batches of ``batch_size`` (predict and score each batch, then
+step; no split, no augmentation; N·C/4 steps), the original's protocol. The per-room
+statistic is the mean online MAE of the room's images against the unadapted model's
+on the same images; the scale-free MAE and the drift are those of the stream's final
+network on the room (the online rows keep no depth maps). A room's online score
+depends on the rooms streamed before it, so the rooms are not independent draws as
+they are offline: the intervals are indicative. A domain's stream time and steps are
+on its first room's rows.
+
+    PYTHONPATH=. python experiments/paper_tables.py --table baselines --mode online --lr 1e-5
 """
 
 from __future__ import annotations
@@ -42,6 +56,7 @@ import zlib
 
 import _common as E
 import _stats as S
+import jax
 import numpy as np
 from ablation import METHODS as ABLATION
 from tqdm import tqdm
@@ -76,6 +91,13 @@ def parse(argv):
         help="passes over each room's training entries (1, the paper's: 3 steps a room)",
     )
     p.add_argument("--table", choices=sorted(TABLES), default="main")
+    p.add_argument(
+        "--mode",
+        choices=("offline", "online"),
+        default="offline",
+        help="offline: adapt each room on its split, score its held-out cameras; online: "
+        "stream each domain's rooms in turn (predict, score, step), score the stream",
+    )
     p.add_argument("--resamples", type=int, default=S.N_RESAMPLES, help="bootstrap resamples")
     p.set_defaults(rooms=None, cameras=None)
     args = p.parse_args(argv)
@@ -125,50 +147,105 @@ def image_mean(fn, preds, gts) -> float:
     return float(np.mean([fn(d, g) for d, g in zip(preds, gts, strict=True)]))
 
 
+def _before(model, variables, panoramas, *, room, seed, n_train) -> tuple[dict, np.ndarray]:
+    """The unadapted model on ``panoramas``: the row's common fields and its predictions."""
+    gts = [p.depth for p in panoramas]
+    rows_b, pred_b = C.evaluate(model, variables, panoramas)
+    b = C.summarize(rows_b)
+    common = {
+        "room": room,
+        "seed": seed,
+        "n_train": n_train,
+        "n_test": len(panoramas),
+        "mae_before": b["mae"],
+        "abs_rel_before": b["abs_rel"],
+        "sf_mae_before": image_mean(S.scale_free_mae, pred_b, gts),
+        "ln_depth_before": image_mean(S.mean_log_depth, pred_b, gts),
+    }
+    return common, pred_b
+
+
+def _after(common, pred_b, panoramas, method, a, pred_a, res, dt) -> dict:
+    """One method's row: ``a`` the summary of its scores, ``pred_a`` its final predictions."""
+    gts = [p.depth for p in panoramas]
+    sf_a = image_mean(S.scale_free_mae, pred_a, gts)
+    return {
+        **common,
+        "method": method,
+        "mae_after": a["mae"],
+        "abs_rel_after": a["abs_rel"],
+        "sf_mae_after": sf_a,
+        "ln_depth_after": image_mean(S.mean_log_depth, pred_a, gts),
+        "rel_change": S.relative_change(common["mae_before"], a["mae"]),
+        "sf_change": S.relative_change(common["sf_mae_before"], sf_a),
+        "drift": S.scale_drift(pred_b, pred_a, gts),
+        "steps": res.steps,
+        "skipped": res.skipped,
+        "seconds": dt,
+        "compile_s": compile_seconds(res.timings),
+    }
+
+
 def room_rows(model, variables, room, configs, *, split, seed, source) -> list[dict]:
     """One row per method: every method adapts ``room`` from ``variables`` on its own."""
     _, test = C.split_rooms(room, split, seed=seed)
     held = [room[i] for i in test]
     images = np.stack([p.image for p in held])
-    gts = [p.depth for p in held]
-    rows_b, pred_b = C.evaluate(model, variables, held)
-    b = C.summarize(rows_b)
-    sf_b = image_mean(S.scale_free_mae, pred_b, gts)
-    common = {
-        "room": room[0].room,
-        "seed": seed,
-        "n_train": len(room) - len(test),
-        "n_test": len(test),
-        "mae_before": b["mae"],
-        "abs_rel_before": b["abs_rel"],
-        "sf_mae_before": sf_b,
-        "ln_depth_before": image_mean(S.mean_log_depth, pred_b, gts),
-    }
+    common, pred_b = _before(
+        model, variables, held, room=room[0].room, seed=seed, n_train=len(room) - len(test)
+    )
     out = []
     for method, cfg in configs.items():
         res, dt = E.calibrate_offline_timed(model, variables, room, cfg, seed=seed, source=source)
         if res.eval_indices != test:
             raise RuntimeError(f"calibrate_offline held out {res.eval_indices}, expected {test}")
-        a = C.summarize(res.after)
         pred_a = C.predict_sharded(model, res.variables, images)
-        sf_a = image_mean(S.scale_free_mae, pred_a, gts)
-        out.append(
-            {
-                **common,
-                "method": method,
-                "mae_after": a["mae"],
-                "abs_rel_after": a["abs_rel"],
-                "sf_mae_after": sf_a,
-                "ln_depth_after": image_mean(S.mean_log_depth, pred_a, gts),
-                "rel_change": S.relative_change(b["mae"], a["mae"]),
-                "sf_change": S.relative_change(sf_b, sf_a),
-                "drift": S.scale_drift(pred_b, pred_a, gts),
-                "steps": res.steps,
-                "skipped": res.skipped,
-                "seconds": dt,
-                "compile_s": compile_seconds(res.timings),
-            }
+        out.append(_after(common, pred_b, held, method, C.summarize(res.after), pred_a, res, dt))
+    return out
+
+
+def stream_rows(model, variables, rooms, configs, *, seed, source) -> list[list[dict]]:
+    """``--mode online``: one stream of the domain's rooms in turn, per method.
+
+    Returns one list of rows per room. A room's MAE "after" is the mean of its images'
+    online scores (each predicted before the step that sees it); its scale-free MAE
+    and drift are the stream's final network's on the room."""
+    stream = [p for room in rooms for p in room]
+    edges = np.cumsum([0] + [len(r) for r in rooms])
+    images = np.stack([p.image for p in stream])
+    befores = [
+        _before(
+            model,
+            variables,
+            room,
+            room=room[0].room,
+            seed=seed,
+            n_train=len(stream),
         )
+        for room in rooms
+    ]
+    out: list[list[dict]] = [[] for _ in rooms]
+    for method, cfg in configs.items():
+        res, dt = E.timed(
+            C.calibrate_online,
+            model,
+            variables,
+            stream,
+            cfg,
+            key=jax.random.key(seed),
+            progress=False,
+            source=source,
+        )
+        pred_a = C.predict_sharded(model, res.variables, images)
+        for i, (room, (common, pred_b)) in enumerate(zip(rooms, befores, strict=True)):
+            lo, hi = edges[i], edges[i + 1]
+            a = C.summarize(res.online[lo:hi])
+            # The stream's time and steps are the whole domain's: on its first room only.
+            first = i == 0
+            row = _after(common, pred_b, room, method, a, pred_a[lo:hi], res, dt if first else 0.0)
+            if not first:
+                row["compile_s"] = 0.0
+            out[i].append(row)
     return out
 
 
@@ -298,6 +375,7 @@ def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
     n_aug = C.supplement_n_aug(args.split)
     config = {
         "table": args.table,
+        "mode": args.mode,
         "methods": args.methods,
         "domains": args.domains,
         "rooms_per_domain": args.rooms,
@@ -319,9 +397,13 @@ def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
     }
     E.write(args.out, name, payload, rows)
     md = markdown(summary)
+    how = (
+        "online: each room streamed, scored before each step"
+        if args.mode == "online"
+        else f"{args.split:.0%} split, N_aug {n_aug}"
+    )
     what = (
-        f"{args.rooms} rooms × {args.cameras} cameras per domain, {args.split:.0%} split, "
-        f"N_aug {n_aug}, {args.height}×{args.width}"
+        f"{args.rooms} rooms × {args.cameras} cameras per domain, {how}, {args.height}×{args.width}"
     )
     head = (
         f"`{E.environment()['argv']}` ({what}; {wall / 60:.1f} min on {E.cpu_model()}). "
@@ -329,7 +411,7 @@ def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
         f"({args.resamples} resamples), nested over domains for the mean.\n\n"
     )
     (args.out / f"{name}.md").write_text(head + md + "\n")
-    title = f"{args.table}: MAE change per room, mean and 95 % bootstrap CI over rooms\n{what}"
+    title = f"{args.table} ({args.mode}): MAE change per room, mean and 95 % bootstrap CI over rooms\n{what}"
     figure(args.out / f"{name}.png", summary, title)
     return summary
 
@@ -349,8 +431,10 @@ def estimate(first_s: float, rows: list[dict], n_rooms: int, render_s: float, n_
 def main(argv=None) -> int:
     args = parse(argv)
     t_start = time.perf_counter()
-    name = args.table + ("_quick" if args.quick else "")
-    model, variables, _ = pipeline.load_model(args.checkpoint)
+    name = (
+        args.table + ("_online" if args.mode == "online" else "") + ("_quick" if args.quick else "")
+    )
+    model, variables, _ = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     n_aug = C.supplement_n_aug(args.split)
     configs = {
         m: E.config(args, m, split=args.split, aug=C.AugConfig(n_aug=n_aug)) for m in args.methods
@@ -359,7 +443,9 @@ def main(argv=None) -> int:
     n_rooms = len(args.domains) * args.rooms
     print(
         f"{args.table}: {len(args.domains)} domains × {args.rooms} rooms × {args.cameras} cameras, "
-        f"methods {', '.join(args.methods)}, split {args.split:.0%} (N_aug {n_aug}), "
+        f"methods {', '.join(args.methods)}, "
+        + ("online (each room streamed), " if args.mode == "online" else "")
+        + f"split {args.split:.0%} (N_aug {n_aug}), "
         f"{args.height}×{args.width}",
         flush=True,
     )
@@ -375,15 +461,27 @@ def main(argv=None) -> int:
             bar.total -= args.rooms - len(rooms)
         for i, room in enumerate(rooms):
             t0 = time.perf_counter()
-            got = room_rows(
-                model,
-                variables,
-                room,
-                configs,
-                split=args.split,
-                seed=room_seed(args, domain, i),
-                source=source,
-            )
+            if args.mode == "online":
+                if i == 0:  # the whole domain's stream, once
+                    streamed = stream_rows(
+                        model,
+                        variables,
+                        rooms,
+                        configs,
+                        seed=room_seed(args, domain, 0),
+                        source=source,
+                    )
+                got = streamed[i]
+            else:
+                got = room_rows(
+                    model,
+                    variables,
+                    room,
+                    configs,
+                    split=args.split,
+                    seed=room_seed(args, domain, i),
+                    source=source,
+                )
             timing["room_s"].append(time.perf_counter() - t0)
             for r in got:
                 r.update(domain=domain, room_index=i)
@@ -393,7 +491,9 @@ def main(argv=None) -> int:
                     f"{r['sf_change']:+.1%}, drift {r['drift']:+.3f}, {r['seconds']:.1f} s"
                 )
             rows += got
-            if len(timing["room_s"]) == 1:
+            if args.mode == "online":
+                pass  # a domain is one stream: no per-room estimate
+            elif len(timing["room_s"]) == 1:
                 tqdm.write(estimate(timing["room_s"][0], got, bar.total, dt, len(args.domains)))
             elif len(timing["room_s"]) == 2:
                 left = (bar.total - 2) * timing["room_s"][1]

@@ -186,3 +186,10 @@ def test_a_size_with_its_own_statistics_is_not_warned_about(caplog):
             "--height/--width to run at it)",
         ),
     ]
+
+
+def test_load_model_without_a_checkpoint_is_a_clear_error():
+    from jpanocal import pipeline
+
+    with pytest.raises(TypeError, match="a bundled model name .* or a folder, got None"):
+        pipeline.load_model(None)
