@@ -18,6 +18,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import pytest
+from conftest import restore_suite_cache
 
 from jpanocal import cli, compile_cache
 from jpanocal.models import onednn, unet
@@ -27,8 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def no_cache_after():
-    yield
+    """Each test starts with the cache off, as a fresh process does, and the suite's own
+    cache (conftest.py) comes back after it."""
     compile_cache.disable()
+    yield
+    restore_suite_cache()
 
 
 @pytest.mark.parametrize("off", ["0", "off", "False", "no"])
@@ -81,6 +85,7 @@ def test_the_commands_warning_for_an_unwritable_folder_is_one_line(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     env = {**os.environ, compile_cache.ENV: str(blocker / "xla"), "JAX_PLATFORMS": "cpu"}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # the suite's own (conftest.py): a fresh process
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     cmd = [sys.executable, "-m", "jpanocal.cli", "demo", "--out", str(tmp_path / "d")]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
