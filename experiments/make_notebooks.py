@@ -20,7 +20,7 @@ A room of the synthetic **large-scene** domain (mean depth above 2.5 m) is out o
 distribution for the bundled `synthetic-small` model, trained on medium rooms: its
 depth comes out biased. We calibrate **offline** (paper Sec. 5.1) on a quarter of the
 room's panoramas, augmented with A(I, D̂), and evaluate on the held-out rest.
-Small sizes (64×128) keep this to a couple of minutes on a CPU.""",
+At the model's native size (128×256) this takes a couple of minutes on a CPU.""",
     ),
     (
         "code",
@@ -34,8 +34,11 @@ from jpanocal import calibrate as C
 from jpanocal import models
 from jpanocal.data import synthetic
 
-H, W = 64, 128
 model, variables, meta = models.load_pretrained("synthetic-small")
+# The model's native size (128×256). At half of it the network is outside the sizes it
+# was trained at (source MAE 0.87 m against 0.20 m: BENCHMARKS.md, "Coverage at twice
+# the native size"), so a smaller, faster run would show a broken model.
+H, W = meta["h"], meta["w"]
 room = synthetic.make_panoramas("large", n_rooms=1, cameras_per_room=8, h=H, w=W, seed=3)
 print(len(room), "panoramas of room", room[0].room)""",
     ),
@@ -84,8 +87,9 @@ NB05 = [
 
 Online adaptation, the original's protocol: a stream of panoramas arrives in batches
 of 4; each batch is predicted and scored, then one step is taken. Two target
-domains, our method against a test-time baseline, at 64×128. The full figure is
-`experiments/online_adaptation.py`.""",
+domains, our method against a test-time baseline, at the model's native size (128×256).
+The full figure, with per-room statistics, is
+`experiments/paper_tables.py --table baselines --mode online`.""",
     ),
     (
         "code",
@@ -99,8 +103,8 @@ from jpanocal import calibrate as C
 from jpanocal import models
 from jpanocal.data import synthetic
 
-H, W = 64, 128
-model, variables, _ = models.load_pretrained("synthetic-small")
+model, variables, meta = models.load_pretrained("synthetic-small")
+H, W = meta["h"], meta["w"]  # the native size (notebook 04 says why)
 DOMAINS = ["large", "small"]
 METHODS = ["ours", "flip"]""",
     ),

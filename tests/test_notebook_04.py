@@ -35,7 +35,7 @@ def test_notebook_04_metrics_match_its_predictions(tmp_path):
     # of 4 per epoch, 2 epochs.
     assert f"{got['steps']} steps, {got['skipped']} skipped" in text
     assert got["steps"] == 4 and got["skipped"] == 0
-    room = synthetic.make_panoramas("large", n_rooms=1, cameras_per_room=8, h=64, w=128, seed=3)
+    room = synthetic.make_panoramas("large", n_rooms=1, cameras_per_room=8, h=128, w=256, seed=3)
     assert (got["train"], got["eval"]) == C.split_rooms(room, 0.25, seed=0)
     held = [room[i] for i in got["eval"]]
 
@@ -63,9 +63,10 @@ def test_notebook_04_metrics_match_its_predictions(tmp_path):
         expect = [s["mae"], s["abs_rel"], s["rmse"], s["delta1"]]
         np.testing.assert_allclose(printed[when], expect, atol=5e-4 + 1e-9)
     # The calibrated network predicts something else than the bundled one. Not asserted:
-    # that it is better. Measured 2026-12-16: MAE 1.18 m before, 1.37 m after, worse on
-    # each of the 6 held-out panoramas, so the notebook shows a calibration that does not
-    # help on this room (reported, not hidden here).
+    # that it is better (one room, one seed). Measured 2026-12-17 at the native 128×256:
+    # MAE 2.00 m before, 1.62 m after, better on each of the 6 held-out panoramas. At
+    # 64×128, where the notebook ran before and the network is outside its trained sizes,
+    # it was 1.18 m → 1.37 m, worse on each.
     assert not np.allclose(got["pred_before"], got["pred_after"], atol=1e-3)
     assert "saved calibrate_a_room.png" in text
     assert png_size(work / "calibrate_a_room.png") == (12 * 90, int(4.2 * 90))  # figsize × dpi

@@ -37,7 +37,7 @@ def test_notebook_05_table_is_the_online_mae(tmp_path):
     # (the same program on the same CPU: float32 rounding).
     model, variables, _ = models.load_pretrained("synthetic-small")
     for d in ("large", "small"):
-        stream = synthetic.make_panoramas(d, n_rooms=1, cameras_per_room=8, h=64, w=128, seed=1)
+        stream = synthetic.make_panoramas(d, n_rooms=1, cameras_per_room=8, h=128, w=256, seed=1)
         rows, _ = C.evaluate(model, variables, stream)
         assert table[d]["no adaptation"] == pytest.approx(C.summarize(rows)["mae"], rel=1e-6)
 
