@@ -87,12 +87,14 @@ def job_size(
             *native,
         )
     elif native is not None and (h, w) != native:
+        also = "".join(f" or {a}×{b}" for a, b in own)
         log.warning(
-            "%s at %d×%d, but the checkpoint's native size is %d×%d (leave out "
+            "%s at %d×%d, but the checkpoint's native size is %d×%d%s (leave out "
             "--height/--width to run at it)",
             doing,
             h,
             w,
             *native,
+            also,
         )
     return h, w

@@ -182,8 +182,8 @@ def test_a_size_with_its_own_statistics_is_not_warned_about(caplog):
         ),
         (
             logging.WARNING,
-            "predicting at 128×256, but the checkpoint's native size is 32×64 (leave out "
-            "--height/--width to run at it)",
+            "predicting at 128×256, but the checkpoint's native size is 32×64 or 64×128 "
+            "(leave out --height/--width to run at it)",
         ),
     ]
 
