@@ -514,6 +514,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         "checkpoint_out": ck,
         "data": data.label,
         "resolution": [h, w],
+        "batch_stats_size": (meta or {}).get("batch_stats_size"),
         "conv": model.conv,
         "n_panoramas": len(pans),
         "train_indices": res.train_indices,

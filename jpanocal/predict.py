@@ -318,6 +318,9 @@ def run_predict(
         "data": str(data),
         "size": [h, w],
         "native_size": list(native),
+        # The BatchNorm statistics that ran (models.pretrained); None for an orbax checkpoint
+        # that does not record them.
+        "batch_stats_size": meta.get("batch_stats_size"),
         "batch_size": batch_size,
         "devices": [str(d) for d in jax.devices()],
         "depth_png": {

@@ -193,3 +193,38 @@ def test_load_model_without_a_checkpoint_is_a_clear_error():
 
     with pytest.raises(TypeError, match="a bundled model name .* or a folder, got None"):
         pipeline.load_model(None)
+
+
+def test_calibrate_and_predict_run_with_the_statistics_of_their_size(tmp_path):
+    """End to end through the command: a folder native at 64×128 with a 32×64 set, run
+    at 32×64. Calibration keeps BatchNorm in inference mode, so the calibrated checkpoint
+    holds the 32×64 set unchanged, and says so; predict records which set ran."""
+    import json
+
+    from _cli_setup import CFG_FLAGS
+    from _standins import pretrained_model_and_variables
+
+    from jpanocal import cli
+    from jpanocal.data import io, synthetic
+    from jpanocal.models import checkpoint
+
+    model, v = pretrained_model_and_variables()
+    other = _scaled_stats(v["batch_stats"], 1.05)
+    folder = tmp_path / "m"
+    save_pretrained(folder, model, v, {"h": 64, "w": 128}, batch_stats_at={(32, 64): other})
+    out = tmp_path / "cal"
+    argv = ["calibrate", "--checkpoint", str(folder), "--height", "32", "--rooms", "1"]
+    argv += ["--cameras", "4", *CFG_FLAGS, "--steps", "1", "--out", str(out)]
+    assert cli.main(argv) == 0
+    assert json.loads((out / "summary.json").read_text())["batch_stats_size"] == [32, 64]
+    ck = checkpoint.restore_checkpoint(out / "checkpoint")
+    assert ck["extra"]["batch_stats_size"] == [32, 64] and "batch_stats_sizes" not in ck["extra"]
+    _equal(ck["batch_stats"], _as_f16(other))
+
+    pan = synthetic.make_panoramas("small", n_rooms=1, cameras_per_room=1, h=32, w=64, seed=0)[0]
+    io.write_rgb(tmp_path / "rgb" / "a.png", pan.image)
+    for size, stats in ((32, [32, 64]), (64, [64, 128])):
+        pred = tmp_path / f"pred{size}"
+        argv = ["predict", "--data", str(tmp_path / "rgb"), "--checkpoint", str(folder)]
+        assert cli.main([*argv, "--height", str(size), "--out", str(pred)]) == 0
+        assert json.loads((pred / "predict.json").read_text())["batch_stats_size"] == stats
