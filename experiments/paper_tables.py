@@ -181,6 +181,7 @@ def _after(common, pred_b, panoramas, method, a, pred_a, res, dt) -> dict:
         "drift": S.scale_drift(pred_b, pred_a, gts),
         "steps": res.steps,
         "skipped": res.skipped,
+        "reverted": res.reverted,
         "seconds": dt,
         "compile_s": compile_seconds(res.timings),
     }
