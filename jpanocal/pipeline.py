@@ -290,10 +290,16 @@ def save_model(path: Path, model, variables, meta: dict) -> Path:
     """The calibrated network as an orbax checkpoint (float32; ``meta`` in its manifest).
 
     The checkpoint holds one set of BatchNorm statistics, the one in use
-    (``meta["batch_stats_size"]``): the source folder's other sizes are not carried."""
+    (``meta["batch_stats_size"]``): the source folder's other sizes are not carried, and
+    that size becomes the checkpoint's native one (``h``, ``w``; the folder's is kept as
+    ``source_native_size``), so that a later run defaults to the size its statistics fit."""
     from jpanocal.models import checkpoint
 
     meta = {k: v for k, v in meta.items() if k != "batch_stats_sizes"}
+    size = meta.get("batch_stats_size")
+    if size is not None and [meta.get("h"), meta.get("w")] != list(size):
+        meta["source_native_size"] = [meta.get("h"), meta.get("w")]
+        meta["h"], meta["w"] = int(size[0]), int(size[1])
 
     return checkpoint.save_checkpoint(
         Path(path).absolute(),

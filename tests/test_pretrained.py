@@ -141,6 +141,16 @@ def test_calibrated_checkpoint_keeps_only_the_statistics_in_use(tmp_path):
     _, back, back_meta = pipeline.load_model(str(tmp_path / "ck"), conv="default", size=(64, 128))
     assert "batch_stats_sizes" not in back_meta and back_meta["batch_stats_size"] == [64, 128]
     _equal(back["batch_stats"], at2["batch_stats"])
+    # Its statistics fit 64×128, so that is its native size now: a run without --height
+    # uses it (the folder's own is kept).
+    assert (back_meta["h"], back_meta["w"]) == (64, 128)
+    assert back_meta["source_native_size"] == [32, 64]
+    assert pipeline.DataConfig().sized(back_meta).h == 64
+    # At the native size nothing is renamed.
+    _, nat, nat_meta = pipeline.load_model(str(tmp_path / "m"), conv="default")
+    pipeline.save_model(tmp_path / "ck1", model, nat, nat_meta)
+    _, _, meta1 = pipeline.load_model(str(tmp_path / "ck1"), conv="default")
+    assert (meta1["h"], meta1["w"]) == (32, 64) and "source_native_size" not in meta1
 
 
 def test_bundled_model_has_statistics_at_twice_its_size():
@@ -219,6 +229,7 @@ def test_calibrate_and_predict_run_with_the_statistics_of_their_size(tmp_path):
     assert json.loads((out / "summary.json").read_text())["batch_stats_size"] == [32, 64]
     ck = checkpoint.restore_checkpoint(out / "checkpoint")
     assert ck["extra"]["batch_stats_size"] == [32, 64] and "batch_stats_sizes" not in ck["extra"]
+    assert (ck["extra"]["h"], ck["extra"]["w"]) == (32, 64)
     _equal(ck["batch_stats"], _as_f16(other))
 
     pan = synthetic.make_panoramas("small", n_rooms=1, cameras_per_room=1, h=32, w=64, seed=0)[0]
