@@ -213,6 +213,17 @@ def at_size(spec, variables, meta: dict, size: tuple[int, int]) -> tuple[dict, d
     if size not in have or tuple(meta.get("batch_stats_size", ())) == size:
         return variables, meta
     stats = pretrained.load_batch_stats(spec, size)
+    shapes = lambda t: jax.tree_util.tree_map(np.shape, t)  # noqa: E731
+    if shapes(stats) != shapes(variables["batch_stats"]):
+        raise ValueError(
+            f"checkpoint {spec!r}: its BatchNorm statistics for {size[0]}×{size[1]} do not "
+            "match the network's layers"
+        )
+    if not C.tree_finite(stats):
+        raise ValueError(
+            f"checkpoint {spec!r} holds non-finite BatchNorm statistics for "
+            f"{size[0]}×{size[1]}; it is not a usable network at that size"
+        )
     log.info("BatchNorm statistics for %d×%d from %s", *size, spec)
     return {**variables, "batch_stats": stats}, {**meta, "batch_stats_size": list(size)}
 

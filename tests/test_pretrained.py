@@ -239,3 +239,34 @@ def test_calibrate_and_predict_run_with_the_statistics_of_their_size(tmp_path):
         argv = ["predict", "--data", str(tmp_path / "rgb"), "--checkpoint", str(folder)]
         assert cli.main([*argv, "--height", str(size), "--out", str(pred)]) == 0
         assert json.loads((pred / "predict.json").read_text())["batch_stats_size"] == stats
+
+
+def test_a_corrupt_set_of_statistics_is_refused(tmp_path):
+    from jpanocal import pipeline
+
+    model = create_model("tiny")
+    v = init_variables(jax.random.key(2), model)
+    bad = _scaled_stats(v["batch_stats"], 1.0)
+    first = jax.tree_util.tree_leaves(bad)[0]
+    first[...] = np.nan  # one statistic of one layer
+    save_pretrained(tmp_path / "m", model, v, {"h": 32, "w": 64}, batch_stats_at={(64, 128): bad})
+    with pytest.raises(ValueError, match="non-finite BatchNorm statistics for 64×128"):
+        pipeline.load_model(str(tmp_path / "m"), conv="default", size=(64, 128))
+    # The native size does not read that set, and runs.
+    pipeline.load_model(str(tmp_path / "m"), conv="default", size=(32, 64))
+    # A set whose layers are not the network's (here: another preset's) is refused too.
+    other = init_variables(jax.random.key(2), create_model("small"))["batch_stats"]
+    save_pretrained(tmp_path / "n", model, v, {"h": 32, "w": 64})
+    import json
+
+    meta = json.loads((tmp_path / "n" / "meta.json").read_text())
+    meta["batch_stats_sizes"] = [[64, 128]]
+    (tmp_path / "n" / "meta.json").write_text(json.dumps(meta))
+    with np.load(tmp_path / "n" / "weights.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(other)[0]:
+        key = "/".join(str(k.key) for k in path)
+        arrays[f"batch_stats@64x128/{key}"] = np.asarray(leaf, np.float16)
+    np.savez_compressed(tmp_path / "n" / "weights.npz", **arrays)
+    with pytest.raises(ValueError, match="do not match the network's layers"):
+        pipeline.load_model(str(tmp_path / "n"), conv="default", size=(64, 128))
