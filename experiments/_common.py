@@ -206,6 +206,21 @@ def calibrate_offline_timed(model, variables, pans, cfg, *, seed: int, source=No
     )
 
 
+def calibrate_online_timed(model, variables, stream, cfg, *, seed: int, source=None):
+    """``calibrate_online`` without progress bars, its key from ``seed``:
+    ``(result, seconds)``."""
+    return timed(
+        C.calibrate_online,
+        model,
+        variables,
+        stream,
+        cfg,
+        key=jax.random.key(seed),
+        progress=False,
+        source=source,
+    )
+
+
 def write(out: Path, name: str, payload: dict, rows: list[dict]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=str))

@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 import paper_tables as P
 from compare_tables import load_rows
+from pretrain_source import batch_statistics
 from tqdm import tqdm
 
 from jpanocal import calibrate as C
@@ -61,14 +62,8 @@ THRESHOLD_SEED = 70_000
 
 
 def layer_stats(model, variables, image):
-    """Each BatchNorm layer's ``(batch mean, batch var)`` on one panorama, train mode.
-
-    Flax returns the running average ``m · old + (1 − m) · batch``; the batch statistic
-    is recovered from it (as ``pretrain_source.reestimate_batch_stats``)."""
-    m = 0.9
-    _, upd = model.apply(variables, image[None], train=True, mutable=["batch_stats"])
-    old = variables["batch_stats"]
-    return jax.tree_util.tree_map(lambda n, o: (n - m * o) / (1 - m), upd["batch_stats"], old)
+    """Each BatchNorm layer's ``(batch mean, batch var)`` on one panorama, train mode."""
+    return batch_statistics(model, variables, image[None])
 
 
 def layer_shifts(model, variables, image) -> jax.Array:

@@ -56,7 +56,6 @@ import zlib
 
 import _common as E
 import _stats as S
-import jax
 import numpy as np
 from ablation import METHODS as ABLATION
 from tqdm import tqdm
@@ -227,16 +226,7 @@ def stream_rows(model, variables, rooms, configs, *, seed, source) -> list[list[
     ]
     out: list[list[dict]] = [[] for _ in rooms]
     for method, cfg in configs.items():
-        res, dt = E.timed(
-            C.calibrate_online,
-            model,
-            variables,
-            stream,
-            cfg,
-            key=jax.random.key(seed),
-            progress=False,
-            source=source,
-        )
+        res, dt = E.calibrate_online_timed(model, variables, stream, cfg, seed=seed, source=source)
         pred_a = C.predict_sharded(model, res.variables, images)
         for i, (room, (common, pred_b)) in enumerate(zip(rooms, befores, strict=True)):
             lo, hi = edges[i], edges[i + 1]

@@ -142,6 +142,18 @@ def evaluate(model, variables, images, depths, batch=16):
     return out
 
 
+def batch_statistics(model, variables, images, *, momentum=0.9):
+    """Each BatchNorm layer's batch mean and (biased) variance on ``images`` ``(B, h, w,
+    3)``, from one train-mode pass. Flax reports the running average ``m · old + (1 − m) ·
+    batch``; the batch statistic is recovered from it."""
+    _, upd = model.apply(variables, images, train=True, mutable=["batch_stats"])
+    return jax.tree.map(
+        lambda a, b: (a - momentum * b) / (1 - momentum),
+        upd["batch_stats"],
+        variables["batch_stats"],
+    )
+
+
 def reestimate_batch_stats(model, variables, images, *, batch=12, momentum=0.9):
     """BatchNorm running statistics re-estimated at ``images``' size: the mean over
     batches of each layer's batch mean and (biased) variance, in train mode.
@@ -150,17 +162,13 @@ def reestimate_batch_stats(model, variables, images, *, batch=12, momentum=0.9):
     which fits neither size: before this step the bundled model predicted 21 % too far
     on held-out source rooms (mean ln D̂ 0.79 against 0.60). A BN layer in train mode
     normalises with its batch's statistics, never the running ones, so each layer's
-    batch statistics do not depend on the estimate: one pass suffices. Flax reports
-    ``m · old + (1 − m) · batch``; the batch statistic is recovered from it.
+    batch statistics do not depend on the estimate: one pass suffices
+    (:func:`batch_statistics`).
     """
-    fwd = jax.jit(
-        lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"])[1]["batch_stats"]
-    )
-    old = variables["batch_stats"]
+    fwd = jax.jit(lambda v, x: batch_statistics(model, v, x, momentum=momentum))
     total, n = None, 0
     for i in range(0, len(images) - batch + 1, batch):
-        new = fwd(variables, jnp.asarray(images[i : i + batch]))
-        stats = jax.tree.map(lambda a, b: (a - momentum * b) / (1 - momentum), new, old)
+        stats = fwd(variables, jnp.asarray(images[i : i + batch]))
         total = stats if total is None else jax.tree.map(jnp.add, total, stats)
         n += 1
     if n == 0:
