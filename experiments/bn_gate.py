@@ -50,11 +50,11 @@ import jax.numpy as jnp
 import numpy as np
 import paper_tables as P
 from compare_tables import load_rows
-from pretrain_source import batch_statistics
 from tqdm import tqdm
 
 from jpanocal import calibrate as C
 from jpanocal import pipeline
+from jpanocal.calibrate.shallow_bn import batch_statistics
 
 #: World seed offset of the threshold's source rooms: unused by every other experiment
 #: (training 0, validation 10 000, the targets' own offsets, the control 50 000).

@@ -40,6 +40,7 @@ import optax
 from tqdm import tqdm
 
 from jpanocal import metrics
+from jpanocal.calibrate.shallow_bn import batch_statistics
 from jpanocal.data import synthetic
 from jpanocal.models import save_pretrained
 from jpanocal.models.unet import create_model
@@ -140,18 +141,6 @@ def evaluate(model, variables, images, depths, batch=16):
     # The slope d ln D̂ / d ln D over images: 1 for a scale-aware model.
     out["ln_slope"] = float(np.polyfit(ln_gt, ln_pred, 1)[0]) if len(ln_gt) > 1 else float("nan")
     return out
-
-
-def batch_statistics(model, variables, images, *, momentum=0.9):
-    """Each BatchNorm layer's batch mean and (biased) variance on ``images`` ``(B, h, w,
-    3)``, from one train-mode pass. Flax reports the running average ``m · old + (1 − m) ·
-    batch``; the batch statistic is recovered from it."""
-    _, upd = model.apply(variables, images, train=True, mutable=["batch_stats"])
-    return jax.tree.map(
-        lambda a, b: (a - momentum * b) / (1 - momentum),
-        upd["batch_stats"],
-        variables["batch_stats"],
-    )
 
 
 def reestimate_batch_stats(model, variables, images, *, batch=12, momentum=0.9):

@@ -95,6 +95,7 @@ def calibrate_configs(args: argparse.Namespace):
         method=args.method,
         split=args.split,
         skip_bad=args.skip_bad,
+        noise_threshold=args.noise_threshold,
         loss=C.LossConfig(shared_pose=args.shared_pose),
         optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
         aug=C.AugConfig(n_aug=n_aug),
@@ -385,6 +386,14 @@ def build_parser() -> argparse.ArgumentParser:
                 help="the camera's known height above the floor in metres (a robot's "
                 "mount: H, read as H/1.1 to 1.1H; or a range LO,HI), for the floor trigger "
                 "of --method ours-floor (default: the model's own band, from its meta.json)",
+            )
+            p.add_argument(
+                "--noise-threshold",
+                type=float,
+                default=calib.noise_threshold,
+                help="the noise gate of --method ours-bn: re-estimate the shallow BatchNorm "
+                "statistics where the images' noise sigma exceeds this (default: 3x the "
+                "model's source band, from its meta.json)",
             )
             p.add_argument(
                 "--shared-pose",

@@ -361,12 +361,17 @@ def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) 
     """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
     model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint), and the
     ``"floor"`` trigger's camera-height band: ``job.camera_height`` when the camera's
-    height is known, else the meta's (its default without one)."""
+    height is known, else the meta's (its default without one); and ``ours-bn``'s noise
+    threshold: ``calib.noise_threshold`` when set, else from the meta's source band
+    (``calibrate.shallow_bn.resolve_noise_threshold``)."""
+    from jpanocal.calibrate.shallow_bn import resolve_noise_threshold
+
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
     band = C.resolve_height_band(meta=meta, camera_height=job.camera_height)
     return calib.replace(
         loss=dataclasses.replace(calib.loss, stretch_thresholds=thr, stretch_height_band=band),
         aug=dataclasses.replace(calib.aug, thresholds=thr),
+        noise_threshold=resolve_noise_threshold(meta=meta, threshold=calib.noise_threshold),
     )
 
 
@@ -539,6 +544,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         "steps": res.steps,
         "skipped_steps": res.skipped,
         "reverted_steps": res.reverted,
+        "noise_gate": list(res.prepass),  # ours-bn's pre-pass, one entry per network
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,

@@ -6,6 +6,8 @@ One concern per module, in dependency order:
 * :mod:`~jpanocal.calibrate.network`: inference-mode network calls;
 * :mod:`~jpanocal.calibrate.methods`: the loss terms (``TERMS``) and the methods built
   from them (``METHODS``), the only name → behaviour maps; the paper's Eq. 1 is there;
+* :mod:`~jpanocal.calibrate.shallow_bn`: ``ours-bn``'s noise gate and the re-estimation
+  of the shallow BatchNorm statistics;
 * :mod:`~jpanocal.calibrate.step`: the state, the optimizer and the jitted step factory;
 * :mod:`~jpanocal.calibrate.evaluate`: sharded prediction, per-image metrics, summaries;
 * :mod:`~jpanocal.calibrate.checkpoints`: saving and resuming a run;
@@ -56,6 +58,16 @@ from jpanocal.calibrate.loops import (
 )
 from jpanocal.calibrate.methods import METHODS, Method, get_method, resolve, term_names
 from jpanocal.calibrate.network import make_predict
+from jpanocal.calibrate.shallow_bn import (
+    NOISE_FACTOR,
+    NOISE_KEY,
+    NOISE_THRESHOLD,
+    SHALLOW_LEVELS,
+    noise_prepass,
+    noise_sigma,
+    resolve_noise_threshold,
+    shallow_layers,
+)
 from jpanocal.calibrate.step import (
     COLLAPSE_RATIO,
     CalibState,
@@ -88,6 +100,10 @@ __all__ = [
     "OFFLINE_SPLIT",
     "METHODS",
     "LEVELS",
+    "NOISE_FACTOR",
+    "NOISE_KEY",
+    "NOISE_THRESHOLD",
+    "SHALLOW_LEVELS",
     "Method",
     "OptimConfig",
     "SIGMA",
@@ -116,6 +132,8 @@ __all__ = [
     "make_optimizer",
     "make_predict",
     "make_step",
+    "noise_prepass",
+    "noise_sigma",
     "offline_schedule",
     "panorama_loss",
     "predict_sharded",
@@ -123,8 +141,10 @@ __all__ = [
     "read_journal",
     "resolve",
     "resolve_height_band",
+    "resolve_noise_threshold",
     "resolve_stretch_thresholds",
     "scale_head",
+    "shallow_layers",
     "restore_state",
     "room_folder",
     "resync_reference",

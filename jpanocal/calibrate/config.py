@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from jpanocal.calibrate.shallow_bn import SHALLOW_LEVELS
 from jpanocal.stretch import HEIGHT_BAND, LOG_THRESHOLDS, MEAN_THRESHOLDS
 
 __all__ = [
@@ -269,6 +270,11 @@ class CalibConfig:
     rooms: str = "separate"
     skip_bad: bool = False
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
+    # ours-bn's noise gate (calibrate.shallow_bn): the threshold on the images' noise σ
+    # (None: shallow_bn.NOISE_THRESHOLD; pipeline.calibration_config reads the model's
+    # source band) and how many encoder stages' BatchNorm statistics it re-estimates.
+    noise_threshold: float | None = None
+    shallow_levels: int = SHALLOW_LEVELS
 
     def replace(self, **kwargs) -> CalibConfig:
         return dataclasses.replace(self, **kwargs)

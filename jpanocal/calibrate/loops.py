@@ -44,6 +44,7 @@ from jpanocal.calibrate.config import CalibConfig
 from jpanocal.calibrate.evaluate import evaluate, image_metrics
 from jpanocal.calibrate.methods import get_method
 from jpanocal.calibrate.network import cached_predict
+from jpanocal.calibrate.shallow_bn import noise_prepass, resolve_noise_threshold
 from jpanocal.calibrate.step import (
     cached_step,
     collapse_warning,
@@ -80,7 +81,10 @@ class CalibResult(NamedTuple):
     step (offline per-room runs add the ``room``), the steps before a resume included.
     ``skipped``/``reverted``: updates not applied (non-finite loss or gradient) / undone
     by the divergence guard (``calibrate.step``). ``eval_indices``/``train_indices``:
-    which input panoramas were evaluated / trained on.
+    which input panoramas were evaluated / trained on. ``prepass``: for a method with
+    ``noise_bn`` (``ours-bn``), one dict per adapted network (offline rooms: with their
+    ``room``) of :func:`~jpanocal.calibrate.shallow_bn.noise_prepass`'s gate: the images'
+    ``noise_sigma``, the ``threshold``, whether it ``fired`` and the ``layers`` re-estimated.
     """
 
     variables: dict | None
@@ -95,6 +99,27 @@ class CalibResult(NamedTuple):
     room_variables: dict = {}
     after_predictions: np.ndarray | None = None
     reverted: int = 0
+    prepass: tuple = ()
+
+
+def _prepass(model, variables, method, config, images) -> tuple[dict, tuple]:
+    """``ours-bn``'s noise gate on the images the run trains on (before the first step):
+    ``(variables, (info,))``; other methods ``(variables, ())``."""
+    if not method.noise_bn:
+        return variables, ()
+    threshold = resolve_noise_threshold(threshold=config.noise_threshold)
+    x = np.stack([np.asarray(im, np.float32) for im in images])
+    new, info = noise_prepass(
+        model, variables, x, threshold=threshold, levels=config.shallow_levels
+    )
+    log.info(
+        "noise gate: σ %.4f %s threshold %.4f%s",
+        info["noise_sigma"],
+        ">" if info["fired"] else "<=",
+        threshold,
+        f": re-estimated {len(info['layers'])} shallow BatchNorm blocks" if info["fired"] else "",
+    )
+    return new, (info,)
 
 
 def _check_source(method, source) -> list | None:
@@ -294,6 +319,8 @@ def calibrate_online(
             row = image_metrics(d, stream[i].depth) if stream[i].depth is not None else {}
             journal["online"][str(i)] = row
 
+    first = [stream[i].image for i in schedule[0][0]]
+    variables, prepass = _prepass(model, variables, method, config, first)
     state = init_state(variables, config)
     state, history, timings = _run_steps(
         model,
@@ -320,6 +347,7 @@ def calibrate_online(
         online=[journal["online"].get(str(i), {}) for i in range(len(stream))],
         eval_indices=list(range(len(stream))),
         train_indices=list(range(len(stream))),
+        prepass=prepass,
     )
     timings["total_s"] = time.perf_counter() - t_start
     return res
@@ -419,6 +447,7 @@ def _merge_rooms(parts, total_s: float) -> CalibResult:
         train_indices=[i for _, idx, r in parts for i in glob(idx, r.train_indices)],
         room_variables={room: r.variables for room, _, r in parts},
         after_predictions=np.concatenate(preds) if preds else None,
+        prepass=tuple({**info, "room": room} for room, _, r in parts for info in r.prepass),
     )
 
 
@@ -450,6 +479,9 @@ def _offline_run(
         config.optim.epochs,
         key=jax.random.fold_in(key, 2**21),
     )
+    variables, prepass = _prepass(
+        model, variables, method, config, [panoramas[i].image for i in train]
+    )
     state = init_state(variables, config)
     state, history, timings = _run_steps(
         model,
@@ -474,6 +506,7 @@ def _offline_run(
         online=[],
         eval_indices=test,
         train_indices=train,
+        prepass=prepass,
     )
 
 
@@ -489,6 +522,7 @@ def _result(
     online,
     eval_indices,
     train_indices,
+    prepass=(),
 ) -> CalibResult:
     """The :class:`CalibResult` of one run: the final network evaluated on ``held``."""
     final = state_variables(state)
@@ -505,4 +539,5 @@ def _result(
         eval_indices=eval_indices,
         train_indices=train_indices,
         after_predictions=preds,
+        prepass=tuple(prepass),
     )

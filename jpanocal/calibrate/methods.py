@@ -30,6 +30,7 @@ __all__ = [
     "Method",
     "get_method",
     "resolve",
+    "step_twin",
     "term_names",
 ]
 
@@ -48,6 +49,9 @@ class Method:
     N_aug augmented views. ``loss``: ``(field, value)`` pairs of :class:`LossConfig`
     that the method fixes (``ours`` fixes :data:`OURS_LOSS`; its parity twin
     ``ours-original`` fixes nothing), applied by :func:`resolve` inside the step.
+    ``noise_bn``: before the first step, re-estimate the shallow BatchNorm layers'
+    statistics on the training images where they are noisier than the source's
+    (:func:`~jpanocal.calibrate.shallow_bn.noise_prepass`; ``ours-bn``).
     """
 
     name: str
@@ -56,6 +60,7 @@ class Method:
     augment: bool = True
     description: str = ""
     loss: tuple[tuple[str, object], ...] = ()
+    noise_bn: bool = False
 
     def __post_init__(self):
         unknown = [t for t in self.terms if t not in TERMS]
@@ -98,6 +103,14 @@ METHODS: dict[str, Method] = {
             description="stretch + Chamfer + normal (Eq. 1); the stretch loss alone sets the "
             "scale (scale-frozen geometric terms, the source level elsewhere)",
             loss=OURS_LOSS,
+        ),
+        Method(
+            "ours-bn",
+            OURS,
+            description="ours after re-estimating the shallow BatchNorm statistics where the "
+            "images are noisier than the source's (calibrate.shallow_bn)",
+            loss=OURS_LOSS,
+            noise_bn=True,
         ),
         Method(
             "ours-floor",
@@ -200,6 +213,20 @@ def resolve(config):
     if all(getattr(config.loss, k) == v for k, v in updates.items()):
         return config
     return dataclasses.replace(config, loss=dataclasses.replace(config.loss, **updates))
+
+
+def step_twin(name: str) -> str:
+    """The method whose compiled step ``name``'s is: a method with ``noise_bn`` differs
+    from its twin only before the first step (``ours-bn`` → ``ours``), so the two share
+    one compile (``step.cached_step``)."""
+    method = get_method(name)
+    if not method.noise_bn:
+        return name
+    plain = dataclasses.replace(method, noise_bn=False)
+    for other in METHODS.values():
+        if dataclasses.replace(other, name=method.name, description=method.description) == plain:
+            return other.name
+    return name
 
 
 def term_names(method: Method, config: LossConfig) -> tuple[str, ...]:

@@ -38,7 +38,7 @@ from flax.core import unfreeze
 from jpanocal import augment, neighbors
 from jpanocal.calibrate import level
 from jpanocal.calibrate.config import CalibConfig
-from jpanocal.calibrate.methods import get_method, resolve, term_names
+from jpanocal.calibrate.methods import get_method, resolve, step_twin, term_names
 from jpanocal.calibrate.network import apply
 from jpanocal.calibrate.terms import SYNTH_STREAM, TERMS, Context, panorama_loss
 
@@ -514,8 +514,13 @@ def cached_step(model, config: CalibConfig) -> Callable:
     # Fields that never enter the step (the split, rooms, n_aug, epochs, skip_bad) are
     # normalised away so that, e.g., the 5% and 10% offline runs and the online run share
     # one compile.
+    # A method with a noise gate compiles its twin's step (methods.step_twin): the gate
+    # and its threshold act before the first step only.
     base = CalibConfig()
     step_config = config.replace(
+        method=step_twin(config.method),
+        noise_threshold=base.noise_threshold,
+        shallow_levels=base.shallow_levels,
         split=base.split,
         rooms=base.rooms,
         skip_bad=base.skip_bad,

@@ -1,0 +1,195 @@
+"""Noise-gated re-estimation of the shallow BatchNorm statistics (``ours-bn``, issue 14).
+
+Why. Sensor noise (Gaussian, speckle) is a shift of the image's low-level statistics.
+The network's shallow layers see it as a change of their activations' mean and
+variance, and normalise it with the source's running statistics, which no longer fit.
+``ours`` keeps BatchNorm in inference mode (as the original), so its updates cannot
+reach this, and ``bn-stats`` (Schneider et al. 2020) re-estimates *every* layer, which on
+a room of one or two calibration images also replaces the deep layers' statistics with
+those of one scene (BENCHMARKS.md: +38 % on ``small``, +23 % on the source). Here only
+the shallow layers' statistics are replaced: the BatchNorm layers of the encoder's first
+``levels`` stages (the three finest of five in the bundled ``small`` preset), which hold
+the noise and little of the scene.
+
+When. Only where the calibration images are noisier than the source's: their median
+noise level (:func:`noise_sigma`, scikit-image's wavelet estimator) above a threshold,
+:data:`NOISE_FACTOR` times the model's source band (``meta[NOISE_KEY]``, the 99th
+percentile over held-out source panoramas, written by ``experiments/noise_gate.py
+--write-meta``), else the absolute :data:`NOISE_THRESHOLD`. A clean image never moves
+the statistics, so on every other shift ``ours-bn`` is ``ours`` exactly.
+
+The pre-pass runs once, before the first step, on the images the run trains on
+(offline: the room's training originals; online: the stream's first batch). The
+re-estimated statistics become both the calibrated network's and the frozen reference's
+(the stretch targets and the source level read the same network the steps start from).
+
+BatchNorm's train mode (one forward pass) gives each layer's batch statistics; the
+shallow layers are upstream of every other layer, so their statistics do not depend on
+what the deeper layers hold. The jitted pass is a cached factory, like the step's.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "NOISE_FACTOR",
+    "NOISE_KEY",
+    "NOISE_THRESHOLD",
+    "SHALLOW_LEVELS",
+    "batch_statistics",
+    "noise_prepass",
+    "noise_sigma",
+    "reestimate",
+    "resolve_noise_threshold",
+    "shallow_layers",
+]
+
+#: The model meta key of the source's noise band (99th percentile of :func:`noise_sigma`
+#: over held-out source panoramas).
+NOISE_KEY = "noise_sigma_source"
+#: The gate fires above this multiple of the source band.
+NOISE_FACTOR = 3.0
+#: The threshold when the model's meta has no band: σ of 0.02 on a [0, 1] image is far
+#: above a clean render's (about 0.004) and below visible sensor noise (0.05 and more).
+NOISE_THRESHOLD = 0.02
+#: Encoder stages whose BatchNorm statistics are re-estimated (finest first).
+SHALLOW_LEVELS = 3
+#: Flax BatchNorm momentum of the jpanocal UNet (the torch default 0.1, as Flax 0.9).
+_MOMENTUM = 0.9
+
+
+def noise_sigma(image) -> float:
+    """The noise standard deviation of one ``(h, w, 3)`` image in [0, 1]: scikit-image's
+    wavelet estimator (``restoration.estimate_sigma``, Donoho's MAD of the finest
+    diagonal sub-band), averaged over the channels.
+
+    The MAD makes it robust to edges and texture, and also to sparse impulse noise
+    (salt-and-pepper reads as clean)."""
+    from skimage.restoration import estimate_sigma
+
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"expected one (h, w, 3) image, got shape {img.shape}")
+    if not np.isfinite(img).all():
+        raise ValueError("expected a finite image, got NaN or inf values")
+    try:
+        return float(estimate_sigma(img, channel_axis=-1, average_sigmas=True))
+    except ImportError as e:  # scikit-image's optional PyWavelets, a core dependency here
+        raise ImportError(
+            "the noise gate needs PyWavelets (pip install PyWavelets; a jpanocal dependency)"
+        ) from e
+
+
+def resolve_noise_threshold(*, meta: dict | None = None, threshold=None) -> float:
+    """The gate's threshold on :func:`noise_sigma`: ``threshold`` when given, else
+    :data:`NOISE_FACTOR` × the model's source band (``meta[NOISE_KEY]``), else
+    :data:`NOISE_THRESHOLD`."""
+    if threshold is None:
+        band = (meta or {}).get(NOISE_KEY)
+        if band is None:
+            return NOISE_THRESHOLD
+        threshold = NOISE_FACTOR * float(band)
+        where = f"{NOISE_FACTOR} × meta[{NOISE_KEY!r}]"
+    else:
+        where = "the noise threshold"
+    threshold = float(threshold)
+    if not (threshold > 0 and math.isfinite(threshold)):
+        raise ValueError(f"{where}: expected a finite threshold > 0, got {threshold}")
+    return threshold
+
+
+def shallow_layers(model, batch_stats, *, levels: int = SHALLOW_LEVELS) -> tuple[str, ...]:
+    """The names of the BatchNorm blocks of the encoder's first ``levels`` stages
+    (``enc{f}_{i}`` for ``f`` in ``model.features[:levels]``), in ``batch_stats``."""
+    features = getattr(model, "features", None)
+    if features is None:
+        raise TypeError(f"expected a jpanocal UNet (with .features), got {type(model).__name__}")
+    if not 1 <= int(levels) <= len(features):
+        raise ValueError(f"expected 1 <= levels <= {len(features)}, got {levels}")
+    prefixes = tuple(f"enc{f}_" for f in features[: int(levels)])
+    names = tuple(sorted(k for k in batch_stats if k.startswith(prefixes)))
+    if not names:
+        raise ValueError(f"no BatchNorm block named {prefixes[0]}* in the network's statistics")
+    return names
+
+
+def batch_statistics(model, variables, images, *, momentum: float = _MOMENTUM):
+    """Each BatchNorm layer's batch mean and (biased) variance on ``images`` ``(B, h, w,
+    3)``, from one train-mode pass.
+
+    Flax reports the running average ``m · old + (1 − m) · batch``. A train-mode pass
+    normalises with the batch's statistics, never the running ones, so ``old`` is set to
+    zero and the batch statistic is the update over ``1 − m``. (Recovering it as
+    ``(update − m · old) / (1 − m)`` from the real running statistics cancels: where a
+    batch variance is 10⁻⁴ of the running one, float32 keeps 1 % of it.)"""
+    zeros = jax.tree.map(jnp.zeros_like, variables["batch_stats"])
+    _, upd = model.apply(
+        {**variables, "batch_stats": zeros}, images, train=True, mutable=["batch_stats"]
+    )
+    return jax.tree.map(lambda a: a / (1 - momentum), upd["batch_stats"])
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_statistics(model):
+    """:func:`batch_statistics`, jitted once per (hashable) model."""
+    return jax.jit(lambda v, x: batch_statistics(model, v, x))
+
+
+def reestimate(model, variables, images, layers: Sequence[str], *, batch: int = 4) -> dict:
+    """``variables`` with the running statistics of the blocks ``layers`` replaced by
+    ``images``' (``(n, h, w, 3)``): the mean over batches of ``batch`` images of each
+    batch's statistics (the last batch may be smaller). Every other leaf is unchanged."""
+    x = np.asarray(images, dtype=np.float32)
+    if x.ndim != 4 or x.shape[-1] != 3 or len(x) == 0:
+        raise ValueError(f"expected images (n, h, w, 3) with n >= 1, got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError("expected finite images, got NaN or inf values")
+    bs = variables["batch_stats"]
+    missing = [k for k in layers if k not in bs]
+    if missing:
+        raise ValueError(f"no BatchNorm block {missing} in the network's statistics")
+    fn = _cached_statistics(model)
+    total, weight = None, 0
+    for i in range(0, len(x), batch):
+        chunk = x[i : i + batch]
+        stats = {k: v for k, v in fn(variables, jnp.asarray(chunk)).items() if k in layers}
+        part = jax.tree.map(lambda s, n=len(chunk): s * n, stats)
+        total = part if total is None else jax.tree.map(jnp.add, total, part)
+        weight += len(chunk)
+    new = dict(bs)
+    for k in layers:
+        new[k] = jax.tree.map(lambda t: t / weight, total[k])
+    return {**variables, "batch_stats": new}
+
+
+def noise_prepass(
+    model,
+    variables,
+    images,
+    *,
+    threshold: float = NOISE_THRESHOLD,
+    levels: int = SHALLOW_LEVELS,
+) -> tuple[dict, dict]:
+    """The gate and the re-estimation: ``(variables', info)``.
+
+    ``info``: ``noise_sigma`` (the images' median :func:`noise_sigma`), ``threshold``,
+    ``fired`` and ``layers`` (the blocks re-estimated; empty when the gate is silent,
+    and then ``variables`` is returned as given)."""
+    threshold = resolve_noise_threshold(threshold=threshold)
+    x = np.asarray(images, dtype=np.float32)
+    if x.ndim != 4 or len(x) == 0:
+        raise ValueError(f"expected images (n, h, w, 3) with n >= 1, got shape {x.shape}")
+    sigma = float(np.median([noise_sigma(im) for im in x]))
+    info = {"noise_sigma": sigma, "threshold": threshold, "fired": False, "layers": []}
+    if sigma <= threshold:
+        return variables, info
+    layers = shallow_layers(model, variables["batch_stats"], levels=levels)
+    info |= {"fired": True, "layers": list(layers)}
+    return reestimate(model, variables, x, layers), info

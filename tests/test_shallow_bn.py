@@ -1,0 +1,241 @@
+"""ours-bn's noise gate and the re-estimation of the shallow BatchNorm statistics
+(``calibrate/shallow_bn.py``), against closed forms and train-mode BatchNorm itself.
+
+The ``tiny`` UNet preset at 32×64: five encoder stages (4…64 channels), two BatchNorm
+blocks each.
+"""
+
+from __future__ import annotations
+
+import _standins
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpanocal import calibrate as C
+from jpanocal import pipeline
+from jpanocal.calibrate import shallow_bn as B
+from jpanocal.data import synthetic
+from jpanocal.data.io import room_key
+from jpanocal.models.unet import create_model, init_variables
+
+H, W = 32, 64
+CFG = C.CalibConfig(
+    method="ours-bn",
+    split=0.5,
+    aug=C.AugConfig(n_aug=2),
+    optim=C.OptimConfig(lr=1e-4, batch_size=2),
+)
+
+
+@pytest.fixture(scope="module")
+def net():
+    model = create_model("tiny", conv="default")
+    variables = init_variables(jax.random.key(0), model, h=H, w=W)
+    # Running statistics away from init's (0, 1), so that a replaced one is visible.
+    rng = np.random.default_rng(1)
+    bs = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(rng.uniform(0.5, 2.0, x.shape), jnp.float32), variables["batch_stats"]
+    )
+    return model, {**variables, "batch_stats": bs}
+
+
+def _rooms(domain, cameras=4, seed=0):
+    return synthetic.make_panoramas(
+        domain, n_rooms=1, cameras_per_room=cameras, h=H, w=W, seed=seed, samples=1
+    )
+
+
+def _smooth(h=64, w=128):
+    """A smooth image in [0.2, 0.8]: no clipping of the noise added to it."""
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    base = 0.5 + 0.3 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
+    return np.stack([base, base[::-1], 0.5 + 0.0 * base], -1)
+
+
+@pytest.mark.parametrize("sigma", [0.02, 0.05, 0.1])
+def test_noise_sigma_reads_added_gaussian_noise(sigma):
+    clean = _smooth()
+    noisy = clean + np.random.default_rng(0).normal(0.0, sigma, clean.shape)
+    assert B.noise_sigma(clean) < 0.003
+    # Donoho's MAD estimator on 8k wavelet coefficients per channel: a few % of σ.
+    assert B.noise_sigma(noisy) == pytest.approx(sigma, rel=0.1)
+
+
+def test_noise_sigma_refuses_bad_images():
+    with pytest.raises(ValueError, match="finite"):
+        B.noise_sigma(np.full((8, 16, 3), np.nan))
+    with pytest.raises(ValueError, match=r"\(h, w, 3\)"):
+        B.noise_sigma(np.zeros((8, 16)))
+
+
+def test_reestimating_every_layer_reproduces_train_mode(net):
+    """With every block's statistics replaced by a batch's own, inference on that batch
+    is train-mode BatchNorm on it (Flax stores the biased variance it normalises with)."""
+    model, variables = net
+    x = np.stack([p.image for p in _rooms("source", 3)]).astype(np.float32)
+    new = B.reestimate(model, variables, x, tuple(variables["batch_stats"]), batch=len(x))
+    got = model.apply(new, jnp.asarray(x), train=False)
+    want, _ = model.apply(variables, jnp.asarray(x), train=True, mutable=["batch_stats"])
+    scale = float(jnp.abs(want).max())
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4 * scale)
+    # ... and differs from inference with the old statistics.
+    old = model.apply(variables, jnp.asarray(x), train=False)
+    assert float(jnp.abs(old - want).max()) > 1e-2 * scale
+
+
+def test_chunked_statistics_are_the_mean_of_the_chunks(net):
+    """The first block's input does not depend on BatchNorm: its statistics over two
+    one-image chunks are the chunks' mean of means and mean of variances, which differ
+    from the pooled variance by the variance of the chunk means (a closed form)."""
+    model, variables = net
+    x = np.stack([p.image for p in _rooms("source", 2)]).astype(np.float32)
+    first = f"enc{model.features[0]}_0"
+    one = B.reestimate(model, variables, x, (first,), batch=1)["batch_stats"][first]["bn"]
+    two = B.reestimate(model, variables, x, (first,), batch=2)["batch_stats"][first]["bn"]
+    per = [
+        B.reestimate(model, variables, x[i : i + 1], (first,))["batch_stats"][first]["bn"]
+        for i in range(2)
+    ]
+    m = np.stack([np.asarray(p["mean"]) for p in per])
+    v = np.stack([np.asarray(p["var"]) for p in per])
+    np.testing.assert_allclose(one["mean"], m.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(one["var"], v.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(two["mean"], m.mean(0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(two["var"], v.mean(0) + m.var(0), rtol=1e-3, atol=1e-5)
+
+
+def test_only_the_shallow_layers_change(net):
+    model, variables = net
+    names = B.shallow_layers(model, variables["batch_stats"], levels=2)
+    assert names == ("enc4_0", "enc4_1", "enc8_0", "enc8_1")
+    x = np.stack([p.image for p in _rooms("source", 2)])
+    new = B.reestimate(model, variables, x, names)
+    for k, v in variables["batch_stats"].items():
+        same = all(
+            np.array_equal(a, b)
+            for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(new["batch_stats"][k]), strict=True)
+        )
+        assert same == (k not in names), k
+    assert new["params"] is variables["params"]
+
+
+def test_shallow_layers_refuses_bad_levels_and_foreign_models(net):
+    model, variables = net
+    assert len(B.shallow_layers(model, variables["batch_stats"])) == 2 * B.SHALLOW_LEVELS
+    for bad in (0, 6):
+        with pytest.raises(ValueError, match="levels"):
+            B.shallow_layers(model, variables["batch_stats"], levels=bad)
+    with pytest.raises(TypeError, match="UNet"):
+        B.shallow_layers(_standins.mini_model(), variables["batch_stats"])
+    with pytest.raises(ValueError, match="NaN"):
+        B.reestimate(model, variables, np.full((1, H, W, 3), np.nan), ["enc4_0"])
+    with pytest.raises(ValueError, match="no BatchNorm block"):
+        B.reestimate(model, variables, np.zeros((1, H, W, 3)), ["enc999_0"])
+
+
+def test_threshold_resolution():
+    assert B.resolve_noise_threshold() == B.NOISE_THRESHOLD
+    assert B.resolve_noise_threshold(meta={B.NOISE_KEY: 0.01}) == pytest.approx(
+        B.NOISE_FACTOR * 0.01
+    )
+    assert B.resolve_noise_threshold(meta={B.NOISE_KEY: 0.01}, threshold=0.5) == 0.5
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="threshold"):
+            B.resolve_noise_threshold(threshold=bad)
+    with pytest.raises(ValueError, match=B.NOISE_KEY):
+        B.resolve_noise_threshold(meta={B.NOISE_KEY: -0.01})
+    # The pipeline reads the band from the model's meta, unless the config sets it.
+    job = pipeline.JobConfig()
+    cfg = pipeline.calibration_config(job, C.CalibConfig(), {B.NOISE_KEY: 0.004})
+    assert cfg.noise_threshold == pytest.approx(B.NOISE_FACTOR * 0.004)
+    cfg = pipeline.calibration_config(job, C.CalibConfig(noise_threshold=0.3), {B.NOISE_KEY: 0.004})
+    assert cfg.noise_threshold == 0.3
+
+
+def test_the_bundled_model_has_a_noise_band():
+    from jpanocal.models import load_pretrained
+
+    _, _, meta = load_pretrained("synthetic-small")
+    assert 0 < meta[B.NOISE_KEY] < B.NOISE_THRESHOLD
+
+
+def test_gate_is_silent_on_clean_images_and_fires_on_noisy_ones(net):
+    model, variables = net
+    clean = np.stack([p.image for p in _rooms("source", 2)])
+    noisy = np.stack([p.image for p in _rooms("gaussian", 2)])
+    same, info = B.noise_prepass(model, variables, clean)
+    assert same is variables and not info["fired"] and info["layers"] == []
+    assert info["noise_sigma"] < B.NOISE_THRESHOLD < B.noise_sigma(noisy[0])
+    new, info = B.noise_prepass(model, variables, noisy)
+    assert info["fired"] and info["layers"] == list(B.shallow_layers(model, new["batch_stats"]))
+    # A threshold above the images' noise keeps it silent.
+    _, info = B.noise_prepass(model, variables, noisy, threshold=1.0)
+    assert not info["fired"]
+
+
+def _flat(tree):
+    return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree.leaves_with_path(tree)}
+
+
+def test_ours_bn_is_ours_on_a_clean_room(net):
+    model, variables = net
+    room = _rooms("source", 4)
+    key = jax.random.key(3)
+    a = C.calibrate_offline(model, variables, room, CFG, key=key, progress=False)
+    b = C.calibrate_offline(
+        model, variables, room, CFG.replace(method="ours"), key=key, progress=False
+    )
+    assert len(a.prepass) == 1 and not a.prepass[0]["fired"] and b.prepass == ()
+    fa, fb = _flat(a.variables), _flat(b.variables)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+
+
+def test_ours_bn_reestimates_a_noisy_room_from_its_training_images(net):
+    model, variables = net
+    room = _rooms("gaussian", 4)
+    res = C.calibrate_offline(model, variables, room, CFG, key=jax.random.key(3), progress=False)
+    (info,) = res.prepass
+    assert info["fired"] and info["room"] == room_key(room[0])
+    train = np.stack([room[i].image for i in res.train_indices])
+    want = B.reestimate(model, variables, train, B.shallow_layers(model, variables["batch_stats"]))
+    # BN runs in inference mode during the steps: the statistics stay what the pre-pass set.
+    for k, v in res.variables["batch_stats"].items():
+        ref = (want if k in info["layers"] else variables)["batch_stats"][k]
+        for x, y in zip(jax.tree.leaves(v), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, err_msg=k)
+    assert res.steps > 0 and np.isfinite(res.history[-1]["loss"])
+
+
+def test_ours_bn_online_gates_on_the_first_batch(net):
+    model, variables = net
+    stream = _rooms("gaussian", 4)
+    cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2))
+    res = C.calibrate_online(model, variables, stream, cfg, key=jax.random.key(0), progress=False)
+    (info,) = res.prepass
+    assert info["fired"]
+    want = B.reestimate(model, variables, np.stack([p.image for p in stream[:2]]), info["layers"])
+    k = info["layers"][0]
+    np.testing.assert_allclose(
+        np.asarray(res.variables["batch_stats"][k]["bn"]["var"]),
+        np.asarray(want["batch_stats"][k]["bn"]["var"]),
+        rtol=1e-6,
+    )
+
+
+def test_ours_bn_shares_the_step_of_ours_and_its_flag_needs_the_gate():
+    from jpanocal import arguments
+    from jpanocal.calibrate.methods import step_twin
+
+    assert step_twin("ours-bn") == "ours" and step_twin("ours") == "ours"
+    assert step_twin("tent") == "tent"
+    data = pipeline.DataConfig()
+    job = pipeline.JobConfig()
+    with pytest.raises(ValueError, match="noise gate only.*ours-bn"):
+        arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=0.05), data)
+    arguments.check_calibrate(job, C.CalibConfig(method="ours-bn", noise_threshold=0.05), data)
+    with pytest.raises(ValueError, match="threshold"):
+        arguments.check_calibrate(job, C.CalibConfig(method="ours-bn", noise_threshold=-1.0), data)
