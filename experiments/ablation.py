@@ -1,4 +1,6 @@
-"""Table 1: ours and its four ablations, offline on the 10% split, MAE/AbsRel/RMSE/SqRel.
+"""Table 1: ours and its five ablations, offline on the 10% split, MAE/AbsRel/RMSE/SqRel.
+
+The ablations remove one part each: a loss term, the augmented views, the noise gate.
 
 Averaged over the target domains (per-domain numbers in the JSON/CSV).
 
@@ -13,7 +15,14 @@ import _common as E
 import numpy as np
 from offline_adaptation import run
 
-METHODS = ["ours", "ours-no-stretch", "ours-no-chamfer", "ours-no-normal", "ours-no-aug"]
+METHODS = [
+    "ours",
+    "ours-no-stretch",
+    "ours-no-chamfer",
+    "ours-no-normal",
+    "ours-no-aug",
+    "ours-no-bn",
+]
 COLS = ["mae", "abs_rel", "rmse", "sq_rel"]
 
 

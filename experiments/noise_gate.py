@@ -1,4 +1,4 @@
-"""ours-bn's noise gate: the source's noise band, and where the gate fires.
+"""ours's noise gate: the source's noise band, and where the gate fires.
 
 ``calibrate.shallow_bn`` re-estimates the shallow BatchNorm statistics only where the
 calibration images are noisier than the source's: their noise σ (scikit-image's wavelet

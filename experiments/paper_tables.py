@@ -181,7 +181,7 @@ def _after(common, pred_b, panoramas, method, a, pred_a, res, dt) -> dict:
         "steps": res.steps,
         "skipped": res.skipped,
         "reverted": res.reverted,
-        # ours-bn's noise gate (None: the method has none)
+        # ours's noise gate (None: the method has none)
         "noise_fired": any(i["fired"] for i in res.prepass) if res.prepass else None,
         "noise_sigma": res.prepass[0]["noise_sigma"] if res.prepass else None,
         "seconds": dt,

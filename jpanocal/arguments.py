@@ -116,7 +116,7 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
         if not get_method(calib.method).noise_bn:
             raise ValueError(
                 f"--noise-threshold is read by the noise gate only; method {calib.method!r} "
-                "has none (use --method ours-bn)"
+                "has none (use --method ours)"
             )
     o = calib.optim
     check_positive("--lr", o.learning_rate)

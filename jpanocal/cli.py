@@ -391,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "--noise-threshold",
                 type=float,
                 default=calib.noise_threshold,
-                help="the noise gate of --method ours-bn: re-estimate the shallow BatchNorm "
+                help="the noise gate of --method ours (and its variants): re-estimate the shallow BatchNorm "
                 "statistics where the images' noise sigma exceeds this (default: 3x the "
                 "model's source band, from its meta.json)",
             )

@@ -361,7 +361,7 @@ def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) 
     """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
     model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint), and the
     ``"floor"`` trigger's camera-height band: ``job.camera_height`` when the camera's
-    height is known, else the meta's (its default without one); and ``ours-bn``'s noise
+    height is known, else the meta's (its default without one); and ``ours``'s noise
     threshold: ``calib.noise_threshold`` when set, else from the meta's source band
     (``calibrate.shallow_bn.resolve_noise_threshold``)."""
     from jpanocal.calibrate.shallow_bn import resolve_noise_threshold
@@ -544,7 +544,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         "steps": res.steps,
         "skipped_steps": res.skipped,
         "reverted_steps": res.reverted,
-        "noise_gate": list(res.prepass),  # ours-bn's pre-pass, one entry per network
+        "noise_gate": list(res.prepass),  # ours's noise gate, one entry per network
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,

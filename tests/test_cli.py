@@ -42,7 +42,8 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert {"before_mae", "online_mae", "after_mae", "room", "camera_id"} <= set(rows[0])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 2 and summary["skipped_steps"] == 0  # 4 panoramas, batch 2
-    assert summary["noise_gate"] == []  # ours has no noise gate (ours-bn: tests/test_shallow_bn.py)
+    # ours's noise gate (tests/test_shallow_bn.py): silent on these clean renders
+    assert [g["fired"] for g in summary["noise_gate"]] == [False]
     assert (
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )

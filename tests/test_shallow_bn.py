@@ -1,8 +1,10 @@
-"""ours-bn's noise gate and the re-estimation of the shallow BatchNorm statistics
+"""The default ``ours``'s noise gate and the re-estimation of the shallow BatchNorm statistics
 (``calibrate/shallow_bn.py``), against closed forms and train-mode BatchNorm itself.
 
-The ``tiny`` UNet preset at 32×64: five encoder stages (4…64 channels), two BatchNorm
-blocks each.
+The ``tiny`` UNet preset at 32×64 (five encoder stages of 4…64 channels, two BatchNorm
+blocks each) for the statistics; the calibration runs use the bundled model at 32×64 with
+test_calibrate.py's config, whose compiled step the suite's compilation cache already holds
+(``ours`` compiles the step of ``ours-no-bn``, its twin without the gate).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from jpanocal.models.unet import create_model, init_variables
 
 H, W = 32, 64
 CFG = C.CalibConfig(
-    method="ours-bn",
+    method="ours",
     split=0.5,
     aug=C.AugConfig(n_aug=2),
     optim=C.OptimConfig(lr=1e-4, batch_size=2),
@@ -39,6 +41,11 @@ def net():
         lambda x: jnp.asarray(rng.uniform(0.5, 2.0, x.shape), jnp.float32), variables["batch_stats"]
     )
     return model, {**variables, "batch_stats": bs}
+
+
+@pytest.fixture(scope="module")
+def small():
+    return _standins.pretrained_model_and_variables()
 
 
 def _rooms(domain, cameras=4, seed=0):
@@ -179,13 +186,13 @@ def _flat(tree):
     return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree.leaves_with_path(tree)}
 
 
-def test_ours_bn_is_ours_on_a_clean_room(net):
-    model, variables = net
+def test_ours_is_ours_no_bn_on_a_clean_room(small):
+    model, variables = small
     room = _rooms("source", 4)
     key = jax.random.key(3)
     a = C.calibrate_offline(model, variables, room, CFG, key=key, progress=False)
     b = C.calibrate_offline(
-        model, variables, room, CFG.replace(method="ours"), key=key, progress=False
+        model, variables, room, CFG.replace(method="ours-no-bn"), key=key, progress=False
     )
     assert len(a.prepass) == 1 and not a.prepass[0]["fired"] and b.prepass == ()
     fa, fb = _flat(a.variables), _flat(b.variables)
@@ -194,8 +201,8 @@ def test_ours_bn_is_ours_on_a_clean_room(net):
         np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
 
 
-def test_ours_bn_reestimates_a_noisy_room_from_its_training_images(net):
-    model, variables = net
+def test_ours_reestimates_a_noisy_room_from_its_training_images(small):
+    model, variables = small
     room = _rooms("gaussian", 4)
     res = C.calibrate_offline(model, variables, room, CFG, key=jax.random.key(3), progress=False)
     (info,) = res.prepass
@@ -210,8 +217,8 @@ def test_ours_bn_reestimates_a_noisy_room_from_its_training_images(net):
     assert res.steps > 0 and np.isfinite(res.history[-1]["loss"])
 
 
-def test_ours_bn_online_gates_on_the_first_batch(net):
-    model, variables = net
+def test_ours_online_gates_on_the_first_batch(small):
+    model, variables = small
     stream = _rooms("gaussian", 4)
     cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2))
     res = C.calibrate_online(model, variables, stream, cfg, key=jax.random.key(0), progress=False)
@@ -226,16 +233,18 @@ def test_ours_bn_online_gates_on_the_first_batch(net):
     )
 
 
-def test_ours_bn_shares_the_step_of_ours_and_its_flag_needs_the_gate():
+def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
     from jpanocal import arguments
     from jpanocal.calibrate.methods import step_twin
 
-    assert step_twin("ours-bn") == "ours" and step_twin("ours") == "ours"
+    assert step_twin("ours") == "ours-no-bn" and step_twin("ours-no-bn") == "ours-no-bn"
     assert step_twin("tent") == "tent"
     data = pipeline.DataConfig()
     job = pipeline.JobConfig()
-    with pytest.raises(ValueError, match="noise gate only.*ours-bn"):
-        arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=0.05), data)
-    arguments.check_calibrate(job, C.CalibConfig(method="ours-bn", noise_threshold=0.05), data)
+    with pytest.raises(ValueError, match="noise gate only.*--method ours"):
+        arguments.check_calibrate(
+            job, C.CalibConfig(method="ours-no-bn", noise_threshold=0.05), data
+        )
+    arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=0.05), data)
     with pytest.raises(ValueError, match="threshold"):
-        arguments.check_calibrate(job, C.CalibConfig(method="ours-bn", noise_threshold=-1.0), data)
+        arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=-1.0), data)

@@ -6,7 +6,7 @@ One concern per module, in dependency order:
 * :mod:`~jpanocal.calibrate.network`: inference-mode network calls;
 * :mod:`~jpanocal.calibrate.methods`: the loss terms (``TERMS``) and the methods built
   from them (``METHODS``), the only name → behaviour maps; the paper's Eq. 1 is there;
-* :mod:`~jpanocal.calibrate.shallow_bn`: ``ours-bn``'s noise gate and the re-estimation
+* :mod:`~jpanocal.calibrate.shallow_bn`: ``ours``'s noise gate and the re-estimation
   of the shallow BatchNorm statistics;
 * :mod:`~jpanocal.calibrate.step`: the state, the optimizer and the jitted step factory;
 * :mod:`~jpanocal.calibrate.evaluate`: sharded prediction, per-image metrics, summaries;

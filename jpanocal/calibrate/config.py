@@ -270,7 +270,7 @@ class CalibConfig:
     rooms: str = "separate"
     skip_bad: bool = False
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
-    # ours-bn's noise gate (calibrate.shallow_bn): the threshold on the images' noise σ
+    # ours's noise gate (calibrate.shallow_bn): the threshold on the images' noise σ
     # (None: shallow_bn.NOISE_THRESHOLD; pipeline.calibration_config reads the model's
     # source band) and how many encoder stages' BatchNorm statistics it re-estimates.
     noise_threshold: float | None = None

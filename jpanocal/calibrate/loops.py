@@ -82,7 +82,7 @@ class CalibResult(NamedTuple):
     ``skipped``/``reverted``: updates not applied (non-finite loss or gradient) / undone
     by the divergence guard (``calibrate.step``). ``eval_indices``/``train_indices``:
     which input panoramas were evaluated / trained on. ``prepass``: for a method with
-    ``noise_bn`` (``ours-bn``), one dict per adapted network (offline rooms: with their
+    ``noise_bn`` (``ours``), one dict per adapted network (offline rooms: with their
     ``room``) of :func:`~jpanocal.calibrate.shallow_bn.noise_prepass`'s gate: the images'
     ``noise_sigma``, the ``threshold``, whether it ``fired`` and the ``layers`` re-estimated.
     """
@@ -103,7 +103,7 @@ class CalibResult(NamedTuple):
 
 
 def _prepass(model, variables, method, config, images) -> tuple[dict, tuple]:
-    """``ours-bn``'s noise gate on the images the run trains on (before the first step):
+    """``ours``'s noise gate on the images the run trains on (before the first step):
     ``(variables, (info,))``; other methods ``(variables, ())``."""
     if not method.noise_bn:
         return variables, ()

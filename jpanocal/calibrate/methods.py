@@ -11,8 +11,11 @@ The default ``ours`` and the original. The original's Chamfer and normal terms p
 leaves the global scale to the stretch loss: its geometric terms see scale-frozen clouds
 (``LossConfig.geometry_scale="frozen"``, :func:`~jpanocal.calibrate.terms.freeze_scale`) and after each step the
 level is reset to the frozen network's where the stretch loss is silent
-(``LossConfig.level="source"``, ``calibrate/level.py``); :data:`OURS_LOSS`.
-``ours-original`` is the original's objective exactly (parity).
+(``LossConfig.level="source"``, ``calibrate/level.py``); :data:`OURS_LOSS`. Before the
+first step it re-estimates the shallow BatchNorm layers' statistics where the calibration
+images are noisier than the source's (``Method.noise_bn``, ``calibrate/shallow_bn.py``),
+which leaves it the same as ``ours-no-bn`` on clean images. ``ours-original`` is the
+original's objective exactly (parity).
 """
 
 from __future__ import annotations
@@ -51,7 +54,8 @@ class Method:
     ``ours-original`` fixes nothing), applied by :func:`resolve` inside the step.
     ``noise_bn``: before the first step, re-estimate the shallow BatchNorm layers'
     statistics on the training images where they are noisier than the source's
-    (:func:`~jpanocal.calibrate.shallow_bn.noise_prepass`; ``ours-bn``).
+    (:func:`~jpanocal.calibrate.shallow_bn.noise_prepass`; ``ours`` and the variants that
+    follow it, not ``ours-no-bn``).
     """
 
     name: str
@@ -88,7 +92,7 @@ class Method:
 
 
 OURS = ("stretch", "chamfer", "normal")
-#: What the default ``ours`` changes against the original (``ours-original``, parity):
+#: What the default ``ours`` changes in the loss against the original (``ours-original``, parity):
 #: the Chamfer and normal terms cannot move the global scale, and after each step the
 #: level is reset to the frozen network's where the stretch loss is silent (issue 14;
 #: docs/decisions.md, BENCHMARKS.md "Scale left to the stretch loss").
@@ -101,14 +105,8 @@ METHODS: dict[str, Method] = {
             "ours",
             OURS,
             description="stretch + Chamfer + normal (Eq. 1); the stretch loss alone sets the "
-            "scale (scale-frozen geometric terms, the source level elsewhere)",
-            loss=OURS_LOSS,
-        ),
-        Method(
-            "ours-bn",
-            OURS,
-            description="ours after re-estimating the shallow BatchNorm statistics where the "
-            "images are noisier than the source's (calibrate.shallow_bn)",
+            "scale (scale-frozen geometric terms, the source level elsewhere); the shallow "
+            "BatchNorm statistics re-estimated where the images are noisier than the source's",
             loss=OURS_LOSS,
             noise_bn=True,
         ),
@@ -118,6 +116,7 @@ METHODS: dict[str, Method] = {
             description="ours with the stretch trigger read from the camera height the "
             "prediction implies (stretch.scene_scale trigger='floor'), then the level",
             loss=(*OURS_LOSS, ("stretch_trigger", "floor")),
+            noise_bn=True,
         ),
         Method(
             "ours-original",
@@ -131,14 +130,22 @@ METHODS: dict[str, Method] = {
             "stretch is silent",
         ),
         # The ablation (Table 1) removes one part of the default at a time.
-        Method("ours-no-stretch", ("chamfer", "normal"), loss=OURS_LOSS),
-        Method("ours-no-chamfer", ("stretch", "normal"), loss=OURS_LOSS),
-        Method("ours-no-normal", ("stretch", "chamfer"), loss=OURS_LOSS),
+        Method("ours-no-stretch", ("chamfer", "normal"), loss=OURS_LOSS, noise_bn=True),
+        Method("ours-no-chamfer", ("stretch", "normal"), loss=OURS_LOSS, noise_bn=True),
+        Method("ours-no-normal", ("stretch", "chamfer"), loss=OURS_LOSS, noise_bn=True),
         Method(
             "ours-no-aug",
             OURS,
             augment=False,
             description="ours without augmented views",
+            loss=OURS_LOSS,
+            noise_bn=True,
+        ),
+        Method(
+            "ours-no-bn",
+            OURS,
+            description="ours without the noise gate: BatchNorm statistics never move (the "
+            "default ours before the gate)",
             loss=OURS_LOSS,
         ),
         # tent keeps the original's objective: the source level rescales the depth head,
@@ -217,7 +224,7 @@ def resolve(config):
 
 def step_twin(name: str) -> str:
     """The method whose compiled step ``name``'s is: a method with ``noise_bn`` differs
-    from its twin only before the first step (``ours-bn`` → ``ours``), so the two share
+    from its twin only before the first step (``ours`` → ``ours-no-bn``), so the two share
     one compile (``step.cached_step``)."""
     method = get_method(name)
     if not method.noise_bn:

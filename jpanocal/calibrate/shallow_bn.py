@@ -1,9 +1,9 @@
-"""Noise-gated re-estimation of the shallow BatchNorm statistics (``ours-bn``, issue 14).
+"""Noise-gated re-estimation of the shallow BatchNorm statistics (the default ``ours``, issue 14).
 
 Why. Sensor noise (Gaussian, speckle) is a shift of the image's low-level statistics.
 The network's shallow layers see it as a change of their activations' mean and
 variance, and normalise it with the source's running statistics, which no longer fit.
-``ours`` keeps BatchNorm in inference mode (as the original), so its updates cannot
+``ours-no-bn`` keeps BatchNorm in inference mode (as the original), so its updates cannot
 reach this, and ``bn-stats`` (Schneider et al. 2020) re-estimates *every* layer, which on
 a room of one or two calibration images also replaces the deep layers' statistics with
 those of one scene (BENCHMARKS.md: +38 % on ``small``, +23 % on the source). Here only
@@ -16,7 +16,7 @@ noise level (:func:`noise_sigma`, scikit-image's wavelet estimator) above a thre
 :data:`NOISE_FACTOR` times the model's source band (``meta[NOISE_KEY]``, the 99th
 percentile over held-out source panoramas, written by ``experiments/noise_gate.py
 --write-meta``), else the absolute :data:`NOISE_THRESHOLD`. A clean image never moves
-the statistics, so on every other shift ``ours-bn`` is ``ours`` exactly.
+the statistics, so on every other shift ``ours`` is ``ours-no-bn`` exactly.
 
 The pre-pass runs once, before the first step, on the images the run trains on
 (offline: the room's training originals; online: the stream's first batch). The
