@@ -375,6 +375,21 @@ def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) 
     )
 
 
+def noise_gate_line(prepass) -> str:
+    """One line on the noise gate of a run (``CalibResult.prepass``, one entry a network)."""
+    fired = [g for g in prepass if g["fired"]]
+    sig = [g["noise_sigma"] for g in prepass]
+    what = f"σ {min(sig):.4f}–{max(sig):.4f}" if len(sig) > 1 else f"σ {sig[0]:.4f}"
+    head = f"noise gate: fired on {len(fired)} of {len(prepass)} ({what}, threshold "
+    head += f"{prepass[0]['threshold']:.4f})"
+    if fired:
+        return (
+            head
+            + f": the shallow BatchNorm statistics ({len(fired[0]['layers'])} blocks) re-estimated"
+        )
+    return head + ": BatchNorm statistics unchanged"
+
+
 def with_scale_free_mae(rows: Sequence[dict], preds, panoramas) -> list[dict]:
     """``rows`` (per-image metrics) with ``scale_free_mae`` added where there is depth."""
     from jpanocal import metrics
@@ -566,6 +581,8 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     printer(note if note else table({"before": means["before"], "after": means["after"]}))
     printer(calibration_line(unlabelled["calibration"]))
     printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
+    if res.prepass:
+        printer(noise_gate_line(res.prepass))
     if isinstance(ck, str):
         ckpts = "checkpoint/"
     elif ck:

@@ -44,6 +44,7 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert summary["steps"] == 2 and summary["skipped_steps"] == 0  # 4 panoramas, batch 2
     # ours's noise gate (tests/test_shallow_bn.py): silent on these clean renders
     assert [g["fired"] for g in summary["noise_gate"]] == [False]
+    assert "noise gate: fired on 0 of 1" in printed and "statistics unchanged" in printed
     assert (
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )

@@ -248,3 +248,12 @@ def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
     arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=0.05), data)
     with pytest.raises(ValueError, match="threshold"):
         arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=-1.0), data)
+
+
+def test_the_jobs_line_on_the_gate():
+    fired = {"noise_sigma": 0.07, "threshold": 0.0223, "fired": True, "layers": ["a", "b"]}
+    silent = {"noise_sigma": 0.004, "threshold": 0.0223, "fired": False, "layers": []}
+    line = pipeline.noise_gate_line([fired, silent])
+    assert line.startswith("noise gate: fired on 1 of 2 (σ 0.0040–0.0700, threshold 0.0223)")
+    assert "(2 blocks) re-estimated" in line
+    assert pipeline.noise_gate_line([silent]).endswith("BatchNorm statistics unchanged")
