@@ -83,12 +83,15 @@ def test_reestimating_every_layer_reproduces_train_mode(net):
     model, variables = net
     x = np.stack([p.image for p in _rooms("source", 3)]).astype(np.float32)
     new = B.reestimate(model, variables, x, tuple(variables["batch_stats"]), batch=len(x))
-    got = model.apply(new, jnp.asarray(x), train=False)
-    want, _ = model.apply(variables, jnp.asarray(x), train=True, mutable=["batch_stats"])
+    # Jitted: op by op, each pass of even the tiny preset takes several seconds.
+    infer = jax.jit(lambda v, x: model.apply(v, x, train=False))
+    train = jax.jit(lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"])[0])
+    got = infer(new, jnp.asarray(x))
+    want = train(variables, jnp.asarray(x))
     scale = float(jnp.abs(want).max())
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4 * scale)
     # ... and differs from inference with the old statistics.
-    old = model.apply(variables, jnp.asarray(x), train=False)
+    old = infer(variables, jnp.asarray(x))
     assert float(jnp.abs(old - want).max()) > 1e-2 * scale
 
 
