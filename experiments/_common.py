@@ -221,6 +221,21 @@ def calibrate_online_timed(model, variables, stream, cfg, *, seed: int, source=N
     )
 
 
+def meta_json(checkpoint: str) -> Path:
+    """The ``meta.json`` of a pretrained folder or bundled model name, for ``--write-meta``."""
+    folder = Path(checkpoint)
+    if not (folder / "meta.json").is_file():
+        from jpanocal.models.pretrained import ASSETS
+
+        folder = ASSETS / checkpoint
+    path = folder / "meta.json"
+    if not path.is_file():
+        raise SystemExit(
+            f"--write-meta needs a pretrained folder with meta.json, not {checkpoint!r}"
+        )
+    return path
+
+
 def write(out: Path, name: str, payload: dict, rows: list[dict]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=str))

@@ -197,14 +197,7 @@ def main(argv=None) -> int:
 
 
 def write_meta(args, band: float) -> None:
-    folder = Path(args.checkpoint)
-    if not (folder / "meta.json").is_file():
-        from jpanocal.models.pretrained import ASSETS
-
-        folder = ASSETS / args.checkpoint
-    path = folder / "meta.json"
-    if not path.is_file():
-        raise SystemExit(f"--write-meta needs a pretrained folder with meta.json, not {folder}")
+    path = E.meta_json(args.checkpoint)
     m = json.loads(path.read_text())
     m[C.NOISE_KEY] = round(band, 5)
     m[f"{C.NOISE_KEY}_command"] = (

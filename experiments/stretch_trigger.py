@@ -345,16 +345,7 @@ def main(argv=None) -> int:
     print(f"wrote {args.out}/stretch_trigger.{{json,csv,png}}")
 
     if args.write_meta:
-        folder = Path(args.checkpoint)
-        if not (folder / "meta.json").is_file():
-            from jpanocal.models.pretrained import ASSETS
-
-            folder = ASSETS / args.checkpoint
-        path = folder / "meta.json"
-        if not path.is_file():
-            raise SystemExit(
-                f"--write-meta needs a pretrained folder with meta.json, not {args.checkpoint!r}"
-            )
+        path = E.meta_json(args.checkpoint)
         m = json.loads(path.read_text())
         m[C.SOURCE_THRESHOLDS_KEY] = [round(source_thr[0], 4), round(source_thr[1], 4)]
         m[C.HEIGHT_BAND_KEY] = [round(height_band[0], 4), round(height_band[1], 4)]
