@@ -22,6 +22,7 @@ METHODS = [
     "ours-no-normal",
     "ours-no-aug",
     "ours-no-bn",
+    "ours-no-upright",
 ]
 COLS = ["mae", "abs_rel", "rmse", "sq_rel"]
 

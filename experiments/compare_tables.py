@@ -34,12 +34,18 @@ MEAN = "mean (targets)"
 
 def load_rows(paths) -> dict:
     """``{method: {(domain, room_index): row}}`` over the runs; a method in two runs, or
-    two runs whose rooms differ, is an error."""
+    two runs whose rooms differ, is an error. A run given as ``PATH::m1,m2`` contributes
+    only the methods ``m1`` and ``m2`` (e.g. the baselines of a run whose ``ours`` a later
+    run supersedes)."""
     out: dict = defaultdict(dict)
     before: dict = {}
-    for p in paths:
+    for spec in paths:
+        p, _, only = str(spec).partition("::")
+        keep = set(only.split(",")) if only else None
         data = json.loads(Path(p).read_text())
         for r in data["rows"]:
+            if keep is not None and r["method"] not in keep:
+                continue
             key = (r["domain"], r["room_index"])
             if key in out[r["method"]]:
                 raise ValueError(f"{p}: method {r['method']!r} already read for room {key}")
@@ -106,10 +112,15 @@ def markdown(res: dict, a: str) -> str:
 
 
 def load_summaries(paths) -> dict:
-    """``{method: {domain: summary}}`` of the runs (``paper_tables.py``'s ``summary``)."""
+    """``{method: {domain: summary}}`` of the runs (``paper_tables.py``'s ``summary``;
+    ``PATH::m1,m2`` as in :func:`load_rows`)."""
     out: dict = {}
-    for p in paths:
+    for spec in paths:
+        p, _, only = str(spec).partition("::")
+        keep = set(only.split(",")) if only else None
         for m, per in json.loads(Path(p).read_text())["summary"].items():
+            if keep is not None and m not in keep:
+                continue
             if m in out:
                 raise ValueError(f"{p}: method {m!r} already read from another run")
             out[m] = per
@@ -162,7 +173,9 @@ def wide(summaries: dict, order=None) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="experiments/compare_tables.py", description=__doc__)
-    p.add_argument("runs", nargs="+", help="paper_tables.py JSON outputs")
+    p.add_argument(
+        "runs", nargs="+", help="paper_tables.py JSON outputs (PATH::m1,m2: only those methods)"
+    )
     p.add_argument("--method", default="ours", help="the method A compared with the others")
     p.add_argument("--against", nargs="+", default=None, help="only these methods B")
     p.add_argument("--out", default=None, help="also write the table to this .md file")

@@ -3,9 +3,11 @@
 ``calibrate.shallow_bn`` re-estimates the shallow BatchNorm statistics only where the
 calibration images are noisier than the source's: their noise σ (scikit-image's wavelet
 estimator, :func:`jpanocal.calibrate.noise_sigma`) above ``NOISE_FACTOR`` × the model's
-source band. This script measures the band, the 99th percentile of σ over held-out
-source panoramas (world seed ``--seed + 70 000``, rooms no other experiment uses), and
-the fraction of each domain's images above the threshold. ``--write-meta`` stores the
+source band, or their fraction of impulses (:func:`jpanocal.calibrate.impulse_fraction`,
+salt-and-pepper noise) above ``IMPULSE_THRESHOLD``. This script measures the band, the
+99th percentile of σ over held-out source panoramas (world seed ``--seed + 70 000``,
+rooms no other experiment uses), both measures on each domain's images, and the
+fraction of them above each threshold. ``--write-meta`` stores the
 band in the checkpoint's ``meta.json`` (``meta["noise_sigma_source"]``), where
 ``pipeline.calibration_config`` reads it. Inference-free: images only.
 
@@ -129,6 +131,10 @@ def sigmas(panoramas) -> list[float]:
     return [C.noise_sigma(p.image) for p in panoramas]
 
 
+def impulses(panoramas) -> list[float]:
+    return [C.impulse_fraction(p.image) for p in panoramas]
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     t0 = time.perf_counter()
@@ -147,19 +153,24 @@ def main(argv=None) -> int:
         progress=False,
     )
     src_sigma = sigmas(src)
+    src_imp = impulses(src)
     band = float(np.quantile(src_sigma, args.quantile))
     threshold = C.resolve_noise_threshold(meta={C.NOISE_KEY: band})
     print(
         f"source band {band:.4f} (the {args.quantile:.0%} quantile of {len(src)} held-out "
         f"source panoramas; max {max(src_sigma):.4f}); threshold {threshold:.4f} "
-        f"({C.NOISE_FACTOR} × band)"
+        f"({C.NOISE_FACTOR} × band); impulses: source 99 % quantile "
+        f"{np.quantile(src_imp, args.quantile):.5f}, max {max(src_imp):.5f}, threshold "
+        f"{C.IMPULSE_THRESHOLD:.5f}"
     )
     domains = args.domains or list(synthetic.DOMAINS)
-    rows, per = [], {}
+    rows, per, per_imp = [], {}, {}
     for d in tqdm(domains, desc="domains"):
         pans = pipeline.load_panoramas(E.data_config(args, d), progress=False)
         s = sigmas(pans)
         per[d] = s
+        f = impulses(pans)
+        per_imp[d] = f
         rows.append(
             {
                 "domain": d,
@@ -167,15 +178,27 @@ def main(argv=None) -> int:
                 "sigma_min": min(s),
                 "sigma_median": float(np.median(s)),
                 "sigma_max": max(s),
-                "fires": float(np.mean(np.asarray(s) > threshold)),
+                "fires_sigma": float(np.mean(np.asarray(s) > threshold)),
+                "impulses_min": min(f),
+                "impulses_median": float(np.median(f)),
+                "impulses_max": max(f),
+                "fires_impulse": float(np.mean(np.asarray(f) > C.IMPULSE_THRESHOLD)),
+                "fires": float(
+                    np.mean((np.asarray(s) > threshold) | (np.asarray(f) > C.IMPULSE_THRESHOLD))
+                ),
             }
         )
-    print("| domain | images | σ min | σ median | σ max | gate fires |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print(
+        "| domain | images | σ min | σ median | σ max | σ fires | impulses min | median | max "
+        "| impulses fire | gate fires |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
             f"| {r['domain']} | {r['images']} | {r['sigma_min']:.4f} | {r['sigma_median']:.4f} "
-            f"| {r['sigma_max']:.4f} | {100 * r['fires']:.0f} % |"
+            f"| {r['sigma_max']:.4f} | {100 * r['fires_sigma']:.0f} % "
+            f"| {r['impulses_min']:.5f} | {r['impulses_median']:.5f} | {r['impulses_max']:.5f} "
+            f"| {100 * r['fires_impulse']:.0f} % | {100 * r['fires']:.0f} % |"
         )
     payload = {
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
@@ -183,13 +206,16 @@ def main(argv=None) -> int:
         "threshold": threshold,
         "source_sigma": src_sigma,
         "per_domain": per,
+        "impulse_threshold": C.IMPULSE_THRESHOLD,
+        "source_impulses": src_imp,
+        "per_domain_impulses": per_imp,
         "env": E.environment(),
         "wall_s": time.perf_counter() - t0,
     }
     if args.levels:
         payload["levels"] = level_grid(args)
     E.write(args.out, "noise_gate", payload, rows)
-    figure(args.out / "noise_gate.png", src_sigma, per, threshold)
+    figure(args.out / "noise_gate.png", (src_sigma, per, threshold), (src_imp, per_imp))
     if args.write_meta:
         write_meta(args, band)
     print(f"wall {time.perf_counter() - t0:.0f} s; outputs in {args.out}/noise_gate.*")
@@ -208,20 +234,29 @@ def write_meta(args, band: float) -> None:
     print(f"wrote {C.NOISE_KEY} = {band:.5f} to {path}")
 
 
-def figure(path, src_sigma, per, threshold) -> None:
+def figure(path, sigma, impulse) -> None:
+    """Two panels: the noise σ and the impulse fraction per domain, with the thresholds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    src_sigma, per, threshold = sigma
+    src_imp, per_imp = impulse
     doms = list(per)
-    fig, ax = plt.subplots(figsize=(10, 3.6))
-    ax.boxplot([src_sigma, *(per[d] for d in doms)], showfliers=True)
-    ax.set_xticks(range(1, len(doms) + 2), ["source\n(band)", *doms], rotation=35, fontsize=8)
-    ax.axhline(threshold, color="r", lw=0.8, ls="--", label="threshold")
-    ax.set_yscale("log")
-    ax.set_ylabel("noise σ (wavelet estimate)")
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.4), sharex=True)
+    panels = (
+        (axes[0], src_sigma, per, threshold, "noise σ (wavelet estimate)", 1e-4),
+        (axes[1], src_imp, per_imp, C.IMPULSE_THRESHOLD, "impulse fraction (+1e-6)", 1e-6),
+    )
+    for ax, src, by_domain, thr, label, floor in panels:
+        data = [np.asarray(v) + (floor if floor < 1e-5 else 0) for v in (src, *by_domain.values())]
+        ax.boxplot(data, showfliers=True)
+        ax.axhline(thr, color="r", lw=0.8, ls="--", label="threshold")
+        ax.set_yscale("log")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=8)
+    axes[1].set_xticks(range(1, len(doms) + 2), ["source\n(band)", *doms], rotation=35, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

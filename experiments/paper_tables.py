@@ -184,6 +184,11 @@ def _after(common, pred_b, panoramas, method, a, pred_a, res, dt) -> dict:
         # ours's noise gate (None: the method has none)
         "noise_fired": any(i["fired"] for i in res.prepass) if res.prepass else None,
         "noise_sigma": res.prepass[0]["noise_sigma"] if res.prepass else None,
+        "noise_impulses": res.prepass[0]["impulse_fraction"] if res.prepass else None,
+        # ours's levelling (None: the method has none): the fraction of the room's
+        # panoramas levelled, and their mean estimated tilt
+        "levelled": float(np.mean([u["fired"] for u in res.upright])) if res.upright else None,
+        "tilt": float(np.mean([u["tilt"] for u in res.upright])) if res.upright else None,
         "seconds": dt,
         "compile_s": compile_seconds(res.timings),
     }
@@ -193,7 +198,6 @@ def room_rows(model, variables, room, configs, *, split, seed, source) -> list[d
     """One row per method: every method adapts ``room`` from ``variables`` on its own."""
     _, test = C.split_rooms(room, split, seed=seed)
     held = [room[i] for i in test]
-    images = np.stack([p.image for p in held])
     common, pred_b = _before(
         model, variables, held, room=room[0].room, seed=seed, n_train=len(room) - len(test)
     )
@@ -202,7 +206,8 @@ def room_rows(model, variables, room, configs, *, split, seed, source) -> list[d
         res, dt = E.calibrate_offline_timed(model, variables, room, cfg, seed=seed, source=source)
         if res.eval_indices != test:
             raise RuntimeError(f"calibrate_offline held out {res.eval_indices}, expected {test}")
-        pred_a = C.predict_sharded(model, res.variables, images)
+        # The run's own predictions of the held-out cameras (levelled ones rotated back).
+        pred_a = res.after_predictions
         out.append(_after(common, pred_b, held, method, C.summarize(res.after), pred_a, res, dt))
     return out
 
@@ -215,7 +220,6 @@ def stream_rows(model, variables, rooms, configs, *, seed, source) -> list[list[
     and drift are the stream's final network's on the room."""
     stream = [p for room in rooms for p in room]
     edges = np.cumsum([0] + [len(r) for r in rooms])
-    images = np.stack([p.image for p in stream])
     befores = [
         _before(
             model,
@@ -230,7 +234,7 @@ def stream_rows(model, variables, rooms, configs, *, seed, source) -> list[list[
     out: list[list[dict]] = [[] for _ in rooms]
     for method, cfg in configs.items():
         res, dt = E.calibrate_online_timed(model, variables, stream, cfg, seed=seed, source=source)
-        pred_a = C.predict_sharded(model, res.variables, images)
+        pred_a = res.after_predictions  # the final network's, levelled ones rotated back
         for i, (room, (common, pred_b)) in enumerate(zip(rooms, befores, strict=True)):
             lo, hi = edges[i], edges[i + 1]
             a = C.summarize(res.online[lo:hi])

@@ -109,13 +109,25 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
                 f"--camera-height is read by the floor trigger only; method {calib.method!r} "
                 f"triggers the stretch loss with {trigger!r} (use --method ours-floor)"
             )
-    if calib.noise_threshold is not None:
-        from jpanocal.calibrate import get_method, resolve_noise_threshold
+    for flag, value in (
+        ("--noise-threshold", calib.noise_threshold),
+        ("--impulse-threshold", calib.impulse_threshold),
+    ):
+        if value is None:
+            continue
+        from jpanocal.calibrate import (
+            get_method,
+            resolve_impulse_threshold,
+            resolve_noise_threshold,
+        )
 
-        resolve_noise_threshold(threshold=calib.noise_threshold)
+        if flag == "--noise-threshold":
+            resolve_noise_threshold(threshold=value)
+        else:
+            resolve_impulse_threshold(threshold=value)
         if not get_method(calib.method).noise_bn:
             raise ValueError(
-                f"--noise-threshold is read by the noise gate only; method {calib.method!r} "
+                f"{flag} is read by the noise gate only; method {calib.method!r} "
                 "has none (use --method ours)"
             )
     o = calib.optim

@@ -96,6 +96,7 @@ def calibrate_configs(args: argparse.Namespace):
         split=args.split,
         skip_bad=args.skip_bad,
         noise_threshold=args.noise_threshold,
+        impulse_threshold=args.impulse_threshold,
         loss=C.LossConfig(shared_pose=args.shared_pose),
         optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
         aug=C.AugConfig(n_aug=n_aug),
@@ -394,6 +395,13 @@ def build_parser() -> argparse.ArgumentParser:
                 help="the noise gate of --method ours (and its variants): re-estimate the shallow BatchNorm "
                 "statistics where the images' noise sigma exceeds this (default: 3x the "
                 "model's source band, from its meta.json)",
+            )
+            p.add_argument(
+                "--impulse-threshold",
+                type=float,
+                default=calib.impulse_threshold,
+                help="the noise gate's second measure (salt-and-pepper noise): re-estimate "
+                "where the images' fraction of impulse elements exceeds this (default 0.001)",
             )
             p.add_argument(
                 "--shared-pose",

@@ -375,17 +375,37 @@ def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) 
     )
 
 
+def upright_line(upright, threshold: float) -> str:
+    """One line on the levelling of a run (``CalibResult.upright``, one entry a panorama)."""
+    fired = [u for u in upright if u["fired"]]
+    tilts = [u["tilt"] for u in upright]
+    head = (
+        f"levelling: {len(fired)} of {len(upright)} panoramas tilted beyond {threshold:.0f}° "
+        f"(estimated tilt {min(tilts):.1f}–{max(tilts):.1f}°)"
+    )
+    if fired:
+        return head + ": predicted upright and rotated back"
+    return head + ": none rotated"
+
+
 def noise_gate_line(prepass) -> str:
     """One line on the noise gate of a run (``CalibResult.prepass``, one entry a network)."""
     fired = [g for g in prepass if g["fired"]]
-    sig = [g["noise_sigma"] for g in prepass]
-    what = f"σ {min(sig):.4f}–{max(sig):.4f}" if len(sig) > 1 else f"σ {sig[0]:.4f}"
-    head = f"noise gate: fired on {len(fired)} of {len(prepass)} ({what}, threshold "
-    head += f"{prepass[0]['threshold']:.4f})"
+
+    def span(key, fmt):
+        v = [g[key] for g in prepass]
+        return f"{min(v):{fmt}}–{max(v):{fmt}}" if len(v) > 1 else f"{v[0]:{fmt}}"
+
+    head = (
+        f"noise gate: fired on {len(fired)} of {len(prepass)} (σ {span('noise_sigma', '.4f')}, "
+        f"threshold {prepass[0]['threshold']:.4f}; impulses {span('impulse_fraction', '.5f')}, "
+        f"threshold {prepass[0]['impulse_threshold']:.5f})"
+    )
     if fired:
+        why = sorted({r for g in fired for r in g["reasons"]})
         return (
-            head
-            + f": the shallow BatchNorm statistics ({len(fired[0]['layers'])} blocks) re-estimated"
+            head + f": the shallow BatchNorm statistics ({len(fired[0]['layers'])} blocks) "
+            f"re-estimated ({' and '.join(why)})"
         )
     return head + ": BatchNorm statistics unchanged"
 
@@ -532,6 +552,11 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     if res.online:
         means["online"] = C.summarize(res.online)
     meta_out = {**dict(meta or {}), "calibrated": method}
+    if C.get_method(method).upright:  # how the calibrated network predicts (predict_levelled)
+        meta_out["upright"] = {
+            "iterations": config.upright_iterations,
+            "threshold": config.upright_threshold,
+        }
     ck = save_calibrated(stage, model, res, meta_out, rejected=tuple(failed))
     before_after_figure(stage / "before_after.png", eval_pans, before_pred, after_pred)
     unlabelled = predictions_and_report(
@@ -560,6 +585,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         "skipped_steps": res.skipped,
         "reverted_steps": res.reverted,
         "noise_gate": list(res.prepass),  # ours's noise gate, one entry per network
+        "upright": list(res.upright),  # ours's levelling, one entry per panorama
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,
@@ -583,6 +609,8 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
     if res.prepass:
         printer(noise_gate_line(res.prepass))
+    if res.upright:
+        printer(upright_line(res.upright, config.upright_threshold))
     if isinstance(ck, str):
         ckpts = "checkpoint/"
     elif ck:
@@ -635,16 +663,29 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         data = data.sized(meta, doing=f"evaluating {spec}")
         variables, meta = at_size(spec, variables, meta, (data.h, data.w))
         check_compatible(model, variables, data.h, data.w)
-        loaded.append((spec, model, variables, meta.get("batch_stats_size")))
+        loaded.append((spec, model, variables, meta.get("batch_stats_size"), meta.get("upright")))
     pans = load_panoramas(data, progress=progress)
     skip_bad = data.skip_bad
     pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]
     if not pans:
         raise ValueError("no panoramas with ground-truth depth to evaluate")
     results, rows = {}, []
-    for spec, model, variables, stats_size in loaded:
+    for spec, model, variables, stats_size, upright in loaded:
         t0 = time.perf_counter()
-        per, preds = C.evaluate(model, variables, pans, batch_size=batch_size, progress=progress)
+        run, rotations = pans, None
+        if upright:  # a network calibrated by ours levels tilted cameras
+            images = np.stack([np.asarray(p.image, np.float32) for p in pans])
+            levelled, rotations, _ = C.level_panoramas(
+                model,
+                variables,
+                images,
+                iterations=int(upright["iterations"]),
+                threshold=float(upright["threshold"]),
+            )
+            run = [p._replace(image=x) for p, x in zip(pans, levelled, strict=True)]
+        per, preds = C.evaluate(
+            model, variables, run, batch_size=batch_size, progress=progress, rotations=rotations
+        )
         per = with_scale_free_mae(per, preds, pans)
         results[spec] = {**summarize(per), "seconds": time.perf_counter() - t0}
         if stats_size is not None:  # which BatchNorm statistics ran (models.pretrained)

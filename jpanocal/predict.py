@@ -195,6 +195,7 @@ def predict_folder(
     progress: bool = True,
     devices: Sequence[Any] | None = None,
     allow_aspect: bool = False,
+    upright: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Predict and write the depth of every image of ``paths`` into ``out``.
 
@@ -203,8 +204,14 @@ def predict_folder(
     ``devices`` (default ``jax.devices()``). The outputs are named after each input's
     stem (module docstring). Returns one record per image: input, its size, the files
     written, the fraction of valid pixels and the median valid depth.
+
+    ``upright`` (a network calibrated by ``ours``: its ``meta["upright"]``,
+    ``{"iterations", "threshold"}``): each image is levelled where the network reads its
+    camera as tilted, and its depth rotated back
+    (:func:`jpanocal.calibrate.predict_levelled`); the record adds the estimated
+    ``tilt`` and whether it was ``levelled``.
     """
-    from jpanocal.calibrate import predict_sharded
+    from jpanocal.calibrate import predict_levelled, predict_sharded
 
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"expected batch_size to be a positive int, got {batch_size!r}")
@@ -222,9 +229,26 @@ def predict_folder(
     records: list[dict[str, Any]] = []
     for batch in batched(list(zip(paths, sizes, strict=True)), batch_size):
         images = np.stack([resize_rgb(read_rgb(p), h, w) for p, _ in batch])
-        depths = predict_sharded(model, variables, images, batch_size=batch_size, devices=devices)
-        for (path, size), image, depth in zip(batch, images, depths, strict=True):
-            records.append(_write_outputs(out, path, size, image, depth, ply=ply))
+        if upright:
+            depths, infos = predict_levelled(
+                model,
+                variables,
+                images,
+                iterations=int(upright["iterations"]),
+                threshold=float(upright["threshold"]),
+                batch_size=batch_size,
+                devices=devices,
+            )
+        else:
+            depths = predict_sharded(
+                model, variables, images, batch_size=batch_size, devices=devices
+            )
+            infos = [None] * len(images)
+        for (path, size), image, depth, info in zip(batch, images, depths, infos, strict=True):
+            record = _write_outputs(out, path, size, image, depth, ply=ply)
+            if info is not None:
+                record |= {"tilt": info["tilt"], "levelled": info["fired"]}
+            records.append(record)
         if bar is not None:
             bar.update(len(batch))
     if bar is not None:
@@ -311,6 +335,7 @@ def run_predict(
         ply=ply,
         progress=progress,
         allow_aspect=allow_aspect,
+        upright=meta.get("upright"),
     )
     total = time.perf_counter() - t0
     summary = {
@@ -321,6 +346,8 @@ def run_predict(
         # The BatchNorm statistics that ran (models.pretrained); None for an orbax checkpoint
         # that does not record them.
         "batch_stats_size": meta.get("batch_stats_size"),
+        # A network calibrated by ours levels tilted cameras (calibrate.predict_levelled).
+        "upright": meta.get("upright"),
         "batch_size": batch_size,
         "devices": [str(d) for d in jax.devices()],
         "depth_png": {

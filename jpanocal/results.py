@@ -45,7 +45,9 @@ def predict_every_panorama(
     ``result`` is the run's ``calibrate.CalibResult``. The evaluated panoramas reuse the
     predictions their metrics came from (``before_eval``, in ``result.eval_indices``
     order, and ``result.after_predictions``); the panoramas only trained on are
-    predicted here, each with its own room's network when rooms were adapted separately.
+    predicted here, each with its own room's network when rooms were adapted separately,
+    and, where the run levelled a panorama (``result.upright``), on its levelled image
+    with the prediction rotated back.
     """
     from jpanocal.calibrate import predict_sharded
     from jpanocal.data.io import room_key
@@ -63,19 +65,30 @@ def predict_every_panorama(
     if not rest:
         return before, after
 
-    def run(vs, idx):
-        images = np.stack([np.asarray(panoramas[i].image, np.float32) for i in idx])
-        return predict_sharded(model, vs, images, batch_size=batch_size)
+    from jpanocal.calibrate import unlevel
+    from jpanocal.upright import rotate_panorama
+
+    levelled = {u["index"]: np.asarray(u["rotation"]) for u in result.upright if u["fired"]}
+
+    def run(vs, idx, *, level=False):
+        images = [np.asarray(panoramas[i].image, np.float32) for i in idx]
+        if not level or not any(i in levelled for i in idx):
+            return predict_sharded(model, vs, np.stack(images), batch_size=batch_size)
+        rots = [levelled.get(i) for i in idx]
+        images = [
+            x if R is None else rotate_panorama(x, R) for x, R in zip(images, rots, strict=True)
+        ]
+        return unlevel(predict_sharded(model, vs, np.stack(images), batch_size=batch_size), rots)
 
     before[rest] = run(variables, rest)
     if result.variables is not None:
-        after[rest] = run(result.variables, rest)
+        after[rest] = run(result.variables, rest, level=True)
     else:
         groups: dict[str, list[int]] = {}
         for i in rest:
             groups.setdefault(room_key(panoramas[i]), []).append(i)
         for room, idx in groups.items():
-            after[idx] = run(result.room_variables[room], idx)
+            after[idx] = run(result.room_variables[room], idx, level=True)
     return before, after
 
 

@@ -45,6 +45,9 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     # ours's noise gate (tests/test_shallow_bn.py): silent on these clean renders
     assert [g["fired"] for g in summary["noise_gate"]] == [False]
     assert "noise gate: fired on 0 of 1" in printed and "statistics unchanged" in printed
+    # ours's levelling (tests/test_upright.py): one entry per panorama, and its line
+    assert [u["index"] for u in summary["upright"]] == [0, 1, 2, 3]
+    assert "levelling: " in printed and "panoramas tilted beyond 12°" in printed
     assert (
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )
@@ -58,6 +61,8 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert (out / "before_after.png").stat().st_size > 1000
     ck = checkpoint.restore_checkpoint(out / "checkpoint")
     assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "small"
+    # The calibrated network predicts as ours scored it: levelling tilted cameras.
+    assert ck["extra"]["upright"] == {"iterations": 5, "threshold": 12.0}
 
     # Content. One row per panorama of the stream, in order, every metric a finite float.
     data = pipeline.DataConfig(synthetic="large", h=H, w=W, rooms=1, cameras=4, seed=0)
@@ -81,9 +86,19 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
             assert m == pytest.approx(float(np.mean(cols[f"{when}_{k}"])), rel=1e-12), (when, k)
     # The checkpoints reproduce the rows: the input one "before", the written one "after"
     # (the same evaluation program on the same float32 weights: equal up to rounding).
+    # The calibrated one predicts as its meta says: levelling where it reads a tilt (at
+    # this size, outside the model's trained ones, it may level some panoramas).
     for when, spec in (("before", small_ckpt), ("after", str(out / "checkpoint"))):
-        model, variables, _ = pipeline.load_model(spec)
-        per, _ = C.evaluate(model, variables, pans, batch_size=2)
+        model, variables, meta = pipeline.load_model(spec)
+        run, rotations = pans, None
+        if meta.get("upright"):
+            images = np.stack([p.image for p in pans])
+            levelled, rotations, infos = C.level_panoramas(
+                model, variables, images, **meta["upright"]
+            )
+            assert [i["fired"] for i in infos] == [u["fired"] for u in summary["upright"]]
+            run = [p._replace(image=x) for p, x in zip(pans, levelled, strict=True)]
+        per, _ = C.evaluate(model, variables, run, batch_size=2, rotations=rotations)
         for k in ("mae", "abs_rel", "rmse", "delta1"):
             np.testing.assert_allclose([r[k] for r in per], cols[f"{when}_{k}"], rtol=1e-6)
     # Online protocol: each batch of 2 is scored before its step, so the first batch's
@@ -91,7 +106,15 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     # (The online predictor and the sharded evaluator are two XLA programs: equal up to
     # float32 summation order, 1e-5 relative allows for that and is far below a step's
     # effect.)
-    np.testing.assert_allclose(cols["online_mae"][:2], cols["before_mae"][:2], rtol=1e-5)
+    # ours levels the stream's panoramas with the network it starts from, so the first
+    # batch's online scores are that network's levelled predictions.
+    model, variables, _ = pipeline.load_model(small_ckpt)
+    setting = checkpoint.restore_checkpoint(out / "checkpoint")["extra"]["upright"]
+    first, _ = C.predict_levelled(
+        model, variables, np.stack([p.image for p in pans[:2]]), **setting
+    )
+    online0 = [C.image_metrics(d, p.depth)["mae"] for d, p in zip(first, pans, strict=False)]
+    np.testing.assert_allclose(cols["online_mae"][:2], online0, rtol=1e-5)
     assert np.all(np.abs(cols["online_mae"][2:] - cols["before_mae"][2:]) > 1e-6)
     assert not np.allclose(cols["after_mae"], cols["before_mae"], rtol=1e-6)
 
@@ -129,11 +152,17 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, ca
 @pytest.mark.skipif(not onednn.available(), reason=onednn.status())
 def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
     """--conv onednn swaps the convolutions only: one offline step from the same start
-    gives the same metrics as XLA's convolutions, up to float32 summation order."""
+    gives the same metrics as XLA's convolutions, up to float32 summation order.
+
+    With ``ours-no-upright``: the levelling's decision is a threshold on an estimate that
+    the summation order moves, and at this size (outside the model's trained ones) the
+    estimate sits near it, so one path may level a panorama that the other does not
+    (seen: MAE 0.634 against 0.656). That is not what this test measures."""
     summaries = {}
     for conv in ("default", "onednn"):
         out = tmp_path / conv
         argv = ["calibrate", *common(small_ckpt), *CFG_FLAGS, "--mode", "offline"]
+        argv += ["--method", "ours-no-upright"]
         argv += ["--steps", "1", "--conv", conv, "--out", str(out)]
         assert cli.main(argv) == 0
         summaries[conv] = json.loads((out / "summary.json").read_text())

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from jpanocal import calibrate as C
-from jpanocal import pipeline
+from jpanocal import pipeline, shifts
 from jpanocal.calibrate import shallow_bn as B
 from jpanocal.data import synthetic
 from jpanocal.data.io import room_key
@@ -75,6 +75,55 @@ def test_noise_sigma_refuses_bad_images():
         B.noise_sigma(np.full((8, 16, 3), np.nan))
     with pytest.raises(ValueError, match=r"\(h, w, 3\)"):
         B.noise_sigma(np.zeros((8, 16)))
+
+
+def _impulse_oracle(img, jump):
+    """The impulse fraction by a plain loop: each element against the median of its
+    3 × 3 window, rows clamped at the poles and columns wrapped at the seam."""
+    h, w, _ = img.shape
+    count = 0
+    for i in range(h):
+        rows = [min(max(i + d, 0), h - 1) for d in (-1, 0, 1)]
+        for j in range(w):
+            cols = [(j + d) % w for d in (-1, 0, 1)]
+            for c in range(3):
+                v = img[i, j, c]
+                if 0.5 / 255 < v < 1 - 0.5 / 255:
+                    continue
+                med = np.median(img[np.ix_(rows, cols, [c])])
+                count += abs(v - med) > jump
+    return count / img.size
+
+
+def test_impulse_fraction_matches_a_loop_and_counts_salt_and_pepper():
+    rng = np.random.default_rng(0)
+    clean = _smooth(32, 64)
+    assert B.impulse_fraction(clean) == 0.0
+    noisy = np.asarray(shifts.salt_pepper(jax.random.key(0), clean, amount=0.01))
+    frac = B.impulse_fraction(noisy)
+    assert frac == pytest.approx(_impulse_oracle(noisy, B.IMPULSE_JUMP), abs=1e-12)
+    # On [0.2, 0.8] every hit is a salt (1) or a pepper (0), and it stands more than
+    # B.IMPULSE_JUMP out where the clean value is within 0.5 of the other extreme:
+    # about half the hits. Hits are rare enough that no window holds five.
+    hit = np.abs(noisy - clean) > 1e-6
+    stands_out = np.abs(noisy - clean) > B.IMPULSE_JUMP
+    assert frac == pytest.approx(np.mean(hit & stands_out), abs=2 / noisy.size)
+    assert 0.3 * 0.01 < frac < 0.7 * 0.01
+    # An impulse at the seam sees its neighbours across it.
+    seam = np.full((8, 16, 3), 0.3)
+    seam[4, 0, 0] = seam[4, 15, 0] = 1.0  # each is the other's neighbour: median still 0.3
+    assert B.impulse_fraction(seam) == pytest.approx(2 / seam.size)
+    # A saturated region (a lamp) is not an impulse, except at its corners.
+    lamp = np.full((16, 32, 3), 0.3)
+    lamp[4:10, 8:20] = 1.0
+    assert B.impulse_fraction(lamp) == pytest.approx(4 * 3 / lamp.size)
+    assert B.impulse_fraction(rng.uniform(0.0, 1.0, (8, 16, 3)), jump=0.99) == 0.0
+    with pytest.raises(ValueError, match="finite"):
+        B.impulse_fraction(np.full((8, 16, 3), np.nan))
+    with pytest.raises(ValueError, match=r"\(h, w, 3\)"):
+        B.impulse_fraction(np.zeros((8, 16)))
+    with pytest.raises(ValueError, match="jump"):
+        B.impulse_fraction(clean, jump=0.0)
 
 
 def test_reestimating_every_layer_reproduces_train_mode(net):
@@ -180,9 +229,31 @@ def test_gate_is_silent_on_clean_images_and_fires_on_noisy_ones(net):
     assert info["noise_sigma"] < B.NOISE_THRESHOLD < B.noise_sigma(noisy[0])
     new, info = B.noise_prepass(model, variables, noisy)
     assert info["fired"] and info["layers"] == list(B.shallow_layers(model, new["batch_stats"]))
+    assert info["reasons"] == ["sigma"]
     # A threshold above the images' noise keeps it silent.
     _, info = B.noise_prepass(model, variables, noisy, threshold=1.0)
     assert not info["fired"]
+
+
+def test_impulse_gate_fires_on_salt_and_pepper_that_sigma_reads_as_clean(net):
+    model, variables = net
+    clean = np.stack([p.image for p in _rooms("source", 2)])
+    sp = np.stack([p.image for p in _rooms("salt_pepper", 2)])
+    _, info = B.noise_prepass(model, variables, clean)
+    assert not info["fired"] and info["impulse_fraction"] < B.IMPULSE_THRESHOLD
+    new, info = B.noise_prepass(model, variables, sp)
+    assert info["noise_sigma"] < B.NOISE_THRESHOLD  # the wavelet MAD does not see it
+    assert info["impulse_fraction"] > B.IMPULSE_THRESHOLD
+    assert info["fired"] and info["reasons"] == ["impulse"]
+    expected = B.reestimate(model, variables, sp, B.shallow_layers(model, variables["batch_stats"]))
+    jax.tree.map(np.testing.assert_array_equal, new, expected)
+    _, info = B.noise_prepass(model, variables, sp, impulse_threshold=0.5)
+    assert not info["fired"]
+    assert B.resolve_impulse_threshold() == B.IMPULSE_THRESHOLD
+    assert B.resolve_impulse_threshold(threshold=0.01) == 0.01
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="impulse threshold"):
+            B.resolve_impulse_threshold(threshold=bad)
 
 
 def _flat(tree):
@@ -251,12 +322,31 @@ def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
     arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=0.05), data)
     with pytest.raises(ValueError, match="threshold"):
         arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=-1.0), data)
+    with pytest.raises(ValueError, match="--impulse-threshold is read by the noise gate only"):
+        arguments.check_calibrate(job, C.CalibConfig(method="tent", impulse_threshold=0.01), data)
+    with pytest.raises(ValueError, match="impulse threshold"):
+        arguments.check_calibrate(job, C.CalibConfig(method="ours", impulse_threshold=0.0), data)
 
 
 def test_the_jobs_line_on_the_gate():
-    fired = {"noise_sigma": 0.07, "threshold": 0.0223, "fired": True, "layers": ["a", "b"]}
-    silent = {"noise_sigma": 0.004, "threshold": 0.0223, "fired": False, "layers": []}
+    thr = {"threshold": 0.0223, "impulse_threshold": 0.001}
+    fired = {
+        **thr,
+        "noise_sigma": 0.07,
+        "impulse_fraction": 0.0,
+        "fired": True,
+        "reasons": ["sigma"],
+        "layers": ["a", "b"],
+    }
+    salt = {**fired, "noise_sigma": 0.005, "impulse_fraction": 0.0025, "reasons": ["impulse"]}
+    silent = {**thr, "noise_sigma": 0.004, "impulse_fraction": 0.0, "fired": False}
+    silent |= {"reasons": [], "layers": []}
     line = pipeline.noise_gate_line([fired, silent])
-    assert line.startswith("noise gate: fired on 1 of 2 (σ 0.0040–0.0700, threshold 0.0223)")
-    assert "(2 blocks) re-estimated" in line
+    assert line.startswith(
+        "noise gate: fired on 1 of 2 (σ 0.0040–0.0700, threshold 0.0223; "
+        "impulses 0.00000–0.00000, threshold 0.00100)"
+    )
+    assert line.endswith("(2 blocks) re-estimated (sigma)")
+    line = pipeline.noise_gate_line([fired, salt, silent])
+    assert "fired on 2 of 3" in line and line.endswith("re-estimated (impulse and sigma)")
     assert pipeline.noise_gate_line([silent]).endswith("BatchNorm statistics unchanged")

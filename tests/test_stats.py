@@ -194,6 +194,15 @@ def test_compare_tables_refuses_runs_of_other_rooms(tmp_path):
         T.load_rows([a, other])
     with pytest.raises(ValueError, match="already read"):
         T.load_rows([a, a])
+    # PATH::methods reads only those methods of a run: a rerun's "ours" beside an older
+    # run's baselines.
+    both = tmp_path / "both.json"
+    rows = [*__import__("json").loads(a.read_text())["rows"]]
+    rows += [{**r, "method": "tent", "rel_change": 0.5} for r in rows]
+    both.write_text(__import__("json").dumps({"rows": rows}))
+    newer = _run(tmp_path, "newer", "ours", {"large": [-0.3, -0.4]})
+    got = T.load_rows([newer, f"{both}::tent"])
+    assert set(got) == {"ours", "tent"} and got["ours"][("large", 1)]["rel_change"] == -0.4
     with pytest.raises(ValueError, match="in none of the runs"):
         T.compare(T.load_rows([a]), "tent")
 

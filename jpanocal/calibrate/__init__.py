@@ -43,7 +43,15 @@ from jpanocal.calibrate.config import (
     resolve_stretch_thresholds,
     supplement_n_aug,
 )
-from jpanocal.calibrate.evaluate import evaluate, image_metrics, predict_sharded, summarize
+from jpanocal.calibrate.evaluate import (
+    evaluate,
+    image_metrics,
+    level_panoramas,
+    predict_levelled,
+    predict_sharded,
+    summarize,
+    unlevel,
+)
 from jpanocal.calibrate.guard import coverage, failure, tree_finite
 from jpanocal.calibrate.level import LEVELS, make_relevel, scale_head
 from jpanocal.calibrate.loops import (
@@ -59,12 +67,15 @@ from jpanocal.calibrate.loops import (
 from jpanocal.calibrate.methods import METHODS, Method, get_method, resolve, term_names
 from jpanocal.calibrate.network import make_predict
 from jpanocal.calibrate.shallow_bn import (
+    IMPULSE_THRESHOLD,
     NOISE_FACTOR,
     NOISE_KEY,
     NOISE_THRESHOLD,
     SHALLOW_LEVELS,
+    impulse_fraction,
     noise_prepass,
     noise_sigma,
+    resolve_impulse_threshold,
     resolve_noise_threshold,
     shallow_layers,
 )
@@ -103,6 +114,7 @@ __all__ = [
     "NOISE_FACTOR",
     "NOISE_KEY",
     "NOISE_THRESHOLD",
+    "IMPULSE_THRESHOLD",
     "SHALLOW_LEVELS",
     "Method",
     "OptimConfig",
@@ -132,15 +144,20 @@ __all__ = [
     "make_optimizer",
     "make_predict",
     "make_step",
+    "impulse_fraction",
     "noise_prepass",
     "noise_sigma",
     "offline_schedule",
     "panorama_loss",
     "predict_sharded",
+    "predict_levelled",
+    "level_panoramas",
+    "unlevel",
     "prune_checkpoints",
     "read_journal",
     "resolve",
     "resolve_height_band",
+    "resolve_impulse_threshold",
     "resolve_noise_threshold",
     "resolve_stretch_thresholds",
     "scale_head",

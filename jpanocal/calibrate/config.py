@@ -17,6 +17,7 @@ import numpy as np
 
 from jpanocal.calibrate.shallow_bn import SHALLOW_LEVELS
 from jpanocal.stretch import HEIGHT_BAND, LOG_THRESHOLDS, MEAN_THRESHOLDS
+from jpanocal.upright import UPRIGHT_ITERATIONS, UPRIGHT_THRESHOLD
 
 __all__ = [
     "AugConfig",
@@ -272,8 +273,15 @@ class CalibConfig:
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
     # ours's noise gate (calibrate.shallow_bn): the threshold on the images' noise σ
     # (None: shallow_bn.NOISE_THRESHOLD; pipeline.calibration_config reads the model's
-    # source band) and how many encoder stages' BatchNorm statistics it re-estimates.
+    # source band), the threshold on their fraction of impulses (None:
+    # shallow_bn.IMPULSE_THRESHOLD) and how many encoder stages' BatchNorm statistics it
+    # re-estimates.
     noise_threshold: float | None = None
+    impulse_threshold: float | None = None
+    # ours's levelling of tilted cameras (jpanocal.upright.level): predictions per image
+    # and the tilt (degrees) above which an image is levelled.
+    upright_iterations: int = UPRIGHT_ITERATIONS
+    upright_threshold: float = UPRIGHT_THRESHOLD
     shallow_levels: int = SHALLOW_LEVELS
 
     def replace(self, **kwargs) -> CalibConfig:

@@ -15,9 +15,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpanocal import metrics
-from jpanocal.calibrate.network import sharded_apply
+from jpanocal.calibrate.network import cached_predict, sharded_apply
 
-__all__ = ["evaluate", "image_metrics", "predict_sharded", "summarize"]
+__all__ = [
+    "evaluate",
+    "image_metrics",
+    "level_panoramas",
+    "predict_levelled",
+    "predict_sharded",
+    "summarize",
+    "unlevel",
+]
 
 
 def predict_sharded(
@@ -57,6 +65,65 @@ def predict_sharded(
     return np.concatenate(outs, 0) if outs else np.zeros((0,) + images.shape[1:3], np.float32)
 
 
+def unlevel(preds: np.ndarray, rotations: Sequence) -> np.ndarray:
+    """Depth maps ``(n, h, w)`` predicted on levelled panoramas, back in each camera's
+    frame: ``upright.rotate_panorama(pred, R.T)`` where ``R`` is not None."""
+    from jpanocal.upright import rotate_panorama
+
+    if len(rotations) != len(preds):
+        raise ValueError(f"expected {len(preds)} rotations, got {len(rotations)}")
+    return np.stack(
+        [
+            d if R is None else rotate_panorama(d, np.asarray(R).T)
+            for d, R in zip(preds, rotations, strict=True)
+        ]
+    ).astype(np.float32)
+
+
+def level_panoramas(
+    model, variables, images: np.ndarray, *, iterations: int, threshold: float
+) -> tuple[np.ndarray, list, list[dict]]:
+    """Each image of ``images (n, h, w, 3)`` levelled where the network reads its camera
+    as tilted beyond ``threshold`` degrees (:func:`jpanocal.upright.level`, ``iterations``
+    predictions an image): ``(levelled images, rotations (None: unchanged), infos)``."""
+    from jpanocal.upright import level, rotate_panorama
+
+    predict = cached_predict(model)
+
+    def depth(image):
+        return np.asarray(predict(variables, jnp.asarray(image, jnp.float32)[None]))[0]
+
+    out, rotations, infos = [], [], []
+    for x in np.asarray(images, np.float32):
+        R, info = level(depth, x, iterations=iterations, threshold=threshold)
+        if info["fired"]:
+            info["rotation"] = R.tolist()
+        infos.append(info)
+        rotations.append(R if info["fired"] else None)
+        out.append(rotate_panorama(x, R) if info["fired"] else x)
+    return np.stack(out), rotations, infos
+
+
+def predict_levelled(
+    model,
+    variables,
+    images: np.ndarray,
+    *,
+    iterations: int,
+    threshold: float,
+    batch_size: int = 4,
+    devices: Sequence | None = None,
+) -> tuple[np.ndarray, list[dict]]:
+    """:func:`predict_sharded` of the levelled images (:func:`level_panoramas`), each
+    prediction rotated back to its camera's frame: ``(depths (n, h, w), infos)``. How a
+    network calibrated by ``ours`` predicts (its checkpoint's ``meta["upright"]``)."""
+    levelled, rotations, infos = level_panoramas(
+        model, variables, images, iterations=iterations, threshold=threshold
+    )
+    preds = predict_sharded(model, variables, levelled, batch_size=batch_size, devices=devices)
+    return unlevel(preds, rotations), infos
+
+
 def image_metrics(pred, gt) -> dict[str, float]:
     """``metrics.depth_metrics`` of one prediction against ground truth, as floats."""
     m = metrics.depth_metrics(jnp.asarray(pred), jnp.asarray(gt))
@@ -71,14 +138,22 @@ def evaluate(
     batch_size: int = 4,
     devices: Sequence | None = None,
     progress: bool = False,
+    rotations: Sequence | None = None,
 ) -> tuple[list[dict], np.ndarray]:
-    """Per-image depth metrics of ``variables`` over ``panoramas`` (those with depth)."""
+    """Per-image depth metrics of ``variables`` over ``panoramas`` (those with depth).
+
+    ``rotations`` (one per panorama, a 3 × 3 levelling rotation ``R`` or None): the
+    panoramas' images are levelled (``upright.rotate_panorama(image, R)``) while their
+    depth stays in the camera's own frame; each prediction is rotated back by ``Rᵀ``
+    before it is scored and returned."""
     if not panoramas:
         return [], np.zeros((0, 0, 0), np.float32)
     images = np.stack([np.asarray(p.image, np.float32) for p in panoramas])
     preds = predict_sharded(
         model, variables, images, batch_size=batch_size, devices=devices, progress=progress
     )
+    if rotations is not None:
+        preds = unlevel(preds, rotations)
     rows = [
         image_metrics(pred, p.depth) if p.depth is not None else {}
         for pred, p in zip(preds, panoramas, strict=True)

@@ -41,10 +41,14 @@ from jpanocal.calibrate.checkpoints import (
     save_state,
 )
 from jpanocal.calibrate.config import CalibConfig
-from jpanocal.calibrate.evaluate import evaluate, image_metrics
+from jpanocal.calibrate.evaluate import evaluate, image_metrics, level_panoramas, unlevel
 from jpanocal.calibrate.methods import get_method
 from jpanocal.calibrate.network import cached_predict
-from jpanocal.calibrate.shallow_bn import noise_prepass, resolve_noise_threshold
+from jpanocal.calibrate.shallow_bn import (
+    noise_prepass,
+    resolve_impulse_threshold,
+    resolve_noise_threshold,
+)
 from jpanocal.calibrate.step import (
     cached_step,
     collapse_warning,
@@ -84,7 +88,12 @@ class CalibResult(NamedTuple):
     which input panoramas were evaluated / trained on. ``prepass``: for a method with
     ``noise_bn`` (``ours``), one dict per adapted network (offline rooms: with their
     ``room``) of :func:`~jpanocal.calibrate.shallow_bn.noise_prepass`'s gate: the images'
-    ``noise_sigma``, the ``threshold``, whether it ``fired`` and the ``layers`` re-estimated.
+    ``noise_sigma`` and ``impulse_fraction`` with their thresholds, whether it ``fired``
+    (and for which ``reasons``) and the ``layers`` re-estimated. ``upright``: for a method
+    with ``upright`` (``ours``), one dict per input panorama (``index``) of
+    :func:`jpanocal.upright.level`: the estimated ``tilt`` (degrees) and whether it
+    ``fired`` (the panorama was levelled for training and prediction, and its
+    predictions rotated back).
     """
 
     variables: dict | None
@@ -100,6 +109,36 @@ class CalibResult(NamedTuple):
     after_predictions: np.ndarray | None = None
     reverted: int = 0
     prepass: tuple = ()
+    upright: tuple = ()
+
+
+def _level(model, variables, method, config, panoramas) -> tuple[list, list, tuple]:
+    """``ours``'s levelling of tilted cameras (before the first step, with the network
+    the steps start from): ``(panoramas', rotations, infos)``, each panorama's image
+    levelled where :func:`jpanocal.upright.level` fires (its depth, for scoring, stays in
+    the camera's frame) and its rotation (None where it did not fire). Other methods:
+    ``(panoramas, [None, ...], ())``."""
+    if not method.upright:
+        return list(panoramas), [None] * len(panoramas), ()
+    images = np.stack([np.asarray(p.image, np.float32) for p in panoramas])
+    levelled, rotations, infos = level_panoramas(
+        model,
+        variables,
+        images,
+        iterations=config.upright_iterations,
+        threshold=config.upright_threshold,
+    )
+    out = [
+        p if R is None else p._replace(image=x)
+        for p, x, R in zip(panoramas, levelled, rotations, strict=True)
+    ]
+    log.info(
+        "levelling: %d of %d panoramas tilted beyond %.0f°",
+        sum(R is not None for R in rotations),
+        len(rotations),
+        config.upright_threshold,
+    )
+    return out, rotations, tuple({**info, "index": i} for i, info in enumerate(infos))
 
 
 def _prepass(model, variables, method, config, images) -> tuple[dict, tuple]:
@@ -108,15 +147,22 @@ def _prepass(model, variables, method, config, images) -> tuple[dict, tuple]:
     if not method.noise_bn:
         return variables, ()
     threshold = resolve_noise_threshold(threshold=config.noise_threshold)
+    impulse = resolve_impulse_threshold(threshold=config.impulse_threshold)
     x = np.stack([np.asarray(im, np.float32) for im in images])
     new, info = noise_prepass(
-        model, variables, x, threshold=threshold, levels=config.shallow_levels
+        model,
+        variables,
+        x,
+        threshold=threshold,
+        impulse_threshold=impulse,
+        levels=config.shallow_levels,
     )
     log.info(
-        "noise gate: σ %.4f %s threshold %.4f%s",
+        "noise gate: σ %.4f (threshold %.4f), impulses %.5f (threshold %.5f)%s",
         info["noise_sigma"],
-        ">" if info["fired"] else "<=",
         threshold,
+        info["impulse_fraction"],
+        impulse,
         f": re-estimated {len(info['layers'])} shallow BatchNorm blocks" if info["fired"] else "",
     )
     return new, (info,)
@@ -315,12 +361,18 @@ def calibrate_online(
             return  # only the first pass over the stream is "online"
         x = np.stack([np.asarray(stream[i].image, np.float32) for i in indices])
         pred = np.asarray(predict(state_variables(state), x))
+        if any(rotations[i] is not None for i in indices):
+            pred = unlevel(pred, [rotations[i] for i in indices])
         for i, d in zip(indices, pred, strict=True):
             row = image_metrics(d, stream[i].depth) if stream[i].depth is not None else {}
             journal["online"][str(i)] = row
 
     first = [stream[i].image for i in schedule[0][0]]
     variables, prepass = _prepass(model, variables, method, config, first)
+    # Each panorama is levelled from itself alone by the network the stream starts from
+    # (after the gate), so doing it up front is what a levelling on arrival would give.
+    originals = list(stream)
+    stream, rotations, _ = _level(model, variables, method, config, stream)
     state = init_state(variables, config)
     state, history, timings = _run_steps(
         model,
@@ -341,13 +393,14 @@ def calibrate_online(
         state,
         history,
         timings,
-        list(stream),
+        originals,
         batch_size=b,
         progress=progress,
         online=[journal["online"].get(str(i), {}) for i in range(len(stream))],
         eval_indices=list(range(len(stream))),
         train_indices=list(range(len(stream))),
         prepass=prepass,
+        level=(method, config),
     )
     timings["total_s"] = time.perf_counter() - t_start
     return res
@@ -448,6 +501,9 @@ def _merge_rooms(parts, total_s: float) -> CalibResult:
         room_variables={room: r.variables for room, _, r in parts},
         after_predictions=np.concatenate(preds) if preds else None,
         prepass=tuple({**info, "room": room} for room, _, r in parts for info in r.prepass),
+        upright=tuple(
+            {**info, "index": idx[info["index"]]} for _, idx, r in parts for info in r.upright
+        ),
     )
 
 
@@ -482,6 +538,8 @@ def _offline_run(
     variables, prepass = _prepass(
         model, variables, method, config, [panoramas[i].image for i in train]
     )
+    originals = list(panoramas)
+    panoramas, _, _ = _level(model, variables, method, config, panoramas)
     state = init_state(variables, config)
     state, history, timings = _run_steps(
         model,
@@ -500,13 +558,14 @@ def _offline_run(
         state,
         history,
         timings,
-        [panoramas[i] for i in test],
+        originals,
         batch_size=config.optim.batch_size,
         progress=progress,
         online=[],
         eval_indices=test,
         train_indices=train,
         prepass=prepass,
+        level=(method, config),
     )
 
 
@@ -515,7 +574,7 @@ def _result(
     state,
     history,
     timings,
-    held,
+    panoramas,
     *,
     batch_size,
     progress,
@@ -523,10 +582,30 @@ def _result(
     eval_indices,
     train_indices,
     prepass=(),
+    level=None,
 ) -> CalibResult:
-    """The :class:`CalibResult` of one run: the final network evaluated on ``held``."""
+    """The :class:`CalibResult` of one run: the final network evaluated on
+    ``panoramas[eval_indices]``. With ``level=(method, config)`` of a method with
+    ``upright``, the final network levels every panorama of the run (as its checkpoint
+    predicts: ``meta["upright"]``), and the held-out ones are scored on their levelled
+    images, the predictions rotated back."""
     final = state_variables(state)
-    after, preds = evaluate(model, final, held, batch_size=batch_size, progress=progress)
+    levelled, rotations, upright = (
+        _level(model, final, *level, panoramas)
+        if level
+        else (
+            panoramas,
+            [None] * len(panoramas),
+            (),
+        )
+    )
+    held = [levelled[i] for i in eval_indices]
+    rotations = [rotations[i] for i in eval_indices]
+    if all(R is None for R in rotations):
+        rotations = None
+    after, preds = evaluate(
+        model, final, held, batch_size=batch_size, progress=progress, rotations=rotations
+    )
     return CalibResult(
         variables=final,
         online=online,
@@ -540,4 +619,5 @@ def _result(
         train_indices=train_indices,
         after_predictions=preds,
         prepass=tuple(prepass),
+        upright=tuple(upright),
     )

@@ -55,7 +55,10 @@ class Method:
     ``noise_bn``: before the first step, re-estimate the shallow BatchNorm layers'
     statistics on the training images where they are noisier than the source's
     (:func:`~jpanocal.calibrate.shallow_bn.noise_prepass`; ``ours`` and the variants that
-    follow it, not ``ours-no-bn``).
+    follow it, not ``ours-no-bn``). ``upright``: before the first step, level every
+    panorama whose camera the network reads as tilted (:func:`jpanocal.upright.level`),
+    train and predict on the levelled panoramas, and rotate the predictions back
+    (``ours`` and the variants that follow it, not ``ours-no-upright``).
     """
 
     name: str
@@ -65,6 +68,7 @@ class Method:
     description: str = ""
     loss: tuple[tuple[str, object], ...] = ()
     noise_bn: bool = False
+    upright: bool = False
 
     def __post_init__(self):
         unknown = [t for t in self.terms if t not in TERMS]
@@ -106,9 +110,11 @@ METHODS: dict[str, Method] = {
             OURS,
             description="stretch + Chamfer + normal (Eq. 1); the stretch loss alone sets the "
             "scale (scale-frozen geometric terms, the source level elsewhere); the shallow "
-            "BatchNorm statistics re-estimated where the images are noisier than the source's",
+            "BatchNorm statistics re-estimated where the images are noisier than the source's; "
+            "tilted cameras levelled",
             loss=OURS_LOSS,
             noise_bn=True,
+            upright=True,
         ),
         Method(
             "ours-floor",
@@ -117,6 +123,7 @@ METHODS: dict[str, Method] = {
             "prediction implies (stretch.scene_scale trigger='floor'), then the level",
             loss=(*OURS_LOSS, ("stretch_trigger", "floor")),
             noise_bn=True,
+            upright=True,
         ),
         Method(
             "ours-original",
@@ -130,9 +137,15 @@ METHODS: dict[str, Method] = {
             "stretch is silent",
         ),
         # The ablation (Table 1) removes one part of the default at a time.
-        Method("ours-no-stretch", ("chamfer", "normal"), loss=OURS_LOSS, noise_bn=True),
-        Method("ours-no-chamfer", ("stretch", "normal"), loss=OURS_LOSS, noise_bn=True),
-        Method("ours-no-normal", ("stretch", "chamfer"), loss=OURS_LOSS, noise_bn=True),
+        Method(
+            "ours-no-stretch", ("chamfer", "normal"), loss=OURS_LOSS, noise_bn=True, upright=True
+        ),
+        Method(
+            "ours-no-chamfer", ("stretch", "normal"), loss=OURS_LOSS, noise_bn=True, upright=True
+        ),
+        Method(
+            "ours-no-normal", ("stretch", "chamfer"), loss=OURS_LOSS, noise_bn=True, upright=True
+        ),
         Method(
             "ours-no-aug",
             OURS,
@@ -140,12 +153,20 @@ METHODS: dict[str, Method] = {
             description="ours without augmented views",
             loss=OURS_LOSS,
             noise_bn=True,
+            upright=True,
+        ),
+        Method(
+            "ours-no-upright",
+            OURS,
+            description="ours without levelling tilted cameras (the default ours before it)",
+            loss=OURS_LOSS,
+            noise_bn=True,
         ),
         Method(
             "ours-no-bn",
             OURS,
-            description="ours without the noise gate: BatchNorm statistics never move (the "
-            "default ours before the gate)",
+            description="ours without the noise gate and the levelling: BatchNorm statistics "
+            "never move, cameras are taken as they come (the default ours before the gate)",
             loss=OURS_LOSS,
         ),
         # tent keeps the original's objective: the source level rescales the depth head,
@@ -223,13 +244,13 @@ def resolve(config):
 
 
 def step_twin(name: str) -> str:
-    """The method whose compiled step ``name``'s is: a method with ``noise_bn`` differs
-    from its twin only before the first step (``ours`` → ``ours-no-bn``), so the two share
-    one compile (``step.cached_step``)."""
+    """The method whose compiled step ``name``'s is: a method with ``noise_bn`` or
+    ``upright`` differs from its twin only before the first step and in what it predicts
+    on (``ours`` → ``ours-no-bn``), so the two share one compile (``step.cached_step``)."""
     method = get_method(name)
-    if not method.noise_bn:
+    if not (method.noise_bn or method.upright):
         return name
-    plain = dataclasses.replace(method, noise_bn=False)
+    plain = dataclasses.replace(method, noise_bn=False, upright=False)
     for other in METHODS.values():
         if dataclasses.replace(other, name=method.name, description=method.description) == plain:
             return other.name

@@ -11,12 +11,19 @@ the shallow layers' statistics are replaced: the BatchNorm layers of the encoder
 ``levels`` stages (the three finest of five in the bundled ``small`` preset), which hold
 the noise and little of the scene.
 
-When. Only where the calibration images are noisier than the source's: their median
-noise level (:func:`noise_sigma`, scikit-image's wavelet estimator) above a threshold,
-:data:`NOISE_FACTOR` times the model's source band (``meta[NOISE_KEY]``, the 99th
-percentile over held-out source panoramas, written by ``experiments/noise_gate.py
---write-meta``), else the absolute :data:`NOISE_THRESHOLD`. A clean image never moves
-the statistics, so on every other shift ``ours`` is ``ours-no-bn`` exactly.
+When. Only where the calibration images are noisier than the source's, by either of two
+measures, each the median over the images:
+
+- their noise level (:func:`noise_sigma`, scikit-image's wavelet estimator) above a
+  threshold, :data:`NOISE_FACTOR` times the model's source band (``meta[NOISE_KEY]``, the
+  99th percentile over held-out source panoramas, written by ``experiments/noise_gate.py
+  --write-meta``), else the absolute :data:`NOISE_THRESHOLD`;
+- their fraction of impulses (:func:`impulse_fraction`: elements at 0 or 1 that stand
+  out from their 3 × 3 median) above :data:`IMPULSE_THRESHOLD`. The wavelet MAD is robust
+  to sparse impulses by design, so salt-and-pepper noise reads as clean to the first.
+
+A clean image never moves the statistics, so on every other shift (with an upright camera,
+which ``ours`` does not level: ``jpanocal/upright.py``) ``ours`` is ``ours-no-bn`` exactly.
 
 The pre-pass runs once, before the first step, on the images the run trains on
 (offline: the room's training originals; online: the stream's first batch). The
@@ -39,14 +46,18 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "IMPULSE_JUMP",
+    "IMPULSE_THRESHOLD",
     "NOISE_FACTOR",
     "NOISE_KEY",
     "NOISE_THRESHOLD",
     "SHALLOW_LEVELS",
     "batch_statistics",
+    "impulse_fraction",
     "noise_prepass",
     "noise_sigma",
     "reestimate",
+    "resolve_impulse_threshold",
     "resolve_noise_threshold",
     "shallow_layers",
 ]
@@ -59,6 +70,13 @@ NOISE_FACTOR = 3.0
 #: The threshold when the model's meta has no band: σ of 0.02 on a [0, 1] image is far
 #: above a clean render's (about 0.004) and below visible sensor noise (0.05 and more).
 NOISE_THRESHOLD = 0.02
+#: The impulse gate fires above this fraction of impulse elements: one in a thousand.
+#: On the synthetic world (experiments/noise_gate.py, 128×256) every clean domain's images
+#: stay at or below 4·10⁻⁴ (the source's 99th percentile 8·10⁻⁵), and ``salt_pepper``'s
+#: (``amount`` 0.005, half of whose hits land where they stand out) at or above 2·10⁻³.
+IMPULSE_THRESHOLD = 1e-3
+#: An element at 0 or 1 is an impulse when it differs from its 3 × 3 median by more.
+IMPULSE_JUMP = 0.5
 #: Encoder stages whose BatchNorm statistics are re-estimated (finest first).
 SHALLOW_LEVELS = 3
 #: Flax BatchNorm momentum of the jpanocal UNet (the torch default 0.1, as Flax 0.9).
@@ -87,6 +105,47 @@ def noise_sigma(image) -> float:
         ) from e
 
 
+def impulse_fraction(image, *, jump: float = IMPULSE_JUMP) -> float:
+    """The fraction of the elements of one ``(h, w, 3)`` image in [0, 1] that are impulses:
+    at an extreme (within half an 8-bit level of 0 or 1) and more than ``jump`` from the
+    median of their 3 × 3 neighbourhood in the same channel.
+
+    Salt-and-pepper noise sets single elements to 0 or 1, so a hit in a mid-grey region
+    counts, and a saturated region (a lamp, a window) does not: its elements sit at their
+    own neighbourhood's median. The median filter is SciPy's (``ndimage.median_filter``);
+    the panorama's horizontal seam wraps."""
+    from scipy import ndimage
+
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"expected one (h, w, 3) image, got shape {img.shape}")
+    if not np.isfinite(img).all():
+        raise ValueError("expected a finite image, got NaN or inf values")
+    if not (jump > 0 and math.isfinite(jump)):
+        raise ValueError(f"expected a finite jump > 0, got {jump}")
+    padded = np.pad(img, ((1, 1), (0, 0), (0, 0)), mode="edge")  # the poles: clamp
+    padded = np.pad(padded, ((0, 0), (1, 1), (0, 0)), mode="wrap")  # the seam: wrap
+    med = ndimage.median_filter(padded, size=(3, 3, 1), mode="nearest")[1:-1, 1:-1]
+    eps = 0.5 / 255
+    extreme = (img <= eps) | (img >= 1 - eps)
+    return float(np.mean(extreme & (np.abs(img - med) > jump)))
+
+
+def _check_threshold(value, where: str) -> float:
+    value = float(value)
+    if not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"{where}: expected a finite threshold > 0, got {value}")
+    return value
+
+
+def resolve_impulse_threshold(*, threshold=None) -> float:
+    """The impulse gate's threshold on :func:`impulse_fraction`: ``threshold`` when
+    given, else :data:`IMPULSE_THRESHOLD`."""
+    if threshold is None:
+        return IMPULSE_THRESHOLD
+    return _check_threshold(threshold, "the impulse threshold")
+
+
 def resolve_noise_threshold(*, meta: dict | None = None, threshold=None) -> float:
     """The gate's threshold on :func:`noise_sigma`: ``threshold`` when given, else
     :data:`NOISE_FACTOR` × the model's source band (``meta[NOISE_KEY]``), else
@@ -99,10 +158,7 @@ def resolve_noise_threshold(*, meta: dict | None = None, threshold=None) -> floa
         where = f"{NOISE_FACTOR} × meta[{NOISE_KEY!r}]"
     else:
         where = "the noise threshold"
-    threshold = float(threshold)
-    if not (threshold > 0 and math.isfinite(threshold)):
-        raise ValueError(f"{where}: expected a finite threshold > 0, got {threshold}")
-    return threshold
+    return _check_threshold(threshold, where)
 
 
 def shallow_layers(model, batch_stats, *, levels: int = SHALLOW_LEVELS) -> tuple[str, ...]:
@@ -175,20 +231,41 @@ def noise_prepass(
     images,
     *,
     threshold: float = NOISE_THRESHOLD,
+    impulse_threshold: float = IMPULSE_THRESHOLD,
     levels: int = SHALLOW_LEVELS,
 ) -> tuple[dict, dict]:
     """The gate and the re-estimation: ``(variables', info)``.
 
-    ``info``: ``noise_sigma`` (the images' median :func:`noise_sigma`), ``threshold``,
-    ``fired`` and ``layers`` (the blocks re-estimated; empty when the gate is silent,
-    and then ``variables`` is returned as given)."""
+    ``info``: ``noise_sigma`` (the images' median :func:`noise_sigma`) and its
+    ``threshold``; ``impulse_fraction`` (the median :func:`impulse_fraction`) and its
+    ``impulse_threshold``; ``fired``; ``reasons`` (which measures were above their
+    thresholds: ``"sigma"``, ``"impulse"``) and ``layers`` (the blocks re-estimated;
+    empty when the gate is silent, and then ``variables`` is returned as given)."""
     threshold = resolve_noise_threshold(threshold=threshold)
+    impulse_threshold = resolve_impulse_threshold(threshold=impulse_threshold)
     x = np.asarray(images, dtype=np.float32)
     if x.ndim != 4 or len(x) == 0:
         raise ValueError(f"expected images (n, h, w, 3) with n >= 1, got shape {x.shape}")
     sigma = float(np.median([noise_sigma(im) for im in x]))
-    info = {"noise_sigma": sigma, "threshold": threshold, "fired": False, "layers": []}
-    if sigma <= threshold:
+    impulses = float(np.median([impulse_fraction(im) for im in x]))
+    reasons = [
+        name
+        for name, value, thr in (
+            ("sigma", sigma, threshold),
+            ("impulse", impulses, impulse_threshold),
+        )
+        if value > thr
+    ]
+    info = {
+        "noise_sigma": sigma,
+        "threshold": threshold,
+        "impulse_fraction": impulses,
+        "impulse_threshold": impulse_threshold,
+        "fired": bool(reasons),
+        "reasons": reasons,
+        "layers": [],
+    }
+    if not reasons:
         return variables, info
     layers = shallow_layers(model, variables["batch_stats"], levels=levels)
     info |= {"fired": True, "layers": list(layers)}

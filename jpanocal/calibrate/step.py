@@ -520,6 +520,9 @@ def cached_step(model, config: CalibConfig) -> Callable:
     step_config = config.replace(
         method=step_twin(config.method),
         noise_threshold=base.noise_threshold,
+        impulse_threshold=base.impulse_threshold,
+        upright_iterations=base.upright_iterations,
+        upright_threshold=base.upright_threshold,
         shallow_levels=base.shallow_levels,
         split=base.split,
         rooms=base.rooms,

@@ -1,0 +1,173 @@
+"""Levelling a tilted panorama: the gravity direction from a predicted depth map, and the
+rotation that brings the panorama upright (issue 14; the ``rotation`` domain).
+
+Why. A panorama rotates exactly: any camera rotation ``R`` is a resampling of the sphere,
+with no missing pixels, and the depth along a ray does not change. A network trained on
+upright cameras (every indoor panorama dataset is gravity-aligned) mistakes a tilted
+floor for a slope, and its error on the ``rotation`` domain (pitch and roll up to 22.5°)
+is 2.5 times the source's. Predicting on the levelled panorama and rotating the depth
+back removes most of it (BENCHMARKS.md, "Levelling tilted cameras"): the paper's losses
+cannot, since a tilt is not a scale.
+
+How. The up direction is the mean normal of the surfaces that face it: the floor and the
+ceiling. :func:`up_direction` finds them in the predicted depth's normals
+(``normals.grid_normals``), in cones of shrinking width around the current estimate.
+Under a tilt the network bends the floor towards the camera's own horizontal, so one
+estimate under-corrects; :func:`level` therefore predicts again on the levelled
+panorama and composes the corrections (a fixed-point iteration). It fires only when the
+total correction exceeds a threshold: a rotation, even a correct one, resamples the
+image and the depth, which costs accuracy on an upright camera.
+
+Frame (``equirect``): Z is up. ``rotate_panorama(x, R)`` is the panorama of a camera
+rotated by ``R`` relative to ``x``'s: ``out(d) = x(Rᵀ d)``. With ``R = level(...)[0]``,
+``R @ up = z``, so the output is upright; ``rotate_panorama(depth', R.T)`` brings a depth
+predicted on it back to the input's frame.
+
+Library functions take one panorama; the iteration is host code (the cone selection is
+data-dependent), called once per image.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from jpanocal import equirect, normals
+
+__all__ = [
+    "UPRIGHT_CONVERGED",
+    "UPRIGHT_ITERATIONS",
+    "UPRIGHT_THRESHOLD",
+    "level",
+    "rotate_panorama",
+    "rotation_to_up",
+    "tilt_degrees",
+    "up_direction",
+]
+
+#: Corrections :func:`level` composes (one prediction each, and one more on the levelled
+#: panorama to check that the estimate converged).
+UPRIGHT_ITERATIONS = 5
+#: :func:`level` rotates an image only if its estimated tilt exceeds this (degrees) and
+#: the estimate converged. On upright cameras of the synthetic world the estimate reads
+#: 0.2–10° (``low_camera`` up to 19° in the rare worst case); on the ``rotation``
+#: domain's 5–30° tilts it recovers all but 7° on average (experiments/upright.py).
+UPRIGHT_THRESHOLD = 12.0
+#: The estimate has converged when the levelled panorama asks for a correction below
+#: this (degrees).
+#: A network outside the sizes it was trained at reads noise as tilt, round after round.
+UPRIGHT_CONVERGED = 3.0
+#: Half-angles (degrees) of the cones around the current up estimate whose normals count.
+CONES = (35.0, 20.0, 10.0)
+#: Fewer normals than this in a cone: keep the estimate of the wider cone.
+MIN_NORMALS = 50
+
+
+def rotate_panorama(image, R) -> np.ndarray:
+    """The panorama ``image`` (``(h, w)`` or ``(h, w, C)``) as seen by a camera rotated by
+    ``R`` (3 × 3, orthonormal): ``out(d) = image(Rᵀ d)`` for every output ray ``d``,
+    bilinear (``equirect.sample``: columns wrap, rows clamp). Depth is a ray length and
+    does not change under a rotation, so a depth map rotates like an image."""
+    x = np.asarray(image)
+    if x.ndim not in (2, 3):
+        raise ValueError(f"expected a panorama (h, w) or (h, w, C), got shape {x.shape}")
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
+        raise ValueError(f"expected a 3 × 3 rotation, got shape {R.shape} or not orthonormal")
+    if not np.isfinite(x).all():
+        raise ValueError("expected a finite panorama, got NaN or inf values")
+    h, w = x.shape[:2]
+    src = np.asarray(equirect.ray_directions(h, w), np.float64) @ R  # rows: (Rᵀ d)ᵀ
+    row, col, _ = equirect.project(jnp.asarray(src, jnp.float32), h, w)
+    return np.asarray(equirect.sample(jnp.asarray(x, jnp.float32), row, col))
+
+
+def up_direction(depth, *, prior=(0.0, 0.0, 1.0), cones=CONES) -> np.ndarray:
+    """The up direction (unit, in ``depth``'s camera frame) of one depth map ``(h, w)``:
+    the mean of the normals within each cone around the current estimate (starting at
+    ``prior``), each flipped to the estimate's side. These are the floor's and the
+    ceiling's; the walls' normals are perpendicular to up and fall outside every cone."""
+    d = np.asarray(depth, np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"expected one depth map (h, w), got shape {d.shape}")
+    if not np.isfinite(d).all():
+        raise ValueError("expected a finite depth map, got NaN or inf values")
+    n = np.asarray(normals.grid_normals(equirect.backproject(jnp.asarray(d)))).reshape(-1, 3)
+    n = n[np.linalg.norm(n, axis=1) > 0.5]  # invalid pixels have no normal
+    g = np.asarray(prior, np.float64)
+    g = g / np.linalg.norm(g)
+    for half in cones:
+        s = n @ g
+        sel = np.abs(s) > math.cos(math.radians(half))
+        if sel.sum() < MIN_NORMALS:
+            break
+        m = (n[sel] * np.sign(s[sel])[:, None]).mean(0)
+        g = m / np.linalg.norm(m)
+    return g
+
+
+def rotation_to_up(up) -> np.ndarray:
+    """The smallest rotation ``R`` with ``R @ up = z`` (Rodrigues; no yaw is added)."""
+    u = np.asarray(up, np.float64)
+    u = u / np.linalg.norm(u)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(u, z)
+    s, c = np.linalg.norm(v), float(u @ z)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        return np.diag([1.0, -1.0, -1.0])  # upside down: half a turn about x
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k * ((1 - c) / s**2)
+
+
+def tilt_degrees(R) -> float:
+    """The angle between ``R``'s image of the camera's up axis and the vertical (degrees):
+    the tilt a levelling rotation ``R`` removes, whatever its yaw."""
+    return math.degrees(math.acos(float(np.clip(np.asarray(R)[2, 2], -1.0, 1.0))))
+
+
+def level(
+    predict: Callable,
+    image,
+    *,
+    iterations: int = UPRIGHT_ITERATIONS,
+    threshold: float = UPRIGHT_THRESHOLD,
+) -> tuple[np.ndarray, dict]:
+    """The levelling rotation of one panorama ``image`` ``(h, w, 3)``, from the network
+    ``predict`` (``image → depth (h, w)``): ``(R, info)``.
+
+    Each of ``iterations`` rounds predicts the depth of the panorama levelled so far,
+    reads its :func:`up_direction` and composes the correction; one more prediction, on
+    the levelled panorama, gives the correction it still asks for (``residual``). ``R`` is
+    the identity unless the total tilt exceeds ``threshold`` degrees and the residual is
+    below :data:`UPRIGHT_CONVERGED`. ``info``: ``tilt`` (the estimated tilt, degrees),
+    ``residual``, ``converged``, ``fired`` and ``threshold``."""
+    if int(iterations) < 1:
+        raise ValueError(f"expected iterations >= 1, got {iterations}")
+    if not (math.isfinite(threshold) and threshold >= 0):
+        raise ValueError(f"expected a finite threshold >= 0 (degrees), got {threshold}")
+    R = np.eye(3)
+    x = np.asarray(image, np.float32)
+    residual = 0.0
+    for i in range(int(iterations) + 1):
+        view = x if i == 0 else rotate_panorama(x, R)
+        step = rotation_to_up(up_direction(np.asarray(predict(view))))
+        if i == int(iterations):
+            residual = tilt_degrees(step)
+        else:
+            R = step @ R
+    tilt = tilt_degrees(R)
+    converged = residual < UPRIGHT_CONVERGED
+    fired = bool(tilt > threshold and converged)
+    info = {
+        "tilt": tilt,
+        "residual": residual,
+        "converged": bool(converged),
+        "fired": fired,
+        "threshold": float(threshold),
+    }
+    return (R if fired else np.eye(3)), info

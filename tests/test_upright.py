@@ -1,0 +1,275 @@
+"""Levelling tilted panoramas (``jpanocal/upright.py``) and ``ours``'s use of it.
+
+The rotation against a NumPy/SciPy oracle and exact column rolls; the up direction on
+analytic depth of tilted cameras (the synthetic world's ground truth); the bundled model
+levelling a tilted camera and leaving an upright one alone; and the calibration's
+plumbing: what it predicts on a levelled panorama comes back in the camera's frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import _standins
+import jax
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from jpanocal import calibrate as C
+from jpanocal import pipeline
+from jpanocal import upright as U
+from jpanocal.data import synthetic
+from jpanocal.poses import rotation_from_ypr
+
+
+def _smooth(h=32, w=64):
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    base = 0.5 + 0.3 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
+    return np.stack([base, base[::-1], 0.5 + 0.2 * np.cos(2 * np.pi * x)], -1).astype(np.float32)
+
+
+def _oracle_rotate(image, R):
+    """out(d) = image(Rᵀ d) with the frame's formulas written out and SciPy's bilinear
+    interpolation (columns wrapped by padding, rows clamped)."""
+    h, w = image.shape[:2]
+    r, c = np.mgrid[0:h, 0:w].astype(np.float64)
+    e = np.pi / 2 - np.pi * (r + 0.5) / h
+    a = np.pi - 2 * np.pi * (c + 0.5) / w
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1)
+    s = d @ np.asarray(R, np.float64)  # (Rᵀ d)ᵀ
+    es = np.arctan2(s[..., 2], np.hypot(s[..., 0], s[..., 1]))
+    az = np.arctan2(s[..., 1], s[..., 0])
+    row = np.clip((np.pi / 2 - es) * h / np.pi - 0.5, 0, h - 1)
+    col = np.mod((np.pi - az) * w / (2 * np.pi) - 0.5, w)
+    pad = np.pad(image, ((0, 0), (0, 1), (0, 0)), mode="wrap")
+    return np.stack(
+        [ndimage.map_coordinates(pad[..., k], [row, col], order=1) for k in range(3)], -1
+    )
+
+
+def test_rotate_panorama_matches_an_oracle_and_rolls_under_yaw():
+    img = _smooth()
+    R = np.asarray(rotation_from_ypr(0.3, pitch=0.2, roll=-0.15), np.float64)
+    np.testing.assert_allclose(U.rotate_panorama(img, R), _oracle_rotate(img, R), atol=2e-5)
+    np.testing.assert_allclose(U.rotate_panorama(img, np.eye(3)), img, atol=1e-6)
+    # A yaw of k columns is a roll: out(d) = image(Rᵀ d) looks k columns on (azimuth
+    # falls with the column), so out[:, c] = image[:, c + k].
+    h, w = img.shape[:2]
+    for k in (1, 5, -7):
+        a = 2 * np.pi * k / w
+        Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+        np.testing.assert_allclose(U.rotate_panorama(img, Rz), np.roll(img, -k, axis=1), atol=1e-4)
+    # A depth map (h, w) rotates like one channel, and R then Rᵀ comes back (the
+    # bilinear lookups twice blur a smooth image by far less than its range).
+    depth = 1.0 + img[..., 0]
+    back = U.rotate_panorama(U.rotate_panorama(depth, R), R.T)
+    assert back.shape == depth.shape
+    assert np.abs(back - depth)[4:-4].max() < 0.02
+
+
+def test_rotate_panorama_refuses_bad_input():
+    with pytest.raises(ValueError, match="rotation"):
+        U.rotate_panorama(_smooth(), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="rotation"):
+        U.rotate_panorama(_smooth(), np.eye(2))
+    with pytest.raises(ValueError, match="panorama"):
+        U.rotate_panorama(np.zeros(5), np.eye(3))
+    with pytest.raises(ValueError, match="finite"):
+        U.rotate_panorama(np.full((8, 16), np.nan), np.eye(3))
+
+
+def test_rotation_to_up_is_the_smallest_rotation():
+    rng = np.random.default_rng(0)
+    z = np.array([0.0, 0.0, 1.0])
+    for u in [*rng.normal(size=(5, 3)), z, -z, np.array([1e-9, 0, 1.0])]:
+        R = U.rotation_to_up(u)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R @ (u / np.linalg.norm(u)), z, atol=1e-9)
+        axis = np.cross(u, z)
+        if np.linalg.norm(axis) > 1e-6:  # the axis of a minimal rotation stays put
+            np.testing.assert_allclose(R @ axis, axis, atol=1e-9)
+            tilt = math.degrees(math.acos(u[2] / np.linalg.norm(u)))
+            assert U.tilt_degrees(R) == pytest.approx(tilt, abs=1e-6)
+
+
+def test_up_direction_of_tilted_cameras_ground_truth():
+    pans = synthetic.make_panoramas(
+        "rotation", n_rooms=2, cameras_per_room=3, h=64, w=128, seed=0, samples=1
+    )
+    for p in pans:
+        true_up = np.asarray(p.meta["rotation"]).T @ np.array([0.0, 0.0, 1.0])
+        got = U.up_direction(p.depth)
+        err = math.degrees(math.acos(np.clip(got @ true_up, -1, 1)))
+        # Exact planes: only the pixels where floor meets wall tilt the mean normal.
+        assert err < 2.0, (p.camera_id, err)
+    upright = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=2, h=64, w=128)
+    for p in upright:
+        assert U.up_direction(p.depth) @ np.array([0.0, 0.0, 1.0]) > math.cos(math.radians(1))
+    with pytest.raises(ValueError, match="depth map"):
+        U.up_direction(np.zeros((4, 8, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        U.up_direction(np.full((8, 16), np.inf))
+
+
+@pytest.fixture(scope="module")
+def native():
+    """The bundled model at its native 128×256, where its levelling was measured."""
+    model, variables, _ = pipeline.load_model("synthetic-small", size=(128, 256))
+    return model, variables
+
+
+def test_the_bundled_model_levels_tilted_cameras_and_leaves_an_upright_one(native):
+    """Six cameras of world seed 7's ``rotation`` rooms (tilts 1–29°) and one upright
+    source camera. The estimate is not right for every camera (it converges on some
+    images to too small a tilt, and on others not at all: those are left alone), so the
+    test asserts what held when the constants were chosen on other rooms: each levelled
+    camera ends within 8° of the vertical with its MAE down by a fifth, and the six
+    cameras' mean MAE falls by a fifth (measured: 3 levelled, 0.593 → 0.412)."""
+    model, variables = native
+    rot = synthetic.make_panoramas(
+        "rotation", n_rooms=2, cameras_per_room=3, h=128, w=256, seed=7, samples=1
+    )
+    src = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=1, h=128, w=256)[0]
+    images = np.stack([p.image for p in rot] + [src.image])
+    levelled, rotations, infos = C.level_panoramas(
+        model, variables, images, iterations=U.UPRIGHT_ITERATIONS, threshold=U.UPRIGHT_THRESHOLD
+    )
+    assert not infos[-1]["fired"] and rotations[-1] is None
+    np.testing.assert_array_equal(levelled[-1], src.image)
+    fired = [i for i, info in enumerate(infos[:-1]) if info["fired"]]
+    assert len(fired) >= 2
+    preds, again = C.predict_levelled(
+        model,
+        variables,
+        images[:-1],
+        iterations=U.UPRIGHT_ITERATIONS,
+        threshold=U.UPRIGHT_THRESHOLD,
+    )
+    assert [a["tilt"] for a in again] == [b["tilt"] for b in infos[:-1]]  # deterministic
+    raw = C.predict_sharded(model, variables, images[:-1])
+    err = lambda d, p: float(np.abs(d - p.depth)[p.depth > 0].mean())
+    for i in fired:
+        up = rotations[i] @ np.asarray(rot[i].meta["rotation"], np.float64).T @ [0.0, 0.0, 1.0]
+        assert math.degrees(math.acos(np.clip(up[2], -1, 1))) < 8
+        assert err(preds[i], rot[i]) < 0.8 * err(raw[i], rot[i])
+    for i in set(range(len(rot))) - set(fired):
+        np.testing.assert_allclose(preds[i], raw[i], rtol=1e-5, atol=1e-5)
+    before = np.mean([err(d, p) for d, p in zip(raw, rot, strict=True)])
+    after = np.mean([err(d, p) for d, p in zip(preds, rot, strict=True)])
+    assert after < 0.8 * before
+    with pytest.raises(ValueError, match="iterations"):
+        U.level(lambda x: x[..., 0], src.image, iterations=0)
+    with pytest.raises(ValueError, match="threshold"):
+        U.level(lambda x: x[..., 0], src.image, threshold=float("nan"))
+
+
+def test_unlevel_and_evaluate_rotate_predictions_back():
+    rng = np.random.default_rng(0)
+    preds = 1.0 + rng.uniform(size=(2, 16, 32)).astype(np.float32)
+    R = np.asarray(rotation_from_ypr(0.0, pitch=0.3), np.float64)
+    out = C.unlevel(preds, [None, R])
+    np.testing.assert_array_equal(out[0], preds[0])
+    np.testing.assert_allclose(out[1], U.rotate_panorama(preds[1], R.T), atol=1e-6)
+    with pytest.raises(ValueError, match="rotations"):
+        C.unlevel(preds, [None])
+
+
+CFG = C.CalibConfig(
+    method="ours",
+    split=0.5,
+    aug=C.AugConfig(n_aug=2),
+    optim=C.OptimConfig(lr=1e-4, batch_size=2),
+)
+
+
+def test_ours_levels_a_tilted_room_and_scores_in_the_cameras_frame(monkeypatch):
+    """At 32×64 (the suite's size, with test_calibrate.py's compiled step; outside the
+    model's trained sizes, where its tilt estimate does not converge), a threshold of 0°
+    and no convergence test level every panorama: the after predictions are the final
+    network's on the levelled images, rotated back."""
+    monkeypatch.setattr(U, "UPRIGHT_CONVERGED", 180.0)
+    model, variables = _standins.pretrained_model_and_variables()
+    room = synthetic.make_panoramas(
+        "rotation", n_rooms=1, cameras_per_room=4, h=32, w=64, seed=0, samples=1
+    )
+    cfg = CFG.replace(upright_threshold=0.0)
+    res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(0), progress=False)
+    assert [u["index"] for u in res.upright] == [0, 1, 2, 3]
+    assert all(u["fired"] for u in res.upright)
+    rots = {u["index"]: np.asarray(u["rotation"]) for u in res.upright}
+    held = [room[i] for i in res.eval_indices]
+    levelled = np.stack(
+        [U.rotate_panorama(p.image, rots[i]) for i, p in zip(res.eval_indices, held, strict=True)]
+    )
+    expect = C.unlevel(
+        C.predict_sharded(model, res.variables, levelled), [rots[i] for i in res.eval_indices]
+    )
+    np.testing.assert_allclose(res.after_predictions, expect, rtol=1e-5, atol=1e-5)
+    rows = [C.image_metrics(d, p.depth) for d, p in zip(expect, held, strict=True)]
+    assert C.summarize(res.after)["mae"] == pytest.approx(C.summarize(rows)["mae"], rel=1e-5)
+    # Without the levelling the same run is ours-no-upright's.
+    none = C.calibrate_offline(
+        model,
+        variables,
+        room,
+        CFG.replace(method="ours-no-upright"),
+        key=jax.random.key(0),
+        progress=False,
+    )
+    assert none.upright == ()
+
+
+def test_ours_is_ours_no_upright_where_nothing_is_levelled():
+    """Where no panorama is levelled, ``ours`` is ``ours-no-upright`` bit for bit. (At
+    this size the model is outside its trained sizes and its estimate reads tilts on
+    upright cameras, so the threshold is set above them all; at the native size the
+    bundled model leaves an upright camera alone: the test above.)"""
+    model, variables = _standins.pretrained_model_and_variables()
+    room = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=4, h=32, w=64, samples=1)
+    key = jax.random.key(3)
+    a = C.calibrate_offline(
+        model, variables, room, CFG.replace(upright_threshold=90.0), key=key, progress=False
+    )
+    b = C.calibrate_offline(
+        model, variables, room, CFG.replace(method="ours-no-upright"), key=key, progress=False
+    )
+    assert len(a.upright) == 4 and not any(u["fired"] for u in a.upright)
+    np.testing.assert_array_equal(a.after_predictions, b.after_predictions)
+    assert C.get_method("ours").upright and not C.get_method("ours-no-upright").upright
+    assert C.methods.step_twin("ours-no-upright") == "ours-no-bn"
+
+
+def test_the_jobs_line_and_predict_folder_level_with_the_checkpoints_setting(tmp_path, monkeypatch):
+    from PIL import Image
+
+    from jpanocal import predict
+
+    silent = {"tilt": 3.0, "fired": False}
+    tilted = {"tilt": 21.5, "fired": True}
+    line = pipeline.upright_line([silent, tilted], 12.0)
+    assert line == (
+        "levelling: 1 of 2 panoramas tilted beyond 12° (estimated tilt 3.0–21.5°): "
+        "predicted upright and rotated back"
+    )
+    assert pipeline.upright_line([silent], 12.0).endswith("none rotated")
+    # predict_folder with a calibrated checkpoint's meta["upright"]: every image levelled
+    # (no convergence test, threshold 0), its depth rotated back.
+    monkeypatch.setattr(U, "UPRIGHT_CONVERGED", 180.0)
+    model, variables = _standins.pretrained_model_and_variables()
+    pans = synthetic.make_panoramas("rotation", n_rooms=1, cameras_per_room=2, h=32, w=64)
+    paths = []
+    for i, p in enumerate(pans):
+        paths.append(tmp_path / f"pano{i}.png")
+        Image.fromarray((np.asarray(p.image) * 255).round().astype(np.uint8)).save(paths[-1])
+    kw = {"h": 32, "w": 64, "progress": False}
+    plain = predict.predict_folder(model, variables, paths, out=tmp_path / "a", **kw)
+    setting = {"iterations": 2, "threshold": 0.0}
+    lev = predict.predict_folder(model, variables, paths, out=tmp_path / "b", upright=setting, **kw)
+    assert all(r["levelled"] and r["tilt"] > 0 for r in lev)
+    assert "levelled" not in plain[0]
+    images = np.stack([predict.resize_rgb(predict.read_rgb(p), 32, 64) for p in paths])
+    expect, _ = C.predict_levelled(model, variables, images, iterations=2, threshold=0.0)
+    got = np.load(tmp_path / "b" / "pano0_depth.npy")
+    np.testing.assert_allclose(got, expect[0], rtol=1e-5, atol=1e-5)
