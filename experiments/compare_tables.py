@@ -32,20 +32,30 @@ CONTROL = "source"
 MEAN = "mean (targets)"
 
 
+def _spec(spec) -> tuple[str, dict | None]:
+    """``PATH[::m1,old=new,...]`` → the path and ``{method read: name given}`` (None: all)."""
+    p, _, only = str(spec).partition("::")
+    if not only:
+        return p, None
+    pairs = [item.partition("=") for item in only.split(",") if item]
+    return p, {a: (b if sep else a) for a, sep, b in pairs}
+
+
 def load_rows(paths) -> dict:
     """``{method: {(domain, room_index): row}}`` over the runs; a method in two runs, or
     two runs whose rooms differ, is an error. A run given as ``PATH::m1,m2`` contributes
     only the methods ``m1`` and ``m2`` (e.g. the baselines of a run whose ``ours`` a later
-    run supersedes)."""
+    run supersedes); ``PATH::old=new`` reads its method ``old`` under the name ``new``
+    (an earlier code's ``ours`` beside today's)."""
     out: dict = defaultdict(dict)
     before: dict = {}
     for spec in paths:
-        p, _, only = str(spec).partition("::")
-        keep = set(only.split(",")) if only else None
+        p, keep = _spec(spec)
         data = json.loads(Path(p).read_text())
         for r in data["rows"]:
             if keep is not None and r["method"] not in keep:
                 continue
+            r = {**r, "method": keep[r["method"]] if keep else r["method"]}
             key = (r["domain"], r["room_index"])
             if key in out[r["method"]]:
                 raise ValueError(f"{p}: method {r['method']!r} already read for room {key}")
@@ -116,11 +126,11 @@ def load_summaries(paths) -> dict:
     ``PATH::m1,m2`` as in :func:`load_rows`)."""
     out: dict = {}
     for spec in paths:
-        p, _, only = str(spec).partition("::")
-        keep = set(only.split(",")) if only else None
+        p, keep = _spec(spec)
         for m, per in json.loads(Path(p).read_text())["summary"].items():
             if keep is not None and m not in keep:
                 continue
+            m = keep[m] if keep else m
             if m in out:
                 raise ValueError(f"{p}: method {m!r} already read from another run")
             out[m] = per

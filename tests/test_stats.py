@@ -203,6 +203,9 @@ def test_compare_tables_refuses_runs_of_other_rooms(tmp_path):
     newer = _run(tmp_path, "newer", "ours", {"large": [-0.3, -0.4]})
     got = T.load_rows([newer, f"{both}::tent"])
     assert set(got) == {"ours", "tent"} and got["ours"][("large", 1)]["rel_change"] == -0.4
+    got = T.load_rows([newer, f"{both}::ours=ours-before,tent"])
+    assert set(got) == {"ours", "ours-before", "tent"}
+    assert got["ours-before"][("large", 1)]["method"] == "ours-before"
     with pytest.raises(ValueError, match="in none of the runs"):
         T.compare(T.load_rows([a]), "tent")
 
