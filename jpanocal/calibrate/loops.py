@@ -91,9 +91,10 @@ class CalibResult(NamedTuple):
     ``noise_sigma`` and ``impulse_fraction`` with their thresholds, whether it ``fired``
     (and for which ``reasons``) and the ``layers`` re-estimated. ``upright``: for a method
     with ``upright`` (``ours``), one dict per input panorama (``index``) of
-    :func:`jpanocal.upright.level`: the estimated ``tilt`` (degrees) and whether it
-    ``fired`` (the panorama was levelled for training and prediction, and its
-    predictions rotated back).
+    :func:`jpanocal.upright.level` run by the *final* network (as its checkpoint
+    predicts): the estimated ``tilt`` (degrees), whether it ``fired`` (the panorama was
+    scored and written levelled, its predictions rotated back) and the ``rotation``. The
+    steps trained on the panoramas as the starting network levelled them.
     """
 
     variables: dict | None
@@ -113,8 +114,9 @@ class CalibResult(NamedTuple):
 
 
 def _level(model, variables, method, config, panoramas) -> tuple[list, list, tuple]:
-    """``ours``'s levelling of tilted cameras (before the first step, with the network
-    the steps start from): ``(panoramas', rotations, infos)``, each panorama's image
+    """``ours``'s levelling of tilted cameras by the network ``variables`` (before the
+    first step, the network the steps start from; at the end, the final one):
+    ``(panoramas', rotations, infos)``, each panorama's image
     levelled where :func:`jpanocal.upright.level` fires (its depth, for scoring, stays in
     the camera's frame) and its rotation (None where it did not fire). Other methods:
     ``(panoramas, [None, ...], ())``."""
