@@ -674,15 +674,13 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         t0 = time.perf_counter()
         run, rotations = pans, None
         if upright:  # a network calibrated by ours levels tilted cameras
-            images = np.stack([np.asarray(p.image, np.float32) for p in pans])
-            levelled, rotations, _ = C.level_panoramas(
+            run, rotations, _ = C.level_panoramas_of(
                 model,
                 variables,
-                images,
+                pans,
                 iterations=int(upright["iterations"]),
                 threshold=float(upright["threshold"]),
             )
-            run = [p._replace(image=x) for p, x in zip(pans, levelled, strict=True)]
         per, preds = C.evaluate(
             model, variables, run, batch_size=batch_size, progress=progress, rotations=rotations
         )

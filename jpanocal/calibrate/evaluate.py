@@ -21,6 +21,7 @@ __all__ = [
     "evaluate",
     "image_metrics",
     "level_panoramas",
+    "level_panoramas_of",
     "predict_levelled",
     "predict_sharded",
     "summarize",
@@ -102,6 +103,23 @@ def level_panoramas(
         rotations.append(R if info["fired"] else None)
         out.append(rotate_panorama(x, R) if info["fired"] else x)
     return np.stack(out), rotations, infos
+
+
+def level_panoramas_of(
+    model, variables, panoramas: Sequence, *, iterations: int, threshold: float
+) -> tuple[list, list, list[dict]]:
+    """:func:`level_panoramas` of ``panoramas``: ``(panoramas', rotations, infos)``, each
+    levelled panorama with its image replaced (its depth, for scoring, stays in the
+    camera's frame), the others as given."""
+    images = np.stack([np.asarray(p.image, np.float32) for p in panoramas])
+    levelled, rotations, infos = level_panoramas(
+        model, variables, images, iterations=iterations, threshold=threshold
+    )
+    out = [
+        p if R is None else p._replace(image=x)
+        for p, x, R in zip(panoramas, levelled, rotations, strict=True)
+    ]
+    return out, rotations, infos
 
 
 def predict_levelled(

@@ -41,7 +41,7 @@ from jpanocal.calibrate.checkpoints import (
     save_state,
 )
 from jpanocal.calibrate.config import CalibConfig
-from jpanocal.calibrate.evaluate import evaluate, image_metrics, level_panoramas, unlevel
+from jpanocal.calibrate.evaluate import evaluate, image_metrics, level_panoramas_of, unlevel
 from jpanocal.calibrate.methods import get_method
 from jpanocal.calibrate.network import cached_predict
 from jpanocal.calibrate.shallow_bn import (
@@ -122,18 +122,13 @@ def _level(model, variables, method, config, panoramas) -> tuple[list, list, tup
     ``(panoramas, [None, ...], ())``."""
     if not method.upright:
         return list(panoramas), [None] * len(panoramas), ()
-    images = np.stack([np.asarray(p.image, np.float32) for p in panoramas])
-    levelled, rotations, infos = level_panoramas(
+    out, rotations, infos = level_panoramas_of(
         model,
         variables,
-        images,
+        panoramas,
         iterations=config.upright_iterations,
         threshold=config.upright_threshold,
     )
-    out = [
-        p if R is None else p._replace(image=x)
-        for p, x, R in zip(panoramas, levelled, rotations, strict=True)
-    ]
     log.info(
         "levelling: %d of %d panoramas tilted beyond %.0f°",
         sum(R is not None for R in rotations),
