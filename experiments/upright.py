@@ -1,24 +1,37 @@
-"""Levelling tilted cameras: how many rounds, which threshold (``jpanocal/upright.py``).
+"""Levelling tilted cameras: how many rounds, which threshold, which sampling, and the
+half-turn check (``jpanocal/upright.py``).
 
 For each domain's panoramas (world seed ``--seed``, default 20 000: rooms that neither
-paper_tables.py nor the tests use), the bundled model's levelling is run for up to
-``--rounds`` rounds, and at every round ``k`` the script records the tilt estimated so
-far, the last round's correction (the residual) and the MAE of the prediction made on
-the panorama levelled by round ``k``'s rotation, rotated back. It then scores the rule
-``jpanocal.upright.level`` uses, for each number of rounds and threshold: level where
-the estimated tilt exceeds the threshold and the residual is below
-``UPRIGHT_CONVERGED`` (else keep the raw prediction), as the relative change of the
-domain's mean MAE, the images levelled and the worst image's change. ``--oracle`` adds
-the levelling with the true rotation (the ``rotation`` domain's cameras), the bound.
+paper_tables.py nor the tests use), the bundled model, after ``ours``'s noise gate on the
+room's first camera (``calibrate/shallow_bn``: a no-op where the gate is silent), is run
+for up to ``--rounds`` levelling rounds, and at every round ``k`` the script records the
+tilt estimated so far, the last round's correction (the residual), the up direction, and
+the MAE of the prediction made on the panorama levelled by round ``k``'s rotation,
+rotated back. It records the same rounds for the panorama turned half a turn (its
+columns rolled by ``w // 2``). Images are levelled with ``--interpolation`` (the
+library's ``level_image`` samples the nearest pixel; ``bilinear`` is the sampling before
+2026-12-17's change). It then scores two rules for each number of rounds and threshold:
+
+* ``converged``: level where the estimated tilt exceeds the threshold and the residual
+  is below ``UPRIGHT_CONVERGED`` (else keep the raw prediction);
+* ``half-turn`` (the library's, ``jpanocal.upright.level``): in addition the half-turn
+  estimate's residual is below ``UPRIGHT_CONVERGED`` and its up direction within
+  ``UPRIGHT_AGREE`` of the first's,
+
+as the relative change of the domain's mean MAE, the images levelled and the worst
+image's change. ``--oracle`` adds the levelling with the true rotation (the ``rotation``
+domain's cameras), the bound.
 
     PYTHONPATH=. python experiments/upright.py
+    PYTHONPATH=. python experiments/upright.py --interpolation bilinear --out experiments/results/upright_bilinear
 
 Inference only. Writes JSON, CSV and ``upright.png`` (MAE change against the rounds, per
-domain, at the library's threshold) to ``--out``.
+domain, at the library's threshold and rule) to ``--out``.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -31,14 +44,32 @@ from tqdm import tqdm
 from jpanocal import pipeline
 from jpanocal import upright as U
 from jpanocal.calibrate.network import cached_predict
+from jpanocal.calibrate.shallow_bn import noise_prepass
 
-DOMAINS = ("rotation", "source", "dataset", "large", "small", "low_camera")
+DOMAINS = (
+    "rotation",
+    "source",
+    "dataset",
+    "large",
+    "small",
+    "low_camera",
+    "gaussian",
+    "speckle",
+    "salt_pepper",
+)
+RULES = ("converged", "half-turn")
 
 
 def parse(argv):
     p = E.parser("upright", __doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=7, help="levelling rounds to record")
     p.add_argument("--thresholds", type=float, nargs="+", default=[8.0, 10.0, 12.0], help="degrees")
+    p.add_argument(
+        "--interpolation",
+        choices=("nearest", "bilinear"),
+        default="nearest",
+        help="how images are levelled (the library's level_image: nearest)",
+    )
     p.set_defaults(rooms=6, cameras=3, seed=20_000, domains=list(DOMAINS))
     return p.parse_args(argv)
 
@@ -48,26 +79,46 @@ def mae(pred, gt) -> float:
     return float(np.abs(pred[m] - gt[m]).mean())
 
 
-def record(predict, panorama, rounds: int) -> np.ndarray:
-    """``(rounds + 1, 3)``: per round the tilt so far, the residual correction, the MAE."""
+def record(predict, image, depth, rounds: int, interpolation: str) -> np.ndarray:
+    """``(rounds + 1, 6)``: per round the tilt so far, the residual correction, the MAE
+    (NaN without ``depth``) and the up direction estimated so far (camera frame)."""
     R = np.eye(3)
     out = []
     for k in range(rounds + 1):
-        view = panorama.image if k == 0 else U.rotate_panorama(panorama.image, R)
-        depth = predict(view)
-        back = depth if k == 0 else U.rotate_panorama(depth, R.T)
-        step = U.rotation_to_up(U.up_direction(depth))
-        out.append((U.tilt_degrees(R), U.tilt_degrees(step), mae(back, panorama.depth)))
+        view = image if k == 0 else U.rotate_panorama(image, R, interpolation=interpolation)
+        pred = predict(view)
+        err = math.nan
+        if depth is not None:
+            err = mae(pred if k == 0 else U.rotate_panorama(pred, R.T), depth)
+        step = U.rotation_to_up(U.up_direction(pred))
+        out.append((U.tilt_degrees(R), U.tilt_degrees(step), err, *R.T[:, 2]))
         R = step @ R
     return np.asarray(out)
 
 
-def score(seqs: np.ndarray, rounds: int, threshold: float) -> dict:
-    """The library's rule after ``rounds`` rounds: level where the tilt so far exceeds
-    ``threshold`` and the correction the levelled panorama still asks for is small."""
+def record_both(predict, panorama, rounds: int, interpolation: str) -> np.ndarray:
+    """``(rounds + 1, 8)``: :func:`record` of the panorama, then the half-turn's residual
+    and the angle between the two up directions (degrees), per round."""
+    x = np.asarray(panorama.image, np.float32)
+    a = record(predict, x, panorama.depth, rounds, interpolation)
+    shift = x.shape[1] // 2
+    b = record(predict, np.roll(x, shift, axis=1), None, rounds, interpolation)
+    a_ = 2 * math.pi * shift / x.shape[1]  # a ray d of the rolled panorama is yaw(a_) d
+    yaw = np.array([[math.cos(a_), -math.sin(a_), 0], [math.sin(a_), math.cos(a_), 0], [0, 0, 1]])
+    up2 = b[:, 3:6] @ yaw.T
+    agree = np.degrees(np.arccos(np.clip(np.sum(a[:, 3:6] * up2, axis=1), -1.0, 1.0)))
+    return np.concatenate([a, b[:, 1:2], agree[:, None]], axis=1)
+
+
+def score(seqs: np.ndarray, rounds: int, threshold: float, rule: str = "half-turn") -> dict:
+    """The rule after ``rounds`` rounds: level where the tilt so far exceeds
+    ``threshold`` and the correction the levelled panorama still asks for is small
+    (``converged``), and (``half-turn``) the half-turn estimate converged and agrees."""
     tilt = seqs[:, rounds, 0]
     residual = seqs[:, rounds, 1]
     fire = (tilt > threshold) & (residual < U.UPRIGHT_CONVERGED)
+    if rule == "half-turn":
+        fire &= (seqs[:, rounds, 6] < U.UPRIGHT_CONVERGED) & (seqs[:, rounds, 7] < U.UPRIGHT_AGREE)
     m0 = seqs[:, 0, 2]
     m = np.where(fire, seqs[:, rounds, 2], m0)
     return {
@@ -88,43 +139,56 @@ def main(argv=None) -> int:
     w = args.width or 2 * h
     model, variables, _ = pipeline.load_model(args.checkpoint, size=(h, w))
     fn = cached_predict(model)
-
-    def predict(x):
-        return np.asarray(fn(variables, jnp.asarray(x, jnp.float32)[None]))[0]
-
     args.height, args.width = h, w
     seqs, oracle = {}, {}
     for d in tqdm(args.domains, desc="domains"):
         pans = pipeline.load_panoramas(E.data_config(args, d, seed=args.seed), progress=False)
-        seqs[d] = np.stack([record(predict, p, args.rounds) for p in pans])
-        if d == "rotation":
-            errs = []
-            for p in pans:
-                R = np.asarray(p.meta["rotation"], np.float64)  # camera → world: levels it
-                back = U.rotate_panorama(predict(U.rotate_panorama(p.image, R)), R.T)
-                errs.append(mae(back, p.depth))
-            oracle[d] = float(np.mean(errs) / seqs[d][:, 0, 2].mean() - 1)
+        rooms: dict = {}
+        for p in pans:
+            rooms.setdefault(p.room, []).append(p)
+        out = []
+        for room in rooms.values():
+            # ours's noise gate, as a run on this room would apply it (its first camera).
+            v, _ = noise_prepass(model, variables, np.stack([room[0].image]))
+
+            def predict(x, v=v):
+                return np.asarray(fn(v, jnp.asarray(x, jnp.float32)[None]))[0]
+
+            out += [record_both(predict, p, args.rounds, args.interpolation) for p in room]
+            if d == "rotation":
+                for p in room:
+                    R = np.asarray(p.meta["rotation"], np.float64)  # camera → world: levels it
+                    view = U.rotate_panorama(p.image, R, interpolation=args.interpolation)
+                    oracle.setdefault(d, []).append(
+                        mae(U.rotate_panorama(predict(view), R.T), p.depth)
+                    )
+        seqs[d] = np.stack(out)
+    oracle = {d: float(np.mean(e) / seqs[d][:, 0, 2].mean() - 1) for d, e in oracle.items()}
     rows = [
-        {"domain": d, "rounds": k, "threshold": t, **score(s, k, t)}
+        {"domain": d, "rule": rule, "rounds": k, "threshold": t, **score(s, k, t, rule)}
         for d, s in seqs.items()
+        for rule in RULES
         for k in range(1, args.rounds + 1)
         for t in args.thresholds
     ]
     print(
-        f"rule: level where the tilt > threshold and the levelled view's correction < "
-        f"{U.UPRIGHT_CONVERGED}°; Δ mean MAE (levelled / images, worst image)"
+        f"images levelled with {args.interpolation} sampling; rules: converged (tilt > "
+        f"threshold, the levelled view's correction < {U.UPRIGHT_CONVERGED}°), half-turn "
+        f"(and the half-turn estimate converged, within {U.UPRIGHT_AGREE}°); "
+        "Δ mean MAE (levelled / images, worst image)"
     )
-    print("| rounds | threshold | " + " | ".join(seqs) + " |")
-    print("|---:|---:|" + "---|" * len(seqs))
-    for k in range(1, args.rounds + 1):
-        for t in args.thresholds:
-            cells = [
-                f"{100 * r['rel_change']:+.1f} % ({r['levelled']}/{r['images']}, "
-                f"{100 * r['worst']:+.0f} %)"
-                for r in rows
-                if r["rounds"] == k and r["threshold"] == t
-            ]
-            print(f"| {k} | {t:.0f}° | " + " | ".join(cells) + " |")
+    print("| rule | rounds | threshold | " + " | ".join(seqs) + " |")
+    print("|---|---:|---:|" + "---|" * len(seqs))
+    for rule in RULES:
+        for k in range(1, args.rounds + 1):
+            for t in args.thresholds:
+                cells = [
+                    f"{100 * r['rel_change']:+.1f} % ({r['levelled']}/{r['images']}, "
+                    f"{100 * r['worst']:+.0f} %)"
+                    for r in rows
+                    if r["rule"] == rule and r["rounds"] == k and r["threshold"] == t
+                ]
+                print(f"| {rule} | {k} | {t:.0f}° | " + " | ".join(cells) + " |")
     if oracle:
         print(f"the true rotation (rotation domain): {100 * oracle['rotation']:+.1f} %")
     payload = {
@@ -133,6 +197,7 @@ def main(argv=None) -> int:
             "iterations": U.UPRIGHT_ITERATIONS,
             "threshold": U.UPRIGHT_THRESHOLD,
             "converged": U.UPRIGHT_CONVERGED,
+            "agree": U.UPRIGHT_AGREE,
         },
         "sequences": {d: s.tolist() for d, s in seqs.items()},
         "oracle": oracle,
@@ -156,7 +221,7 @@ def figure(path, rows, threshold) -> None:
         sel = [
             (r["rounds"], 100 * r["rel_change"])
             for r in rows
-            if r["domain"] == d and r["threshold"] == threshold
+            if r["domain"] == d and r["threshold"] == threshold and r["rule"] == "half-turn"
         ]
         ax.plot(*zip(*sel, strict=True), marker="o", label=d)
     ax.axhline(0, color="k", lw=0.6)

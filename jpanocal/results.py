@@ -66,7 +66,7 @@ def predict_every_panorama(
         return before, after
 
     from jpanocal.calibrate import unlevel
-    from jpanocal.upright import rotate_panorama
+    from jpanocal.upright import level_image
 
     levelled = {u["index"]: np.asarray(u["rotation"]) for u in result.upright if u["fired"]}
 
@@ -75,9 +75,7 @@ def predict_every_panorama(
         if not level or not any(i in levelled for i in idx):
             return predict_sharded(model, vs, np.stack(images), batch_size=batch_size)
         rots = [levelled.get(i) for i in idx]
-        images = [
-            x if R is None else rotate_panorama(x, R) for x, R in zip(images, rots, strict=True)
-        ]
+        images = [x if R is None else level_image(x, R) for x, R in zip(images, rots, strict=True)]
         return unlevel(predict_sharded(model, vs, np.stack(images), batch_size=batch_size), rots)
 
     before[rest] = run(variables, rest)

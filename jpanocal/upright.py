@@ -16,7 +16,12 @@ Under a tilt the network bends the floor towards the camera's own horizontal, so
 estimate under-corrects; :func:`level` therefore predicts again on the levelled
 panorama and composes the corrections (a fixed-point iteration). It fires only when the
 total correction exceeds a threshold: a rotation, even a correct one, resamples the
-image and the depth, which costs accuracy on an upright camera.
+image and the depth, which costs accuracy on an upright camera. On noisy cameras the
+normals are noisy too, and the estimate can converge on a tilt that is not there; a
+second estimate on the panorama turned half a turn (an exact column roll) must agree
+with the first. Images are levelled with nearest-neighbour sampling
+(:func:`level_image`), which keeps their noise as it is: a bilinear resampling halves
+it, and the network's BatchNorm statistics re-estimated for that noise no longer fit.
 
 Frame (``equirect``): Z is up. ``rotate_panorama(x, R)`` is the panorama of a camera
 rotated by ``R`` relative to ``x``'s: ``out(d) = x(Rᵀ d)``. With ``R = level(...)[0]``,
@@ -38,10 +43,12 @@ import numpy as np
 from jpanocal import equirect, normals
 
 __all__ = [
+    "UPRIGHT_AGREE",
     "UPRIGHT_CONVERGED",
     "UPRIGHT_ITERATIONS",
     "UPRIGHT_THRESHOLD",
     "level",
+    "level_image",
     "rotate_panorama",
     "rotation_to_up",
     "tilt_degrees",
@@ -60,20 +67,32 @@ UPRIGHT_THRESHOLD = 12.0
 #: this (degrees).
 #: A network outside the sizes it was trained at reads noise as tilt, round after round.
 UPRIGHT_CONVERGED = 3.0
+#: :func:`level` rotates an image only if a second estimate, made on the panorama turned
+#: half a turn about the vertical, converged too and its up direction lies within this
+#: of the first's (degrees). On world seed 20 000 (experiments/upright.py) the 13 tilted
+#: ``rotation`` cameras the estimate levels agree to 0.2–8.9° (median 1.3°); of the
+#: untilted cameras whose estimate converged above the threshold, one ``low_camera``
+#: image disagreed by 14.9° (another agreed, 3.7°), and with bilinear sampling the noisy
+#: cameras' misfires disagreed by up to 17° or did not converge (residual 3.4–3.9°).
+UPRIGHT_AGREE = 10.0
 #: Half-angles (degrees) of the cones around the current up estimate whose normals count.
 CONES = (35.0, 20.0, 10.0)
 #: Fewer normals than this in a cone: keep the estimate of the wider cone.
 MIN_NORMALS = 50
 
 
-def rotate_panorama(image, R) -> np.ndarray:
+def rotate_panorama(image, R, *, interpolation: str = "bilinear") -> np.ndarray:
     """The panorama ``image`` (``(h, w)`` or ``(h, w, C)``) as seen by a camera rotated by
-    ``R`` (3 × 3, orthonormal): ``out(d) = image(Rᵀ d)`` for every output ray ``d``,
-    bilinear (``equirect.sample``: columns wrap, rows clamp). Depth is a ray length and
-    does not change under a rotation, so a depth map rotates like an image."""
+    ``R`` (3 × 3, orthonormal): ``out(d) = image(Rᵀ d)`` for every output ray ``d``.
+    ``interpolation``: ``"bilinear"`` (``equirect.sample``: columns wrap, rows clamp) or
+    ``"nearest"`` (each output pixel a copy of the input pixel nearest ``Rᵀ d``). Depth is
+    a ray length and does not change under a rotation, so a depth map rotates like an
+    image. :func:`level_image` is how a camera's image is levelled (nearest)."""
     x = np.asarray(image)
     if x.ndim not in (2, 3):
         raise ValueError(f"expected a panorama (h, w) or (h, w, C), got shape {x.shape}")
+    if interpolation not in ("bilinear", "nearest"):
+        raise ValueError(f"expected interpolation 'bilinear' or 'nearest', got {interpolation!r}")
     R = np.asarray(R, np.float64)
     if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
         raise ValueError(f"expected a 3 × 3 rotation, got shape {R.shape} or not orthonormal")
@@ -82,7 +101,26 @@ def rotate_panorama(image, R) -> np.ndarray:
     h, w = x.shape[:2]
     src = np.asarray(equirect.ray_directions(h, w), np.float64) @ R  # rows: (Rᵀ d)ᵀ
     row, col, _ = equirect.project(jnp.asarray(src, jnp.float32), h, w)
+    if interpolation == "nearest":
+        r = np.clip(np.rint(np.asarray(row)), 0, h - 1).astype(np.intp)
+        c = np.mod(np.rint(np.asarray(col)).astype(np.intp), w)
+        return np.asarray(x, np.float32)[r, c]
     return np.asarray(equirect.sample(jnp.asarray(x, jnp.float32), row, col))
+
+
+def level_image(image, R) -> np.ndarray:
+    """A camera's image ``(h, w, C)`` levelled by ``R``: :func:`rotate_panorama` with
+    nearest-neighbour sampling, so that every pixel keeps its own value and its noise.
+
+    Why not bilinear: an interpolated pixel averages up to four, which lowers the
+    variance of independent pixel noise by up to 4× and smears salt-and-pepper impulses.
+    A network whose shallow BatchNorm statistics were re-estimated for a noisy camera (the
+    noise gate, ``calibrate/shallow_bn``) then sees an image cleaner than its statistics,
+    and its prediction degrades, whatever the rotation: on the ``gaussian`` domain the
+    bilinear levelling read tilts of up to 40° in untilted cameras and doubled the MAE of
+    some of them (BENCHMARKS.md, "Levelling noisy cameras"). Depth maps, which have no
+    such statistics, are rotated back bilinearly."""
+    return rotate_panorama(image, R, interpolation="nearest")
 
 
 def up_direction(depth, *, prior=(0.0, 0.0, 1.0), cones=CONES) -> np.ndarray:
@@ -130,6 +168,24 @@ def tilt_degrees(R) -> float:
     return math.degrees(math.acos(float(np.clip(np.asarray(R)[2, 2], -1.0, 1.0))))
 
 
+def _estimate(predict: Callable, x: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
+    """``iterations`` rounds of the fixed-point iteration and the check: the levelling
+    rotation estimated for ``x`` and the correction its levelled view still asks for."""
+    R = np.eye(3)
+    for i in range(iterations + 1):
+        view = x if i == 0 else level_image(x, R)
+        step = rotation_to_up(up_direction(np.asarray(predict(view))))
+        if i == iterations:
+            return R, tilt_degrees(step)
+        R = step @ R
+    raise AssertionError("unreachable")
+
+
+def _yaw(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def level(
     predict: Callable,
     image,
@@ -140,33 +196,44 @@ def level(
     """The levelling rotation of one panorama ``image`` ``(h, w, 3)``, from the network
     ``predict`` (``image → depth (h, w)``): ``(R, info)``.
 
-    Each of ``iterations`` rounds predicts the depth of the panorama levelled so far,
-    reads its :func:`up_direction` and composes the correction; one more prediction, on
-    the levelled panorama, gives the correction it still asks for (``residual``). ``R`` is
-    the identity unless the total tilt exceeds ``threshold`` degrees and the residual is
-    below :data:`UPRIGHT_CONVERGED`. ``info``: ``tilt`` (the estimated tilt, degrees),
-    ``residual``, ``converged``, ``fired`` and ``threshold``."""
+    Each of ``iterations`` rounds predicts the depth of the panorama levelled so far
+    (:func:`level_image`), reads its :func:`up_direction` and composes the correction;
+    one more prediction, on the levelled panorama, gives the correction it still asks for
+    (``residual``). Where the total tilt exceeds ``threshold`` degrees and the residual is
+    below :data:`UPRIGHT_CONVERGED`, the same estimate is made once more on the panorama
+    turned half a turn about the vertical (its columns rolled by ``w // 2``, an exact
+    rotation the network does not see as one): the camera's tilt does not depend on
+    where the panorama's seam is, an artefact of the network's reading does. ``R`` is the
+    identity unless that second estimate converged too and its up direction lies within
+    :data:`UPRIGHT_AGREE` degrees of the first's.
+
+    ``info``: ``tilt`` (the estimated tilt, degrees), ``residual``, ``converged``,
+    ``agreement`` (the angle between the two estimates' up directions, degrees; None
+    where no second estimate was made), ``twin_residual``, ``fired`` and ``threshold``."""
     if int(iterations) < 1:
         raise ValueError(f"expected iterations >= 1, got {iterations}")
     if not (math.isfinite(threshold) and threshold >= 0):
         raise ValueError(f"expected a finite threshold >= 0 (degrees), got {threshold}")
-    R = np.eye(3)
     x = np.asarray(image, np.float32)
-    residual = 0.0
-    for i in range(int(iterations) + 1):
-        view = x if i == 0 else rotate_panorama(x, R)
-        step = rotation_to_up(up_direction(np.asarray(predict(view))))
-        if i == int(iterations):
-            residual = tilt_degrees(step)
-        else:
-            R = step @ R
+    R, residual = _estimate(predict, x, int(iterations))
     tilt = tilt_degrees(R)
     converged = residual < UPRIGHT_CONVERGED
-    fired = bool(tilt > threshold and converged)
+    agreement = twin_residual = None
+    fired = False
+    if tilt > threshold and converged:
+        shift = x.shape[1] // 2
+        R2, twin_residual = _estimate(predict, np.roll(x, shift, axis=1), int(iterations))
+        # A ray d of the rolled panorama is the ray yaw(2π·shift/w)·d of the original.
+        up = R.T[:, 2]
+        up2 = _yaw(2 * math.pi * shift / x.shape[1]) @ R2.T[:, 2]
+        agreement = math.degrees(math.acos(float(np.clip(up @ up2, -1.0, 1.0))))
+        fired = bool(twin_residual < UPRIGHT_CONVERGED and agreement < UPRIGHT_AGREE)
     info = {
         "tilt": tilt,
         "residual": residual,
         "converged": bool(converged),
+        "agreement": agreement,
+        "twin_residual": twin_residual,
         "fired": fired,
         "threshold": float(threshold),
     }

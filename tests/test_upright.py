@@ -79,6 +79,74 @@ def test_rotate_panorama_refuses_bad_input():
         U.rotate_panorama(np.full((8, 16), np.nan), np.eye(3))
 
 
+def test_level_image_keeps_pixels_and_their_noise():
+    """``level_image`` samples the nearest pixel: every output pixel is an input pixel,
+    a smooth image comes out as the bilinear rotation does (within half a pixel's
+    change), and independent pixel noise keeps its spread, which bilinear sampling
+    lowers (the reason the levelling uses it: the noise gate's BatchNorm statistics)."""
+    img = _smooth(64, 128)
+    R = np.asarray(rotation_from_ypr(0.4, pitch=0.25, roll=0.1), np.float64)
+    near = U.level_image(img, R)
+    lin = U.rotate_panorama(img, R)
+    flat = {tuple(v) for v in img.reshape(-1, 3).tolist()}
+    assert all(tuple(v) in flat for v in near.reshape(-1, 3).tolist())
+    # The smooth image changes by at most 0.3·2π/64 per pixel, so rounding to the
+    # nearest pixel moves a value by at most ~0.03 (rows and columns half a pixel each).
+    assert np.abs(near - lin).max() < 0.035
+    # A yaw by whole columns is the same roll under either sampling.
+    a = 2 * np.pi * 3 / 128
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    np.testing.assert_allclose(U.level_image(img, Rz), np.roll(img, -3, axis=1), atol=1e-6)
+    noise = np.random.default_rng(0).normal(0, 0.1, img.shape).astype(np.float32)
+    spread = lambda x: float(np.std(x[16:48] - U.rotate_panorama(img, R)[16:48]))
+    # The rows near the horizon, where the rotation moves pixels by fractions.
+    assert spread(U.level_image(img + noise, R)) == pytest.approx(0.1, rel=0.05)
+    assert spread(U.rotate_panorama(img + noise, R)) < 0.08
+    with pytest.raises(ValueError, match="interpolation"):
+        U.rotate_panorama(img, R, interpolation="cubic")
+
+
+def _depth_image(depth):
+    """A stand-in "image" carrying the depth in its channels, for predictors that read it."""
+    return np.repeat(np.asarray(depth, np.float32)[..., None] / 10.0, 3, axis=-1)
+
+
+def test_level_needs_the_half_turn_estimate_to_agree():
+    """A predictor that returns the depth its image carries is exact under rotations and
+    column rolls: on a tilted camera both estimates find the tilt and agree, and ``level``
+    fires. A predictor with a bias fixed to the panorama's own grid (its depth seen by a
+    camera tilted 16° about the x axis) converges on an upright camera to a 16° tilt,
+    but the half-turn estimate finds the opposite one: they disagree by about 32°, and
+    ``level`` leaves the camera alone."""
+    tilted = synthetic.make_panoramas(
+        "rotation", n_rooms=1, cameras_per_room=3, h=64, w=128, seed=0, samples=1
+    )
+    cam = max(tilted, key=lambda p: U.tilt_degrees(np.asarray(p.meta["rotation"])))
+    true_tilt = U.tilt_degrees(np.asarray(cam.meta["rotation"]))
+    assert true_tilt > 15
+
+    def exact(x):
+        return 10.0 * np.asarray(x)[..., 0]
+
+    R, info = U.level(exact, _depth_image(cam.depth))
+    assert info["fired"] and info["agreement"] < 3.0 and info["twin_residual"] < 3.0
+    up = R @ np.asarray(cam.meta["rotation"], np.float64).T @ [0.0, 0.0, 1.0]
+    assert math.degrees(math.acos(np.clip(up[2], -1, 1))) < 3.0
+    B = np.asarray(rotation_from_ypr(0.0, pitch=0.0, roll=math.radians(16)), np.float64)
+
+    def biased(x):
+        return U.rotate_panorama(exact(x), B)
+
+    upright = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=1, h=64, w=128)[0]
+    R, info = U.level(biased, _depth_image(upright.depth))
+    assert info["converged"] and info["tilt"] > U.UPRIGHT_THRESHOLD
+    assert info["agreement"] > 25.0 and not info["fired"]
+    np.testing.assert_array_equal(R, np.eye(3))
+    # Below the threshold no second estimate is made.
+    _, info = U.level(exact, _depth_image(upright.depth))
+    assert not info["fired"] and info["agreement"] is None
+
+
 def test_rotation_to_up_is_the_smallest_rotation():
     rng = np.random.default_rng(0)
     z = np.array([0.0, 0.0, 1.0])
@@ -126,7 +194,8 @@ def test_the_bundled_model_levels_tilted_cameras_and_leaves_an_upright_one(nativ
     images to too small a tilt, and on others not at all: those are left alone), so the
     test asserts what held when the constants were chosen on other rooms: each levelled
     camera ends within 8° of the vertical with its MAE down by a fifth, and the six
-    cameras' mean MAE falls by a fifth (measured: 3 levelled, 0.593 → 0.412)."""
+    cameras' mean MAE falls by a fifth (measured: 3 levelled, 0.593 → 0.412 with
+    bilinear sampling; 3 levelled, 0.593 → 0.423 with ``level_image``'s nearest)."""
     model, variables = native
     rot = synthetic.make_panoramas(
         "rotation", n_rooms=2, cameras_per_room=3, h=128, w=256, seed=7, samples=1
@@ -187,9 +256,10 @@ CFG = C.CalibConfig(
 def test_ours_levels_a_tilted_room_and_scores_in_the_cameras_frame(monkeypatch):
     """At 32×64 (the suite's size, with test_calibrate.py's compiled step; outside the
     model's trained sizes, where its tilt estimate does not converge), a threshold of 0°
-    and no convergence test level every panorama: the after predictions are the final
+    and no convergence or agreement test level every panorama: the after predictions are the final
     network's on the levelled images, rotated back."""
     monkeypatch.setattr(U, "UPRIGHT_CONVERGED", 180.0)
+    monkeypatch.setattr(U, "UPRIGHT_AGREE", 180.0)
     model, variables = _standins.pretrained_model_and_variables()
     room = synthetic.make_panoramas(
         "rotation", n_rooms=1, cameras_per_room=4, h=32, w=64, seed=0, samples=1
@@ -201,7 +271,7 @@ def test_ours_levels_a_tilted_room_and_scores_in_the_cameras_frame(monkeypatch):
     rots = {u["index"]: np.asarray(u["rotation"]) for u in res.upright}
     held = [room[i] for i in res.eval_indices]
     levelled = np.stack(
-        [U.rotate_panorama(p.image, rots[i]) for i, p in zip(res.eval_indices, held, strict=True)]
+        [U.level_image(p.image, rots[i]) for i, p in zip(res.eval_indices, held, strict=True)]
     )
     expect = C.unlevel(
         C.predict_sharded(model, res.variables, levelled), [rots[i] for i in res.eval_indices]
@@ -255,8 +325,9 @@ def test_the_jobs_line_and_predict_folder_level_with_the_checkpoints_setting(tmp
     )
     assert pipeline.upright_line([silent], 12.0).endswith("none rotated")
     # predict_folder with a calibrated checkpoint's meta["upright"]: every image levelled
-    # (no convergence test, threshold 0), its depth rotated back.
+    # (no convergence or agreement test, threshold 0), its depth rotated back.
     monkeypatch.setattr(U, "UPRIGHT_CONVERGED", 180.0)
+    monkeypatch.setattr(U, "UPRIGHT_AGREE", 180.0)
     model, variables = _standins.pretrained_model_and_variables()
     pans = synthetic.make_panoramas("rotation", n_rooms=1, cameras_per_room=2, h=32, w=64)
     paths = []
@@ -273,3 +344,36 @@ def test_the_jobs_line_and_predict_folder_level_with_the_checkpoints_setting(tmp
     expect, _ = C.predict_levelled(model, variables, images, iterations=2, threshold=0.0)
     got = np.load(tmp_path / "b" / "pano0_depth.npy")
     np.testing.assert_allclose(got, expect[0], rtol=1e-5, atol=1e-5)
+
+
+def test_the_experiments_rules_and_half_turn_agree_with_the_library():
+    """experiments/upright.py scores the library's rule from recorded rounds: its
+    half-turn agreement on the exact and the biased predictors of the test above is the
+    one ``level`` computes, and ``score`` fires where both rules say so."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import upright as X
+
+    upright = synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=1, h=64, w=128)[0]
+    B = np.asarray(rotation_from_ypr(0.0, pitch=0.0, roll=math.radians(16)), np.float64)
+
+    def biased(x):
+        return U.rotate_panorama(10.0 * np.asarray(x)[..., 0], B)
+
+    image = _depth_image(upright.depth)
+    seq = X.record_both(biased, upright._replace(image=image), 5, "nearest")
+    _, info = U.level(biased, image)
+    assert seq[5, 0] == pytest.approx(info["tilt"], abs=1e-6)
+    assert seq[5, 1] == pytest.approx(info["residual"], abs=1e-6)
+    assert seq[5, 6] == pytest.approx(info["twin_residual"], abs=1e-6)
+    assert seq[5, 7] == pytest.approx(info["agreement"], abs=1e-4)
+    # score: one image levelled by the converged rule alone, its MAE doubled.
+    seqs = np.zeros((2, 2, 8))
+    seqs[:, 0, 2] = 1.0
+    seqs[:, 1] = [[20.0, 1.0, 2.0, 0, 0, 1, 1.0, 30.0], [5.0, 1.0, 0.5, 0, 0, 1, 1.0, 1.0]]
+    loose = X.score(seqs, 1, 12.0, "converged")
+    assert loose["levelled"] == 1 and loose["rel_change"] == pytest.approx(0.5)
+    strict = X.score(seqs, 1, 12.0, "half-turn")
+    assert strict["levelled"] == 0 and strict["rel_change"] == 0.0

@@ -87,7 +87,7 @@ def level_panoramas(
     """Each image of ``images (n, h, w, 3)`` levelled where the network reads its camera
     as tilted beyond ``threshold`` degrees (:func:`jpanocal.upright.level`, ``iterations``
     predictions an image): ``(levelled images, rotations (None: unchanged), infos)``."""
-    from jpanocal.upright import level, rotate_panorama
+    from jpanocal.upright import level, level_image
 
     predict = cached_predict(model)
 
@@ -101,7 +101,7 @@ def level_panoramas(
             info["rotation"] = R.tolist()
         infos.append(info)
         rotations.append(R if info["fired"] else None)
-        out.append(rotate_panorama(x, R) if info["fired"] else x)
+        out.append(level_image(x, R) if info["fired"] else x)
     return np.stack(out), rotations, infos
 
 
@@ -161,7 +161,7 @@ def evaluate(
     """Per-image depth metrics of ``variables`` over ``panoramas`` (those with depth).
 
     ``rotations`` (one per panorama, a 3 × 3 levelling rotation ``R`` or None): the
-    panoramas' images are levelled (``upright.rotate_panorama(image, R)``) while their
+    panoramas' images are levelled (``upright.level_image(image, R)``) while their
     depth stays in the camera's own frame; each prediction is rotated back by ``Rᵀ``
     before it is scored and returned."""
     if not panoramas:
