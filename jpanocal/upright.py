@@ -116,9 +116,10 @@ def level_image(image, R) -> np.ndarray:
     variance of independent pixel noise by up to 4× and smears salt-and-pepper impulses.
     A network whose shallow BatchNorm statistics were re-estimated for a noisy camera (the
     noise gate, ``calibrate/shallow_bn``) then sees an image cleaner than its statistics,
-    and its prediction degrades, whatever the rotation: on the ``gaussian`` domain the
-    bilinear levelling read tilts of up to 40° in untilted cameras and doubled the MAE of
-    some of them (BENCHMARKS.md, "Levelling noisy cameras"). Depth maps, which have no
+    and its prediction degrades, whatever the rotation: levelling each untilted
+    ``gaussian`` camera by its own estimate raised their mean MAE by 40 % with bilinear
+    sampling (8 of 18 by more than half) and by 8 % with nearest, and the misfires went
+    (BENCHMARKS.md, "Levelling noisy cameras"). Depth maps, which have no
     such statistics, are rotated back bilinearly."""
     return rotate_panorama(image, R, interpolation="nearest")
 
