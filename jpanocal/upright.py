@@ -20,8 +20,9 @@ image and the depth, which costs accuracy on an upright camera. On noisy cameras
 normals are noisy too, and the estimate can converge on a tilt that is not there; a
 second estimate on the panorama turned half a turn (an exact column roll) must agree
 with the first. Images are levelled with nearest-neighbour sampling
-(:func:`level_image`), which keeps their noise as it is: a bilinear resampling halves
-it, and the network's BatchNorm statistics re-estimated for that noise no longer fit.
+(:func:`level_image`), which keeps their noise as it is: a bilinear resampling lowers
+its spread by up to half, and the network's BatchNorm statistics re-estimated for that
+noise no longer fit.
 
 Frame (``equirect``): Z is up. ``rotate_panorama(x, R)`` is the panorama of a camera
 rotated by ``R`` relative to ``x``'s: ``out(d) = x(Rᵀ d)``. With ``R = level(...)[0]``,
@@ -118,9 +119,9 @@ def level_image(image, R) -> np.ndarray:
     noise gate, ``calibrate/shallow_bn``) then sees an image cleaner than its statistics,
     and its prediction degrades, whatever the rotation: levelling each untilted
     ``gaussian`` camera by its own estimate raised their mean MAE by 40 % with bilinear
-    sampling (8 of 18 by more than half) and by 8 % with nearest, and the misfires went
-    (BENCHMARKS.md, "Levelling noisy cameras"). Depth maps, which have no
-    such statistics, are rotated back bilinearly."""
+    sampling (8 of 18 by more than half) and by 8 % with nearest, and with nearest the
+    noisy misfires stopped (BENCHMARKS.md, "Levelling noisy cameras"). Depth maps, which
+    have no such statistics, are rotated back bilinearly."""
     return rotate_panorama(image, R, interpolation="nearest")
 
 
