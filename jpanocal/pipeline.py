@@ -39,7 +39,7 @@ from jpanocal.data.io import check_split
 
 # The report's writers, part of this module's namespace as before the split.
 from jpanocal.report import SHOWN, before_after_figure, table, versions, write_csv  # noqa: F401
-from jpanocal.resolution import check_resolution, job_size, resolve_size
+from jpanocal.resolution import check_resolution, job_size, levels_at, resolve_size
 from jpanocal.results import calibration_line, predictions_and_report
 
 log = logging.getLogger("jpanocal.pipeline")
@@ -502,6 +502,8 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     variables, meta = at_size(job.checkpoint, variables, meta, (h, w))
     check_compatible(model, variables, h, w)
     config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
+    if C.get_method(method).upright and not levels_at(meta, h, w, doing="calibrating"):
+        config = config.replace(upright=False)
     pans = load_panoramas(data, progress=progress)
     n_loaded = len(pans)
     pans = C.filter_panoramas(pans, skip_bad=data.skip_bad)
@@ -552,7 +554,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     if res.online:
         means["online"] = C.summarize(res.online)
     meta_out = {**dict(meta or {}), "calibrated": method}
-    if C.get_method(method).upright:  # how the calibrated network predicts (predict_levelled)
+    if C.get_method(method).upright and config.upright:  # how it predicts (predict_levelled)
         meta_out["upright"] = {
             "iterations": config.upright_iterations,
             "threshold": config.upright_threshold,
@@ -663,7 +665,10 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         data = data.sized(meta, doing=f"evaluating {spec}")
         variables, meta = at_size(spec, variables, meta, (data.h, data.w))
         check_compatible(model, variables, data.h, data.w)
-        loaded.append((spec, model, variables, meta.get("batch_stats_size"), meta.get("upright")))
+        upright = meta.get("upright")
+        if upright and not levels_at(meta, data.h, data.w, doing=f"evaluating {spec}"):
+            upright = None
+        loaded.append((spec, model, variables, meta.get("batch_stats_size"), upright))
     pans = load_panoramas(data, progress=progress)
     skip_bad = data.skip_bad
     pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]

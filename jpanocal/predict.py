@@ -44,7 +44,7 @@ from jpanocal.data.io import (
     resize_rgb,
     write_depth_png,
 )
-from jpanocal.resolution import DEFAULT_SIZE, job_size, native_size, resolve_size
+from jpanocal.resolution import DEFAULT_SIZE, job_size, levels_at, native_size, resolve_size
 
 __all__ = [
     "DEFAULT_SIZE",
@@ -323,6 +323,9 @@ def run_predict(
     variables, meta = pipeline.at_size(checkpoint, variables, meta, (h, w))
     native = native_size(meta)
     pipeline.check_compatible(model, variables, h, w)
+    upright = meta.get("upright")
+    if upright and not levels_at(meta, h, w, doing="predicting"):
+        upright = None
     t_load = time.perf_counter() - t0
     records = predict_folder(
         model,
@@ -335,7 +338,7 @@ def run_predict(
         ply=ply,
         progress=progress,
         allow_aspect=allow_aspect,
-        upright=meta.get("upright"),
+        upright=upright,
     )
     total = time.perf_counter() - t0
     summary = {
@@ -347,7 +350,7 @@ def run_predict(
         # that does not record them.
         "batch_stats_size": meta.get("batch_stats_size"),
         # A network calibrated by ours levels tilted cameras (calibrate.predict_levelled).
-        "upright": meta.get("upright"),
+        "upright": upright,
         "batch_size": batch_size,
         "devices": [str(d) for d in jax.devices()],
         "depth_png": {

@@ -21,8 +21,10 @@ __all__ = [
     "check_resolution",
     "job_size",
     "native_size",
+    "levels_at",
     "recorded_size",
     "resolve_size",
+    "trained_sizes",
 ]
 
 log = logging.getLogger("jpanocal.resolution")
@@ -98,3 +100,38 @@ def job_size(
             also,
         )
     return h, w
+
+
+def trained_sizes(meta: Mapping[str, Any] | None) -> list[tuple[int, int]]:
+    """The input sizes a checkpoint was fitted at: its native size and the sizes it holds
+    BatchNorm statistics for (``meta["batch_stats_sizes"]``, ``models.pretrained``). Empty
+    when the meta records no size."""
+    native = recorded_size(meta)
+    if native is None:
+        return []
+    own = [(int(h), int(w)) for h, w in (meta or {}).get("batch_stats_sizes", [])]
+    return [native, *[s for s in own if s != native]]
+
+
+def levels_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "running") -> bool:
+    """Whether ``ours``'s levelling of tilted cameras (``jpanocal.upright``) runs at
+    ``h``×``w``: at the sizes the checkpoint was fitted at (:func:`trained_sizes`), or
+    when its meta records none. Elsewhere it is off, with one warning line.
+
+    Why: the tilt is read from the network's predicted floor and ceiling, and outside
+    the sizes it was fitted at the bundled model reads tilts of 10–60° on upright
+    cameras; its convergence and half-turn tests stop most of those readings, not all
+    (BENCHMARKS.md, "Levelling noisy cameras"), and a wrong levelling costs that image
+    far more than a missed one."""
+    sizes = trained_sizes(meta)
+    if not sizes or (int(h), int(w)) in sizes:
+        return True
+    log.warning(
+        "%s at %d×%d: the levelling of tilted cameras is off (the tilt estimate is "
+        "unreliable outside the checkpoint's sizes %s)",
+        doing,
+        h,
+        w,
+        ", ".join(f"{a}×{b}" for a, b in sizes),
+    )
+    return False

@@ -307,6 +307,13 @@ def test_ours_is_ours_no_upright_where_nothing_is_levelled():
     )
     assert len(a.upright) == 4 and not any(u["fired"] for u in a.upright)
     np.testing.assert_array_equal(a.after_predictions, b.after_predictions)
+    # CalibConfig.upright=False (the jobs' switch at sizes the checkpoint was not fitted
+    # at) turns the levelling off: ours-no-upright's run, and no entries.
+    off = C.calibrate_offline(
+        model, variables, room, CFG.replace(upright=False), key=key, progress=False
+    )
+    assert off.upright == ()
+    np.testing.assert_array_equal(off.after_predictions, b.after_predictions)
     assert C.get_method("ours").upright and not C.get_method("ours-no-upright").upright
     assert C.methods.step_twin("ours-no-upright") == "ours-no-bn"
 
@@ -377,3 +384,59 @@ def test_the_experiments_rules_and_half_turn_agree_with_the_library():
     assert loose["levelled"] == 1 and loose["rel_change"] == pytest.approx(0.5)
     strict = X.score(seqs, 1, 12.0, "half-turn")
     assert strict["levelled"] == 0 and strict["rel_change"] == 0.0
+
+
+def test_levelling_runs_only_at_the_checkpoints_sizes(tmp_path, caplog):
+    """``resolution.levels_at``: on at the native size and the sizes with their own
+    BatchNorm statistics, and for a checkpoint that records no size; off elsewhere, with
+    one warning. ``run_predict`` with a calibrated checkpoint's ``meta["upright"]`` then
+    levels at its native size and not at twice it. (``CalibConfig.upright``, the
+    calibration's switch: the test above.)"""
+    import logging
+
+    from PIL import Image
+
+    from jpanocal import predict, resolution
+    from jpanocal.models import checkpoint
+
+    meta = {"h": 128, "w": 256, "batch_stats_sizes": [[256, 512]]}
+    assert resolution.trained_sizes(meta) == [(128, 256), (256, 512)]
+    assert resolution.trained_sizes({}) == []
+    with caplog.at_level(logging.WARNING, logger="jpanocal"):
+        assert resolution.levels_at(meta, 128, 256) and resolution.levels_at(meta, 256, 512)
+        assert resolution.levels_at({}, 64, 128)
+        assert not caplog.records
+        assert not resolution.levels_at(meta, 64, 128, doing="predicting")
+    assert [r.getMessage() for r in caplog.records] == [
+        "predicting at 64×128: the levelling of tilted cameras is off (the tilt estimate is "
+        "unreliable outside the checkpoint's sizes 128×256, 256×512)"
+    ]
+    # run_predict reads the checkpoint's meta: a threshold of 0° and no convergence or
+    # agreement test would level every image where the levelling runs.
+    model, variables = _standins.pretrained_model_and_variables()
+    ck = tmp_path / "ck"
+    setting = {"iterations": 1, "threshold": 0.0}
+    checkpoint.save_checkpoint(
+        ck,
+        model=model,
+        params=variables["params"],
+        batch_stats=variables["batch_stats"],
+        extra={"h": 32, "w": 64, "upright": setting},
+    )
+    pans = synthetic.make_panoramas("rotation", n_rooms=1, cameras_per_room=1, h=32, w=64)
+    folder = tmp_path / "in"
+    folder.mkdir()
+    Image.fromarray((np.asarray(pans[0].image) * 255).round().astype(np.uint8)).save(
+        folder / "a.png"
+    )
+    kw = {"checkpoint": str(ck), "progress": False, "printer": lambda *a: None}
+    mp = pytest.MonkeyPatch()
+    mp.setattr(U, "UPRIGHT_CONVERGED", 180.0)
+    mp.setattr(U, "UPRIGHT_AGREE", 180.0)
+    try:
+        native = predict.run_predict(folder, out=tmp_path / "a", **kw)
+        double = predict.run_predict(folder, out=tmp_path / "b", h=64, **kw)
+    finally:
+        mp.undo()
+    assert native["upright"] == setting and double["upright"] is None
+    assert native["files"][0]["levelled"] and "levelled" not in double["files"][0]

@@ -278,8 +278,11 @@ class CalibConfig:
     # re-estimates.
     noise_threshold: float | None = None
     impulse_threshold: float | None = None
-    # ours's levelling of tilted cameras (jpanocal.upright.level): predictions per image
-    # and the tilt (degrees) above which an image is levelled.
+    # ours's levelling of tilted cameras (jpanocal.upright.level): whether it runs where
+    # the method has it (Method.upright; the jobs turn it off at sizes the checkpoint was
+    # not fitted at, resolution.levels_at), predictions per image and the tilt (degrees)
+    # above which an image is levelled.
+    upright: bool = True
     upright_iterations: int = UPRIGHT_ITERATIONS
     upright_threshold: float = UPRIGHT_THRESHOLD
     shallow_levels: int = SHALLOW_LEVELS

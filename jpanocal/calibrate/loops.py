@@ -119,8 +119,8 @@ def _level(model, variables, method, config, panoramas) -> tuple[list, list, tup
     ``(panoramas', rotations, infos)``, each panorama's image
     levelled where :func:`jpanocal.upright.level` fires (its depth, for scoring, stays in
     the camera's frame) and its rotation (None where it did not fire). Other methods:
-    ``(panoramas, [None, ...], ())``."""
-    if not method.upright:
+    ``(panoramas, [None, ...], ())``, and so does ``ours`` with ``config.upright`` off."""
+    if not (method.upright and config.upright):
         return list(panoramas), [None] * len(panoramas), ()
     out, rotations, infos = level_panoramas_of(
         model,
