@@ -119,10 +119,10 @@ def levels_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "r
     when its meta records none. Elsewhere it is off, with one warning line.
 
     Why: the tilt is read from the network's predicted floor and ceiling, and outside
-    the sizes it was fitted at the bundled model reads tilts of 10–60° on upright
-    cameras; its convergence and half-turn tests stop most of those readings, not all
-    (BENCHMARKS.md, "Levelling noisy cameras"), and a wrong levelling costs that image
-    far more than a missed one."""
+    the sizes it was fitted at that reading is noise. At 64×128 and 32×64 the bundled
+    model (native 128×256) converged on tilts above 12° for up to 12 of 18 upright
+    cameras a domain and levelled no tilted camera usefully; the half-turn test stops
+    most of those readings, not all (BENCHMARKS.md, "Levelling noisy cameras")."""
     sizes = trained_sizes(meta)
     if not sizes or (int(h), int(w)) in sizes:
         return True
