@@ -161,9 +161,9 @@ def evaluate(
     """Per-image depth metrics of ``variables`` over ``panoramas`` (those with depth).
 
     ``rotations`` (one per panorama, a 3 × 3 levelling rotation ``R`` or None): the
-    panoramas' images are levelled (``upright.level_image(image, R)``) while their
-    depth stays in the camera's own frame; each prediction is rotated back by ``Rᵀ``
-    before it is scored and returned."""
+    panoramas' images are already levelled by ``R`` (:func:`level_panoramas_of`; this
+    function does not rotate them) while their depth stays in the camera's own frame;
+    each prediction is rotated back by ``Rᵀ`` before it is scored and returned."""
     if not panoramas:
         return [], np.zeros((0, 0, 0), np.float32)
     images = np.stack([np.asarray(p.image, np.float32) for p in panoramas])
