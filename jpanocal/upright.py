@@ -35,9 +35,11 @@ data-dependent), called once per image.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -82,6 +84,22 @@ CONES = (35.0, 20.0, 10.0)
 MIN_NORMALS = 50
 
 
+# The levelling is host code that calls these once per round; compiled once per size
+# (``jax.jit`` caches by shape), they replace a few hundred op-by-op dispatches a round
+# (BENCHMARKS.md, "Levelling noisy cameras": about 45 % of the levelling's time was host
+# code). The same functions as ``equirect``'s and ``normals``', not a second version.
+_normals = jax.jit(lambda depth: normals.grid_normals(equirect.backproject(depth)))
+_pixels = jax.jit(lambda points: equirect.project(points, points.shape[0], points.shape[1])[:2])
+
+
+@functools.lru_cache(maxsize=8)
+def _rays(h: int, w: int) -> np.ndarray:
+    """``equirect.ray_directions(h, w)`` in float64, made once per size (read-only)."""
+    rays = np.asarray(equirect.ray_directions(h, w), np.float64)
+    rays.setflags(write=False)
+    return rays
+
+
 def rotate_panorama(image, R, *, interpolation: str = "bilinear") -> np.ndarray:
     """The panorama ``image`` (``(h, w)`` or ``(h, w, C)``) as seen by a camera rotated by
     ``R`` (3 × 3, orthonormal): ``out(d) = image(Rᵀ d)`` for every output ray ``d``.
@@ -100,8 +118,8 @@ def rotate_panorama(image, R, *, interpolation: str = "bilinear") -> np.ndarray:
     if not np.isfinite(x).all():
         raise ValueError("expected a finite panorama, got NaN or inf values")
     h, w = x.shape[:2]
-    src = np.asarray(equirect.ray_directions(h, w), np.float64) @ R  # rows: (Rᵀ d)ᵀ
-    row, col, _ = equirect.project(jnp.asarray(src, jnp.float32), h, w)
+    src = _rays(h, w) @ R  # rows: (Rᵀ d)ᵀ
+    row, col = _pixels(jnp.asarray(src, jnp.float32))
     if interpolation == "nearest":
         r = np.clip(np.rint(np.asarray(row)), 0, h - 1).astype(np.intp)
         c = np.mod(np.rint(np.asarray(col)).astype(np.intp), w)
@@ -135,7 +153,7 @@ def up_direction(depth, *, prior=(0.0, 0.0, 1.0), cones=CONES) -> np.ndarray:
         raise ValueError(f"expected one depth map (h, w), got shape {d.shape}")
     if not np.isfinite(d).all():
         raise ValueError("expected a finite depth map, got NaN or inf values")
-    n = np.asarray(normals.grid_normals(equirect.backproject(jnp.asarray(d)))).reshape(-1, 3)
+    n = np.asarray(_normals(jnp.asarray(d))).reshape(-1, 3)
     n = n[np.linalg.norm(n, axis=1) > 0.5]  # invalid pixels have no normal
     g = np.asarray(prior, np.float64)
     g = g / np.linalg.norm(g)

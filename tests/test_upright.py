@@ -440,3 +440,29 @@ def test_levelling_runs_only_at_the_checkpoints_sizes(tmp_path, caplog):
         mp.undo()
     assert native["upright"] == setting and double["upright"] is None
     assert native["files"][0]["levelled"] and "levelled" not in double["files"][0]
+
+
+def test_the_experiments_level_only_at_the_checkpoints_sizes(caplog):
+    """experiments/_common.config applies ``levels_at`` as the jobs do: the bundled
+    checkpoint (native 128×256, statistics at 256×512) keeps ``ours``'s levelling at its
+    native size and turns it off at 64×128 with the warning; a method that does not
+    level is left alone."""
+    import argparse
+    import logging
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import _common as E
+
+    def args(h, w):
+        return argparse.Namespace(checkpoint="synthetic-small", lr=1e-5, height=h, width=w)
+
+    with caplog.at_level(logging.WARNING, logger="jpanocal"):
+        assert E.config(args(128, 256), "ours").upright
+        assert E.config(args(256, 512), "ours").upright
+        assert not caplog.records
+        assert not E.config(args(64, 128), "ours").upright
+        assert E.config(args(64, 128), "tent").upright  # tent never levels: no warning
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 1 and messages[0].startswith("ours (experiments) at 64×128")
