@@ -84,12 +84,28 @@ CONES = (35.0, 20.0, 10.0)
 MIN_NORMALS = 50
 
 
-# The levelling is host code that calls these once per round; compiled once per size
-# (``jax.jit`` caches by shape), they replace a few hundred op-by-op dispatches a round
-# (BENCHMARKS.md, "Levelling noisy cameras": about 45 % of the levelling's time was host
-# code). The same functions as ``equirect``'s and ``normals``', not a second version.
-_normals = jax.jit(lambda depth: normals.grid_normals(equirect.backproject(depth)))
-_pixels = jax.jit(lambda points: equirect.project(points, points.shape[0], points.shape[1])[:2])
+@functools.lru_cache(maxsize=1)
+def _kernels() -> tuple[Callable, Callable]:
+    """The levelling's two kernels, jitted on first use (nothing is jitted at import) and
+    compiled once per size (``jax.jit`` caches by shape): the normals of a depth map and
+    the source pixels of a panorama's rays. The levelling is host code that calls them
+    once per round; they replace a few hundred op-by-op dispatches a round (BENCHMARKS.md,
+    "The levelling's normals and source pixels compiled": 1.21–1.24×). The same functions
+    as ``equirect``'s and ``normals``', not a second version."""
+    return (
+        jax.jit(lambda depth: normals.grid_normals(equirect.backproject(depth))),
+        jax.jit(lambda points: equirect.project(points, points.shape[0], points.shape[1])[:2]),
+    )
+
+
+def _normals(depth):
+    """``normals.grid_normals(equirect.backproject(depth))``, compiled."""
+    return _kernels()[0](depth)
+
+
+def _pixels(points):
+    """``equirect.project(points, h, w)[:2]`` of rays ``(h, w, 3)``, compiled."""
+    return _kernels()[1](points)
 
 
 @functools.lru_cache(maxsize=8)
