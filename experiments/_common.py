@@ -22,7 +22,6 @@ from _machine import cpu_model  # noqa: F401  (re-exported for the experiments)
 from jpanocal import calibrate as C
 from jpanocal import pipeline
 from jpanocal.data import synthetic
-from jpanocal.resolution import levels_at
 
 RESULTS = Path(__file__).resolve().parent / "results"
 #: The target domains (the synthetic world's, without the source): the paper's ten and `low_camera`.
@@ -174,13 +173,10 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     )
     optim = C.OptimConfig(lr=args.lr, epochs=getattr(args, "epochs", 1))
     calib = C.CalibConfig(method=method, optim=optim, loss=loss, **kw)
-    calib = pipeline.calibration_config(job, calib, meta)
-    # As the jobs do: no levelling outside the checkpoint's sizes (one warning line).
-    if C.get_method(method).upright and not levels_at(
-        meta, args.height, args.width, doing=f"{method} (experiments)"
-    ):
-        calib = calib.replace(upright=False)
-    return calib
+    # As the jobs do: no levelling outside the checkpoint's sizes (one warning line);
+    # no --height is the checkpoint's native size, where it levels.
+    size = None if args.height is None else (args.height, args.width or 2 * args.height)
+    return pipeline.calibration_config(job, calib, meta, size=size, doing=f"{method} (experiments)")
 
 
 def source_set(args, *, n_rooms: int = 2, cameras: int = 4, seed: int = 4242) -> list:

@@ -357,22 +357,42 @@ def source_panoramas(domain: str, h: int, w: int, *, seed: int = 0) -> list:
 # ----------------------------------------------------------------------------
 
 
-def calibration_config(job: JobConfig, calib: C.CalibConfig, meta: dict | None) -> C.CalibConfig:
+def calibration_config(
+    job: JobConfig,
+    calib: C.CalibConfig,
+    meta: dict | None,
+    *,
+    size: tuple[int, int] | None = None,
+    doing: str = "calibrating",
+) -> C.CalibConfig:
     """``calib`` with the stretch trigger's thresholds resolved from ``job`` and the
     model's ``meta`` (``--stretch-thresholds source`` reads the checkpoint), and the
     ``"floor"`` trigger's camera-height band: ``job.camera_height`` when the camera's
     height is known, else the meta's (its default without one); and ``ours``'s noise
     threshold: ``calib.noise_threshold`` when set, else from the meta's source band
-    (``calibrate.shallow_bn.resolve_noise_threshold``)."""
+    (``calibrate.shallow_bn.resolve_noise_threshold``).
+
+    ``size`` ``(h, w)``, the size the run calibrates at: a method that levels tilted
+    cameras (``Method.upright``) has its levelling turned off where the checkpoint was
+    not fitted at that size (:func:`jpanocal.resolution.levels_at`, which prints one
+    warning line naming ``doing``). None leaves ``calib.upright`` as it is."""
     from jpanocal.calibrate.shallow_bn import resolve_noise_threshold
 
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
     band = C.resolve_height_band(meta=meta, camera_height=job.camera_height)
-    return calib.replace(
+    calib = calib.replace(
         loss=dataclasses.replace(calib.loss, stretch_thresholds=thr, stretch_height_band=band),
         aug=dataclasses.replace(calib.aug, thresholds=thr),
         noise_threshold=resolve_noise_threshold(meta=meta, threshold=calib.noise_threshold),
     )
+    if (
+        size is not None
+        and calib.upright
+        and C.get_method(calib.method).upright
+        and not levels_at(meta, *size, doing=doing)
+    ):
+        calib = calib.replace(upright=False)
+    return calib
 
 
 def upright_line(upright, threshold: float) -> str:
@@ -501,9 +521,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     h, w = data.h, data.w
     variables, meta = at_size(job.checkpoint, variables, meta, (h, w))
     check_compatible(model, variables, h, w)
-    config = calibration_config(job, calib, meta).replace(skip_bad=data.skip_bad)
-    if C.get_method(method).upright and not levels_at(meta, h, w, doing="calibrating"):
-        config = config.replace(upright=False)
+    config = calibration_config(job, calib, meta, size=(h, w)).replace(skip_bad=data.skip_bad)
     pans = load_panoramas(data, progress=progress)
     n_loaded = len(pans)
     pans = C.filter_panoramas(pans, skip_bad=data.skip_bad)

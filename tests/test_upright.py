@@ -442,15 +442,37 @@ def test_levelling_runs_only_at_the_checkpoints_sizes(tmp_path, caplog):
     assert native["files"][0]["levelled"] and "levelled" not in double["files"][0]
 
 
-def test_the_experiments_level_only_at_the_checkpoints_sizes(caplog):
-    """experiments/_common.config applies ``levels_at`` as the jobs do: the bundled
-    checkpoint (native 128×256, statistics at 256×512) keeps ``ours``'s levelling at its
-    native size and turns it off at 64×128 with the warning; a method that does not
-    level is left alone."""
+def test_calibration_config_levels_only_at_the_checkpoints_sizes(caplog):
+    """``pipeline.calibration_config(…, size=)``, which the calibrate job and
+    experiments/_common.config both call: ``ours``'s levelling stays on at the
+    checkpoint's native size and at a size with its own statistics, and at any size
+    without ``size``; it is turned off at 64×128 with one warning naming ``doing``; a
+    method that does not level, or a config whose levelling is already off, is left alone
+    and warns nothing. The experiments pass their ``--height``/``--width`` (none: the
+    native size)."""
     import argparse
     import logging
     import sys
     from pathlib import Path
+
+    from jpanocal import pipeline
+
+    meta = {"h": 128, "w": 256, "batch_stats_sizes": [[256, 512]]}
+    job = pipeline.JobConfig()
+
+    def upright(method, size, **kw):
+        cfg = C.CalibConfig(method=method, **kw)
+        return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").upright
+
+    with caplog.at_level(logging.WARNING, logger="jpanocal"):
+        assert upright("ours", (128, 256)) and upright("ours", (256, 512))
+        assert upright("ours", None)
+        assert upright("tent", (64, 128))  # tent never levels
+        assert not upright("ours", (64, 128), upright=False)  # already off
+        assert not caplog.records
+        assert not upright("ours", (64, 128))
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 1 and messages[0].startswith("here at 64×128: the levelling")
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     import _common as E
@@ -458,11 +480,9 @@ def test_the_experiments_level_only_at_the_checkpoints_sizes(caplog):
     def args(h, w):
         return argparse.Namespace(checkpoint="synthetic-small", lr=1e-5, height=h, width=w)
 
+    caplog.clear()
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
-        assert E.config(args(128, 256), "ours").upright
-        assert E.config(args(256, 512), "ours").upright
-        assert not caplog.records
-        assert not E.config(args(64, 128), "ours").upright
-        assert E.config(args(64, 128), "tent").upright  # tent never levels: no warning
+        assert E.config(args(None, None), "ours").upright  # the bundled model's native size
+        assert not E.config(args(64, None), "ours").upright  # 64×128
     messages = [r.getMessage() for r in caplog.records]
     assert len(messages) == 1 and messages[0].startswith("ours (experiments) at 64×128")
