@@ -421,11 +421,17 @@ def noise_gate_line(prepass) -> str:
         f"threshold {prepass[0]['threshold']:.4f}; impulses {span('impulse_fraction', '.5f')}, "
         f"threshold {prepass[0]['impulse_threshold']:.5f})"
     )
+    # Online, the gate reads the stream batch by batch (``batch``, ``batches_read``).
+    where = ""
+    if len(prepass) == 1 and "batches_read" in prepass[0]:
+        g = prepass[0]
+        where = f" from batch {g['batch']} on" if g["fired"] else ""
+        head += f", {g['batches_read']} batch{'es' * (g['batches_read'] > 1)} read"
     if fired:
         why = sorted({r for g in fired for r in g["reasons"]})
         return (
             head + f": the shallow BatchNorm statistics ({len(fired[0]['layers'])} blocks) "
-            f"re-estimated ({' and '.join(why)})"
+            f"re-estimated ({' and '.join(why)}){where}"
         )
     return head + ": BatchNorm statistics unchanged"
 

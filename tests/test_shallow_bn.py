@@ -307,6 +307,67 @@ def test_ours_online_gates_on_the_first_batch(small):
     )
 
 
+def _stats_of(variables, layer):
+    return np.asarray(variables["batch_stats"][layer]["bn"]["var"])
+
+
+def test_ours_online_gates_on_the_batch_where_the_stream_turns_noisy(small, tmp_path):
+    """A camera that turns noisy mid-stream (two clean batches, then two noisy ones):
+    the gate reads the batches as they arrive and fires on the first noisy one (batch 2).
+    Until then ``ours`` is ``ours-no-bn`` step for step (the same online rows); from it
+    on, the shallow statistics are the ones re-estimated on that batch by the network
+    the stream started from, and the rows differ. A run stopped before the swap (after
+    step 1) and one stopped after it (after step 3) resume to the uninterrupted result."""
+    model, variables = small
+    stream = _rooms("source", 4) + _rooms("gaussian", 4, seed=1)
+    cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2))
+    key = jax.random.key(0)
+    res = C.calibrate_online(model, variables, stream, cfg, key=key, progress=False)
+    (info,) = res.prepass
+    assert info["fired"] and info["batch"] == 2 and info["batches_read"] == 3
+    plain = C.calibrate_online(
+        model, variables, stream, cfg.replace(method="ours-no-bn"), key=key, progress=False
+    )
+    for i in range(4):  # batches 0 and 1: the same network, the same rows
+        assert res.online[i] == pytest.approx(plain.online[i], rel=1e-6), i
+    for i in range(4, 8):  # the gated statistics from batch 2 on: 8 × noisy-image error
+        assert res.online[i]["mae"] != pytest.approx(plain.online[i]["mae"], rel=1e-3), i
+    want = B.reestimate(model, variables, np.stack([p.image for p in stream[4:6]]), info["layers"])
+    for k in info["layers"]:
+        np.testing.assert_allclose(_stats_of(res.variables, k), _stats_of(want, k), rtol=1e-6)
+    untouched = next(k for k in variables["batch_stats"] if k not in info["layers"])
+    np.testing.assert_array_equal(
+        _stats_of(res.variables, untouched), _stats_of(variables, untouched)
+    )
+    for stop in (1, 3):
+        folder = tmp_path / f"stop{stop}"
+        kw = {"key": key, "progress": False, "checkpoint_dir": folder, "checkpoint_every": 1}
+        C.calibrate_online(model, variables, stream, cfg, stop_after=stop, **kw)
+        again = C.calibrate_online(model, variables, stream, cfg, resume=True, **kw)
+        got = [r["mae"] for r in again.online]
+        assert got == pytest.approx([r["mae"] for r in res.online], rel=1e-6), stop
+        for a, b in zip(
+            jax.tree.leaves(again.variables), jax.tree.leaves(res.variables), strict=True
+        ):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+def test_ours_online_reads_every_batch_of_a_clean_stream_and_is_ours_no_bn(small):
+    model, variables = small
+    stream = _rooms("source", 4)
+    cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2))
+    key = jax.random.key(0)
+    res = C.calibrate_online(model, variables, stream, cfg, key=key, progress=False)
+    (info,) = res.prepass
+    assert not info["fired"] and info["batch"] == 0 and info["batches_read"] == 2
+    plain = C.calibrate_online(
+        model, variables, stream, cfg.replace(method="ours-no-bn"), key=key, progress=False
+    )
+    fa, fb = _flat(res.variables), _flat(plain.variables)
+    for k in fa:
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+
+
 def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
     from jpanocal import arguments
     from jpanocal.calibrate.methods import step_twin
@@ -350,3 +411,9 @@ def test_the_jobs_line_on_the_gate():
     line = pipeline.noise_gate_line([fired, salt, silent])
     assert "fired on 2 of 3" in line and line.endswith("re-estimated (impulse and sigma)")
     assert pipeline.noise_gate_line([silent]).endswith("BatchNorm statistics unchanged")
+    # Online: the batch the gate fired on and how many it read.
+    line = pipeline.noise_gate_line([{**fired, "batch": 2, "batches_read": 3}])
+    assert ", 3 batches read: the shallow" in line
+    assert line.endswith("re-estimated (sigma) from batch 2 on")
+    line = pipeline.noise_gate_line([{**silent, "batch": 0, "batches_read": 1}])
+    assert line.endswith("0.00100), 1 batch read: BatchNorm statistics unchanged")

@@ -19,7 +19,7 @@ import functools
 import logging
 import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -120,7 +120,7 @@ def _level(model, variables, method, config, panoramas) -> tuple[list, list, tup
     levelled where :func:`jpanocal.upright.level` fires (its depth, for scoring, stays in
     the camera's frame) and its rotation (None where it did not fire). Other methods:
     ``(panoramas, [None, ...], ())``, and so does ``ours`` with ``config.upright`` off."""
-    if not (method.upright and config.upright):
+    if not (method.upright and config.upright) or not panoramas:
         return list(panoramas), [None] * len(panoramas), ()
     out, rotations, infos = level_panoramas_of(
         model,
@@ -180,6 +180,53 @@ def _floats(metrics: dict) -> dict:
     return {k: float(v) for k, v in metrics.items()}
 
 
+def _online_gate(
+    model, variables, method, config, stream, batches
+) -> tuple[int | None, dict, tuple]:
+    """``ours``'s noise gate on a stream, read batch by batch as the batches arrive (the
+    first pass): ``(k, variables', (info,))``. ``k`` is the first batch whose images the
+    gate finds noisy (None: none), ``variables'`` the network the stream starts from with
+    its shallow statistics re-estimated on that batch (``variables`` when none fires), and
+    ``info`` the gate's record of that batch (of the first batch when none fires), with
+    its ``batch`` index and the ``batches_read``. Other methods: ``(None, variables, ())``.
+
+    The gate reads only images (their noise σ and impulses), and the re-estimation the
+    network the stream starts from, as the levelling does, so both are made up front and
+    what a gate on arrival would give is known before the first step."""
+    if not method.noise_bn:
+        return None, variables, ()
+    first = None
+    for k, indices in enumerate(batches):
+        new, (info,) = _prepass(
+            model, variables, method, config, [stream[i].image for i in indices]
+        )
+        if first is None:
+            first = info
+        if info["fired"]:
+            return k, new, ({**info, "batch": k, "batches_read": k + 1},)
+    return None, variables, ({**first, "batch": 0, "batches_read": len(batches)},)
+
+
+def _gate_swap(variables) -> Callable:
+    """The state change at the batch where the online gate fires: the calibrated network's
+    and the frozen reference's statistics become ``variables``' (BatchNorm stays in eval
+    mode during the steps, so the statistics are still the source's until then), and the
+    divergence guard takes its reference coverage anew at the next step (the network it
+    compares with has changed)."""
+    import jax.numpy as jnp
+
+    bs = variables["batch_stats"]
+
+    def swap(state):
+        return state._replace(
+            batch_stats=jax.tree.map(jnp.array, bs),
+            ref_batch_stats=jax.tree.map(jnp.array, bs),
+            coverage0=jnp.full((), -1.0, jnp.float32),
+        )
+
+    return swap
+
+
 def _run_steps(
     model,
     state,
@@ -198,10 +245,14 @@ def _run_steps(
     stop_after=None,
     before_step=None,
     journal=None,
+    swap=None,
 ):
     """Drive ``step`` over ``schedule`` (a list of (indices, aug flags, epoch)).
 
     ``before_step(i, batch_indices, state)`` runs before each step (online metrics).
+    ``swap`` ``(k, fn)``: before step ``k`` (and before its ``before_step``) the state
+    becomes ``fn(state)`` (the online noise gate firing on batch ``k``); a run resumed
+    past ``k`` restores a state that already holds it.
     The state is saved every ``checkpoint_every`` steps and after the last one, keeping
     the ``checkpoint_keep`` latest (all if None). ``journal`` (a JSON-able dict the
     caller fills) and the history are saved with it. Resuming restores the latest
@@ -234,6 +285,8 @@ def _run_steps(
         if ep != epoch:
             state = resync_reference(state)  # the reference follows the network per epoch
             epoch = ep
+        if swap is not None and s == swap[0]:
+            state = swap[1](state)
         if before_step is not None:
             before_step(s, indices, state)
         src_idx = None
@@ -332,6 +385,12 @@ def calibrate_online(
     step — the original's protocol. No augmentation (``n_aug`` is an offline notion).
     ``after`` re-evaluates the final network on the whole stream.
 
+    ``ours``'s noise gate reads the stream batch by batch as it arrives: at the first
+    batch whose images are noisy (a camera that turns noisy mid-stream, say in a dark
+    corridor), the shallow BatchNorm statistics are re-estimated on that batch and kept
+    for the rest of the stream; the batches before it are predicted and trained on with
+    the source's. ``prepass`` records that batch (``batch``) and how many were read.
+
     With ``checkpoint_dir``, the state is saved there every ``checkpoint_every`` steps
     and after the last one (``step_N`` folders, the ``checkpoint_keep`` latest kept);
     ``resume=True`` continues from the latest and returns what the uninterrupted run
@@ -364,13 +423,18 @@ def calibrate_online(
             row = image_metrics(d, stream[i].depth) if stream[i].depth is not None else {}
             journal["online"][str(i)] = row
 
-    first = [stream[i].image for i in schedule[0][0]]
-    variables, prepass = _prepass(model, variables, method, config, first)
-    # Each panorama is levelled from itself alone by the network the stream starts from
-    # (after the gate), so doing it up front is what a levelling on arrival would give.
+    first_pass = [indices for indices, _, e in schedule if e == 0]
+    gate_at, gated, prepass = _online_gate(model, variables, method, config, stream, first_pass)
+    # Each panorama is levelled from itself alone by the network the stream starts from,
+    # after the gate from the batch where it fires on, so doing it up front is what a
+    # levelling on arrival would give.
     originals = list(stream)
-    stream, rotations, _ = _level(model, variables, method, config, stream)
-    state = init_state(variables, config)
+    cut = len(stream) if gate_at is None else first_pass[gate_at][0]
+    before, rot_before, _ = _level(model, variables, method, config, stream[:cut])
+    after, rot_after, _ = _level(model, gated, method, config, stream[cut:])
+    stream, rotations = before + after, rot_before + rot_after
+    state = init_state(gated if gate_at == 0 else variables, config)
+    swap = (gate_at, _gate_swap(gated)) if gate_at else None
     state, history, timings = _run_steps(
         model,
         state,
@@ -383,6 +447,7 @@ def calibrate_online(
         desc=f"calibrate online ({config.method})",
         before_step=before_step,
         journal=journal,
+        swap=swap,
         **_saving(checkpoint_dir, checkpoint_every, checkpoint_keep, resume, stop_after),
     )
     res = _result(

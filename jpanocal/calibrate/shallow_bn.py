@@ -25,10 +25,13 @@ measures, each the median over the images:
 A clean image never moves the statistics, so on every other shift (with an upright camera,
 which ``ours`` does not level: ``jpanocal/upright.py``) ``ours`` is ``ours-no-bn`` exactly.
 
-The pre-pass runs once, before the first step, on the images the run trains on
-(offline: the room's training originals; online: the stream's first batch). The
-re-estimated statistics become both the calibrated network's and the frozen reference's
-(the stretch targets and the source level read the same network the steps start from).
+Offline, the pre-pass runs once, before the first step, on the images the run trains on
+(the room's training originals). Online it reads the stream's first pass batch by batch,
+as the batches arrive, up to the first whose images are noisy; the statistics are
+re-estimated on that batch and used from it on (``calibrate.loops.calibrate_online``).
+Either way it re-estimates with the network the run starts from, and the re-estimated
+statistics become both the calibrated network's and the frozen reference's (the stretch
+targets and the source level read the same network the steps train).
 
 BatchNorm's train mode (one forward pass) gives each layer's batch statistics; the
 shallow layers are upstream of every other layer, so their statistics do not depend on

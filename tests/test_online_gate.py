@@ -1,0 +1,37 @@
+"""experiments/online_gate.py: its mixed streams and its per-batch gate verdicts (images
+only; the library's gate on arrival is tested in tests/test_shallow_bn.py)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+import online_gate as X  # noqa: E402
+
+from jpanocal.calibrate import shallow_bn as B  # noqa: E402
+from jpanocal.data import synthetic  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def room():
+    return synthetic.make_panoramas("source", n_rooms=1, cameras_per_room=6, h=32, w=64, samples=1)
+
+
+@pytest.mark.parametrize("noise", X.NOISES)
+def test_a_mixed_stream_is_clean_then_noisy_and_the_gate_fires_where_it_turns(room, noise):
+    stream = X.noisy_stream(room, noise, clean=2, seed=0)
+    assert [p.camera_id for p in stream] == [p.camera_id for p in room]
+    for p, q in zip(stream[:2], room[:2], strict=True):
+        np.testing.assert_array_equal(p.image, q.image)
+        assert "noise" not in p.meta
+    for p, q in zip(stream[2:], room[2:], strict=True):
+        assert p.meta["noise"] == noise and not np.array_equal(p.image, q.image)
+        np.testing.assert_array_equal(p.depth, q.depth)  # the geometry is the room's
+    # Batches of 2: [clean, clean], [noisy, noisy], [noisy, noisy].
+    assert X.gate_batches(stream, 2, B.NOISE_THRESHOLD) == [False, True, True]
+    assert X.gate_batches(room, 2, B.NOISE_THRESHOLD) == [False, False, False]
