@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jpanocal.calibrate.batches import (
@@ -138,9 +139,10 @@ def _level(model, variables, method, config, panoramas) -> tuple[list, list, tup
     return out, rotations, tuple({**info, "index": i} for i, info in enumerate(infos))
 
 
-def _prepass(model, variables, method, config, images) -> tuple[dict, tuple]:
+def _prepass(model, variables, method, config, images, *, quiet=False) -> tuple[dict, tuple]:
     """``ours``'s noise gate on the images the run trains on (before the first step):
-    ``(variables, (info,))``; other methods ``(variables, ())``."""
+    ``(variables, (info,))``; other methods ``(variables, ())``. ``quiet``: no log line
+    (the online gate logs its verdict once)."""
     if not method.noise_bn:
         return variables, ()
     threshold = resolve_noise_threshold(threshold=config.noise_threshold)
@@ -154,15 +156,25 @@ def _prepass(model, variables, method, config, images) -> tuple[dict, tuple]:
         impulse_threshold=impulse,
         levels=config.shallow_levels,
     )
+    if not quiet:
+        _log_gate(info)
+    return new, (info,)
+
+
+def _log_gate(info: dict) -> None:
+    where = ""
+    if "batches_read" in info:  # online: the batches read as they arrived
+        where = f", {info['batches_read']} batches read"
+        where += f", fired on batch {info['batch']}" if info["fired"] else ""
     log.info(
-        "noise gate: σ %.4f (threshold %.4f), impulses %.5f (threshold %.5f)%s",
+        "noise gate: σ %.4f (threshold %.4f), impulses %.5f (threshold %.5f)%s%s",
         info["noise_sigma"],
-        threshold,
+        info["threshold"],
         info["impulse_fraction"],
-        impulse,
+        info["impulse_threshold"],
+        where,
         f": re-estimated {len(info['layers'])} shallow BatchNorm blocks" if info["fired"] else "",
     )
-    return new, (info,)
 
 
 def _check_source(method, source) -> list | None:
@@ -197,14 +209,17 @@ def _online_gate(
         return None, variables, ()
     first = None
     for k, indices in enumerate(batches):
-        new, (info,) = _prepass(
-            model, variables, method, config, [stream[i].image for i in indices]
-        )
+        images = [stream[i].image for i in indices]
+        new, (info,) = _prepass(model, variables, method, config, images, quiet=True)
         if first is None:
             first = info
         if info["fired"]:
-            return k, new, ({**info, "batch": k, "batches_read": k + 1},)
-    return None, variables, ({**first, "batch": 0, "batches_read": len(batches)},)
+            info = {**info, "batch": k, "batches_read": k + 1}
+            _log_gate(info)
+            return k, new, (info,)
+    info = {**first, "batch": 0, "batches_read": len(batches)}
+    _log_gate(info)
+    return None, variables, (info,)
 
 
 def _gate_swap(variables) -> Callable:
@@ -213,8 +228,6 @@ def _gate_swap(variables) -> Callable:
     mode during the steps, so the statistics are still the source's until then), and the
     divergence guard takes its reference coverage anew at the next step (the network it
     compares with has changed)."""
-    import jax.numpy as jnp
-
     bs = variables["batch_stats"]
 
     def swap(state):
