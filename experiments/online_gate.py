@@ -1,11 +1,11 @@
 """The online noise gate on arrival: a camera that turns noisy mid-stream.
 
 Online, ``ours``'s noise gate reads the stream batch by batch as it arrives, and
-re-estimates the shallow BatchNorm statistics at the first noisy batch
+re-estimates the shallow BatchNorm statistics on the first noisy batch
 (``calibrate.loops.calibrate_online``). Before session 13 it read only the first batch,
 so a stream that starts clean never had its noise corrected. Two measurements:
 
-1. **Mixed streams.** Each of ``--rooms`` source rooms (``paper_tables.py``'s control
+1. **Mixed streams.** Each of ``--rooms-per-domain`` source rooms (``paper_tables.py``'s control
    rooms) is streamed camera by camera. The first ``--clean`` cameras are as rendered.
    The rest carry one of the noise domains' shifts (``jpanocal.shifts``, a camera that
    turns noisy: lights dimmed, gain up). The stream runs in batches of 4 at lr 1e-5, as
@@ -18,10 +18,11 @@ so a stream that starts clean never had its noise corrected. Two measurements:
    bootstrap 95 % interval over rooms.
 2. **The benchmark's own streams.** For every domain's ``paper_tables.py --mode online``
    stream (10 rooms of 10 cameras in turn, batches of 4), the batch on which the gate
-   fires, from the images alone: where it fires on batch 0 or on none, the gate on
-   arrival gives exactly the earlier gate's result, so that table stands as measured.
+   fires, from the images alone, and how many images are noisy on their own. Where it
+   fires on batch 0 or on none, the gate on arrival gives exactly the earlier gate's
+   result, and that table stands as measured.
 
-    PYTHONPATH=. python experiments/online_gate.py --lr 1e-5
+    PYTHONPATH=. python experiments/online_gate.py --lr 1e-5 [--part mixed|streams]
 
 Writes JSON, CSV and ``online_gate.png`` (per noise, the noisy cameras' change under each
 gate, with intervals) to ``--out``.
@@ -54,7 +55,12 @@ def parse(argv):
     p.add_argument("--clean", type=int, default=5, help="clean cameras before the noise")
     p.add_argument("--noises", nargs="+", default=list(NOISES), choices=NOISES)
     p.add_argument("--batch-size", dest="batch_size", type=int, default=4)
-    p.add_argument("--skip-streams", action="store_true", help="measurement 1 only")
+    p.add_argument(
+        "--part",
+        choices=("both", "mixed", "streams"),
+        default="both",
+        help="mixed: measurement 1 only; streams: measurement 2 only",
+    )
     return p.parse_args(argv)
 
 
@@ -68,6 +74,13 @@ def noisy_stream(room, noise: str, clean: int, seed: int) -> list:
             p = p._replace(image=img, meta={**p.meta, "noise": noise})
         out.append(p)
     return out
+
+
+def image_verdicts(stream, threshold: float) -> np.ndarray:
+    """Per image: whether its own σ or impulse fraction is above the gate's threshold."""
+    sigma = np.asarray([B.noise_sigma(p.image) for p in stream])
+    imp = np.asarray([B.impulse_fraction(p.image) for p in stream])
+    return (sigma > threshold) | (imp > B.IMPULSE_THRESHOLD)
 
 
 def gate_batches(stream, b: int, threshold: float) -> list[bool]:
@@ -152,12 +165,16 @@ def benchmark_streams(args, threshold: float) -> list[dict]:
         stream = [p for room in P.rooms_of(ns, d) for p in room]
         fires = gate_batches(stream, args.batch_size, threshold)
         first = next((k for k, f in enumerate(fires) if f), None)
+        own = image_verdicts(stream, threshold)
         out.append(
             {
                 "domain": d,
                 "batches": len(fires),
                 "first_firing_batch": first,
                 "batches_firing": int(sum(fires)),
+                "images": len(own),
+                "images_noisy": int(own.sum()),
+                # the earlier gate's verdict, so its statistics: batch 0 fires, or none
                 "same_as_first_batch_gate": first in (0, None),
             }
         )
@@ -186,12 +203,15 @@ def main(argv=None) -> int:
     rooms = P.rooms_of(ns, P.CONTROL)
     cfg = E.config(args, "ours")
     cfg = cfg.replace(optim=dataclasses.replace(cfg.optim, batch_size=args.batch_size))
-    rows, per_room = mixed(args, model, variables, rooms, cfg)
-    print(
-        "| noise | gate | noisy cameras (Δ online MAE) | clean cameras | "
-        "fired at batch |\n|---|---|---|---|---|"
+    rows, per_room = (
+        mixed(args, model, variables, rooms, cfg) if args.part != "streams" else ([], {})
     )
-    for noise in args.noises:
+    if rows:
+        print(
+            "| noise | gate | noisy cameras (Δ online MAE) | clean cameras | "
+            "fired at batch |\n|---|---|---|---|---|"
+        )
+    for noise in args.noises if rows else []:
         for name in ("on arrival", "first batch"):
             cells = [
                 _cell(
@@ -208,14 +228,18 @@ def main(argv=None) -> int:
         d = next(r for r in rows if r["noise"] == noise and r["gate"].startswith("on arrival −"))
         print(f"| {noise} | on arrival − first batch (points) | {_cell(d)} | | |")
     threshold = C.resolve_noise_threshold(meta=meta)
-    streams = [] if args.skip_streams else benchmark_streams(args, threshold)
+    streams = [] if args.part == "mixed" else benchmark_streams(args, threshold)
     if streams:
-        print("\n| domain | batches | first firing batch | batches firing | unchanged |")
-        print("|---|---:|---:|---:|---|")
+        print(
+            "\n| domain | batches | first firing batch | batches firing | images noisy "
+            "| unchanged |"
+        )
+        print("|---|---:|---:|---:|---:|---|")
         for r in streams:
             print(
                 f"| {r['domain']} | {r['batches']} | {r['first_firing_batch']} | "
-                f"{r['batches_firing']} | {'yes' if r['same_as_first_batch_gate'] else 'no'} |"
+                f"{r['batches_firing']} | {r['images_noisy']}/{r['images']} | "
+                f"{'yes' if r['same_as_first_batch_gate'] else 'no'} |"
             )
     payload = {
         "args": {k: str(v) for k, v in vars(args).items()},
@@ -225,8 +249,9 @@ def main(argv=None) -> int:
         "env": E.environment(),
         "wall_s": time.perf_counter() - t0,
     }
-    E.write(args.out, "online_gate", payload, rows)
-    figure(args.out / "online_gate.png", rows, args.noises)
+    E.write(args.out, "online_gate", payload, rows or streams)
+    if rows:
+        figure(args.out / "online_gate.png", rows, args.noises)
     print(f"wall {time.perf_counter() - t0:.0f} s; outputs in {args.out}/online_gate.*")
     return 0
 
