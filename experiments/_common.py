@@ -158,6 +158,19 @@ def data_config(args, domain: str, *, seed: int | None = None) -> pipeline.DataC
     return data.replace(h=args.height, w=args.width, rooms=args.rooms, cameras=args.cameras)
 
 
+def load_at_size(args):
+    """``(model, variables, meta)`` of ``--checkpoint`` at ``--height``/``--width``, loaded
+    once; without ``--height`` at its native size, which then sets both flags."""
+    if args.height is None:
+        model, variables, meta = pipeline.load_model(args.checkpoint)
+        args.height = meta["h"]
+        if args.width in (None, meta["w"]):
+            args.width = meta["w"]
+            return model, variables, meta
+    args.width = args.width or 2 * args.height
+    return pipeline.load_model(args.checkpoint, size=(args.height, args.width))
+
+
 def config(args, method: str, **kw) -> C.CalibConfig:
     """The experiments' CalibConfig: the paper's lr, thresholds resolved as the CLI does."""
     job = pipeline.JobConfig(

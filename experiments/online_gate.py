@@ -41,7 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jpanocal import calibrate as C
-from jpanocal import pipeline, shifts
+from jpanocal import shifts
 from jpanocal.calibrate import shallow_bn as B
 
 NOISES = ("gaussian", "speckle", "salt_pepper")
@@ -86,13 +86,10 @@ def image_verdicts(stream, threshold: float) -> np.ndarray:
 def gate_batches(stream, b: int, threshold: float) -> list[bool]:
     """Per batch of ``b``: whether the gate's median σ or impulse fraction is above its
     threshold (the images alone, as ``shallow_bn.noise_prepass`` decides)."""
-    fires = []
-    for s in range(0, len(stream), b):
-        x = [stream[i].image for i in range(s, min(s + b, len(stream)))]
-        sigma = float(np.median([B.noise_sigma(im) for im in x]))
-        imp = float(np.median([B.impulse_fraction(im) for im in x]))
-        fires.append(sigma > threshold or imp > B.IMPULSE_THRESHOLD)
-    return fires
+    return [
+        B.gate(np.stack([p.image for p in stream[s : s + b]]), threshold=threshold)["fired"]
+        for s in range(0, len(stream), b)
+    ]
 
 
 def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
@@ -155,11 +152,10 @@ def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
     return rows, per_room
 
 
-def benchmark_streams(args, threshold: float) -> list[dict]:
+def benchmark_streams(args, ns, threshold: float) -> list[dict]:
+    """Measurement 2 on the streams of ``ns`` (``paper_tables.same_rooms``)."""
     import paper_tables as P
 
-    ns = P.parse(["--rooms-per-domain", str(args.rooms_per_domain), "--seed", str(args.seed)])
-    ns.height, ns.width, ns.checkpoint = args.height, args.width, args.checkpoint
     out = []
     for d in tqdm([P.CONTROL, *E.TARGETS], desc="streams"):
         stream = [p for room in P.rooms_of(ns, d) for p in room]
@@ -192,14 +188,10 @@ def _cell(r) -> str:
 def main(argv=None) -> int:
     args = parse(argv)
     t0 = time.perf_counter()
-    meta = pipeline.load_model(args.checkpoint)[2]
-    args.height = args.height or meta["h"]
-    args.width = args.width or 2 * args.height
-    model, variables, _ = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
+    model, variables, meta = E.load_at_size(args)
     import paper_tables as P
 
-    ns = P.parse(["--rooms-per-domain", str(args.rooms_per_domain), "--seed", str(args.seed)])
-    ns.height, ns.width, ns.checkpoint = args.height, args.width, args.checkpoint
+    ns = P.same_rooms(args, args.rooms_per_domain)
     rooms = P.rooms_of(ns, P.CONTROL)
     cfg = E.config(args, "ours")
     cfg = cfg.replace(optim=dataclasses.replace(cfg.optim, batch_size=args.batch_size))
@@ -228,7 +220,7 @@ def main(argv=None) -> int:
         d = next(r for r in rows if r["noise"] == noise and r["gate"].startswith("on arrival −"))
         print(f"| {noise} | on arrival − first batch (points) | {_cell(d)} | | |")
     threshold = C.resolve_noise_threshold(meta=meta)
-    streams = [] if args.part == "mixed" else benchmark_streams(args, threshold)
+    streams = [] if args.part == "mixed" else benchmark_streams(args, ns, threshold)
     if streams:
         print(
             "\n| domain | batches | first firing batch | batches firing | images noisy "

@@ -50,6 +50,7 @@ on its first room's rows.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 import zlib
@@ -115,6 +116,16 @@ def parse(argv):
 def room_seed(args, domain: str, index: int) -> int:
     """The room's own seed (training keys and split), the same for every method."""
     return zlib.crc32(f"{args.seed}/{domain}/{index}".encode()) & 0x7FFFFFFF
+
+
+def same_rooms(args, rooms_per_domain: int) -> argparse.Namespace:
+    """This script's arguments for another script's ``args`` (its ``--seed``,
+    ``--checkpoint``, ``--height`` and ``--width``, the latter two resolved), with
+    ``rooms_per_domain`` rooms: :func:`rooms_of` and :func:`room_seed` then give that
+    script this table's rooms, splits and seeds."""
+    ns = parse(["--rooms-per-domain", str(rooms_per_domain), "--seed", str(args.seed)])
+    ns.checkpoint, ns.height, ns.width = args.checkpoint, args.height, args.width
+    return ns
 
 
 def rooms_of(args, domain: str) -> list[list]:

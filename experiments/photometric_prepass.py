@@ -112,13 +112,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     import paper_tables as P
 
-    ns = P.parse(["--rooms-per-domain", str(args.rooms_per_domain), "--seed", str(args.seed)])
-    ns.checkpoint = args.checkpoint
-    model, variables, meta = pipeline.load_model(args.checkpoint)
-    h = args.height or meta["h"]
-    w = args.width or 2 * h
-    ns.height, ns.width = h, w
-    model, variables, _ = pipeline.load_model(args.checkpoint, size=(h, w))
+    model, variables, _ = E.load_at_size(args)
+    h, w = args.height, args.width
+    ns = P.same_rooms(args, args.rooms_per_domain)
     src = pipeline.load_panoramas(
         pipeline.DataConfig(
             synthetic=synthetic.SOURCE,

@@ -19,12 +19,11 @@ import functools
 import logging
 import time
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jpanocal.calibrate.batches import (
@@ -56,6 +55,7 @@ from jpanocal.calibrate.step import (
     init_state,
     resync_reference,
     state_variables,
+    with_batch_stats,
 )
 from jpanocal.data.io import room_key
 
@@ -220,24 +220,6 @@ def _online_gate(
     info = {**first, "batch": 0, "batches_read": len(batches)}
     _log_gate(info)
     return None, variables, (info,)
-
-
-def _gate_swap(variables) -> Callable:
-    """The state change at the batch where the online gate fires: the calibrated network's
-    and the frozen reference's statistics become ``variables``' (BatchNorm stays in eval
-    mode during the steps, so the statistics are still the source's until then), and the
-    divergence guard takes its reference coverage anew at the next step (the network it
-    compares with has changed)."""
-    bs = variables["batch_stats"]
-
-    def swap(state):
-        return state._replace(
-            batch_stats=jax.tree.map(jnp.array, bs),
-            ref_batch_stats=jax.tree.map(jnp.array, bs),
-            coverage0=jnp.full((), -1.0, jnp.float32),
-        )
-
-    return swap
 
 
 def _run_steps(
@@ -447,7 +429,7 @@ def calibrate_online(
     after, rot_after, _ = _level(model, gated, method, config, stream[cut:])
     stream, rotations = before + after, rot_before + rot_after
     state = init_state(gated if gate_at == 0 else variables, config)
-    swap = (gate_at, _gate_swap(gated)) if gate_at else None
+    swap = (gate_at, lambda st: with_batch_stats(st, gated["batch_stats"])) if gate_at else None
     state, history, timings = _run_steps(
         model,
         state,

@@ -56,6 +56,7 @@ __all__ = [
     "NOISE_THRESHOLD",
     "SHALLOW_LEVELS",
     "batch_statistics",
+    "gate",
     "impulse_fraction",
     "noise_prepass",
     "noise_sigma",
@@ -228,6 +229,41 @@ def reestimate(model, variables, images, layers: Sequence[str], *, batch: int = 
     return {**variables, "batch_stats": new}
 
 
+def gate(
+    images,
+    *,
+    threshold: float = NOISE_THRESHOLD,
+    impulse_threshold: float = IMPULSE_THRESHOLD,
+) -> dict:
+    """The gate's verdict on ``images`` ``(n, h, w, 3)``, from the images alone:
+    ``noise_sigma`` (their median :func:`noise_sigma`) and its ``threshold``,
+    ``impulse_fraction`` (the median :func:`impulse_fraction`) and its
+    ``impulse_threshold``, ``fired`` and the ``reasons`` (``"sigma"``, ``"impulse"``)."""
+    threshold = resolve_noise_threshold(threshold=threshold)
+    impulse_threshold = resolve_impulse_threshold(threshold=impulse_threshold)
+    x = np.asarray(images, dtype=np.float32)
+    if x.ndim != 4 or len(x) == 0:
+        raise ValueError(f"expected images (n, h, w, 3) with n >= 1, got shape {x.shape}")
+    sigma = float(np.median([noise_sigma(im) for im in x]))
+    impulses = float(np.median([impulse_fraction(im) for im in x]))
+    reasons = [
+        name
+        for name, value, thr in (
+            ("sigma", sigma, threshold),
+            ("impulse", impulses, impulse_threshold),
+        )
+        if value > thr
+    ]
+    return {
+        "noise_sigma": sigma,
+        "threshold": threshold,
+        "impulse_fraction": impulses,
+        "impulse_threshold": impulse_threshold,
+        "fired": bool(reasons),
+        "reasons": reasons,
+    }
+
+
 def noise_prepass(
     model,
     variables,
@@ -244,31 +280,9 @@ def noise_prepass(
     ``impulse_threshold``; ``fired``; ``reasons`` (which measures were above their
     thresholds: ``"sigma"``, ``"impulse"``) and ``layers`` (the blocks re-estimated;
     empty when the gate is silent, and then ``variables`` is returned as given)."""
-    threshold = resolve_noise_threshold(threshold=threshold)
-    impulse_threshold = resolve_impulse_threshold(threshold=impulse_threshold)
     x = np.asarray(images, dtype=np.float32)
-    if x.ndim != 4 or len(x) == 0:
-        raise ValueError(f"expected images (n, h, w, 3) with n >= 1, got shape {x.shape}")
-    sigma = float(np.median([noise_sigma(im) for im in x]))
-    impulses = float(np.median([impulse_fraction(im) for im in x]))
-    reasons = [
-        name
-        for name, value, thr in (
-            ("sigma", sigma, threshold),
-            ("impulse", impulses, impulse_threshold),
-        )
-        if value > thr
-    ]
-    info = {
-        "noise_sigma": sigma,
-        "threshold": threshold,
-        "impulse_fraction": impulses,
-        "impulse_threshold": impulse_threshold,
-        "fired": bool(reasons),
-        "reasons": reasons,
-        "layers": [],
-    }
-    if not reasons:
+    info = gate(x, threshold=threshold, impulse_threshold=impulse_threshold) | {"layers": []}
+    if not info["fired"]:
         return variables, info
     layers = shallow_layers(model, variables["batch_stats"], levels=levels)
     info |= {"fired": True, "layers": list(layers)}

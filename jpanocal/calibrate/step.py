@@ -54,6 +54,7 @@ __all__ = [
     "make_optimizer",
     "make_step",
     "resync_reference",
+    "with_batch_stats",
     "state_variables",
     "synthesized_images",
     "trainable_labels",
@@ -155,6 +156,18 @@ def state_variables(state: CalibState) -> dict:
 def resync_reference(state: CalibState) -> CalibState:
     """Copy the current network into the frozen reference (once per epoch, as the original)."""
     return state._replace(ref_params=_copy(state.params), ref_batch_stats=_copy(state.batch_stats))
+
+
+def with_batch_stats(state: CalibState, batch_stats) -> CalibState:
+    """``state`` whose calibrated network and frozen reference both hold ``batch_stats``
+    (separate buffers: the step donates the state), with the divergence guard's reference
+    coverage to be taken anew at the next step, since the network it compares with has
+    changed (the online noise gate firing mid-stream, ``calibrate.loops``)."""
+    return state._replace(
+        batch_stats=_copy(batch_stats),
+        ref_batch_stats=_copy(batch_stats),
+        coverage0=jnp.full((), -1.0, jnp.float32),
+    )
 
 
 # ----------------------------------------------------------------------------
