@@ -1,21 +1,25 @@
-"""The online noise gate on arrival: a camera that turns noisy mid-stream.
+"""The online noise gate on arrival: a camera that turns noisy mid-stream, or clean again.
 
 Online, ``ours``'s noise gate reads the stream batch by batch as it arrives, and
 re-estimates the shallow BatchNorm statistics on the first noisy batch
 (``calibrate.loops.calibrate_online``). Before session 13 it read only the first batch,
-so a stream that starts clean never had its noise corrected. Two measurements:
+so a stream that starts clean never had its noise corrected. Since session 14 each image
+is predicted with the statistics its own verdict asks for (``shallow_bn``, "Per image at
+prediction"); before, every image from the firing batch on had the re-estimated ones.
+Two measurements:
 
-1. **Mixed streams.** Each of ``--rooms-per-domain`` source rooms (``paper_tables.py``'s control
-   rooms) is streamed camera by camera. The first ``--clean`` cameras are as rendered.
-   The rest carry one of the noise domains' shifts (``jpanocal.shifts``, a camera that
-   turns noisy: lights dimmed, gain up). The stream runs in batches of 4 at lr 1e-5, as
-   ``paper_tables.py --mode online`` does. ``ours`` gates on arrival. Its counterpart
-   ``first batch`` has the gate's thresholds out of reach, which is what a gate reading
-   only the stream's clean first batch did (the script checks that the first batch was
-   silent). Both are scored per image as predicted (predict, then step), against the
-   unadapted model on the same images; the statistic is the per-room relative change of
-   the noisy cameras' mean online MAE (and of the clean ones', the control), with a
-   bootstrap 95 % interval over rooms.
+1. **Mixed streams.** Each of ``--rooms-per-domain`` source rooms (``paper_tables.py``'s
+   control rooms) is streamed camera by camera, with one of the noise domains' shifts
+   (``jpanocal.shifts``) on some cameras: ``clean-noisy``, the first ``--clean`` cameras
+   as rendered and the rest noisy (lights dimmed, gain up); ``noisy-clean``, all but the
+   last ``--clean`` noisy (the lights back on). The stream runs in batches of 4 at lr
+   1e-5, as ``paper_tables.py --mode online`` does, under each of ``GATES`` (``first
+   batch`` only on ``clean-noisy``, where the script checks that the first batch was
+   silent). Both the online rows (predict, then step) and ``after`` (the final network
+   on the whole stream, as its checkpoint predicts) are scored against the unadapted
+   model on the same images: the statistic is the per-room relative change of the noisy
+   cameras' mean MAE and of the clean ones', with a bootstrap 95 % interval over rooms,
+   and the paired per-room difference per image − per batch.
 2. **The benchmark's own streams.** For every domain's ``paper_tables.py --mode online``
    stream (10 rooms of 10 cameras in turn, batches of 4), the batch on which the gate
    fires, from the images alone, and how many images are noisy on their own. Where it
@@ -45,6 +49,13 @@ from jpanocal import shifts
 from jpanocal.calibrate import shallow_bn as B
 
 NOISES = ("gaussian", "speckle", "salt_pepper")
+PATTERNS = ("clean-noisy", "noisy-clean")
+#: The gates compared: ``per image`` (the default ``ours``: the gate on arrival, each image
+#: predicted with the statistics its own verdict asks for), ``per batch`` (session 13's gate
+#: on arrival, ``noise_per_image=False``: from the firing batch on, every image with the
+#: re-estimated statistics) and ``first batch`` (the gate before session 13, which read only
+#: the stream's first batch: thresholds out of reach on a stream whose first batch is clean).
+GATES = ("per image", "per batch", "first batch")
 #: Thresholds out of reach: the gate never fires (a clean first batch's verdict, kept).
 NEVER = 1e9
 
@@ -52,8 +63,21 @@ NEVER = 1e9
 def parse(argv):
     p = E.parser("online_gate", __doc__.splitlines()[0])
     p.add_argument("--rooms-per-domain", dest="rooms_per_domain", type=int, default=10)
-    p.add_argument("--clean", type=int, default=5, help="clean cameras before the noise")
+    p.add_argument(
+        "--clean",
+        type=int,
+        default=5,
+        help="clean cameras: the first (clean-noisy) or the last (noisy-clean)",
+    )
     p.add_argument("--noises", nargs="+", default=list(NOISES), choices=NOISES)
+    p.add_argument("--patterns", nargs="+", default=list(PATTERNS), choices=PATTERNS)
+    p.add_argument(
+        "--gates",
+        nargs="+",
+        default=["per image", "per batch"],
+        choices=GATES,
+        help="the gates compared (first batch: the gate before session 13)",
+    )
     p.add_argument("--batch-size", dest="batch_size", type=int, default=4)
     p.add_argument(
         "--part",
@@ -64,11 +88,17 @@ def parse(argv):
     return p.parse_args(argv)
 
 
-def noisy_stream(room, noise: str, clean: int, seed: int) -> list:
-    """``room``'s cameras in order, the ones after the first ``clean`` with ``noise``."""
+def noisy_stream(room, noise: str, clean: int, seed: int, *, pattern: str = "clean-noisy") -> list:
+    """``room``'s cameras in order, with ``noise`` on the ones after the first ``clean``
+    (``pattern`` "clean-noisy": a camera that turns noisy) or on all but the last ``clean``
+    ("noisy-clean": one that turns clean again, its lights back on)."""
+    if pattern not in PATTERNS:
+        raise ValueError(f"expected pattern in {PATTERNS}, got {pattern!r}")
+    n = len(room)
+    noisy = (lambda j: j >= clean) if pattern == "clean-noisy" else (lambda j: j < n - clean)
     out = []
     for j, p in enumerate(room):
-        if j >= clean:
+        if noisy(j):
             key = jax.random.fold_in(jax.random.key(seed), j)
             img = np.asarray(shifts.apply_shift(key, p.image, noise), np.float32)
             p = p._replace(image=img, meta={**p.meta, "noise": noise})
@@ -92,64 +122,85 @@ def gate_batches(stream, b: int, threshold: float) -> list[bool]:
     ]
 
 
+def _configs(cfg) -> dict:
+    return {
+        "per image": cfg,
+        "per batch": cfg.replace(noise_per_image=False),
+        "first batch": cfg.replace(noise_threshold=NEVER, impulse_threshold=NEVER),
+    }
+
+
 def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
-    never = cfg.replace(noise_threshold=NEVER, impulse_threshold=NEVER)
+    """Measurement 1: per pattern, noise and gate, the per-room relative change of the
+    noisy and the clean cameras' mean MAE, online (as predicted, then stepped) and after
+    (the final network, as its checkpoint predicts), against the unadapted model."""
+    configs = _configs(cfg)
     rows, per_room = [], {}
-    for noise in args.noises:
-        rel = {"on arrival": {"noisy": [], "clean": []}, "first batch": {"noisy": [], "clean": []}}
-        fired_at = []
-        for i, room in enumerate(tqdm(rooms, desc=noise)):
-            stream = noisy_stream(room, noise, args.clean, seed=args.seed + i)
-            before = [m["mae"] for m in C.evaluate(model, variables, stream)[0]]
-            for name, c in (("on arrival", cfg), ("first batch", never)):
-                res = C.calibrate_online(
-                    model, variables, stream, c, key=jax.random.key(args.seed + i), progress=False
-                )
-                if name == "on arrival":
-                    (info,) = res.prepass
-                    if info["fired"] and info["batch"] == 0:
-                        raise AssertionError("the stream's first batch fired: not a mixed stream")
-                    fired_at.append(info["batch"] if info["fired"] else None)
-                after = [m["mae"] for m in res.online]
-                for part, sl in (
-                    ("clean", slice(0, args.clean)),
-                    ("noisy", slice(args.clean, None)),
-                ):
-                    rel[name][part].append(
-                        S.relative_change(float(np.mean(before[sl])), float(np.mean(after[sl])))
+    for pattern in args.patterns:
+        # The first-batch gate is the earlier gate only where the first batch is clean.
+        gates = [g for g in args.gates if not (g == "first batch" and pattern == "noisy-clean")]
+        for noise in args.noises:
+            rel = {(g, w): {"noisy": [], "clean": []} for g in gates for w in ("online", "after")}
+            fired_at = []
+            for i, room in enumerate(tqdm(rooms, desc=f"{pattern} {noise}")):
+                stream = noisy_stream(room, noise, args.clean, seed=args.seed + i, pattern=pattern)
+                own = np.asarray(["noise" in p.meta for p in stream])
+                before = np.asarray([m["mae"] for m in C.evaluate(model, variables, stream)[0]])
+                for g in gates:
+                    res = C.calibrate_online(
+                        model,
+                        variables,
+                        stream,
+                        configs[g],
+                        key=jax.random.key(args.seed + i),
+                        progress=False,
                     )
-        per_room[noise] = {**rel, "fired_at": fired_at}
-        diff = np.asarray(rel["on arrival"]["noisy"]) - np.asarray(rel["first batch"]["noisy"])
-        for name in rel:
-            for part in ("noisy", "clean"):
-                mean, lo, hi = S.bootstrap_mean(rel[name][part], seed=args.seed)
-                improved, n = S.sign_count(rel[name][part])
-                rows.append(
-                    {
-                        "noise": noise,
-                        "gate": name,
-                        "cameras": part,
-                        "rel_change": mean,
-                        "ci_lo": lo,
-                        "ci_hi": hi,
-                        "improved": improved,
-                        "rooms": n,
-                    }
-                )
-        mean, lo, hi = S.bootstrap_mean(diff, seed=args.seed)
-        rows.append(
-            {
-                "noise": noise,
-                "gate": "on arrival − first batch",
-                "cameras": "noisy",
-                "rel_change": mean,
-                "ci_lo": lo,
-                "ci_hi": hi,
-                "improved": int(np.sum(diff < 0)),
-                "rooms": len(diff),
+                    if g != "first batch":
+                        (info,) = res.prepass
+                        if pattern == "clean-noisy" and info["fired"] and info["batch"] == 0:
+                            raise AssertionError("the first batch fired: not a clean start")
+                        if g == "per image":
+                            fired_at.append(info["batch"] if info["fired"] else None)
+                    for when, got in (("online", res.online), ("after", res.after)):
+                        got = np.asarray([m["mae"] for m in got])
+                        for part, sel in (("noisy", own), ("clean", ~own)):
+                            rel[g, when][part].append(
+                                S.relative_change(float(before[sel].mean()), float(got[sel].mean()))
+                            )
+            per_room[f"{pattern} {noise}"] = {
+                **{f"{g}, {w}": v for (g, w), v in rel.items()},
+                "fired_at": fired_at,
             }
-        )
+            for (g, when), parts in rel.items():
+                for part, values in parts.items():
+                    rows.append(_row(args, pattern, noise, g, when, part, values))
+            if "per image" in gates and "per batch" in gates:
+                for when in ("online", "after"):
+                    for part in ("noisy", "clean"):
+                        diff = np.asarray(rel["per image", when][part]) - np.asarray(
+                            rel["per batch", when][part]
+                        )
+                        rows.append(
+                            _row(args, pattern, noise, "per image − per batch", when, part, diff)
+                        )
     return rows, per_room
+
+
+def _row(args, pattern, noise, gate, when, part, values) -> dict:
+    mean, lo, hi = S.bootstrap_mean(list(values), seed=args.seed)
+    improved, n = S.sign_count(list(values))
+    return {
+        "pattern": pattern,
+        "noise": noise,
+        "gate": gate,
+        "when": when,
+        "cameras": part,
+        "rel_change": mean,
+        "ci_lo": lo,
+        "ci_hi": hi,
+        "improved": improved,
+        "rooms": n,
+    }
 
 
 def benchmark_streams(args, ns, threshold: float) -> list[dict]:
@@ -200,25 +251,27 @@ def main(argv=None) -> int:
     )
     if rows:
         print(
-            "| noise | gate | noisy cameras (Δ online MAE) | clean cameras | "
-            "fired at batch |\n|---|---|---|---|---|"
+            "| pattern | noise | gate | noisy cameras, online | clean cameras, online | "
+            "noisy cameras, after | clean cameras, after |\n|---|---|---|---|---|---|---|"
         )
-    for noise in args.noises if rows else []:
-        for name in ("on arrival", "first batch"):
-            cells = [
-                _cell(
-                    next(
-                        r
-                        for r in rows
-                        if (r["noise"], r["gate"], r["cameras"]) == (noise, name, part)
-                    )
+    for r in rows:
+        if r["when"] != "online" or r["cameras"] != "noisy":
+            continue
+        key = (r["pattern"], r["noise"], r["gate"])
+        cells = [
+            _cell(
+                next(
+                    q
+                    for q in rows
+                    if (q["pattern"], q["noise"], q["gate"], q["when"], q["cameras"])
+                    == (*key, when, part)
                 )
-                for part in ("noisy", "clean")
-            ]
-            at = per_room[noise]["fired_at"] if name == "on arrival" else "never"
-            print(f"| {noise} | {name} | {cells[0]} | {cells[1]} | {at} |")
-        d = next(r for r in rows if r["noise"] == noise and r["gate"].startswith("on arrival −"))
-        print(f"| {noise} | on arrival − first batch (points) | {_cell(d)} | | |")
+            )
+            for when in ("online", "after")
+            for part in ("noisy", "clean")
+        ]
+        unit = " (points)" if "−" in r["gate"] else ""
+        print(f"| {key[0]} | {key[1]} | {key[2]}{unit} | " + " | ".join(cells) + " |")
     threshold = C.resolve_noise_threshold(meta=meta)
     streams = [] if args.part == "mixed" else benchmark_streams(args, ns, threshold)
     if streams:
@@ -249,37 +302,44 @@ def main(argv=None) -> int:
 
 
 def figure(path, rows, noises) -> None:
-    """Per noise: the noisy and the clean cameras' change under each gate, 95 % CI."""
+    """Per pattern and noise: the clean and the noisy cameras' change (online) under each
+    gate, with 95 % intervals: where the per-image choice matters."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    bars = [
-        ("on arrival", "noisy"),
-        ("first batch", "noisy"),
-        ("on arrival", "clean"),
-        ("first batch", "clean"),
-    ]
-    width = 0.8 / len(bars)
+    sel = [r for r in rows if r["when"] == "online" and "−" not in r["gate"]]
+    groups = sorted(
+        {(r["pattern"], r["noise"]) for r in sel}, key=lambda t: (t[0], noises.index(t[1]))
+    )
+    bars = sorted({(r["gate"], r["cameras"]) for r in sel})
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    width = 0.8 / max(len(bars), 1)
     for j, (gate, part) in enumerate(bars):
-        sel = [
-            next(r for r in rows if (r["noise"], r["gate"], r["cameras"]) == (n, gate, part))
-            for n in noises
+        got = [
+            next(
+                (
+                    r
+                    for r in sel
+                    if (r["pattern"], r["noise"], r["gate"], r["cameras"]) == (*g, gate, part)
+                ),
+                None,
+            )
+            for g in groups
         ]
-        ys = [100 * r["rel_change"] for r in sel]
+        xs = np.arange(len(groups)) + (j - len(bars) / 2 + 0.5) * width
+        ys = [np.nan if r is None else 100 * r["rel_change"] for r in got]
         err = [
-            [100 * (r["rel_change"] - r["ci_lo"]) for r in sel],
-            [100 * (r["ci_hi"] - r["rel_change"]) for r in sel],
+            [0 if r is None else 100 * (r["rel_change"] - r["ci_lo"]) for r in got],
+            [0 if r is None else 100 * (r["ci_hi"] - r["rel_change"]) for r in got],
         ]
-        xs = np.arange(len(noises)) + (j - len(bars) / 2 + 0.5) * width
         ax.bar(xs, ys, width, yerr=err, capsize=2, label=f"{gate}, {part} cameras")
     ax.axhline(0, color="k", lw=0.6)
-    ax.set_xticks(range(len(noises)), noises)
+    ax.set_xticks(range(len(groups)), [f"{p}\n{n}" for p, n in groups], fontsize=7)
     ax.set_ylabel("Δ online MAE against no adaptation [%]")
-    ax.set_title("a camera that turns noisy mid-stream: the gate on arrival")
-    ax.legend(fontsize=7)
+    ax.set_title("a camera that turns noisy, or clean again: the statistics per image or per batch")
+    ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

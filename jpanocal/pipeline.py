@@ -33,6 +33,7 @@ import numpy as np
 from jpanocal import arguments, outputs
 from jpanocal import calibrate as C
 from jpanocal import resume as resume_state
+from jpanocal.calibrate.shallow_bn import CLEAN_KEY, clean_choice
 from jpanocal.data import LOADERS as FORMATS
 from jpanocal.data import MAX_DEPTH, MIN_DEPTH
 from jpanocal.data.io import check_split
@@ -239,7 +240,10 @@ def _load_model(spec: str):
             ck = checkpoint.restore_checkpoint(path)
             model = model_from_config(ck["config"])
             variables = {"params": ck["params"], "batch_stats": ck["batch_stats"]}
-            return model, variables, dict(ck.get("extra") or {})
+            meta = dict(ck.get("extra") or {})
+            if ck.get("clean_batch_stats"):  # ours's second statistics (shallow_bn.CLEAN_KEY)
+                meta[CLEAN_KEY] = ck["clean_batch_stats"]
+            return model, variables, meta
         return models.load_pretrained(spec)
     except (FileNotFoundError, KeyError, ValueError) as err:
         raise ValueError(f"cannot load checkpoint {spec!r}: {_one_line(err)}") from None
@@ -264,17 +268,30 @@ def save_calibrated(
     """Write the calibrated network: ``out/checkpoint`` when one network was calibrated;
     ``out/checkpoints/<room>`` per room when offline mode adapted rooms separately.
     Returns the path, or ``{room: path}``. Networks named in ``rejected`` (a room key,
-    or ``""`` for the single network; see :func:`failures`) are not written."""
+    or ``""`` for the single network; see :func:`failures`) are not written. Where ``ours``'s
+    noise gate fired (``res.clean``), each carries the source's shallow statistics and
+    ``meta["noise_gate"]``, and predicts clean images with them (``shallow_bn``)."""
+    clean = None
+    if res.clean is not None:
+        clean = res.clean["stats"]
+        meta = {
+            **meta,
+            "noise_gate": {
+                "threshold": res.clean["threshold"],
+                "impulse_threshold": res.clean["impulse_threshold"],
+                "layers": sorted(clean),
+            },
+        }
     if res.variables is not None:
         if "" in rejected:
             return None
-        return str(save_model(out / "checkpoint", model, res.variables, meta))
+        return str(save_model(out / "checkpoint", model, res.variables, meta, clean_stats=clean))
     paths = {}
     for room, variables in res.room_variables.items():
         if room in rejected:
             continue
         path = out / "checkpoints" / C.room_folder(room)
-        paths[room] = str(save_model(path, model, variables, meta))
+        paths[room] = str(save_model(path, model, variables, meta, clean_stats=clean))
     return paths
 
 
@@ -297,8 +314,12 @@ def failures(res, eval_pans, before, after) -> dict[str, str]:
     return out
 
 
-def save_model(path: Path, model, variables, meta: dict) -> Path:
+def save_model(path: Path, model, variables, meta: dict, *, clean_stats=None) -> Path:
     """The calibrated network as an orbax checkpoint (float32; ``meta`` in its manifest).
+
+    ``clean_stats`` (else ``meta[CLEAN_KEY]``, a loaded checkpoint's): the source's shallow
+    statistics that a network calibrated by ``ours`` predicts clean images with
+    (``calibrate.shallow_bn``), stored beside the network's own.
 
     The checkpoint holds one set of BatchNorm statistics, the one in use
     (``meta["batch_stats_size"]``): the source folder's other sizes are not carried, and
@@ -306,7 +327,9 @@ def save_model(path: Path, model, variables, meta: dict) -> Path:
     ``source_native_size``), so that a later run defaults to the size its statistics fit."""
     from jpanocal.models import checkpoint
 
-    meta = {k: v for k, v in meta.items() if k != "batch_stats_sizes"}
+    if clean_stats is None:
+        clean_stats = meta.get(CLEAN_KEY)
+    meta = {k: v for k, v in meta.items() if k not in ("batch_stats_sizes", CLEAN_KEY)}
     size = meta.get("batch_stats_size")
     if size is not None and [meta.get("h"), meta.get("w")] != list(size):
         meta["source_native_size"] = [meta.get("h"), meta.get("w")]
@@ -318,6 +341,7 @@ def save_model(path: Path, model, variables, meta: dict) -> Path:
         params=variables["params"],
         batch_stats=variables["batch_stats"],
         extra=json.loads(json.dumps(meta, default=str)),
+        clean_batch_stats=clean_stats,
     )
 
 
@@ -408,8 +432,10 @@ def upright_line(upright, threshold: float) -> str:
     return head + ": none rotated"
 
 
-def noise_gate_line(prepass) -> str:
-    """One line on the noise gate of a run (``CalibResult.prepass``, one entry a network)."""
+def noise_gate_line(prepass, *, clean_images: tuple[int, int] | None = None) -> str:
+    """One line on the noise gate of a run (``CalibResult.prepass``, one entry a network).
+    ``clean_images`` ``(k, n)``: where it fired, ``k`` of the ``n`` evaluated images read
+    clean on their own and were predicted with the source's statistics (``shallow_bn``)."""
     fired = [g for g in prepass if g["fired"]]
 
     def span(key, fmt):
@@ -429,9 +455,15 @@ def noise_gate_line(prepass) -> str:
         head += f", {g['batches_read']} batch{'es' * (g['batches_read'] > 1)} read"
     if fired:
         why = sorted({r for g in fired for r in g["reasons"]})
+        per = ""
+        if clean_images is not None:
+            per = (
+                f"; {clean_images[0]} of {clean_images[1]} evaluated images read clean on "
+                "their own: predicted with the source's"
+            )
         return (
             head + f": the shallow BatchNorm statistics ({len(fired[0]['layers'])} blocks) "
-            f"re-estimated ({' and '.join(why)}){where}"
+            f"re-estimated ({' and '.join(why)}){where}{per}"
         )
     return head + ": BatchNorm statistics unchanged"
 
@@ -634,7 +666,15 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     printer(calibration_line(unlabelled["calibration"]))
     printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
     if res.prepass:
-        printer(noise_gate_line(res.prepass))
+        per = None
+        if res.clean is not None and eval_pans:  # the statistics chosen per image
+            noisy = C.image_verdicts(
+                np.stack([np.asarray(p.image, np.float32) for p in eval_pans]),
+                threshold=res.clean["threshold"],
+                impulse_threshold=res.clean["impulse_threshold"],
+            )
+            per = (int((~noisy).sum()), len(noisy))
+        printer(noise_gate_line(res.prepass, clean_images=per))
     if res.upright:
         printer(upright_line(res.upright, config.upright_threshold))
     if isinstance(ck, str):
@@ -692,27 +732,27 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         upright = meta.get("upright")
         if upright and not levels_at(meta, data.h, data.w, doing=f"evaluating {spec}"):
             upright = None
-        loaded.append((spec, model, variables, meta.get("batch_stats_size"), upright))
+        loaded.append(
+            (spec, model, variables, meta.get("batch_stats_size"), upright, clean_choice(meta))
+        )
     pans = load_panoramas(data, progress=progress)
     skip_bad = data.skip_bad
     pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]
     if not pans:
         raise ValueError("no panoramas with ground-truth depth to evaluate")
     results, rows = {}, []
-    for spec, model, variables, stats_size, upright in loaded:
+    for spec, model, variables, stats_size, upright, clean in loaded:
         t0 = time.perf_counter()
-        run, rotations = pans, None
-        if upright:  # a network calibrated by ours levels tilted cameras
-            run, rotations, _ = C.level_panoramas_of(
-                model,
-                variables,
-                pans,
-                iterations=int(upright["iterations"]),
-                threshold=float(upright["threshold"]),
+        if upright or clean:  # a network calibrated by ours: as its checkpoint predicts
+            images = np.stack([np.asarray(p.image, np.float32) for p in pans])
+            preds, _ = C.predict_chosen(
+                model, variables, images, upright=upright, clean=clean, batch_size=batch_size
             )
-        per, preds = C.evaluate(
-            model, variables, run, batch_size=batch_size, progress=progress, rotations=rotations
-        )
+            per = [C.image_metrics(d, p.depth) for d, p in zip(preds, pans, strict=True)]
+        else:
+            per, preds = C.evaluate(
+                model, variables, pans, batch_size=batch_size, progress=progress
+            )
         per = with_scale_free_mae(per, preds, pans)
         results[spec] = {**summarize(per), "seconds": time.perf_counter() - t0}
         if stats_size is not None:  # which BatchNorm statistics ran (models.pretrained)

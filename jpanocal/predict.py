@@ -196,6 +196,7 @@ def predict_folder(
     devices: Sequence[Any] | None = None,
     allow_aspect: bool = False,
     upright: Mapping[str, Any] | None = None,
+    clean: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Predict and write the depth of every image of ``paths`` into ``out``.
 
@@ -209,9 +210,12 @@ def predict_folder(
     ``{"iterations", "threshold"}``): each image is levelled where the network reads its
     camera as tilted, and its depth rotated back
     (:func:`jpanocal.calibrate.predict_levelled`); the record adds the estimated
-    ``tilt`` and whether it was ``levelled``.
+    ``tilt`` and whether it was ``levelled``. ``clean`` (a network calibrated by ``ours``
+    whose noise gate fired: ``calibrate.shallow_bn.clean_choice`` of its meta): each image
+    is predicted with the statistics its own noise verdict asks for
+    (:func:`jpanocal.calibrate.predict_chosen`); the record adds whether it read ``noisy``.
     """
-    from jpanocal.calibrate import predict_levelled, predict_sharded
+    from jpanocal.calibrate import predict_chosen
 
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"expected batch_size to be a positive int, got {batch_size!r}")
@@ -229,26 +233,17 @@ def predict_folder(
     records: list[dict[str, Any]] = []
     for batch in batched(list(zip(paths, sizes, strict=True)), batch_size):
         images = np.stack([resize_rgb(read_rgb(p), h, w) for p, _ in batch])
-        if upright:
-            depths, infos = predict_levelled(
-                model,
-                variables,
-                images,
-                iterations=int(upright["iterations"]),
-                threshold=float(upright["threshold"]),
-                batch_size=batch_size,
-                devices=devices,
-            )
-        else:
-            depths = predict_sharded(
-                model, variables, images, batch_size=batch_size, devices=devices
-            )
-            infos = [None] * len(images)
+        depths, infos = predict_chosen(
+            model,
+            variables,
+            images,
+            upright=upright,
+            clean=clean,
+            batch_size=batch_size,
+            devices=devices,
+        )
         for (path, size), image, depth, info in zip(batch, images, depths, infos, strict=True):
-            record = _write_outputs(out, path, size, image, depth, ply=ply)
-            if info is not None:
-                record |= {"tilt": info["tilt"], "levelled": info["fired"]}
-            records.append(record)
+            records.append(_write_outputs(out, path, size, image, depth, ply=ply) | info)
         if bar is not None:
             bar.update(len(batch))
     if bar is not None:
@@ -302,6 +297,7 @@ def run_predict(
     import jax
 
     from jpanocal import pipeline
+    from jpanocal.calibrate.shallow_bn import clean_choice
 
     t0 = time.perf_counter()
     earlier = Path(out) / "predict.json"
@@ -326,6 +322,7 @@ def run_predict(
     upright = meta.get("upright")
     if upright and not levels_at(meta, h, w, doing="predicting"):
         upright = None
+    clean = clean_choice(meta)
     t_load = time.perf_counter() - t0
     records = predict_folder(
         model,
@@ -339,6 +336,7 @@ def run_predict(
         progress=progress,
         allow_aspect=allow_aspect,
         upright=upright,
+        clean=clean,
     )
     total = time.perf_counter() - t0
     summary = {
@@ -351,6 +349,11 @@ def run_predict(
         "batch_stats_size": meta.get("batch_stats_size"),
         # A network calibrated by ours levels tilted cameras (calibrate.predict_levelled).
         "upright": upright,
+        # A network calibrated by ours whose noise gate fired predicts each image with the
+        # statistics its own verdict asks for (calibrate.predict_chosen); the thresholds.
+        "noise_gate": None
+        if clean is None
+        else {k: clean[k] for k in ("threshold", "impulse_threshold")},
         "batch_size": batch_size,
         "devices": [str(d) for d in jax.devices()],
         "depth_png": {

@@ -47,7 +47,8 @@ def predict_every_panorama(
     order, and ``result.after_predictions``); the panoramas only trained on are
     predicted here, each with its own room's network when rooms were adapted separately,
     and, where the run levelled a panorama (``result.upright``), on its levelled image
-    with the prediction rotated back.
+    with the prediction rotated back; where ``ours``'s gate fired (``result.clean``), with
+    the statistics each panorama's own noise verdict asks for, as the checkpoint predicts.
     """
     from jpanocal.calibrate import predict_sharded
     from jpanocal.data.io import room_key
@@ -78,15 +79,37 @@ def predict_every_panorama(
         images = [x if R is None else level_image(x, R) for x, R in zip(images, rots, strict=True)]
         return unlevel(predict_sharded(model, vs, np.stack(images), batch_size=batch_size), rots)
 
+    clean = getattr(result, "clean", None)
+
+    def run_after(vs, idx):
+        """As the checkpoint predicts: with ``result.clean``, the statistics per image."""
+        if clean is None:
+            return run(vs, idx, level=True)
+        from jpanocal.calibrate import by_verdict, image_verdicts, with_statistics
+
+        noisy = image_verdicts(
+            np.stack([np.asarray(panoramas[i].image, np.float32) for i in idx]),
+            threshold=clean["threshold"],
+            impulse_threshold=clean["impulse_threshold"],
+        )
+        return np.stack(
+            by_verdict(
+                noisy,
+                vs,
+                with_statistics(vs, clean["stats"]),
+                lambda v, j: list(run(v, [idx[k] for k in j], level=True)),
+            )
+        )
+
     before[rest] = run(variables, rest)
     if result.variables is not None:
-        after[rest] = run(result.variables, rest, level=True)
+        after[rest] = run_after(result.variables, rest)
     else:
         groups: dict[str, list[int]] = {}
         for i in rest:
             groups.setdefault(room_key(panoramas[i]), []).append(i)
         for room, idx in groups.items():
-            after[idx] = run(result.room_variables[room], idx, level=True)
+            after[idx] = run_after(result.room_variables[room], idx)
     return before, after
 
 

@@ -44,6 +44,28 @@ def test_round_trip(tmp_path, state):
     assert len(flat) == len(jax.tree_util.tree_leaves(opt_state))
 
 
+def test_a_second_set_of_statistics_round_trips_and_must_match_the_blocks(tmp_path, state):
+    """``clean_batch_stats`` (the source's shallow statistics of a network calibrated by
+    ``ours``) is stored and hashed with the state; a checkpoint without one restores None;
+    a set naming a block the network lacks, or of other shapes, is refused on save."""
+    model, v, _, _ = state
+    names = sorted(v["batch_stats"])[:2]
+    second = {k: jax.tree_util.tree_map(lambda a: a + 1.0, v["batch_stats"][k]) for k in names}
+    ckpt.save_checkpoint(tmp_path / "c", model=model, **v, clean_batch_stats=second)
+    r = ckpt.restore_checkpoint(tmp_path / "c", model=model)
+    assert sorted(r["clean_batch_stats"]) == names and _equal(r["clean_batch_stats"], second)
+    assert _equal(r["batch_stats"], v["batch_stats"])
+    ckpt.save_checkpoint(tmp_path / "d", model=model, **v)
+    assert ckpt.restore_checkpoint(tmp_path / "d")["clean_batch_stats"] is None
+    with pytest.raises(ValueError, match="second BatchNorm statistics.*nowhere"):
+        ckpt.save_checkpoint(tmp_path / "e", model=model, **v, clean_batch_stats={"nowhere": {}})
+    k = names[0]
+    wrong = {k: jax.tree_util.tree_map(lambda a: np.zeros(a.shape + (2,)), v["batch_stats"][k])}
+    with pytest.raises(ValueError, match="second BatchNorm statistics"):
+        ckpt.save_checkpoint(tmp_path / "f", model=model, **v, clean_batch_stats=wrong)
+    assert not (tmp_path / "e").exists() and not (tmp_path / "f").exists()
+
+
 def test_wrong_preset_is_a_clear_error(tmp_path, state):
     model, v, _, _ = state
     ckpt.save_checkpoint(tmp_path / "c", model=model, **v)

@@ -35,3 +35,17 @@ def test_a_mixed_stream_is_clean_then_noisy_and_the_gate_fires_where_it_turns(ro
     # Batches of 2: [clean, clean], [noisy, noisy], [noisy, noisy].
     assert X.gate_batches(stream, 2, B.NOISE_THRESHOLD) == [False, True, True]
     assert X.gate_batches(room, 2, B.NOISE_THRESHOLD) == [False, False, False]
+
+
+def test_a_stream_that_turns_clean_again_and_bad_patterns(room):
+    stream = X.noisy_stream(room, "gaussian", clean=2, seed=0, pattern="noisy-clean")
+    assert ["noise" in p.meta for p in stream] == [True] * 4 + [False] * 2
+    for p, q in zip(stream[4:], room[4:], strict=True):
+        np.testing.assert_array_equal(p.image, q.image)
+    # The same noise on the same camera as the other pattern (keys by camera index).
+    other = X.noisy_stream(room, "gaussian", clean=0, seed=0)
+    for p, q in zip(stream[:4], other[:4], strict=True):
+        np.testing.assert_array_equal(p.image, q.image)
+    assert X.gate_batches(stream, 2, B.NOISE_THRESHOLD) == [True, True, False]
+    with pytest.raises(ValueError, match="pattern"):
+        X.noisy_stream(room, "gaussian", clean=2, seed=0, pattern="sideways")

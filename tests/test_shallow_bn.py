@@ -417,3 +417,170 @@ def test_the_jobs_line_on_the_gate():
     assert line.endswith("re-estimated (sigma) from batch 2 on")
     line = pipeline.noise_gate_line([{**silent, "batch": 0, "batches_read": 1}])
     assert line.endswith("0.00100), 1 batch read: BatchNorm statistics unchanged")
+    # Where it fired, how many evaluated images read clean (predicted with the source's).
+    line = pipeline.noise_gate_line([fired], clean_images=(3, 8))
+    assert line.endswith(
+        "(sigma); 3 of 8 evaluated images read clean on their own: predicted with the source's"
+    )
+    assert pipeline.noise_gate_line([silent], clean_images=(3, 8)).endswith("unchanged")
+
+
+# --- Per image at prediction: a network whose gate fired predicts clean images with the
+# --- source's shallow statistics (shallow_bn, "Per image at prediction").
+
+
+def test_image_verdicts_are_the_gate_on_each_image_alone_and_statistics_swap_by_block(net):
+    model, variables = net
+    clean = _smooth(32, 64)
+    rng = np.random.default_rng(0)
+    noisy = np.clip(clean + rng.normal(0, 0.08, clean.shape), 0, 1).astype(np.float32)
+    x = np.stack([clean, noisy, clean, noisy])
+    got = B.image_verdicts(x)
+    want = [B.gate(im[None])["fired"] for im in x]
+    assert got.dtype == bool and got.tolist() == want == [False, True, False, True]
+    layers = B.shallow_layers(model, variables["batch_stats"])
+    stats = {k: jax.tree.map(lambda a: a + 1.0, variables["batch_stats"][k]) for k in layers}
+    new = B.with_statistics(variables, stats)
+    for k, v in new["batch_stats"].items():
+        ref = (stats if k in layers else variables["batch_stats"])[k]
+        for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=k)
+    assert new["params"] is variables["params"]
+    with pytest.raises(ValueError, match="no BatchNorm block"):
+        B.with_statistics(variables, {"nowhere": stats[layers[0]]})
+    with pytest.raises(ValueError, match="shapes"):
+        B.with_statistics(variables, {layers[0]: stats[layers[-1]]})
+    with pytest.raises(ValueError, match="expected images"):
+        B.image_verdicts(np.zeros((0, 4, 4, 3)))
+
+
+def test_by_verdict_runs_each_group_with_its_network_and_keeps_the_order():
+    calls = []
+
+    def run(v, idx):
+        calls.append((v, list(idx)))
+        return [(v, i) for i in idx]
+
+    noisy = [True, False, False, True, False]
+    assert C.by_verdict(noisy, "gated", "clean", run) == [
+        ("gated", 0),
+        ("clean", 1),
+        ("clean", 2),
+        ("gated", 3),
+        ("clean", 4),
+    ]
+    assert calls == [("gated", [0, 3]), ("clean", [1, 2, 4])]
+    calls.clear()
+    assert C.by_verdict(noisy, "gated", None, run) == [("gated", i) for i in range(5)]
+    assert calls == [("gated", [0, 1, 2, 3, 4])]
+
+
+def _mixed_room():
+    """A noisy room whose held-out cameras (``split_rooms(room, 0.5)``'s) are clean renders of
+    the same views: a camera cleaned (or relit) after calibration."""
+    noisy, clean = _rooms("gaussian", 4), _rooms("source", 4)
+    _, held = C.split_rooms(noisy, CFG.split, seed=0)
+    return [p._replace(image=clean[i].image) if i in held else p for i, p in enumerate(noisy)], held
+
+
+def test_offline_predicts_clean_held_out_images_with_the_source_statistics(small):
+    """The gate fires on the room's noisy training images. Its held-out cameras read clean on
+    their own, so ``after`` is the calibrated network with the source's shallow statistics
+    (``res.clean``) on them, exactly; the noisy statistics (what ``noise_per_image=False``
+    predicts them with, as before) are worse on every one of them."""
+    model, variables = small
+    room, held = _mixed_room()
+    key = jax.random.key(3)
+    res = C.calibrate_offline(model, variables, room, CFG, key=key, progress=False)
+    (info,) = res.prepass
+    assert info["fired"] and res.eval_indices == held
+    assert not B.image_verdicts(np.stack([room[i].image for i in held])).any()
+    assert sorted(res.clean["stats"]) == info["layers"]
+    for k in info["layers"]:  # the source's own statistics, not the re-estimated ones
+        np.testing.assert_array_equal(
+            _stats_of({"batch_stats": res.clean["stats"]}, k), _stats_of(variables, k)
+        )
+    pans = [room[i] for i in held]
+    want, _ = C.evaluate(model, B.with_statistics(res.variables, res.clean["stats"]), pans)
+    assert [r["mae"] for r in res.after] == pytest.approx([r["mae"] for r in want], rel=1e-6)
+    # What noise_per_image=False predicts them with (its steps are these: the training
+    # cameras read noisy either way; the online test below runs that option itself).
+    gated, _ = C.evaluate(model, res.variables, pans)
+    for a, b in zip(res.after, gated, strict=True):
+        assert a["mae"] < b["mae"]
+
+
+def test_online_predicts_the_clean_cameras_after_the_gate_with_the_source_statistics(small):
+    """A stream that starts noisy and turns clean (two noisy batches, then two clean): the
+    gate fires on batch 0. Before, the swap was one-way and the clean cameras were predicted
+    with the noisy statistics. Now each camera's own verdict chooses: the noisy cameras'
+    rows are those of ``noise_per_image=False`` (the same network), the clean ones come out
+    nearer the unadapted model's, and ``after`` is the final network with each camera's
+    statistics, exactly."""
+    model, variables = small
+    stream = _rooms("gaussian", 4) + _rooms("source", 4, seed=1)
+    cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2), upright=False)
+    key = jax.random.key(0)
+    res = C.calibrate_online(model, variables, stream, cfg, key=key, progress=False)
+    (info,) = res.prepass
+    assert info["fired"] and info["batch"] == 0
+    verdicts = B.image_verdicts(np.stack([p.image for p in stream]))
+    # At 32×64 a clean render can read noisy on its own (its σ is near the threshold
+    # there); the test follows the verdicts, and needs clean ones after the turn.
+    assert verdicts[:4].all() and (~verdicts[4:]).sum() >= 2
+    off = C.calibrate_online(
+        model, variables, stream, cfg.replace(noise_per_image=False), key=key, progress=False
+    )
+    source, _ = C.evaluate(model, variables, stream)
+    for i in range(8):  # the steps are the same (no levelling): only the choice differs
+        if verdicts[i]:
+            assert res.online[i] == pytest.approx(off.online[i], rel=1e-6), i
+        else:
+            near = abs(res.online[i]["mae"] - source[i]["mae"])
+            assert near < abs(off.online[i]["mae"] - source[i]["mae"]), i
+    mine = B.with_statistics(res.variables, res.clean["stats"])
+    want = [
+        C.evaluate(model, res.variables if verdicts[i] else mine, [p])[0][0]["mae"]
+        for i, p in enumerate(stream)
+    ]
+    assert [r["mae"] for r in res.after] == pytest.approx(want, rel=1e-6)
+
+
+def test_a_calibrated_checkpoint_carries_both_statistics_and_predicts_per_image(small, tmp_path):
+    """``save_calibrated`` writes the source's shallow statistics and ``meta["noise_gate"]``
+    beside the network; ``load_model`` reads them back (``meta[CLEAN_KEY]``), and
+    ``predict_chosen``, ``jpanocal predict``'s and ``evaluate``'s path, predicts the clean
+    image with them and the noisy one with the network's own."""
+    model, variables = small
+    room, held = _mixed_room()
+    res = C.calibrate_offline(model, variables, room, CFG, key=jax.random.key(3), progress=False)
+    path = pipeline.save_calibrated(tmp_path, model, res, {"h": H, "w": W})
+    model2, v2, meta = pipeline.load_model(path, conv=None)
+    assert meta["noise_gate"]["layers"] == sorted(res.clean["stats"])
+    assert meta["noise_gate"]["threshold"] == res.clean["threshold"]
+    choice = B.clean_choice(meta)
+    for k in res.clean["stats"]:
+        np.testing.assert_array_equal(
+            _stats_of({"batch_stats": choice["stats"]}, k), _stats_of(variables, k)
+        )
+    images = np.stack([room[held[0]].image, room[res.train_indices[0]].image])
+    depths, infos = C.predict_chosen(model2, v2, images, clean=choice)
+    assert [i["noisy"] for i in infos] == [False, True]
+    predict = C.make_predict(model)
+    clean_v = B.with_statistics(res.variables, res.clean["stats"])
+    np.testing.assert_allclose(depths[0], np.asarray(predict(clean_v, images[:1]))[0], rtol=1e-5)
+    np.testing.assert_allclose(
+        depths[1], np.asarray(predict(res.variables, images[1:]))[0], rtol=1e-5
+    )
+    assert B.clean_choice({"noise_gate": meta["noise_gate"]}) is None  # no second set
+    assert B.clean_choice({}) is None
+    # The job's predictions of the panoramas it only trained on choose the same way: here
+    # the training cameras are given clean, so both come out with the source's statistics.
+    from jpanocal import results
+
+    cleaned = [p._replace(image=q.image) for p, q in zip(room, _rooms("source", 4), strict=True)]
+    before = np.zeros((len(held), H, W), np.float32)
+    _, after = results.predict_every_panorama(model, variables, res, cleaned, before_eval=before)
+    for i in res.train_indices:
+        x = np.asarray(cleaned[i].image, np.float32)[None]
+        np.testing.assert_allclose(after[i], np.asarray(predict(clean_v, x))[0], rtol=1e-5)

@@ -44,10 +44,12 @@ from jpanocal.calibrate.config import (
     supplement_n_aug,
 )
 from jpanocal.calibrate.evaluate import (
+    by_verdict,
     evaluate,
     image_metrics,
     level_panoramas,
     level_panoramas_of,
+    predict_chosen,
     predict_levelled,
     predict_sharded,
     summarize,
@@ -68,17 +70,21 @@ from jpanocal.calibrate.loops import (
 from jpanocal.calibrate.methods import METHODS, Method, get_method, resolve, term_names
 from jpanocal.calibrate.network import make_predict
 from jpanocal.calibrate.shallow_bn import (
+    CLEAN_KEY,
     IMPULSE_THRESHOLD,
     NOISE_FACTOR,
     NOISE_KEY,
     NOISE_THRESHOLD,
     SHALLOW_LEVELS,
+    clean_choice,
+    image_verdicts,
     impulse_fraction,
     noise_prepass,
     noise_sigma,
     resolve_impulse_threshold,
     resolve_noise_threshold,
     shallow_layers,
+    with_statistics,
 )
 from jpanocal.calibrate.step import (
     COLLAPSE_RATIO,
@@ -116,6 +122,7 @@ __all__ = [
     "NOISE_KEY",
     "NOISE_THRESHOLD",
     "IMPULSE_THRESHOLD",
+    "CLEAN_KEY",
     "SHALLOW_LEVELS",
     "Method",
     "OptimConfig",
@@ -127,7 +134,9 @@ __all__ = [
     "adain",
     "batch_loss",
     "batch_terms",
+    "by_verdict",
     "cached_step",
+    "clean_choice",
     "calibrate_offline",
     "calibrate_online",
     "collapse_warning",
@@ -139,6 +148,7 @@ __all__ = [
     "get_method",
     "make_relevel",
     "image_metrics",
+    "image_verdicts",
     "init_state",
     "latest_checkpoint",
     "make_batch",
@@ -151,6 +161,7 @@ __all__ = [
     "offline_schedule",
     "panorama_loss",
     "predict_sharded",
+    "predict_chosen",
     "predict_levelled",
     "level_panoramas",
     "level_panoramas_of",
@@ -175,4 +186,5 @@ __all__ = [
     "term_names",
     "trainable_labels",
     "tree_finite",
+    "with_statistics",
 ]

@@ -278,6 +278,10 @@ class CalibConfig:
     # re-estimates.
     noise_threshold: float | None = None
     impulse_threshold: float | None = None
+    # Where the gate fired, each image is predicted with the statistics its own verdict asks
+    # for (the re-estimated ones if it is noisy, the source's if clean: shallow_bn, "Per
+    # image at prediction"); False: every image with the network's own, as before.
+    noise_per_image: bool = True
     # ours's levelling of tilted cameras (jpanocal.upright.level): whether it runs where
     # the method has it (Method.upright; the jobs turn it off at sizes the checkpoint was
     # not fitted at, resolution.levels_at), predictions per image and the tilt (degrees)

@@ -18,10 +18,12 @@ from jpanocal import metrics
 from jpanocal.calibrate.network import cached_predict, sharded_apply
 
 __all__ = [
+    "by_verdict",
     "evaluate",
     "image_metrics",
     "level_panoramas",
     "level_panoramas_of",
+    "predict_chosen",
     "predict_levelled",
     "predict_sharded",
     "summarize",
@@ -140,6 +142,83 @@ def predict_levelled(
     )
     preds = predict_sharded(model, variables, levelled, batch_size=batch_size, devices=devices)
     return unlevel(preds, rotations), infos
+
+
+def by_verdict(noisy, variables, clean_variables, run) -> list:
+    """``run(variables, indices)`` (one result per index) for the images whose verdict
+    ``noisy[i]`` is True, and ``run(clean_variables, indices)`` for the rest: the results
+    in input order. ``clean_variables`` None: one ``run(variables, every index)``.
+
+    How a network calibrated by ``ours`` whose noise gate fired predicts
+    (``calibrate.shallow_bn``, "Per image at prediction"): ``clean_variables`` is the
+    network with the source's shallow statistics (``shallow_bn.with_statistics``)."""
+    n = len(noisy)
+    if clean_variables is None:
+        return list(run(variables, list(range(n))))
+    out: list = [None] * n
+    for flag, v in ((True, variables), (False, clean_variables)):
+        idx = [i for i in range(n) if bool(noisy[i]) == flag]
+        if idx:
+            for i, r in zip(idx, run(v, idx), strict=True):
+                out[i] = r
+    return out
+
+
+def predict_chosen(
+    model,
+    variables,
+    images: np.ndarray,
+    *,
+    upright=None,
+    clean=None,
+    batch_size: int = 4,
+    devices: Sequence | None = None,
+) -> tuple[np.ndarray, list[dict]]:
+    """How a checkpoint predicts ``images (n, h, w, 3)``: ``(depths (n, h, w), infos)``.
+
+    ``upright`` (``meta["upright"]``, ``{"iterations", "threshold"}``): levelled
+    (:func:`predict_levelled`); each info has the ``tilt`` and whether it was
+    ``levelled``. ``clean`` (``shallow_bn.clean_choice`` of the meta: ``{"stats",
+    "threshold", "impulse_threshold"}``): each image is predicted with the network's own
+    statistics where its own noise verdict is noisy and with the source's shallow ones
+    (``stats``) where it is clean (:func:`by_verdict`); each info has ``noisy``. Neither:
+    :func:`predict_sharded` and empty infos."""
+    from jpanocal.calibrate.shallow_bn import image_verdicts, with_statistics
+
+    images = np.asarray(images, np.float32)
+    noisy, clean_variables = np.ones(len(images), bool), None
+    if clean is not None and len(images):
+        noisy = image_verdicts(
+            images, threshold=clean["threshold"], impulse_threshold=clean["impulse_threshold"]
+        )
+        clean_variables = with_statistics(variables, clean["stats"])
+
+    def run(v, idx):
+        x = images[idx]
+        if upright:
+            depths, infos = predict_levelled(
+                model,
+                v,
+                x,
+                iterations=int(upright["iterations"]),
+                threshold=float(upright["threshold"]),
+                batch_size=batch_size,
+                devices=devices,
+            )
+            infos = [{"tilt": i["tilt"], "levelled": i["fired"]} for i in infos]
+        else:
+            depths = predict_sharded(model, v, x, batch_size=batch_size, devices=devices)
+            infos = [{} for _ in x]
+        return list(zip(depths, infos, strict=True))
+
+    out = by_verdict(noisy, variables, clean_variables, run)
+    if not out:
+        return np.zeros((0,) + images.shape[1:3], np.float32), []
+    infos = [
+        info | ({"noisy": bool(f)} if clean is not None else {})
+        for (_, info), f in zip(out, noisy, strict=True)
+    ]
+    return np.stack([d for d, _ in out]).astype(np.float32), infos
 
 
 def image_metrics(pred, gt) -> dict[str, float]:

@@ -41,13 +41,21 @@ from jpanocal.calibrate.checkpoints import (
     save_state,
 )
 from jpanocal.calibrate.config import CalibConfig
-from jpanocal.calibrate.evaluate import evaluate, image_metrics, level_panoramas_of, unlevel
+from jpanocal.calibrate.evaluate import (
+    by_verdict,
+    evaluate,
+    image_metrics,
+    level_panoramas_of,
+    unlevel,
+)
 from jpanocal.calibrate.methods import get_method
 from jpanocal.calibrate.network import cached_predict
 from jpanocal.calibrate.shallow_bn import (
+    image_verdicts,
     noise_prepass,
     resolve_impulse_threshold,
     resolve_noise_threshold,
+    with_statistics,
 )
 from jpanocal.calibrate.step import (
     cached_step,
@@ -95,7 +103,11 @@ class CalibResult(NamedTuple):
     :func:`jpanocal.upright.level` run by the *final* network (as its checkpoint
     predicts): the estimated ``tilt`` (degrees), whether it ``fired`` (the panorama was
     scored and written levelled, its predictions rotated back) and the ``rotation``. The
-    steps trained on the panoramas as the starting network levelled them.
+    steps trained on the panoramas as the starting network levelled them. ``clean``: where
+    ``ours``'s gate fired (and ``config.noise_per_image``), how the network(s) choose
+    statistics per image (``evaluate.predict_chosen``'s ``clean``: the source's shallow
+    ``stats`` and the gate's thresholds), which ``after`` was predicted with and the
+    calibrated checkpoint carries; None otherwise.
     """
 
     variables: dict | None
@@ -112,24 +124,68 @@ class CalibResult(NamedTuple):
     reverted: int = 0
     prepass: tuple = ()
     upright: tuple = ()
+    clean: dict | None = None
 
 
-def _level(model, variables, method, config, panoramas) -> tuple[list, list, tuple]:
+def _choice(method, config, source, prepass) -> dict | None:
+    """``CalibResult.clean`` of a run whose gate records are ``prepass`` and whose network
+    started from ``source``: the source's statistics of the blocks the gate re-estimated,
+    with its thresholds; None where no gate fired or ``config.noise_per_image`` is off."""
+    fired = [info for info in prepass if info["fired"]]
+    if not (method.noise_bn and config.noise_per_image and fired):
+        return None
+    layers = sorted({k for info in fired for k in info["layers"]})
+    return {
+        "stats": {k: source["batch_stats"][k] for k in layers},
+        "threshold": float(fired[0]["threshold"]),
+        "impulse_threshold": float(fired[0]["impulse_threshold"]),
+    }
+
+
+def _verdicts(panoramas, clean) -> np.ndarray | None:
+    """Each panorama's own noise verdict under ``clean``'s thresholds (None without one)."""
+    if clean is None or not panoramas:
+        return None
+    return image_verdicts(
+        np.stack([np.asarray(p.image, np.float32) for p in panoramas]),
+        threshold=clean["threshold"],
+        impulse_threshold=clean["impulse_threshold"],
+    )
+
+
+def _clean_variables(variables, clean) -> dict | None:
+    return None if clean is None else with_statistics(variables, clean["stats"])
+
+
+def _level(
+    model, variables, method, config, panoramas, *, clean_variables=None, noisy=None
+) -> tuple[list, list, tuple]:
     """``ours``'s levelling of tilted cameras by the network ``variables`` (before the
     first step, the network the steps start from; at the end, the final one):
     ``(panoramas', rotations, infos)``, each panorama's image
     levelled where :func:`jpanocal.upright.level` fires (its depth, for scoring, stays in
     the camera's frame) and its rotation (None where it did not fire). Other methods:
-    ``(panoramas, [None, ...], ())``, and so does ``ours`` with ``config.upright`` off."""
+    ``(panoramas, [None, ...], ())``, and so does ``ours`` with ``config.upright`` off.
+    ``clean_variables`` (with ``noisy``, each panorama's own verdict): the panoramas read
+    as clean are levelled by that network instead (:func:`~jpanocal.calibrate.evaluate.
+    by_verdict`)."""
     if not (method.upright and config.upright) or not panoramas:
         return list(panoramas), [None] * len(panoramas), ()
-    out, rotations, infos = level_panoramas_of(
-        model,
-        variables,
-        panoramas,
-        iterations=config.upright_iterations,
-        threshold=config.upright_threshold,
+
+    def run(v, idx):
+        out, rotations, infos = level_panoramas_of(
+            model,
+            v,
+            [panoramas[i] for i in idx],
+            iterations=config.upright_iterations,
+            threshold=config.upright_threshold,
+        )
+        return list(zip(out, rotations, infos, strict=True))
+
+    parts = by_verdict(
+        noisy if noisy is not None else [True] * len(panoramas), variables, clean_variables, run
     )
+    out, rotations, infos = (list(t) for t in zip(*parts, strict=True))
     log.info(
         "levelling: %d of %d panoramas tilted beyond %.0f°",
         sum(R is not None for R in rotations),
@@ -411,7 +467,18 @@ def calibrate_online(
         if s >= len(stream) // b + (len(stream) % b > 0):
             return  # only the first pass over the stream is "online"
         x = np.stack([np.asarray(stream[i].image, np.float32) for i in indices])
-        pred = np.asarray(predict(state_variables(state), x))
+        v = state_variables(state)
+        if clean is not None and s >= gate_at:  # the gated statistics, chosen per image
+            pred = np.stack(
+                by_verdict(
+                    noisy[indices],
+                    v,
+                    _clean_variables(v, clean),
+                    lambda v, idx: _predict_rows(predict, v, x, idx),
+                )
+            )
+        else:
+            pred = np.asarray(predict(v, x))
         if any(rotations[i] is not None for i in indices):
             pred = unlevel(pred, [rotations[i] for i in indices])
         for i, d in zip(indices, pred, strict=True):
@@ -424,9 +491,19 @@ def calibrate_online(
     # after the gate from the batch where it fires on, so doing it up front is what a
     # levelling on arrival would give.
     originals = list(stream)
+    clean = _choice(method, config, variables, prepass)
+    noisy = _verdicts(originals, clean)
     cut = len(stream) if gate_at is None else first_pass[gate_at][0]
     before, rot_before, _ = _level(model, variables, method, config, stream[:cut])
-    after, rot_after, _ = _level(model, gated, method, config, stream[cut:])
+    after, rot_after, _ = _level(
+        model,
+        gated,
+        method,
+        config,
+        stream[cut:],
+        clean_variables=_clean_variables(gated, clean),
+        noisy=None if noisy is None else noisy[cut:],
+    )
     stream, rotations = before + after, rot_before + rot_after
     state = init_state(gated if gate_at == 0 else variables, config)
     swap = (gate_at, lambda st: with_batch_stats(st, gated["batch_stats"])) if gate_at else None
@@ -458,6 +535,7 @@ def calibrate_online(
         train_indices=list(range(len(stream))),
         prepass=prepass,
         level=(method, config),
+        clean=clean,
     )
     timings["total_s"] = time.perf_counter() - t_start
     return res
@@ -561,6 +639,7 @@ def _merge_rooms(parts, total_s: float) -> CalibResult:
         upright=tuple(
             {**info, "index": idx[info["index"]]} for _, idx, r in parts for info in r.upright
         ),
+        clean=next((r.clean for _, _, r in parts if r.clean is not None), None),
     )
 
 
@@ -592,11 +671,21 @@ def _offline_run(
         config.optim.epochs,
         key=jax.random.fold_in(key, 2**21),
     )
+    source_variables = variables
     variables, prepass = _prepass(
         model, variables, method, config, [panoramas[i].image for i in train]
     )
     originals = list(panoramas)
-    panoramas, _, _ = _level(model, variables, method, config, panoramas)
+    clean = _choice(method, config, source_variables, prepass)
+    panoramas, _, _ = _level(
+        model,
+        variables,
+        method,
+        config,
+        panoramas,
+        clean_variables=_clean_variables(variables, clean),
+        noisy=_verdicts(originals, clean),
+    )
     state = init_state(variables, config)
     state, history, timings = _run_steps(
         model,
@@ -623,7 +712,16 @@ def _offline_run(
         train_indices=train,
         prepass=prepass,
         level=(method, config),
+        clean=clean,
     )
+
+
+def _predict_rows(predict, variables, x, idx) -> list:
+    """``predict(variables, x[idx])`` as rows, padded to ``x``'s batch (one compilation)."""
+    xi = x[idx]
+    if len(idx) < len(x):
+        xi = np.concatenate([xi, np.repeat(xi[-1:], len(x) - len(idx), 0)], 0)
+    return list(np.asarray(predict(variables, xi))[: len(idx)])
 
 
 def _result(
@@ -640,15 +738,18 @@ def _result(
     train_indices,
     prepass=(),
     level=None,
+    clean=None,
 ) -> CalibResult:
     """The :class:`CalibResult` of one run: the final network evaluated on
     ``panoramas[eval_indices]``. With ``level=(method, config)`` of a method with
     ``upright``, the final network levels every panorama of the run (as its checkpoint
     predicts: ``meta["upright"]``), and the held-out ones are scored on their levelled
-    images, the predictions rotated back."""
+    images, the predictions rotated back. With ``clean`` (:func:`_choice`), both are done
+    per image with the statistics its own verdict asks for, as the checkpoint predicts."""
     final = state_variables(state)
+    clean_final, noisy = _clean_variables(final, clean), _verdicts(panoramas, clean)
     levelled, rotations, upright = (
-        _level(model, final, *level, panoramas)
+        _level(model, final, *level, panoramas, clean_variables=clean_final, noisy=noisy)
         if level
         else (
             panoramas,
@@ -658,11 +759,24 @@ def _result(
     )
     held = [levelled[i] for i in eval_indices]
     rotations = [rotations[i] for i in eval_indices]
-    if all(R is None for R in rotations):
-        rotations = None
-    after, preds = evaluate(
-        model, final, held, batch_size=batch_size, progress=progress, rotations=rotations
+
+    def run(v, idx):
+        rot = [rotations[i] for i in idx]
+        rows, preds = evaluate(
+            model,
+            v,
+            [held[i] for i in idx],
+            batch_size=batch_size,
+            progress=progress,
+            rotations=None if all(R is None for R in rot) else rot,
+        )
+        return list(zip(rows, preds, strict=True))
+
+    pairs = by_verdict(
+        [True] * len(held) if noisy is None else noisy[eval_indices], final, clean_final, run
     )
+    after = [row for row, _ in pairs]
+    preds = np.stack([p for _, p in pairs]) if pairs else np.zeros((0, 0, 0), np.float32)
     return CalibResult(
         variables=final,
         online=online,
@@ -677,4 +791,5 @@ def _result(
         after_predictions=preds,
         prepass=tuple(prepass),
         upright=tuple(upright),
+        clean=clean,
     )

@@ -33,6 +33,17 @@ Either way it re-estimates with the network the run starts from, and the re-esti
 statistics become both the calibrated network's and the frozen reference's (the stretch
 targets and the source level read the same network the steps train).
 
+Per image at prediction. A network whose gate fired holds statistics fitted to noise, and
+a clean image predicted with them fails badly (session 13: a clean camera in a noisy
+batch +170–200 % where the statistics were the noise's alone). So ``ours`` predicts each
+image with the statistics its own verdict (:func:`image_verdicts`, the gate on that image
+alone) asks for: the re-estimated ones where it is noisy, the source's
+(:data:`CLEAN_KEY`, carried by the calibrated checkpoint) where it is clean. The run's
+evaluation, the online predictions after the gate fired and ``jpanocal predict`` /
+``evaluate`` of the checkpoint all choose so (``CalibConfig.noise_per_image``; off, every
+image is predicted with the network's own statistics, as before). The steps train with
+the network's statistics, whole batches at a time.
+
 BatchNorm's train mode (one forward pass) gives each layer's batch statistics; the
 shallow layers are upstream of every other layer, so their statistics do not depend on
 what the deeper layers hold. The jitted pass is a cached factory, like the step's.
@@ -49,6 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "CLEAN_KEY",
     "IMPULSE_JUMP",
     "IMPULSE_THRESHOLD",
     "NOISE_FACTOR",
@@ -56,7 +68,9 @@ __all__ = [
     "NOISE_THRESHOLD",
     "SHALLOW_LEVELS",
     "batch_statistics",
+    "clean_choice",
     "gate",
+    "image_verdicts",
     "impulse_fraction",
     "noise_prepass",
     "noise_sigma",
@@ -64,6 +78,7 @@ __all__ = [
     "resolve_impulse_threshold",
     "resolve_noise_threshold",
     "shallow_layers",
+    "with_statistics",
 ]
 
 #: The model meta key of the source's noise band (99th percentile of :func:`noise_sigma`
@@ -81,6 +96,10 @@ NOISE_THRESHOLD = 0.02
 IMPULSE_THRESHOLD = 1e-3
 #: An element at 0 or 1 is an impulse when it differs from its 3 × 3 median by more.
 IMPULSE_JUMP = 0.5
+#: The name of the source's shallow statistics that a calibrated network carries beside its
+#: own, for the images its gate reads as clean (a checkpoint item, and a ``meta`` key in
+#: memory: ``pipeline.load_model``).
+CLEAN_KEY = "clean_batch_stats"
 #: Encoder stages whose BatchNorm statistics are re-estimated (finest first).
 SHALLOW_LEVELS = 3
 #: Flax BatchNorm momentum of the jpanocal UNet (the torch default 0.1, as Flax 0.9).
@@ -261,6 +280,58 @@ def gate(
         "impulse_threshold": impulse_threshold,
         "fired": bool(reasons),
         "reasons": reasons,
+    }
+
+
+def image_verdicts(
+    images,
+    *,
+    threshold: float = NOISE_THRESHOLD,
+    impulse_threshold: float = IMPULSE_THRESHOLD,
+) -> np.ndarray:
+    """Each image's own verdict, ``(n,)`` bool: :func:`gate` on that image alone (its noise σ
+    above ``threshold`` or its fraction of impulses above ``impulse_threshold``)."""
+    x = np.asarray(images, dtype=np.float32)
+    if x.ndim != 4 or len(x) == 0:
+        raise ValueError(f"expected images (n, h, w, 3) with n >= 1, got shape {x.shape}")
+    return np.asarray(
+        [
+            gate(im[None], threshold=threshold, impulse_threshold=impulse_threshold)["fired"]
+            for im in x
+        ],
+        dtype=bool,
+    )
+
+
+def with_statistics(variables, stats: dict) -> dict:
+    """``variables`` with the running statistics of the blocks in ``stats`` (``{block:
+    {"mean", "var"}}``, e.g. the source's shallow ones, :data:`CLEAN_KEY`) in place of
+    their own; every other leaf, and ``variables`` itself, unchanged."""
+    bs = variables["batch_stats"]
+    missing = sorted(set(stats) - set(bs))
+    if missing:
+        raise ValueError(f"no BatchNorm block {missing} in the network's statistics")
+    for k, v in stats.items():
+        have = jax.tree.map(np.shape, bs[k])
+        if jax.tree.map(np.shape, v) != have:
+            raise ValueError(f"BatchNorm block {k!r}: statistics of shapes {have} expected")
+    return {**variables, "batch_stats": {**bs, **stats}}
+
+
+def clean_choice(meta: dict | None) -> dict | None:
+    """How a loaded checkpoint chooses statistics per image (``evaluate.predict_chosen``'s
+    ``clean``): ``{"stats", "threshold", "impulse_threshold"}`` from ``meta["noise_gate"]``
+    (the thresholds the calibration ran with) and ``meta[CLEAN_KEY]`` (the source's shallow
+    statistics, read from the checkpoint by ``pipeline.load_model``); None for a network
+    that carries no second set (a source model, or one calibrated by another method)."""
+    meta = meta or {}
+    gate_meta, stats = meta.get("noise_gate"), meta.get(CLEAN_KEY)
+    if not gate_meta or not stats:
+        return None
+    return {
+        "stats": stats,
+        "threshold": float(gate_meta["threshold"]),
+        "impulse_threshold": float(gate_meta["impulse_threshold"]),
     }
 
 

@@ -83,11 +83,15 @@ def save_checkpoint(
     opt_state: Any = None,
     step: int = 0,
     extra: dict[str, Any] | None = None,
+    clean_batch_stats: Any = None,
 ) -> Path:
     """Atomically write a checkpoint of ``model``'s variables (and optimiser state) to ``path``.
 
     ``extra`` is any JSON-serialisable metadata stored in the manifest (e.g. the
-    training command). Returns the checkpoint directory.
+    training command). ``clean_batch_stats``: a second set of statistics for some of the
+    BatchNorm blocks (``{block: {"mean", "var"}}``; the source's shallow ones, which a
+    network calibrated by ``ours`` predicts clean images with: ``calibrate.shallow_bn``),
+    stored and hashed with the state. Returns the checkpoint directory.
     """
     path = Path(path)
     _check_replaceable(path)
@@ -101,6 +105,9 @@ def save_checkpoint(
     }
     if not tree["opt_state"]:
         del tree["opt_state"]
+    if clean_batch_stats:
+        _check_subset(path, clean_batch_stats, tree["batch_stats"])
+        tree["clean_batch_stats"] = _to_numpy(clean_batch_stats)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         tmp.mkdir()
@@ -182,7 +189,8 @@ def restore_checkpoint(
 ) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint`.
 
-    Returns ``{"params", "batch_stats", "opt_state", "step", "config", "extra"}``.
+    Returns ``{"params", "batch_stats", "opt_state", "step", "config", "extra",
+    "clean_batch_stats"}`` (the last None when the checkpoint holds no second set).
     With ``model``, its fields must match the stored config and every array's shape
     must match the model's variables.
     """
@@ -214,6 +222,9 @@ def restore_checkpoint(
     params, batch_stats = tree["params"], tree.get("batch_stats", {})
     if model is not None:
         _check_shapes(path, model, params, batch_stats)
+    clean = tree.get("clean_batch_stats") or None
+    if clean is not None:
+        _check_subset(path, clean, batch_stats)
     opt_state = None
     if manifest["opt_state"] is not None:
         stored = tree.get("opt_state", {})
@@ -238,7 +249,19 @@ def restore_checkpoint(
         "step": manifest["step"],
         "config": config,
         "extra": manifest.get("extra", {}),
+        "clean_batch_stats": clean,
     }
+
+
+def _check_subset(path, stats, batch_stats) -> None:
+    """``stats`` must name blocks of ``batch_stats`` with their leaves' shapes."""
+    shapes = lambda t: jax.tree_util.tree_map(np.shape, t)  # noqa: E731
+    bad = [k for k in stats if k not in batch_stats or shapes(stats[k]) != shapes(batch_stats[k])]
+    if bad:
+        raise ValueError(
+            f"checkpoint {path}: its second BatchNorm statistics do not match the network's "
+            f"blocks {sorted(bad)[:5]}"
+        )
 
 
 def _check_shapes(path, model, params, batch_stats) -> None:
