@@ -40,7 +40,7 @@ from jpanocal.data.io import check_split
 
 # The report's writers, part of this module's namespace as before the split.
 from jpanocal.report import SHOWN, before_after_figure, table, versions, write_csv  # noqa: F401
-from jpanocal.resolution import check_resolution, job_size, levels_at, resolve_size
+from jpanocal.resolution import check_resolution, gates_at, job_size, levels_at, resolve_size
 from jpanocal.results import calibration_line, predictions_and_report
 
 log = logging.getLogger("jpanocal.pipeline")
@@ -399,7 +399,9 @@ def calibration_config(
     ``size`` ``(h, w)``, the size the run calibrates at: a method that levels tilted
     cameras (``Method.upright``) has its levelling turned off where the checkpoint was
     not fitted at that size (:func:`jpanocal.resolution.levels_at`, which prints one
-    warning line naming ``doing``). None leaves ``calib.upright`` as it is."""
+    warning line naming ``doing``), and a method with the noise gate (``Method.noise_bn``)
+    its gate (``calib.noise_gate``, :func:`jpanocal.resolution.gates_at`). None leaves
+    both as they are."""
     from jpanocal.calibrate.shallow_bn import resolve_noise_threshold
 
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
@@ -416,6 +418,13 @@ def calibration_config(
         and not levels_at(meta, *size, doing=doing)
     ):
         calib = calib.replace(upright=False)
+    if (
+        size is not None
+        and calib.noise_gate
+        and C.get_method(calib.method).noise_bn
+        and not gates_at(meta, *size, doing=doing)
+    ):
+        calib = calib.replace(noise_gate=False)
     return calib
 
 

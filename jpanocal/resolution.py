@@ -19,6 +19,7 @@ from typing import Any
 __all__ = [
     "DEFAULT_SIZE",
     "check_resolution",
+    "gates_at",
     "job_size",
     "native_size",
     "levels_at",
@@ -123,15 +124,36 @@ def levels_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "r
     model (native 128×256) converged on tilts above 12° for up to 12 of 18 upright
     cameras a domain and levelled no tilted camera usefully; the half-turn test stops
     most of those readings, not all (BENCHMARKS.md, "Levelling noisy cameras")."""
+    return _fitted_at(
+        meta, h, w, doing, "the levelling of tilted cameras", "the tilt estimate is unreliable"
+    )
+
+
+def gates_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "running") -> bool:
+    """Whether ``ours``'s noise gate (``calibrate.shallow_bn``) runs at ``h``×``w``: at the
+    sizes the checkpoint was fitted at (:func:`trained_sizes`), or when its meta records
+    none. Elsewhere it is off, with one warning line, as the levelling is.
+
+    Why: its thresholds (the source's noise band, the impulse fraction) were set at the
+    native size, and a clean image reads noisier at a smaller one: at 64×128, 8 of 12
+    clean ``dataset`` renders and at 32×64, 11 of 12 are above the σ threshold on their
+    own (none at 128×256 or 256×512). At 64×128 the gate gained nothing significant on
+    the noise domains (−2.2 % and −1.2 %) and made ``salt_pepper`` +4.1 % worse
+    (BENCHMARKS.md, "Per image at prediction")."""
+    return _fitted_at(meta, h, w, doing, "the noise gate", "its thresholds misread clean images")
+
+
+def _fitted_at(meta, h: int, w: int, doing: str, what: str, why: str) -> bool:
     sizes = trained_sizes(meta)
     if not sizes or (int(h), int(w)) in sizes:
         return True
     log.warning(
-        "%s at %d×%d: the levelling of tilted cameras is off (the tilt estimate is "
-        "unreliable outside the checkpoint's sizes %s)",
+        "%s at %d×%d: %s is off (%s outside the checkpoint's sizes %s)",
         doing,
         h,
         w,
+        what,
+        why,
         ", ".join(f"{a}×{b}" for a, b in sizes),
     )
     return False

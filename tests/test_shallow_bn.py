@@ -483,15 +483,22 @@ def _mixed_room():
     return [p._replace(image=clean[i].image) if i in held else p for i, p in enumerate(noisy)], held
 
 
-def test_offline_predicts_clean_held_out_images_with_the_source_statistics(small):
+@pytest.fixture(scope="module")
+def mixed_offline(small):
+    """``ours`` offline on :func:`_mixed_room`: ``(room, held, result)`` (two tests read it)."""
+    model, variables = small
+    room, held = _mixed_room()
+    res = C.calibrate_offline(model, variables, room, CFG, key=jax.random.key(3), progress=False)
+    return room, held, res
+
+
+def test_offline_predicts_clean_held_out_images_with_the_source_statistics(small, mixed_offline):
     """The gate fires on the room's noisy training images. Its held-out cameras read clean on
     their own, so ``after`` is the calibrated network with the source's shallow statistics
     (``res.clean``) on them, exactly; the noisy statistics (what ``noise_per_image=False``
     predicts them with, as before) are worse on every one of them."""
     model, variables = small
-    room, held = _mixed_room()
-    key = jax.random.key(3)
-    res = C.calibrate_offline(model, variables, room, CFG, key=key, progress=False)
+    room, held, res = mixed_offline
     (info,) = res.prepass
     assert info["fired"] and res.eval_indices == held
     assert not B.image_verdicts(np.stack([room[i].image for i in held])).any()
@@ -546,14 +553,15 @@ def test_online_predicts_the_clean_cameras_after_the_gate_with_the_source_statis
     assert [r["mae"] for r in res.after] == pytest.approx(want, rel=1e-6)
 
 
-def test_a_calibrated_checkpoint_carries_both_statistics_and_predicts_per_image(small, tmp_path):
+def test_a_calibrated_checkpoint_carries_both_statistics_and_predicts_per_image(
+    small, mixed_offline, tmp_path
+):
     """``save_calibrated`` writes the source's shallow statistics and ``meta["noise_gate"]``
     beside the network; ``load_model`` reads them back (``meta[CLEAN_KEY]``), and
     ``predict_chosen``, ``jpanocal predict``'s and ``evaluate``'s path, predicts the clean
     image with them and the noisy one with the network's own."""
     model, variables = small
-    room, held = _mixed_room()
-    res = C.calibrate_offline(model, variables, room, CFG, key=jax.random.key(3), progress=False)
+    room, held, res = mixed_offline
     path = pipeline.save_calibrated(tmp_path, model, res, {"h": H, "w": W})
     model2, v2, meta = pipeline.load_model(path, conv=None)
     assert meta["noise_gate"]["layers"] == sorted(res.clean["stats"])
@@ -584,3 +592,43 @@ def test_a_calibrated_checkpoint_carries_both_statistics_and_predicts_per_image(
     for i in res.train_indices:
         x = np.asarray(cleaned[i].image, np.float32)[None]
         np.testing.assert_allclose(after[i], np.asarray(predict(clean_v, x))[0], rtol=1e-5)
+
+
+def test_the_gate_runs_only_at_the_checkpoints_sizes(small, caplog):
+    """``pipeline.calibration_config(…, size=)`` (the calibrate job's and the experiments'):
+    ``ours``'s noise gate stays on at the checkpoint's native size, at a size with its own
+    statistics and without ``size``; at 64×128 it is turned off with one warning
+    (``resolution.gates_at``: its thresholds misread clean images there). Off
+    (``CalibConfig.noise_gate``), ``ours`` on a noisy room records no gate and, without
+    its levelling, is ``ours-no-bn`` bit for bit."""
+    import logging
+
+    meta = {"h": 128, "w": 256, "batch_stats_sizes": [[256, 512]]}
+    job = pipeline.JobConfig()
+
+    def gates(method, size, **kw):
+        cfg = C.CalibConfig(method=method, upright=False, **kw)
+        return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").noise_gate
+
+    with caplog.at_level(logging.WARNING, logger="jpanocal"):
+        assert gates("ours", (128, 256)) and gates("ours", (256, 512)) and gates("ours", None)
+        assert gates("tent", (64, 128))  # tent has no gate
+        assert not gates("ours", (64, 128), noise_gate=False)  # already off
+        assert not caplog.records
+        assert not gates("ours", (64, 128))
+    assert [r.getMessage() for r in caplog.records] == [
+        "here at 64×128: the noise gate is off (its thresholds misread clean images outside "
+        "the checkpoint's sizes 128×256, 256×512)"
+    ]
+    model, variables = small
+    room = _rooms("gaussian", 4)
+    key = jax.random.key(3)
+    off = CFG.replace(noise_gate=False, upright=False)
+    a = C.calibrate_offline(model, variables, room, off, key=key, progress=False)
+    b = C.calibrate_offline(
+        model, variables, room, off.replace(method="ours-no-bn"), key=key, progress=False
+    )
+    assert a.prepass == () and a.clean is None
+    fa, fb = _flat(a.variables), _flat(b.variables)
+    for k in fa:
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)

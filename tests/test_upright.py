@@ -460,8 +460,8 @@ def test_calibration_config_levels_only_at_the_checkpoints_sizes(caplog):
     meta = {"h": 128, "w": 256, "batch_stats_sizes": [[256, 512]]}
     job = pipeline.JobConfig()
 
-    def upright(method, size, **kw):
-        cfg = C.CalibConfig(method=method, **kw)
+    def upright(method, size, **kw):  # the noise gate's own size check is in test_shallow_bn
+        cfg = C.CalibConfig(method=method, noise_gate=False, **kw)
         return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").upright
 
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
@@ -482,7 +482,12 @@ def test_calibration_config_levels_only_at_the_checkpoints_sizes(caplog):
 
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
-        assert E.config(args(None, None), "ours").upright  # the bundled model's native size
-        assert not E.config(args(64, None), "ours").upright  # 64×128
+        native = E.config(args(None, None), "ours")  # the bundled model's native size
+        assert native.upright and native.noise_gate
+        half = E.config(args(64, None), "ours")  # 64×128: the levelling and the gate off
+        assert not half.upright and not half.noise_gate
     messages = [r.getMessage() for r in caplog.records]
-    assert len(messages) == 1 and messages[0].startswith("ours (experiments) at 64×128")
+    assert len(messages) == 2 and all(
+        m.startswith("ours (experiments) at 64×128") for m in messages
+    )
+    assert "the levelling" in messages[0] and "the noise gate" in messages[1]

@@ -278,6 +278,9 @@ class CalibConfig:
     # re-estimates.
     noise_threshold: float | None = None
     impulse_threshold: float | None = None
+    # Whether the gate runs where the method has it (Method.noise_bn; the jobs turn it off
+    # at sizes the checkpoint was not fitted at, resolution.gates_at).
+    noise_gate: bool = True
     # Where the gate fired, each image is predicted with the statistics its own verdict asks
     # for (the re-estimated ones if it is noisy, the source's if clean: shallow_bn, "Per
     # image at prediction"); False: every image with the network's own, as before.

@@ -198,8 +198,8 @@ def _level(
 def _prepass(model, variables, method, config, images, *, quiet=False) -> tuple[dict, tuple]:
     """``ours``'s noise gate on the images the run trains on (before the first step):
     ``(variables, (info,))``; other methods ``(variables, ())``. ``quiet``: no log line
-    (the online gate logs its verdict once)."""
-    if not method.noise_bn:
+    (the online gate logs its verdict once). ``config.noise_gate`` off: as other methods."""
+    if not (method.noise_bn and config.noise_gate):
         return variables, ()
     threshold = resolve_noise_threshold(threshold=config.noise_threshold)
     impulse = resolve_impulse_threshold(threshold=config.impulse_threshold)
@@ -261,7 +261,7 @@ def _online_gate(
     The gate reads only images (their noise σ and impulses), and the re-estimation the
     network the stream starts from, as the levelling does, so both are made up front and
     what a gate on arrival would give is known before the first step."""
-    if not method.noise_bn:
+    if not (method.noise_bn and config.noise_gate):
         return None, variables, ()
     first = None
     for k, indices in enumerate(batches):
