@@ -134,15 +134,20 @@ def main(argv=None) -> int:
     for d in tqdm(domains, desc="domains"):
         names = (["oracle"] if d in ORACLE else []) + list(passes)
         rel = {n: [] for n in names}
+        rel_sf = {n: [] for n in names}  # the scale-free MAE's change, per room
+        drift = {n: [] for n in names}  # mean over the held-out images of Δ mean ln D̂
         fired = {n: [] for n in names}
         for i, room in enumerate(P.rooms_of(ns, d)):
             _, test = C.split_rooms(room, args.split, seed=P.room_seed(ns, d, i))
             held = [room[j] for j in test]
+            depths = [q.depth for q in held]
 
-            def mae(pans):
-                return C.summarize(C.evaluate(model, variables, pans)[0])["mae"]
+            def score(pans, depths=depths):
+                rows, preds = C.evaluate(model, variables, pans)
+                sf = np.mean([S.scale_free_mae(p, g) for p, g in zip(preds, depths, strict=True)])
+                return C.summarize(rows)["mae"], float(sf), preds
 
-            before = mae(held)
+            before, before_sf, before_pred = score(held)
             for n in names:
                 fn, gate = (ORACLE[d], None) if n == "oracle" else passes[n]
                 images = [np.asarray(q.image, np.float64) for q in held]
@@ -150,13 +155,18 @@ def main(argv=None) -> int:
                 fired[n].extend(fires)
                 if not any(fires):
                     rel[n].append(0.0)
+                    rel_sf[n].append(0.0)
+                    drift[n].append(0.0)
                     continue
                 new = [
                     q._replace(image=np.asarray(fn(x), np.float32)) if f else q
                     for q, x, f in zip(held, images, fires, strict=True)
                 ]
-                rel[n].append(S.relative_change(before, mae(new)))
-        per_room[d] = rel
+                after, after_sf, after_pred = score(new)
+                rel[n].append(S.relative_change(before, after))
+                rel_sf[n].append(S.relative_change(before_sf, after_sf))
+                drift[n].append(S.scale_drift(before_pred, after_pred, depths))
+        per_room[d] = {"mae": rel, "scale_free_mae": rel_sf, "drift": drift}
         for n in names:
             mean, lo, hi = S.bootstrap_mean(rel[n], seed=args.seed)
             improved, rooms = S.sign_count(rel[n])
@@ -170,25 +180,14 @@ def main(argv=None) -> int:
                     "improved": improved,
                     "rooms": rooms,
                     "fires": float(np.mean(fired[n])),
+                    "scale_free_change": float(np.mean(rel_sf[n])),
+                    "drift": float(np.mean(drift[n])),
                 }
             )
     cols = ["oracle", *passes]
-    print(f"| domain | {' | '.join(cols)} |")
-    print("|---|" + "---|" * len(cols))
-    for d in domains:
-        cells = []
-        for n in cols:
-            r = next((r for r in rows if r["domain"] == d and r["pre_pass"] == n), None)
-            if r is None:
-                cells.append("–")
-                continue
-            bold = "**" if r["ci_lo"] > 0 or r["ci_hi"] < 0 else ""
-            fire = f", fires {100 * r['fires']:.0f} %" if n.endswith("gated") else ""
-            cells.append(
-                f"{bold}{100 * r['rel_change']:+.1f} %{bold} [{100 * r['ci_lo']:+.1f}, "
-                f"{100 * r['ci_hi']:+.1f}] ({r['improved']}/{r['rooms']}{fire})"
-            )
-        print(f"| {d} | {' | '.join(cells)} |")
+    print_table(rows, domains, cols, _mae_cell)
+    print("\nScale-free MAE change and drift (mean over rooms), the same cells:\n")
+    print_table(rows, domains, cols, _scale_cell)
     payload = {
         "args": {k: str(v) for k, v in vars(args).items()},
         "source_target": target,
@@ -201,6 +200,31 @@ def main(argv=None) -> int:
     figure(args.out / "photometric_prepass.png", rows, domains, cols)
     print(f"wall {time.perf_counter() - t0:.0f} s; outputs in {args.out}/photometric_prepass.*")
     return 0
+
+
+def _mae_cell(r, name: str) -> str:
+    bold = "**" if r["ci_lo"] > 0 or r["ci_hi"] < 0 else ""
+    fire = f", fires {100 * r['fires']:.0f} %" if name.endswith("gated") else ""
+    return (
+        f"{bold}{100 * r['rel_change']:+.1f} %{bold} [{100 * r['ci_lo']:+.1f}, "
+        f"{100 * r['ci_hi']:+.1f}] ({r['improved']}/{r['rooms']}{fire})"
+    )
+
+
+def _scale_cell(r, name: str) -> str:
+    return f"{100 * r['scale_free_change']:+.1f} %, {r['drift']:+.3f}"
+
+
+def print_table(rows, domains, cols, cell) -> None:
+    """One markdown row a domain, one ``cell(row, pre_pass)`` a pre-pass ("–": not run)."""
+    print(f"| domain | {' | '.join(cols)} |")
+    print("|---|" + "---|" * len(cols))
+    for d in domains:
+        got = [
+            next((r for r in rows if (r["domain"], r["pre_pass"]) == (d, n)), None) for n in cols
+        ]
+        cells = ["–" if r is None else cell(r, n) for r, n in zip(got, cols, strict=True)]
+        print(f"| {d} | {' | '.join(cells)} |")
 
 
 def figure(path, rows, domains, cols) -> None:

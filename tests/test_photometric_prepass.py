@@ -91,7 +91,12 @@ def test_a_tiny_run_writes_every_pre_pass_with_intervals(tmp_path):
     rows = (tmp_path / "photometric_prepass.csv").read_text().splitlines()
     assert len(rows) == 1 + 7  # header, the oracle and the six pre-passes
     per_room = out["per_room"]["gamma"]
-    assert set(per_room) == {"oracle", *X.pre_passes([X.statistics(_image())] * 2, 0.98)[0]}
-    for name, changes in per_room.items():
-        assert len(changes) == 2 and all(np.isfinite(changes)), name
+    assert set(per_room) == {"mae", "scale_free_mae", "drift"}
+    names = {"oracle", *X.pre_passes([X.statistics(_image())] * 2, 0.98)[0]}
+    for what, table in per_room.items():
+        assert set(table) == names, what
+        for name, changes in table.items():
+            assert len(changes) == 2 and all(np.isfinite(changes)), (what, name)
+    # The oracle undoes gamma's tone curve: it fires on every image and moves the level.
+    assert all(d != 0.0 for d in per_room["drift"]["oracle"])
     assert (tmp_path / "photometric_prepass.png").stat().st_size > 0
