@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jpanocal import calibrate as C
+from jpanocal.calibrate.network import cached_predict
 from jpanocal.data import synthetic
 
 H, W = 32, 64
@@ -364,7 +365,9 @@ def test_online_lowers_the_loss(net, room):
     assert after < before, (before, after)
     # Not by collapsing: a network that predicts 0 everywhere has an empty mask and a
     # zero loss (from a random initialisation at lr 3e-3, training key 2 did this).
-    depth = np.asarray(model.apply(res.variables, jnp.asarray(batch["image"]), train=False))
+    # The loop's own jitted predictor (compiled by the run for batches of 2); an eager
+    # model.apply here cost 8 s of op-by-op compilation.
+    depth = np.asarray(cached_predict(model)(res.variables, jnp.asarray(batch["image"])))
     assert np.mean(depth > 0) > 0.9
     # The step's coverage diagnostic says the same about every step's batch.
     assert all(0.9 < h["coverage"] <= 1.0 for h in res.history), [

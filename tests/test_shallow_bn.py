@@ -9,6 +9,8 @@ test_calibrate.py's config, whose compiled step the suite's compilation cache al
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import _standins
 import jax
 import jax.numpy as jnp
@@ -632,3 +634,46 @@ def test_the_gate_runs_only_at_the_checkpoints_sizes(small, caplog):
     fa, fb = _flat(a.variables), _flat(b.variables)
     for k in fa:
         np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+
+
+def test_jpanocal_predict_and_evaluate_choose_per_image_from_the_checkpoint(
+    small, mixed_offline, tmp_path
+):
+    """The two user paths of a calibrated checkpoint: ``run_evaluate`` scores clean source
+    panoramas with the source's shallow statistics (its MAE is that of
+    ``with_statistics``, not of the noisy ones), and ``run_predict`` records each image's
+    verdict in its files and the gate's thresholds in ``predict.json``."""
+    from PIL import Image
+
+    from jpanocal import predict
+
+    model, variables = small
+    room, held, res = mixed_offline
+    path = pipeline.save_calibrated(tmp_path / "run", model, res, {"h": H, "w": W})
+    data = pipeline.DataConfig(synthetic="source", h=H, w=W, rooms=1, cameras=2)
+    got = pipeline.run_evaluate(
+        [path], data=data, out=None, progress=False, printer=lambda *a: None
+    )
+    pans = pipeline.load_panoramas(data, progress=False)
+    assert not B.image_verdicts(np.stack([p.image for p in pans])).any()
+    mine = B.with_statistics(res.variables, res.clean["stats"])
+    want = C.summarize(C.evaluate(model, mine, pans)[0])["mae"]
+    gated = C.summarize(C.evaluate(model, res.variables, pans)[0])["mae"]
+    assert got["results"][path]["mae"] == pytest.approx(want, rel=1e-5)
+    assert want < gated
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for name, p in (("clean", room[held[0]]), ("noisy", room[res.train_indices[0]])):
+        im = (np.asarray(p.image) * 255).round().astype(np.uint8)
+        Image.fromarray(im).save(folder / f"{name}.png")
+    summary = predict.run_predict(
+        folder, checkpoint=path, out=tmp_path / "out", progress=False, printer=lambda *a: None
+    )
+    assert {Path(r["input"]).stem: r["noisy"] for r in summary["files"]} == {
+        "clean": False,
+        "noisy": True,
+    }
+    assert summary["noise_gate"] == {
+        "threshold": res.clean["threshold"],
+        "impulse_threshold": res.clean["impulse_threshold"],
+    }
