@@ -336,8 +336,10 @@ def figure(path, rows, noises) -> None:
         ]
         ax.bar(xs, ys, width, yerr=err, capsize=2, label=f"{gate}, {part} cameras")
     ax.axhline(0, color="k", lw=0.6)
+    # Symmetric log: a clean camera's ±1 % and a per-batch +900 % on one axis.
+    ax.set_yscale("symlog", linthresh=10)
     ax.set_xticks(range(len(groups)), [f"{p}\n{n}" for p, n in groups], fontsize=7)
-    ax.set_ylabel("Δ online MAE against no adaptation [%]")
+    ax.set_ylabel("Δ online MAE against no adaptation [%] (symlog)")
     ax.set_title("a camera that turns noisy, or clean again: the statistics per image or per batch")
     ax.legend(fontsize=6)
     fig.tight_layout()

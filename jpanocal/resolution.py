@@ -139,7 +139,7 @@ def gates_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "ru
     clean ``dataset`` renders and at 32×64, 11 of 12 are above the σ threshold on their
     own (none at 128×256 or 256×512). At 64×128 the gate gained nothing significant on
     the noise domains (−2.2 % and −1.2 %) and made ``salt_pepper`` +4.1 % worse
-    (BENCHMARKS.md, "Per image at prediction")."""
+    (BENCHMARKS.md, "The noise gate at sizes the checkpoint was not fitted at")."""
     return _fitted_at(meta, h, w, doing, "the noise gate", "its thresholds misread clean images")
 
 
