@@ -755,7 +755,13 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         if upright or clean:  # a network calibrated by ours: as its checkpoint predicts
             images = np.stack([np.asarray(p.image, np.float32) for p in pans])
             preds, _ = C.predict_chosen(
-                model, variables, images, upright=upright, clean=clean, batch_size=batch_size
+                model,
+                variables,
+                images,
+                upright=upright,
+                clean=clean,
+                batch_size=batch_size,
+                progress=progress,
             )
             per = [C.image_metrics(d, p.depth) for d, p in zip(preds, pans, strict=True)]
         else:

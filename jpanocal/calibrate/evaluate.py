@@ -133,6 +133,7 @@ def predict_levelled(
     threshold: float,
     batch_size: int = 4,
     devices: Sequence | None = None,
+    progress: bool = False,
 ) -> tuple[np.ndarray, list[dict]]:
     """:func:`predict_sharded` of the levelled images (:func:`level_panoramas`), each
     prediction rotated back to its camera's frame: ``(depths (n, h, w), infos)``. How a
@@ -140,7 +141,9 @@ def predict_levelled(
     levelled, rotations, infos = level_panoramas(
         model, variables, images, iterations=iterations, threshold=threshold
     )
-    preds = predict_sharded(model, variables, levelled, batch_size=batch_size, devices=devices)
+    preds = predict_sharded(
+        model, variables, levelled, batch_size=batch_size, devices=devices, progress=progress
+    )
     return unlevel(preds, rotations), infos
 
 
@@ -173,8 +176,10 @@ def predict_chosen(
     clean=None,
     batch_size: int = 4,
     devices: Sequence | None = None,
+    progress: bool = False,
 ) -> tuple[np.ndarray, list[dict]]:
     """How a checkpoint predicts ``images (n, h, w, 3)``: ``(depths (n, h, w), infos)``.
+    ``progress``: a bar over each group's prediction batches (:func:`predict_sharded`).
 
     ``upright`` (``meta["upright"]``, ``{"iterations", "threshold"}``): levelled
     (:func:`predict_levelled`); each info has the ``tilt`` and whether it was
@@ -204,10 +209,13 @@ def predict_chosen(
                 threshold=float(upright["threshold"]),
                 batch_size=batch_size,
                 devices=devices,
+                progress=progress,
             )
             infos = [{"tilt": i["tilt"], "levelled": i["fired"]} for i in infos]
         else:
-            depths = predict_sharded(model, v, x, batch_size=batch_size, devices=devices)
+            depths = predict_sharded(
+                model, v, x, batch_size=batch_size, devices=devices, progress=progress
+            )
             infos = [{} for _ in x]
         return list(zip(depths, infos, strict=True))
 
