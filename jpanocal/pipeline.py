@@ -411,21 +411,26 @@ def calibration_config(
         aug=dataclasses.replace(calib.aug, thresholds=thr),
         noise_threshold=resolve_noise_threshold(meta=meta, threshold=calib.noise_threshold),
     )
-    if (
-        size is not None
-        and calib.upright
-        and C.get_method(calib.method).upright
-        and not levels_at(meta, *size, doing=doing)
+    method = C.get_method(calib.method)
+    # (the config's switch, whether the method has the pre-pass, its size rule)
+    for switch, has, fitted in (
+        ("upright", "upright", levels_at),
+        ("noise_gate", "noise_bn", gates_at),
     ):
-        calib = calib.replace(upright=False)
-    if (
-        size is not None
-        and calib.noise_gate
-        and C.get_method(calib.method).noise_bn
-        and not gates_at(meta, *size, doing=doing)
-    ):
-        calib = calib.replace(noise_gate=False)
+        if size is not None and getattr(calib, switch) and getattr(method, has):
+            if not fitted(meta, *size, doing=doing):
+                calib = calib.replace(**{switch: False})
     return calib
+
+
+def prediction_setting(meta: dict | None, h: int, w: int, *, doing: str) -> dict:
+    """How a loaded checkpoint predicts at ``h``×``w``: :func:`C.predict_chosen`'s
+    ``upright`` (``meta["upright"]``, None outside the sizes it levels at:
+    :func:`jpanocal.resolution.levels_at`) and ``clean`` (``shallow_bn.clean_choice``)."""
+    upright = (meta or {}).get("upright")
+    if upright and not levels_at(meta, h, w, doing=doing):
+        upright = None
+    return {"upright": upright, "clean": clean_choice(meta)}
 
 
 def upright_line(upright, threshold: float) -> str:
@@ -677,10 +682,8 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     if res.prepass:
         per = None
         if res.clean is not None and eval_pans:  # the statistics chosen per image
-            noisy = C.image_verdicts(
-                np.stack([np.asarray(p.image, np.float32) for p in eval_pans]),
-                threshold=res.clean["threshold"],
-                impulse_threshold=res.clean["impulse_threshold"],
+            noisy = C.clean_verdicts(
+                np.stack([np.asarray(p.image, np.float32) for p in eval_pans]), res.clean
             )
             per = (int((~noisy).sum()), len(noisy))
         printer(noise_gate_line(res.prepass, clean_images=per))
@@ -738,36 +741,22 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
         data = data.sized(meta, doing=f"evaluating {spec}")
         variables, meta = at_size(spec, variables, meta, (data.h, data.w))
         check_compatible(model, variables, data.h, data.w)
-        upright = meta.get("upright")
-        if upright and not levels_at(meta, data.h, data.w, doing=f"evaluating {spec}"):
-            upright = None
-        loaded.append(
-            (spec, model, variables, meta.get("batch_stats_size"), upright, clean_choice(meta))
-        )
+        setting = prediction_setting(meta, data.h, data.w, doing=f"evaluating {spec}")
+        loaded.append((spec, model, variables, meta.get("batch_stats_size"), setting))
     pans = load_panoramas(data, progress=progress)
     skip_bad = data.skip_bad
     pans = [p for p in C.filter_panoramas(pans, skip_bad=skip_bad) if p.depth is not None]
     if not pans:
         raise ValueError("no panoramas with ground-truth depth to evaluate")
     results, rows = {}, []
-    for spec, model, variables, stats_size, upright, clean in loaded:
+    for spec, model, variables, stats_size, setting in loaded:
         t0 = time.perf_counter()
-        if upright or clean:  # a network calibrated by ours: as its checkpoint predicts
-            images = np.stack([np.asarray(p.image, np.float32) for p in pans])
-            preds, _ = C.predict_chosen(
-                model,
-                variables,
-                images,
-                upright=upright,
-                clean=clean,
-                batch_size=batch_size,
-                progress=progress,
-            )
-            per = [C.image_metrics(d, p.depth) for d, p in zip(preds, pans, strict=True)]
-        else:
-            per, preds = C.evaluate(
-                model, variables, pans, batch_size=batch_size, progress=progress
-            )
+        # As the checkpoint predicts (levelled, statistics per image; neither: plain).
+        images = np.stack([np.asarray(p.image, np.float32) for p in pans])
+        preds, _ = C.predict_chosen(
+            model, variables, images, **setting, batch_size=batch_size, progress=progress
+        )
+        per = [C.image_metrics(d, p.depth) for d, p in zip(preds, pans, strict=True)]
         per = with_scale_free_mae(per, preds, pans)
         results[spec] = {**summarize(per), "seconds": time.perf_counter() - t0}
         if stats_size is not None:  # which BatchNorm statistics ran (models.pretrained)

@@ -44,7 +44,7 @@ from jpanocal.data.io import (
     resize_rgb,
     write_depth_png,
 )
-from jpanocal.resolution import DEFAULT_SIZE, job_size, levels_at, native_size, resolve_size
+from jpanocal.resolution import DEFAULT_SIZE, job_size, native_size, resolve_size
 
 __all__ = [
     "DEFAULT_SIZE",
@@ -297,7 +297,6 @@ def run_predict(
     import jax
 
     from jpanocal import pipeline
-    from jpanocal.calibrate.shallow_bn import clean_choice
 
     t0 = time.perf_counter()
     earlier = Path(out) / "predict.json"
@@ -319,10 +318,8 @@ def run_predict(
     variables, meta = pipeline.at_size(checkpoint, variables, meta, (h, w))
     native = native_size(meta)
     pipeline.check_compatible(model, variables, h, w)
-    upright = meta.get("upright")
-    if upright and not levels_at(meta, h, w, doing="predicting"):
-        upright = None
-    clean = clean_choice(meta)
+    setting = pipeline.prediction_setting(meta, h, w, doing="predicting")
+    upright, clean = setting["upright"], setting["clean"]
     t_load = time.perf_counter() - t0
     records = predict_folder(
         model,

@@ -85,12 +85,10 @@ def predict_every_panorama(
         """As the checkpoint predicts: with ``result.clean``, the statistics per image."""
         if clean is None:
             return run(vs, idx, level=True)
-        from jpanocal.calibrate import by_verdict, image_verdicts, with_statistics
+        from jpanocal.calibrate import by_verdict, clean_verdicts, with_statistics
 
-        noisy = image_verdicts(
-            np.stack([np.asarray(panoramas[i].image, np.float32) for i in idx]),
-            threshold=clean["threshold"],
-            impulse_threshold=clean["impulse_threshold"],
+        noisy = clean_verdicts(
+            np.stack([np.asarray(panoramas[i].image, np.float32) for i in idx]), clean
         )
         return np.stack(
             by_verdict(

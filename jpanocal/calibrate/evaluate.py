@@ -188,14 +188,12 @@ def predict_chosen(
     statistics where its own noise verdict is noisy and with the source's shallow ones
     (``stats``) where it is clean (:func:`by_verdict`); each info has ``noisy``. Neither:
     :func:`predict_sharded` and empty infos."""
-    from jpanocal.calibrate.shallow_bn import image_verdicts, with_statistics
+    from jpanocal.calibrate.shallow_bn import clean_verdicts, with_statistics
 
     images = np.asarray(images, np.float32)
     noisy, clean_variables = np.ones(len(images), bool), None
     if clean is not None and len(images):
-        noisy = image_verdicts(
-            images, threshold=clean["threshold"], impulse_threshold=clean["impulse_threshold"]
-        )
+        noisy = clean_verdicts(images, clean)
         clean_variables = with_statistics(variables, clean["stats"])
 
     def run(v, idx):

@@ -51,7 +51,7 @@ from jpanocal.calibrate.evaluate import (
 from jpanocal.calibrate.methods import get_method
 from jpanocal.calibrate.network import cached_predict
 from jpanocal.calibrate.shallow_bn import (
-    image_verdicts,
+    clean_verdicts,
     noise_prepass,
     resolve_impulse_threshold,
     resolve_noise_threshold,
@@ -146,11 +146,7 @@ def _verdicts(panoramas, clean) -> np.ndarray | None:
     """Each panorama's own noise verdict under ``clean``'s thresholds (None without one)."""
     if clean is None or not panoramas:
         return None
-    return image_verdicts(
-        np.stack([np.asarray(p.image, np.float32) for p in panoramas]),
-        threshold=clean["threshold"],
-        impulse_threshold=clean["impulse_threshold"],
-    )
+    return clean_verdicts(np.stack([np.asarray(p.image, np.float32) for p in panoramas]), clean)
 
 
 def _clean_variables(variables, clean) -> dict | None:

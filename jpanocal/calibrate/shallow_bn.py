@@ -69,6 +69,7 @@ __all__ = [
     "SHALLOW_LEVELS",
     "batch_statistics",
     "clean_choice",
+    "clean_verdicts",
     "gate",
     "image_verdicts",
     "impulse_fraction",
@@ -300,6 +301,15 @@ def image_verdicts(
             for im in x
         ],
         dtype=bool,
+    )
+
+
+def clean_verdicts(images, clean: dict) -> np.ndarray:
+    """:func:`image_verdicts` under the thresholds of ``clean`` (a calibrated network's
+    choice: :func:`clean_choice`, ``CalibResult.clean``): which images are predicted with
+    the network's own statistics (True) rather than ``clean["stats"]``."""
+    return image_verdicts(
+        images, threshold=clean["threshold"], impulse_threshold=clean["impulse_threshold"]
     )
 
 
