@@ -33,7 +33,7 @@ import numpy as np
 from jpanocal import arguments, outputs
 from jpanocal import calibrate as C
 from jpanocal import resume as resume_state
-from jpanocal.calibrate.shallow_bn import CLEAN_KEY, clean_choice
+from jpanocal.calibrate.shallow_bn import CLEAN_KEY, clean_choice, ungated
 from jpanocal.data import LOADERS as FORMATS
 from jpanocal.data import MAX_DEPTH, MIN_DEPTH
 from jpanocal.data.io import check_split
@@ -433,6 +433,25 @@ def prediction_setting(meta: dict | None, h: int, w: int, *, doing: str) -> dict
     return {"upright": upright, "clean": clean_choice(meta)}
 
 
+def predicted_metrics(
+    model, variables, panoramas, setting: dict, *, batch_size: int = 4, progress: bool = False
+) -> tuple[list[dict], np.ndarray]:
+    """Per-image metrics (``{}`` where a panorama has no depth) and the depths
+    ``(n, h, w)`` of ``panoramas`` predicted as a loaded checkpoint predicts them
+    (``setting``: :func:`prediction_setting`, through :func:`C.predict_chosen`)."""
+    if not panoramas:
+        return [], np.zeros((0, 0, 0), np.float32)
+    images = np.stack([np.asarray(p.image, np.float32) for p in panoramas])
+    preds, _ = C.predict_chosen(
+        model, variables, images, **setting, batch_size=batch_size, progress=progress
+    )
+    rows = [
+        C.image_metrics(d, p.depth) if p.depth is not None else {}
+        for d, p in zip(preds, panoramas, strict=True)
+    ]
+    return rows, preds
+
+
 def upright_line(upright, threshold: float) -> str:
     """One line on the levelling of a run (``CalibResult.upright``, one entry a panorama)."""
     fired = [u for u in upright if u["fired"]]
@@ -574,6 +593,10 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     variables, meta = at_size(job.checkpoint, variables, meta, (h, w))
     check_compatible(model, variables, h, w)
     config = calibration_config(job, calib, meta, size=(h, w)).replace(skip_bad=data.skip_bad)
+    # "before" is the checkpoint as it predicts (levelled, statistics per image); the run
+    # starts from its source statistics, so that its own gate decides (shallow_bn.ungated).
+    setting = prediction_setting(meta, h, w, doing="calibrating")
+    start, meta = ungated(variables, meta)
     pans = load_panoramas(data, progress=progress)
     n_loaded = len(pans)
     pans = C.filter_panoramas(pans, skip_bad=data.skip_bad)
@@ -587,7 +610,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         kwargs["source"] = source_panoramas(config.source_domain, h, w, seed=job.seed)
     res = run(
         model,
-        variables,
+        start,
         pans,
         config,
         key=key,
@@ -601,7 +624,9 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     )
     eval_pans = [pans[i] for i in res.eval_indices]
     batch_size = config.optim.batch_size
-    before_rows, before_pred = C.evaluate(model, variables, eval_pans, batch_size=batch_size)
+    before_rows, before_pred = predicted_metrics(
+        model, variables, eval_pans, setting, batch_size=batch_size
+    )
     after_pred = res.after_predictions
     before_rows = with_scale_free_mae(before_rows, before_pred, eval_pans)
     after_rows = with_scale_free_mae(res.after, after_pred, eval_pans)
@@ -632,7 +657,14 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     ck = save_calibrated(stage, model, res, meta_out, rejected=tuple(failed))
     before_after_figure(stage / "before_after.png", eval_pans, before_pred, after_pred)
     unlabelled = predictions_and_report(
-        stage, model, variables, res, pans, before_eval=before_pred, batch_size=batch_size
+        stage,
+        model,
+        variables,
+        res,
+        pans,
+        before_eval=before_pred,
+        before_setting=setting,
+        batch_size=batch_size,
     )
     # Paths as they will be once the folder is in place.
     final = lambda p: str(out.absolute() / Path(p).relative_to(stage.absolute()))
@@ -752,11 +784,9 @@ def _evaluate(checkpoints, data, batch_size, progress, printer):
     for spec, model, variables, stats_size, setting in loaded:
         t0 = time.perf_counter()
         # As the checkpoint predicts (levelled, statistics per image; neither: plain).
-        images = np.stack([np.asarray(p.image, np.float32) for p in pans])
-        preds, _ = C.predict_chosen(
-            model, variables, images, **setting, batch_size=batch_size, progress=progress
+        per, preds = predicted_metrics(
+            model, variables, pans, setting, batch_size=batch_size, progress=progress
         )
-        per = [C.image_metrics(d, p.depth) for d, p in zip(preds, pans, strict=True)]
         per = with_scale_free_mae(per, preds, pans)
         results[spec] = {**summarize(per), "seconds": time.perf_counter() - t0}
         if stats_size is not None:  # which BatchNorm statistics ran (models.pretrained)

@@ -38,9 +38,12 @@ def predict_every_panorama(
     panoramas: Sequence,
     *,
     before_eval: np.ndarray,
+    before_setting: Mapping[str, Any] | None = None,
     batch_size: int = 4,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Depth ``(n, h, w)`` of every panorama before (``variables``) and after calibration.
+    """Depth ``(n, h, w)`` of every panorama before (``variables``, predicted as the loaded
+    checkpoint predicts: ``before_setting``, ``pipeline.prediction_setting``'s, through
+    ``calibrate.predict_chosen``; None: plainly) and after calibration.
 
     ``result`` is the run's ``calibrate.CalibResult``. The evaluated panoramas reuse the
     predictions their metrics came from (``before_eval``, in ``result.eval_indices``
@@ -99,7 +102,15 @@ def predict_every_panorama(
             )
         )
 
-    before[rest] = run(variables, rest)
+    if before_setting:  # (with neither setting, predict_chosen is predict_sharded)
+        from jpanocal.calibrate import predict_chosen
+
+        images = np.stack([np.asarray(panoramas[i].image, np.float32) for i in rest])
+        before[rest] = predict_chosen(
+            model, variables, images, **before_setting, batch_size=batch_size
+        )[0]
+    else:
+        before[rest] = run(variables, rest)
     if result.variables is not None:
         after[rest] = run_after(result.variables, rest)
     else:

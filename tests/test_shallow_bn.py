@@ -677,3 +677,60 @@ def test_jpanocal_predict_and_evaluate_choose_per_image_from_the_checkpoint(
         "threshold": res.clean["threshold"],
         "impulse_threshold": res.clean["impulse_threshold"],
     }
+
+
+def test_a_calibrated_checkpoint_calibrated_again_starts_from_its_source_statistics(
+    small, mixed_offline, tmp_path
+):
+    """``jpanocal calibrate`` of a checkpoint whose gate fired (``shallow_bn.ungated``).
+
+    Its "before" is the checkpoint as it predicts (each image's own statistics), and the
+    run starts from the source's shallow statistics. So on noisy images the new gate fires
+    again and the second set the new checkpoint carries is the *source's* (before, it was
+    the first run's noise statistics); on clean images the gate is silent and the network
+    trains and predicts with the source's (before, the old noise's), carrying no second
+    set."""
+    model, variables = small
+    _, _, res = mixed_offline
+    path = pipeline.save_calibrated(tmp_path / "first", model, res, {"h": H, "w": W})
+    layers = sorted(res.clean["stats"])
+    mine = B.with_statistics(res.variables, res.clean["stats"])
+    got, meta = B.ungated(res.variables, {"noise_gate": {"threshold": 0.02}, "h": H})
+    assert got is res.variables and meta == {"noise_gate": {"threshold": 0.02}, "h": H}
+    job = pipeline.JobConfig(checkpoint=path, steps=1)
+    quiet = lambda *a: None  # noqa: E731
+
+    def again(domain):
+        data = pipeline.DataConfig(synthetic=domain, h=H, w=W, rooms=1, cameras=4)
+        out = tmp_path / domain
+        s = pipeline.run_calibrate(
+            job=job, calib=CFG, data=data, out=out, progress=False, printer=quiet
+        )
+        _, v, m = pipeline.load_model(s["checkpoint_out"], conv=None)
+        return s, v, m, pipeline.load_panoramas(data, progress=False), out
+
+    s, v, m, pans, _ = again("gaussian")
+    assert s["noise_gate"][0]["fired"]
+    choice = B.clean_choice(m)
+    assert sorted(choice["stats"]) == layers
+    for k in layers:  # the source's, not the first run's re-estimated ones
+        np.testing.assert_array_equal(
+            _stats_of({"batch_stats": choice["stats"]}, k), _stats_of(variables, k)
+        )
+        assert not np.array_equal(_stats_of(res.variables, k), _stats_of(variables, k))
+
+    s, v, m, pans, out = again("source")
+    assert not s["noise_gate"][0]["fired"] and B.clean_choice(m) is None
+    assert "noise_gate" not in m
+    for k in layers:  # BatchNorm is frozen in the steps: still the source's
+        np.testing.assert_array_equal(_stats_of(v, k), _stats_of(variables, k))
+    with open(out / "metrics.csv") as f:
+        import csv
+
+        before = [float(r["before_mae"]) for r in csv.DictReader(f)]
+    eval_pans = [pans[i] for i in s["eval_indices"]]
+    assert not B.image_verdicts(np.stack([p.image for p in eval_pans])).any()
+    want = [r["mae"] for r in C.evaluate(model, mine, eval_pans)[0]]
+    gated = [r["mae"] for r in C.evaluate(model, res.variables, eval_pans)[0]]
+    assert before == pytest.approx(want, rel=1e-5)
+    assert all(a < b for a, b in zip(want, gated, strict=True))

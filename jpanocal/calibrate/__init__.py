@@ -85,6 +85,7 @@ from jpanocal.calibrate.shallow_bn import (
     resolve_impulse_threshold,
     resolve_noise_threshold,
     shallow_layers,
+    ungated,
     with_statistics,
 )
 from jpanocal.calibrate.step import (
@@ -188,5 +189,6 @@ __all__ = [
     "term_names",
     "trainable_labels",
     "tree_finite",
+    "ungated",
     "with_statistics",
 ]

@@ -79,6 +79,7 @@ __all__ = [
     "resolve_impulse_threshold",
     "resolve_noise_threshold",
     "shallow_layers",
+    "ungated",
     "with_statistics",
 ]
 
@@ -343,6 +344,20 @@ def clean_choice(meta: dict | None) -> dict | None:
         "threshold": float(gate_meta["threshold"]),
         "impulse_threshold": float(gate_meta["impulse_threshold"]),
     }
+
+
+def ungated(variables, meta: dict | None) -> tuple[dict, dict]:
+    """A loaded checkpoint as a calibration starts from it: ``(variables', meta')``. For a
+    network that carries a second set (:func:`clean_choice` of ``meta``), ``variables``
+    with the source's shallow statistics in place of the gated ones, and ``meta`` without
+    the second set and ``"noise_gate"`` (the new run's gate writes its own); any other
+    network and meta unchanged. What ran the gate keeps every trained weight; the
+    statistics the gate replaced come back."""
+    choice = clean_choice(meta)
+    if choice is None:
+        return variables, dict(meta or {})
+    rest = {k: v for k, v in meta.items() if k not in (CLEAN_KEY, "noise_gate")}
+    return with_statistics(variables, choice["stats"]), rest
 
 
 def noise_prepass(
