@@ -19,7 +19,9 @@ Two measurements:
    on the whole stream, as its checkpoint predicts) are scored against the unadapted
    model on the same images: the statistic is the per-room relative change of the noisy
    cameras' mean MAE and of the clean ones', with a bootstrap 95 % interval over rooms,
-   and the paired per-room difference per image − per batch.
+   and the paired per-room difference per image − per batch; beside it, the same for the
+   scale-free MAE, and the drift (mean Δ mean ln D̂; the online rows carry their
+   prediction's scale, ``C.image_metrics(scale=True)``).
 2. **The benchmark's own streams.** For every domain's ``paper_tables.py --mode online``
    stream (10 rooms of 10 cameras in turn, batches of 4), the batch on which the gate
    fires, from the images alone, and how many images are noisy on their own. Where it
@@ -130,10 +132,36 @@ def _configs(cfg) -> dict:
     }
 
 
+def _scored(rows) -> dict[str, np.ndarray]:
+    """Per image: ``mae``, ``scale_free_mae`` and ``log_depth`` (mean ln D̂) of metric rows
+    that carry them (``C.image_metrics(scale=True)``, the online rows)."""
+    return {k: np.asarray([r[k] for r in rows]) for k in ("mae", "scale_free_mae", "log_depth")}
+
+
+def _scored_predictions(preds, panoramas) -> dict[str, np.ndarray]:
+    """:func:`_scored` of depth maps against their panoramas' depth."""
+    return _scored(
+        [C.image_metrics(d, p.depth, scale=True) for d, p in zip(preds, panoramas, strict=True)]
+    )
+
+
+def _changes(before, got, sel) -> dict[str, float]:
+    """One room's paired changes on the cameras ``sel``: of the mean MAE and the mean
+    scale-free MAE (relative), and the drift (mean over the cameras of Δ mean ln D̂)."""
+    return {
+        "mae": S.relative_change(float(before["mae"][sel].mean()), float(got["mae"][sel].mean())),
+        "sf": S.relative_change(
+            float(before["scale_free_mae"][sel].mean()), float(got["scale_free_mae"][sel].mean())
+        ),
+        "drift": float((got["log_depth"][sel] - before["log_depth"][sel]).mean()),
+    }
+
+
 def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
     """Measurement 1: per pattern, noise and gate, the per-room relative change of the
-    noisy and the clean cameras' mean MAE, online (as predicted, then stepped) and after
-    (the final network, as its checkpoint predicts), against the unadapted model."""
+    noisy and the clean cameras' mean MAE and mean scale-free MAE, and their drift, online
+    (as predicted, then stepped) and after (the final network, as its checkpoint
+    predicts), against the unadapted model."""
     configs = _configs(cfg)
     rows, per_room = [], {}
     for pattern in args.patterns:
@@ -145,7 +173,8 @@ def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
             for i, room in enumerate(tqdm(rooms, desc=f"{pattern} {noise}")):
                 stream = noisy_stream(room, noise, args.clean, seed=args.seed + i, pattern=pattern)
                 own = np.asarray(["noise" in p.meta for p in stream])
-                before = np.asarray([m["mae"] for m in C.evaluate(model, variables, stream)[0]])
+                _, pred = C.evaluate(model, variables, stream)
+                before = _scored_predictions(pred, stream)
                 for g in gates:
                     res = C.calibrate_online(
                         model,
@@ -161,12 +190,13 @@ def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
                             raise AssertionError("the first batch fired: not a clean start")
                         if g == "per image":
                             fired_at.append(info["batch"] if info["fired"] else None)
-                    for when, got in (("online", res.online), ("after", res.after)):
-                        got = np.asarray([m["mae"] for m in got])
+                    assert res.eval_indices == list(range(len(stream)))
+                    for when, got in (
+                        ("online", _scored(res.online)),
+                        ("after", _scored_predictions(res.after_predictions, stream)),
+                    ):
                         for part, sel in (("noisy", own), ("clean", ~own)):
-                            rel[g, when][part].append(
-                                S.relative_change(float(before[sel].mean()), float(got[sel].mean()))
-                            )
+                            rel[g, when][part].append(_changes(before, got, sel))
             per_room[f"{pattern} {noise}"] = {
                 **{f"{g}, {w}": v for (g, w), v in rel.items()},
                 "fired_at": fired_at,
@@ -177,9 +207,14 @@ def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
             if "per image" in gates and "per batch" in gates:
                 for when in ("online", "after"):
                     for part in ("noisy", "clean"):
-                        diff = np.asarray(rel["per image", when][part]) - np.asarray(
-                            rel["per batch", when][part]
-                        )
+                        diff = [
+                            {k: a[k] - b[k] for k in a}
+                            for a, b in zip(
+                                rel["per image", when][part],
+                                rel["per batch", when][part],
+                                strict=True,
+                            )
+                        ]
                         rows.append(
                             _row(args, pattern, noise, "per image − per batch", when, part, diff)
                         )
@@ -187,20 +222,15 @@ def mixed(args, model, variables, rooms, cfg) -> tuple[list[dict], dict]:
 
 
 def _row(args, pattern, noise, gate, when, part, values) -> dict:
-    mean, lo, hi = S.bootstrap_mean(list(values), seed=args.seed)
-    improved, n = S.sign_count(list(values))
-    return {
-        "pattern": pattern,
-        "noise": noise,
-        "gate": gate,
-        "when": when,
-        "cameras": part,
-        "rel_change": mean,
-        "ci_lo": lo,
-        "ci_hi": hi,
-        "improved": improved,
-        "rooms": n,
-    }
+    """One cell over rooms (``values``: one :func:`_changes` dict a room): the mean of each
+    change with its bootstrap 95 % interval, and the MAE's sign count."""
+    row = {"pattern": pattern, "noise": noise, "gate": gate, "when": when, "cameras": part}
+    for key, name in (("mae", "rel_change"), ("sf", "sf_change"), ("drift", "drift")):
+        prefix = "" if key == "mae" else f"{key}_"
+        mean, lo, hi = S.bootstrap_mean([v[key] for v in values], seed=args.seed)
+        row |= {name: mean, f"{prefix}ci_lo": lo, f"{prefix}ci_hi": hi}
+    improved, n = S.sign_count([v["mae"] for v in values])
+    return row | {"improved": improved, "rooms": n}
 
 
 def benchmark_streams(args, ns, threshold: float) -> list[dict]:
@@ -236,6 +266,14 @@ def _cell(r) -> str:
     )
 
 
+def _scale_cell(r) -> str:
+    bold = "**" if r["sf_ci_lo"] > 0 or r["sf_ci_hi"] < 0 else ""
+    return (
+        f"{bold}{100 * r['sf_change']:+.1f} %{bold} [{100 * r['sf_ci_lo']:+.1f}, "
+        f"{100 * r['sf_ci_hi']:+.1f}], {r['drift']:+.3f}"
+    )
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     t0 = time.perf_counter()
@@ -249,29 +287,30 @@ def main(argv=None) -> int:
     rows, per_room = (
         mixed(args, model, variables, rooms, cfg) if args.part != "streams" else ([], {})
     )
-    if rows:
-        print(
-            "| pattern | noise | gate | noisy cameras, online | clean cameras, online | "
-            "noisy cameras, after | clean cameras, after |\n|---|---|---|---|---|---|---|"
-        )
-    for r in rows:
-        if r["when"] != "online" or r["cameras"] != "noisy":
-            continue
-        key = (r["pattern"], r["noise"], r["gate"])
-        cells = [
-            _cell(
-                next(
-                    q
-                    for q in rows
-                    if (q["pattern"], q["noise"], q["gate"], q["when"], q["cameras"])
-                    == (*key, when, part)
-                )
+    for title, cell in (("Δ MAE", _cell), ("Δ scale-free MAE, drift Δ ln D̂", _scale_cell)):
+        if rows:
+            print(
+                f"\n{title}\n\n| pattern | noise | gate | noisy cameras, online | clean cameras, "
+                "online | noisy cameras, after | clean cameras, after |\n|---|---|---|---|---|---|---|"
             )
-            for when in ("online", "after")
-            for part in ("noisy", "clean")
-        ]
-        unit = " (points)" if "−" in r["gate"] else ""
-        print(f"| {key[0]} | {key[1]} | {key[2]}{unit} | " + " | ".join(cells) + " |")
+        for r in rows:
+            if r["when"] != "online" or r["cameras"] != "noisy":
+                continue
+            key = (r["pattern"], r["noise"], r["gate"])
+            cells = [
+                cell(
+                    next(
+                        q
+                        for q in rows
+                        if (q["pattern"], q["noise"], q["gate"], q["when"], q["cameras"])
+                        == (*key, when, part)
+                    )
+                )
+                for when in ("online", "after")
+                for part in ("noisy", "clean")
+            ]
+            unit = " (points)" if "−" in r["gate"] else ""
+            print(f"| {key[0]} | {key[1]} | {key[2]}{unit} | " + " | ".join(cells) + " |")
     threshold = C.resolve_noise_threshold(meta=meta)
     streams = [] if args.part == "mixed" else benchmark_streams(args, ns, threshold)
     if streams:

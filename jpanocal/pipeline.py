@@ -515,13 +515,13 @@ def with_scale_free_mae(rows: Sequence[dict], preds, panoramas) -> list[dict]:
 
 
 def summarize(rows: Sequence[dict]) -> dict[str, float]:
-    """``calibrate.summarize`` plus the mean scale-free MAE of the same images."""
+    """``calibrate.summarize`` plus the mean scale-free MAE of the same images, and their
+    mean ``log_depth`` where the rows carry it (the online rows)."""
     means = C.summarize(rows)
-    scored = [
-        r["scale_free_mae"] for r in rows if r and np.isfinite(r.get("scale_free_mae", np.nan))
-    ]
-    if means and scored:
-        means["scale_free_mae"] = float(np.mean(scored))
+    for key in ("scale_free_mae", "log_depth"):
+        scored = [r[key] for r in rows if r and np.isfinite(r.get(key, np.nan))]
+        if means and scored:
+            means[key] = float(np.mean(scored))
     return means
 
 
@@ -647,7 +647,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     write_csv(stage / "metrics.csv", rows)
     means = {"before": summarize(before_rows), "after": summarize(after_rows)}
     if res.online:
-        means["online"] = C.summarize(res.online)
+        means["online"] = summarize(res.online)
     meta_out = {**dict(meta or {}), "calibrated": method}
     if C.get_method(method).upright and config.upright:  # how it predicts (predict_levelled)
         meta_out["upright"] = {

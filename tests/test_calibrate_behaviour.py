@@ -74,7 +74,7 @@ def test_supervised_calibration_lowers_mae_on_its_room(net, room):
     room, whose true mean depth is ~2.9 m (MAE 1.87 m)."""
     model, variables = net
     cfg = C.CalibConfig(method="gt", optim=C.OptimConfig(lr=1e-3, batch_size=2))
-    before, _ = C.evaluate(model, variables, room, batch_size=2)
+    before, before_pred = C.evaluate(model, variables, room, batch_size=2)
     res = C.calibrate_online(model, variables, room * 3, cfg, key=jax.random.key(0), progress=False)
     assert res.steps == 6 and res.skipped == 0
     after = res.after[: len(room)]  # the stream is the room three times over
@@ -89,6 +89,18 @@ def test_supervised_calibration_lowers_mae_on_its_room(net, room):
     # a mean over 2048 pixels. Measured equal; was rel 1e-5.)
     for o, b in zip(res.online[:2], before[:2], strict=True):
         assert o["mae"] == pytest.approx(b["mae"], rel=1e-6)
+    # The online rows keep their prediction's scale (they keep no depth map): against
+    # NumPy, on the first batch's predictions (the unadapted network's, as above).
+    for o, d, p in zip(res.online[:2], before_pred[:2], room[:2], strict=True):
+        g = np.clip(p.depth, 0.1, 10.0)
+        ok = np.isfinite(p.depth) & (p.depth > 0) & (d > 0)
+        assert ok.sum() > 0.9 * ok.size
+        s = np.median(g[ok]) / np.median(d[ok])
+        assert o["scale_free_mae"] == pytest.approx(np.abs(g - s * d)[ok].mean(), rel=1e-4)
+        assert o["log_depth"] == pytest.approx(np.log(d[ok]).mean(), rel=1e-4, abs=1e-5)
+    # and the later ones, the prediction of a network that moved towards the truth: its
+    # level rises (1.87 m → 0.96 m MAE above came from predicting nearer than the room).
+    assert res.online[-1]["log_depth"] > res.online[0]["log_depth"] + 0.1
 
 
 # ----------------------------------------------------------------------------- (b)

@@ -49,3 +49,30 @@ def test_a_stream_that_turns_clean_again_and_bad_patterns(room):
     assert X.gate_batches(stream, 2, B.NOISE_THRESHOLD) == [True, True, False]
     with pytest.raises(ValueError, match="pattern"):
         X.noisy_stream(room, "gaussian", clean=2, seed=0, pattern="sideways")
+
+
+def test_a_rescaled_prediction_changes_the_mae_only_and_drifts_by_its_log(room):
+    """The script's paired statistics: a network that predicts every camera ×1.25 leaves the
+    scale-free MAE exactly where it was and drifts by ln 1.25; the MAE change is the
+    NumPy mean's. One room's cells, then over rooms (``_row``)."""
+    from types import SimpleNamespace
+
+    # A model that predicts 20 % too near, with an error of shape (nothing to scale away).
+    bump = 1 + 0.2 * np.sin(np.linspace(0, 6, room[0].depth.shape[1]))
+    preds = [0.8 * p.depth * bump for p in room]
+    before = X._scored_predictions(preds, room)
+    got = X._scored_predictions([1.25 * d for d in preds], room)
+    sel = np.asarray([True, False] * 3)
+    ch = X._changes(before, got, sel)
+    assert ch["sf"] == pytest.approx(0.0, abs=1e-5)
+    assert ch["drift"] == pytest.approx(np.log(1.25), rel=1e-5)
+    want = got["mae"][sel].mean() / before["mae"][sel].mean() - 1
+    assert (
+        ch["mae"] == pytest.approx(want) and ch["mae"] < 0
+    )  # 0.8 → 1.0 of the truth, before the bump
+    args = SimpleNamespace(seed=0)
+    r = X._row(args, "clean-noisy", "gaussian", "per image", "online", "noisy", [ch] * 3)
+    assert r["rel_change"] == pytest.approx(ch["mae"]) and r["improved"] == r["rooms"] == 3
+    assert r["drift"] == pytest.approx(np.log(1.25), rel=1e-5)
+    assert r["sf_ci_lo"] <= r["sf_change"] <= r["sf_ci_hi"]
+    assert "bold" not in X._scale_cell(r) and X._scale_cell(r).endswith("+0.223")

@@ -227,9 +227,17 @@ def predict_chosen(
     return np.stack([d for d, _ in out]).astype(np.float32), infos
 
 
-def image_metrics(pred, gt) -> dict[str, float]:
-    """``metrics.depth_metrics`` of one prediction against ground truth, as floats."""
-    m = metrics.depth_metrics(jnp.asarray(pred), jnp.asarray(gt))
+def image_metrics(pred, gt, *, scale: bool = False) -> dict[str, float]:
+    """``metrics.depth_metrics`` of one prediction against ground truth, as floats.
+    ``scale``: with its ``scale_free_mae`` (``metrics.scale_free_mae``) and ``log_depth``
+    (``metrics.log_depth_level``: two predictions' difference is their scale drift)."""
+    pred, gt = jnp.asarray(pred), jnp.asarray(gt)
+    m = metrics.depth_metrics(pred, gt)
+    if scale:
+        m |= {
+            "scale_free_mae": metrics.scale_free_mae(pred, gt),
+            "log_depth": metrics.log_depth_level(pred, gt),
+        }
     return {k: float(v) for k, v in m.items()}
 
 

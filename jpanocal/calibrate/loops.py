@@ -88,7 +88,9 @@ class CalibResult(NamedTuple):
     ``variables``: the calibrated flax variables, or None when offline mode adapted
     several rooms separately (then ``room_variables`` maps each room key,
     ``data.io.room_key``, to its own). ``online``: per-image metrics recorded while
-    streaming (predict, then step), in stream order (online mode). ``after``: per-image
+    streaming (predict, then step), in stream order (online mode), with the prediction's
+    ``scale_free_mae`` and ``log_depth`` (``evaluate.image_metrics(scale=True)``: the rows
+    keep no depth maps, so this is where their scale is kept). ``after``: per-image
     metrics of the final network(s) on the evaluation images, in ``eval_indices`` order,
     and ``after_predictions`` their depth maps ``(n, h, w)``. ``history``: one dict per
     step (offline per-room runs add the ``room``), the steps before a resume included.
@@ -478,7 +480,8 @@ def calibrate_online(
         if any(rotations[i] is not None for i in indices):
             pred = unlevel(pred, [rotations[i] for i in indices])
         for i, d in zip(indices, pred, strict=True):
-            row = image_metrics(d, stream[i].depth) if stream[i].depth is not None else {}
+            depth = stream[i].depth
+            row = image_metrics(d, depth, scale=True) if depth is not None else {}
             journal["online"][str(i)] = row
 
     first_pass = [indices for indices, _, e in schedule if e == 0]
