@@ -39,8 +39,10 @@ once) and revised after the second.
 ``calibrate_online`` in batches of ``batch_size`` (predict and score each batch, then
 step; no split, no augmentation; N·C/4 steps), the original's protocol. The per-room
 statistic is the mean online MAE of the room's images against the unadapted model's
-on the same images; the scale-free MAE and the drift are those of the stream's final
-network on the room (the online rows keep no depth maps). A room's online score
+on the same images, and the scale-free MAE and the drift are those of the same online
+predictions (each online row carries its prediction's scale: ``C.image_metrics(scale=
+True)``; before session 15 they were the stream's final network's on the room, kept now
+as ``sf_change_final`` and ``drift_final``). A room's online score
 depends on the rooms streamed before it, so the rooms are not independent draws as
 they are offline: the intervals are indicative. A domain's stream time and steps are
 on its first room's rows.
@@ -227,8 +229,10 @@ def stream_rows(model, variables, rooms, configs, *, seed, source) -> list[list[
     """``--mode online``: one stream of the domain's rooms in turn, per method.
 
     Returns one list of rows per room. A room's MAE "after" is the mean of its images'
-    online scores (each predicted before the step that sees it); its scale-free MAE
-    and drift are the stream's final network's on the room."""
+    online scores (each predicted before the step that sees it), and so are its
+    scale-free MAE and drift (the online rows' ``scale_free_mae`` and ``log_depth``; each
+    image's level over its own valid pixels); ``sf_change_final`` and ``drift_final``
+    are the stream's final network's on the room."""
     stream = [p for room in rooms for p in room]
     edges = np.cumsum([0] + [len(r) for r in rooms])
     befores = [
@@ -252,10 +256,27 @@ def stream_rows(model, variables, rooms, configs, *, seed, source) -> list[list[
             # The stream's time and steps are the whole domain's: on its first room only.
             first = i == 0
             row = _after(common, pred_b, room, method, a, pred_a[lo:hi], res, dt if first else 0.0)
+            row |= _online_scale(common, pred_b, room, res.online[lo:hi], row)
             if not first:
                 row["compile_s"] = 0.0
             out[i].append(row)
     return out
+
+
+def _online_scale(common, pred_b, panoramas, online, row) -> dict:
+    """A stream row's scale columns from its online rows (``stream_rows``); the final
+    network's, which ``_after`` computed, kept as ``sf_change_final`` and ``drift_final``."""
+    gts = [p.depth for p in panoramas]
+    sf_a = float(np.mean([r["scale_free_mae"] for r in online]))
+    ln_b = [S.mean_log_depth(d, g) for d, g in zip(pred_b, gts, strict=True)]
+    return {
+        "sf_change_final": row["sf_change"],
+        "drift_final": row["drift"],
+        "sf_mae_after": sf_a,
+        "sf_change": S.relative_change(common["sf_mae_before"], sf_a),
+        "ln_depth_after": float(np.mean([r["log_depth"] for r in online])),
+        "drift": float(np.mean([r["log_depth"] - b for r, b in zip(online, ln_b, strict=True)])),
+    }
 
 
 def _summary(counts: dict, avg, mean: float, lo: float, hi: float) -> dict:

@@ -66,3 +66,11 @@ def test_stream_rows_pair_each_room_with_its_own_before(mini):
     # The stream's time is on the first room's row only (summing rows gives the domain's).
     assert moving[0]["seconds"] > 0 and moving[1]["seconds"] == 0.0
     assert np.isfinite([r["sf_change"] for r in moving]).all()
+    # The scale columns are the online predictions' (the rows' own values are checked
+    # against NumPy in test_calibrate_behaviour.py); the final network's are kept beside.
+    for r in frozen:
+        assert abs(r["sf_change"]) < 1e-5 and abs(r["sf_change_final"]) < 1e-5
+        assert abs(r["drift_final"]) < 1e-6
+    for r in moving:
+        assert np.isfinite([r["drift"], r["drift_final"], r["sf_change_final"]]).all()
+        assert r["drift"] != pytest.approx(r["drift_final"], abs=1e-6)
