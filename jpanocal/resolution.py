@@ -134,13 +134,13 @@ def gates_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "ru
     sizes the checkpoint was fitted at (:func:`trained_sizes`), or when its meta records
     none. Elsewhere it is off, with one warning line, as the levelling is.
 
-    Why: its thresholds (the source's noise band, the impulse fraction) were set at the
-    native size, and a clean image reads noisier at a smaller one: at 64×128, 8 of 12
-    clean ``dataset`` renders and at 32×64, 11 of 12 are above the σ threshold on their
-    own (none at 128×256 or 256×512). At 64×128 the gate gained nothing significant on
-    the noise domains (−2.2 % and −1.2 %) and made ``salt_pepper`` +4.1 % worse
-    (BENCHMARKS.md, "The noise gate at sizes the checkpoint was not fitted at")."""
-    return _fitted_at(meta, h, w, doing, "the noise gate", "its thresholds misread clean images")
+    Why: at 64×128 the gate gained nothing significant in MAE on the noise domains (−2.2 %
+    and −1.2 %) and made ``salt_pepper`` +4.1 % worse, its depth shrunk by 7 %
+    (BENCHMARKS.md, "The noise gate at sizes the checkpoint was not fitted at"). Its
+    verdicts there are right: the renderer's anti-aliased clean images read clean on their
+    own at 64×128 and above, and the noisy ones noisy (``experiments/noise_by_size.py``;
+    session 14 had read aliased renders, which do read noisier when smaller)."""
+    return _fitted_at(meta, h, w, doing, "the noise gate", "it did not help")
 
 
 def _fitted_at(meta, h: int, w: int, doing: str, what: str, why: str) -> bool:

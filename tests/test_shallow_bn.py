@@ -534,8 +534,9 @@ def test_online_predicts_the_clean_cameras_after_the_gate_with_the_source_statis
     (info,) = res.prepass
     assert info["fired"] and info["batch"] == 0
     verdicts = B.image_verdicts(np.stack([p.image for p in stream]))
-    # At 32×64 a clean render can read noisy on its own (its σ is near the threshold
-    # there); the test follows the verdicts, and needs clean ones after the turn.
+    # At 32×64 an aliased clean render (samples=1, as these are) can read noisy on its own
+    # (experiments/noise_by_size.py); the test follows the verdicts, and needs clean ones
+    # after the turn.
     assert verdicts[:4].all() and (~verdicts[4:]).sum() >= 2
     off = C.calibrate_online(
         model, variables, stream, cfg.replace(noise_per_image=False), key=key, progress=False
@@ -600,7 +601,7 @@ def test_the_gate_runs_only_at_the_checkpoints_sizes(small, caplog):
     """``pipeline.calibration_config(…, size=)`` (the calibrate job's and the experiments'):
     ``ours``'s noise gate stays on at the checkpoint's native size, at a size with its own
     statistics and without ``size``; at 64×128 it is turned off with one warning
-    (``resolution.gates_at``: its thresholds misread clean images there). Off
+    (``resolution.gates_at``: it did not help there). Off
     (``CalibConfig.noise_gate``), ``ours`` on a noisy room records no gate and, without
     its levelling, is ``ours-no-bn`` bit for bit."""
     import logging
@@ -619,7 +620,7 @@ def test_the_gate_runs_only_at_the_checkpoints_sizes(small, caplog):
         assert not caplog.records
         assert not gates("ours", (64, 128))
     assert [r.getMessage() for r in caplog.records] == [
-        "here at 64×128: the noise gate is off (its thresholds misread clean images outside "
+        "here at 64×128: the noise gate is off (it did not help outside "
         "the checkpoint's sizes 128×256, 256×512)"
     ]
     model, variables = small
