@@ -439,6 +439,8 @@ def calibrate_online(
     corridor), the shallow BatchNorm statistics are re-estimated on that batch and kept
     for the rest of the stream; the batches before it are predicted and trained on with
     the source's. ``prepass`` records that batch (``batch``) and how many were read.
+    A network whose gate already fired starts from ``shallow_bn.ungated`` (see
+    :func:`calibrate_offline`).
 
     With ``checkpoint_dir``, the state is saved there every ``checkpoint_every`` steps
     and after the last one (``step_N`` folders, the ``checkpoint_keep`` latest kept);
@@ -569,6 +571,11 @@ def calibrate_offline(
     and, with several rooms, checkpoints under ``checkpoint_dir/<room>``; so a room calibrated in one call
     with others ends exactly as when calibrated alone. ``stop_after`` counts steps per
     room. ``"pooled"``: one network trained on every room's training panoramas.
+
+    ``variables`` of a network whose gate fired (a loaded checkpoint whose meta carries
+    ``shallow_bn.CLEAN_KEY``): pass ``shallow_bn.ungated(variables, meta)[0]``, as the
+    calibrate job does, so that this run's gate decides from the source's statistics
+    (as here, a gate that fires again would keep the old noise's as the "source" set).
     """
     t_start = time.perf_counter()
     panoramas = filter_panoramas(panoramas, skip_bad=config.skip_bad)
