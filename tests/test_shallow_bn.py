@@ -725,9 +725,9 @@ def test_a_calibrated_checkpoint_calibrated_again_starts_from_its_source_statist
     assert "noise_gate" not in m
     for k in layers:  # BatchNorm is frozen in the steps: still the source's
         np.testing.assert_array_equal(_stats_of(v, k), _stats_of(variables, k))
-    with open(out / "metrics.csv") as f:
-        import csv
+    import csv
 
+    with open(out / "metrics.csv") as f:
         before = [float(r["before_mae"]) for r in csv.DictReader(f)]
     eval_pans = [pans[i] for i in s["eval_indices"]]
     assert not B.image_verdicts(np.stack([p.image for p in eval_pans])).any()
@@ -735,3 +735,12 @@ def test_a_calibrated_checkpoint_calibrated_again_starts_from_its_source_statist
     gated = [r["mae"] for r in C.evaluate(model, res.variables, eval_pans)[0]]
     assert before == pytest.approx(want, rel=1e-5)
     assert all(a < b for a, b in zip(want, gated, strict=True))
+    # So are the panoramas it only trained on, in predictions/ (predict_every_panorama).
+    predict = C.make_predict(model)
+    with open(out / "predictions" / "predictions.csv") as f:
+        trained = [r for r in csv.DictReader(f) if r["trained"] == "True"]
+    assert trained
+    for r in trained:
+        got = np.load(out / "predictions" / r["before"])
+        x = np.asarray(pans[int(r["index"])].image, np.float32)[None]
+        np.testing.assert_allclose(got, np.asarray(predict(mine, x))[0], rtol=1e-5)

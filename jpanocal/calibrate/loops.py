@@ -575,7 +575,8 @@ def calibrate_offline(
     ``variables`` of a network whose gate fired (a loaded checkpoint whose meta carries
     ``shallow_bn.CLEAN_KEY``): pass ``shallow_bn.ungated(variables, meta)[0]``, as the
     calibrate job does, so that this run's gate decides from the source's statistics
-    (as here, a gate that fires again would keep the old noise's as the "source" set).
+    (from the gated ones, a gate that fires again keeps the old noise's statistics as
+    the "source" set, and a silent one trains clean images through them).
     """
     t_start = time.perf_counter()
     panoramas = filter_panoramas(panoramas, skip_bad=config.skip_bad)
