@@ -82,14 +82,12 @@ def main(argv=None) -> int:
     print(f"σ threshold {thr:.4f}, impulse threshold {imp:g}; images read noisy on their own")
     print("\n| domain | samples | " + " | ".join(args.sizes) + " |")
     print("|---|---:|" + "---:|" * len(args.sizes))
+    cell = {
+        (r["size"], r["samples"], r["domain"]): f"{r['read_noisy']} of {r['images']}" for r in rows
+    }
     for samples in args.samples:
         for d in args.domains:
-            cells = []
-            for size in args.sizes:
-                r = next(
-                    r for r in rows if (r["size"], r["samples"], r["domain"]) == (size, samples, d)
-                )
-                cells.append(f"{r['read_noisy']} of {r['images']}")
+            cells = [cell[size, samples, d] for size in args.sizes]
             print(f"| `{d}` | {samples} | " + " | ".join(cells) + " |")
     payload = {
         "args": {k: str(v) for k, v in vars(args).items()},

@@ -102,15 +102,12 @@ def predict_every_panorama(
             )
         )
 
-    if before_setting:  # (with neither setting, predict_chosen is predict_sharded)
-        from jpanocal.calibrate import predict_chosen
+    from jpanocal.calibrate import predict_chosen  # with neither setting: predict_sharded
 
-        images = np.stack([np.asarray(panoramas[i].image, np.float32) for i in rest])
-        before[rest] = predict_chosen(
-            model, variables, images, **before_setting, batch_size=batch_size
-        )[0]
-    else:
-        before[rest] = run(variables, rest)
+    images = np.stack([np.asarray(panoramas[i].image, np.float32) for i in rest])
+    before[rest] = predict_chosen(
+        model, variables, images, **(before_setting or {}), batch_size=batch_size
+    )[0]
     if result.variables is not None:
         after[rest] = run_after(result.variables, rest)
     else:
