@@ -86,6 +86,41 @@ def check_data(data: Any) -> None:
     check_seed("--seed", data.seed)
 
 
+def _check_prepass_flags(calib: Any) -> None:
+    """The switches of ``ours``'s two pre-passes (``--no-noise-gate``, ``--noise-per-batch``,
+    ``--level-threshold``): each needs a method that has its pre-pass, and the gate's
+    thresholds mean nothing with the gate off."""
+    from jpanocal.calibrate import get_method
+    from jpanocal.upright import UPRIGHT_THRESHOLD
+
+    method = get_method(calib.method)
+    if not method.noise_bn:
+        for flag, set_ in (
+            ("--no-noise-gate", not calib.noise_gate),
+            ("--noise-per-batch", not calib.noise_per_image),
+        ):
+            if set_:
+                raise ValueError(
+                    f"{flag} is read by the noise gate only; method {calib.method!r} has none"
+                )
+    elif not calib.noise_gate:
+        for flag, value in (
+            ("--noise-threshold", calib.noise_threshold),
+            ("--impulse-threshold", calib.impulse_threshold),
+            ("--noise-per-batch", None if calib.noise_per_image else True),
+        ):
+            if value is not None:
+                raise ValueError(f"{flag} sets the noise gate, which --no-noise-gate turns off")
+    t = calib.upright_threshold
+    if not (isinstance(t, numbers.Real) and math.isfinite(t) and 0 <= t <= 180):
+        raise ValueError(f"expected --level-threshold in [0, 180] degrees, got {t!r}")
+    if t != UPRIGHT_THRESHOLD and not method.upright:
+        raise ValueError(
+            f"--level-threshold is read by the levelling only; method {calib.method!r} has "
+            "none (use --method ours)"
+        )
+
+
 def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> None:
     """``pipeline.JobConfig``, ``calibrate.CalibConfig`` and ``pipeline.DataConfig`` of
     ``jpanocal calibrate``; ``save_every`` is ``--save-every``."""
@@ -130,6 +165,7 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
                 f"{flag} is read by the noise gate only; method {calib.method!r} "
                 "has none (use --method ours)"
             )
+    _check_prepass_flags(calib)
     o = calib.optim
     check_positive("--lr", o.learning_rate)
     wd = o.weight_decay

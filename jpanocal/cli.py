@@ -97,6 +97,9 @@ def calibrate_configs(args: argparse.Namespace):
         skip_bad=args.skip_bad,
         noise_threshold=args.noise_threshold,
         impulse_threshold=args.impulse_threshold,
+        noise_gate=not args.no_noise_gate,
+        noise_per_image=not args.noise_per_batch,
+        upright_threshold=args.level_threshold,
         loss=C.LossConfig(shared_pose=args.shared_pose),
         optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
         aug=C.AugConfig(n_aug=n_aug),
@@ -402,6 +405,27 @@ def build_parser() -> argparse.ArgumentParser:
                 default=calib.impulse_threshold,
                 help="the noise gate's second measure (salt-and-pepper noise): re-estimate "
                 "where the images' fraction of impulse elements exceeds this (default 0.001)",
+            )
+            p.add_argument(
+                "--no-noise-gate",
+                action="store_true",
+                help="turn the noise gate of --method ours (and its variants) off, keeping the "
+                "levelling (--method ours-no-bn turns both off)",
+            )
+            p.add_argument(
+                "--noise-per-batch",
+                action="store_true",
+                help="where the noise gate fired, predict every image with the re-estimated "
+                "statistics, not each image with the set its own noise verdict asks for "
+                "(the behaviour before 2026-12-17; the checkpoint then carries one set)",
+            )
+            p.add_argument(
+                "--level-threshold",
+                type=float,
+                default=calib.upright_threshold,
+                metavar="DEG",
+                help="the levelling of --method ours (and its variants): rotate a panorama "
+                "upright where its estimated tilt exceeds this many degrees",
             )
             p.add_argument(
                 "--shared-pose",

@@ -719,8 +719,12 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
             )
             per = (int((~noisy).sum()), len(noisy))
         printer(noise_gate_line(res.prepass, clean_images=per))
+    elif C.get_method(method).noise_bn and not config.noise_gate:
+        printer("noise gate: off (BatchNorm statistics unchanged)")
     if res.upright:
         printer(upright_line(res.upright, config.upright_threshold))
+    elif C.get_method(method).upright and not config.upright:
+        printer("levelling: off (no panorama rotated)")
     if isinstance(ck, str):
         ckpts = "checkpoint/"
     elif ck:

@@ -122,9 +122,15 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
 def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, capsys):
     out = tmp_path / "off"
     argv = ["calibrate", *common(small_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
-    argv += ["--out", str(out)]
+    argv += ["--no-noise-gate", "--out", str(out)]
     assert cli.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
+    # --no-noise-gate: the gate did not run, the job says so, and the levelling still ran.
+    assert summary["config"]["noise_gate"] is False and not summary.get("noise_gate")
+    assert len(summary["upright"]) == 4
+    printed = capsys.readouterr().out
+    assert "noise gate: off (BatchNorm statistics unchanged)" in printed
+    assert "levelling: " in printed and "levelling: off" not in printed
     assert len(summary["train_indices"]) == 2 and len(summary["eval_indices"]) == 2
     assert summary["steps"] == 1  # --steps 1 stops the 3-step schedule early
     assert summary["config"]["aug"]["n_aug"] == 2

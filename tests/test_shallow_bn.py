@@ -391,6 +391,41 @@ def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
         arguments.check_calibrate(job, C.CalibConfig(method="ours", impulse_threshold=0.0), data)
 
 
+def test_the_prepass_flags_reach_the_config_and_refuse_what_they_cannot_do():
+    """``--no-noise-gate``, ``--noise-per-batch`` and ``--level-threshold`` become the
+    CalibConfig fields the loops read (``noise_gate``, ``noise_per_image``,
+    ``upright_threshold``); each is refused for a method without its pre-pass, and the
+    gate's thresholds with the gate off."""
+    from jpanocal import arguments, cli
+    from jpanocal.upright import UPRIGHT_THRESHOLD
+
+    def configs(*flags):
+        return cli.calibrate_configs(cli.build_parser().parse_args(["calibrate", *flags]))
+
+    job, calib, data = configs()
+    assert calib.noise_gate and calib.noise_per_image
+    assert calib.upright_threshold == UPRIGHT_THRESHOLD
+    job, calib, data = configs("--no-noise-gate", "--level-threshold", "20")
+    assert not calib.noise_gate and calib.noise_per_image and calib.upright_threshold == 20.0
+    arguments.check_calibrate(job, calib, data)
+    _, calib, _ = configs("--noise-per-batch")
+    assert calib.noise_gate and not calib.noise_per_image
+    arguments.check_calibrate(job, calib, data)
+    refused = {
+        ("--method", "tent", "--no-noise-gate"): "--no-noise-gate is read by the noise gate only",
+        ("--method", "ours-no-bn", "--noise-per-batch"): "--noise-per-batch is read by the noise",
+        ("--no-noise-gate", "--noise-threshold", "0.05"): "--noise-threshold sets the noise gate",
+        ("--no-noise-gate", "--noise-per-batch"): "--noise-per-batch sets the noise gate",
+        ("--method", "ours-no-upright", "--level-threshold", "5"): "read by the levelling only",
+        ("--level-threshold", "-1"): r"--level-threshold in \[0, 180\]",
+        ("--level-threshold", "nan"): r"--level-threshold in \[0, 180\]",
+    }
+    for flags, message in refused.items():
+        job, calib, data = configs(*flags)
+        with pytest.raises(ValueError, match=message):
+            arguments.check_calibrate(job, calib, data)
+
+
 def test_the_jobs_line_on_the_gate():
     thr = {"threshold": 0.0223, "impulse_threshold": 0.001}
     fired = {
