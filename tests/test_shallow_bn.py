@@ -376,6 +376,18 @@ def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
 
     assert step_twin("ours") == "ours-no-bn" and step_twin("ours-no-bn") == "ours-no-bn"
     assert step_twin("tent") == "tent"
+    # One compiled step for every setting of the pre-passes (they act outside the step):
+    # the jobs turn the gate or the levelling off by size, the flags by choice.
+    model = object()  # cached_step only hashes it: nothing is traced before the first call
+    one = C.cached_step(model, C.CalibConfig())
+    for kw in (
+        {"noise_gate": False},
+        {"noise_per_image": False},
+        {"upright": False, "upright_threshold": 20.0},
+        {"method": "ours-no-bn", "noise_threshold": 0.05},
+    ):
+        assert C.cached_step(model, C.CalibConfig(**kw)) is one, kw
+    assert C.cached_step(model, C.CalibConfig(method="tent")) is not one
     data = pipeline.DataConfig()
     job = pipeline.JobConfig()
     with pytest.raises(ValueError, match="noise gate only.*--method ours"):

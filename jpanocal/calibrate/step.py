@@ -527,13 +527,17 @@ def cached_step(model, config: CalibConfig) -> Callable:
     # Fields that never enter the step (the split, rooms, n_aug, epochs, skip_bad) are
     # normalised away so that, e.g., the 5% and 10% offline runs and the online run share
     # one compile.
-    # A method with a noise gate compiles its twin's step (methods.step_twin): the gate
-    # and its threshold act before the first step only.
+    # A method with a noise gate compiles its twin's step (methods.step_twin): the gate,
+    # the levelling and their settings (on or off, thresholds, statistics per image) act
+    # before the first step or on what the loops predict, never inside the step.
     base = CalibConfig()
     step_config = config.replace(
         method=step_twin(config.method),
         noise_threshold=base.noise_threshold,
         impulse_threshold=base.impulse_threshold,
+        noise_gate=base.noise_gate,
+        noise_per_image=base.noise_per_image,
+        upright=base.upright,
         upright_iterations=base.upright_iterations,
         upright_threshold=base.upright_threshold,
         shallow_levels=base.shallow_levels,
