@@ -110,15 +110,36 @@ def record_both(predict, panorama, rounds: int, interpolation: str) -> np.ndarra
     return np.concatenate([a, b[:, 1:2], agree[:, None]], axis=1)
 
 
-def score(seqs: np.ndarray, rounds: int, threshold: float, rule: str = "half-turn") -> dict:
-    """The rule after ``rounds`` rounds: level where the tilt so far exceeds
+def fires(
+    seqs: np.ndarray,
+    rounds: int,
+    threshold: float,
+    rule: str = "half-turn",
+    agree: float = U.UPRIGHT_AGREE,
+) -> np.ndarray:
+    """Which images the rule levels after ``rounds`` rounds: where the tilt so far exceeds
     ``threshold`` and the correction the levelled panorama still asks for is small
-    (``converged``), and (``half-turn``) the half-turn estimate converged and agrees."""
+    (``converged``), and (``half-turn``) the half-turn estimate converged and its up
+    direction lies within ``agree`` degrees of the first's."""
     tilt = seqs[:, rounds, 0]
     residual = seqs[:, rounds, 1]
     fire = (tilt > threshold) & (residual < U.UPRIGHT_CONVERGED)
     if rule == "half-turn":
-        fire &= (seqs[:, rounds, 6] < U.UPRIGHT_CONVERGED) & (seqs[:, rounds, 7] < U.UPRIGHT_AGREE)
+        fire &= (seqs[:, rounds, 6] < U.UPRIGHT_CONVERGED) & (seqs[:, rounds, 7] < agree)
+    return fire
+
+
+def score(
+    seqs: np.ndarray,
+    rounds: int,
+    threshold: float,
+    rule: str = "half-turn",
+    agree: float = U.UPRIGHT_AGREE,
+) -> dict:
+    """The rule of :func:`fires` scored: the relative change of the domain's mean MAE
+    (levelled images take their levelled prediction's MAE, the rest keep their own), the
+    images levelled and the worst image's change."""
+    fire = fires(seqs, rounds, threshold, rule, agree)
     m0 = seqs[:, 0, 2]
     m = np.where(fire, seqs[:, rounds, 2], m0)
     return {
