@@ -4,8 +4,8 @@ rules scored on a run of ``experiments/upright.py``, with nothing recomputed.
 ``jpanocal.upright.level`` rotates a panorama when, after its rounds, the estimated
 tilt exceeds ``UPRIGHT_THRESHOLD`` (12°), the estimate converged, and a second estimate
 on the panorama turned half a turn converged too and agrees within ``UPRIGHT_AGREE``
-(10°). On untilted noisy cameras it still fires now and then, and such a misfire raises
-that camera's MAE by up to twice (BENCHMARKS.md, "A margin for the levelling"). This script
+(10°). On untilted noisy cameras it still fires now and then, and such a misfire can
+double that camera's MAE (BENCHMARKS.md, "A margin for the levelling"). This script
 reads the per-round records of an ``upright.py`` run (every camera's tilt, residual,
 half-turn residual and agreement, and the MAE of each round's levelled prediction) and
 scores, for each threshold and agreement bound, the rule's change of every domain's mean
