@@ -134,13 +134,34 @@ def _original_style_depth(points, h, w):
     return out
 
 
+def _lexsort_depth(points, h, w):
+    # depth_from_pointcloud before 2026-12-18 (the previous version, for the ratio): the
+    # same projection, the winner of each pixel chosen by a three-key lexsort.
+    cam = np.asarray(points, np.float64)
+    rng = np.linalg.norm(cam, axis=-1)
+    keep = np.isfinite(rng) & (rng > 1e-6)
+    cam, rng, order = cam[keep], rng[keep], np.nonzero(keep)[0]
+    elev = np.arctan2(cam[:, 2], np.linalg.norm(cam[:, :2], axis=-1))
+    azim = np.arctan2(cam[:, 1], cam[:, 0])
+    r = np.clip(np.rint((np.pi / 2 - elev) * h / np.pi - 0.5), 0, h - 1).astype(np.int64)
+    c = np.mod(np.rint((np.pi - azim) * w / (2 * np.pi) - 0.5), w).astype(np.int64)
+    pix = r * w + c
+    srt = np.lexsort((order, rng, pix))
+    pix_s = pix[srt]
+    first = np.ones(len(pix_s), bool)
+    first[1:] = pix_s[1:] != pix_s[:-1]
+    depth = np.zeros(h * w, np.float64)
+    depth[pix_s[first]] = rng[srt][first]
+    return depth.reshape(h, w).astype(np.float32)
+
+
 def bench_pointcloud(rows, quick: bool):
     from jpanocal.data.omniscenes import depth_from_pointcloud
 
     n = 200_000 if quick else 1_000_000
     pts = np.random.default_rng(0).uniform(-3, 3, (n, 3))
     h, w = 256, 512
-    base = median_seconds(lambda: _original_style_depth(pts, h, w), 3)
+    base = median_seconds(lambda: _original_style_depth(pts, h, w), 9)
     rows.append(
         (
             f"original-style make_depth, {n:,} pts (baseline)",
@@ -150,7 +171,11 @@ def bench_pointcloud(rows, quick: bool):
             "1.00",
         )
     )
-    run = median_seconds(lambda: depth_from_pointcloud(pts, np.eye(3), np.zeros(3), h, w), 3)
+    run = median_seconds(lambda: depth_from_pointcloud(pts, np.eye(3), np.zeros(3), h, w), 9)
+    prev = median_seconds(lambda: _lexsort_depth(pts, h, w), 9)
+    same = np.array_equal(
+        depth_from_pointcloud(pts, np.eye(3), np.zeros(3), h, w), _lexsort_depth(pts, h, w)
+    )
     rows.append(
         (
             f"depth_from_pointcloud, {n:,} pts",
@@ -160,16 +185,28 @@ def bench_pointcloud(rows, quick: bool):
             f"{run / base:.2f}",
         )
     )
+    rows.append(
+        (
+            f"the previous version (lexsort), {n:,} pts; the same depth: {same}",
+            f"{h}×{w}",
+            f"{prev * 1e3:.0f} ms",
+            "",
+            f"{prev / base:.2f} (new/previous {run / prev:.2f})",
+        )
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="small smoke run")
+    parts = {"render": bench_render, "loader": bench_loader, "pointcloud": bench_pointcloud}
+    parser.add_argument(
+        "--parts", nargs="+", choices=list(parts), default=list(parts), help="which benchmarks"
+    )
     args = parser.parse_args()
     rows: list[tuple[str, ...]] = []
-    bench_render(rows, args.quick)
-    bench_loader(rows, args.quick)
-    bench_pointcloud(rows, args.quick)
+    for name in args.parts:
+        parts[name](rows, args.quick)
     print(
         f"device: {jax.devices()[0].platform} ({cpu_model()}), jax {jax.__version__}, {jax.device_count()} device(s)"
     )

@@ -40,8 +40,10 @@ def depth_from_pointcloud(points, R, t, h: int, w: int, *, min_range: float = 1e
     Camera-frame points are ``points @ Rᵀ + t`` (:func:`jpanocal.poses.transform`). Each
     point goes to the pixel whose centre is nearest to its (row, col) in the frame of
     :mod:`jpanocal.equirect` (rows clamp, columns wrap). Per pixel the smallest range
-    wins; equal ranges go to the lower point index. Pixels without points are 0.
-    NumPy float64 on the host; deterministic.
+    wins (``np.minimum.at``: a minimum does not depend on the order the points arrive in,
+    so neither does the result). Pixels without points are 0. NumPy float64 on the host;
+    deterministic. (Until 2026-12-18 a three-key ``np.lexsort`` chose the winner, with the
+    same result 3.3× slower: BENCHMARKS.md, "Data".)
     """
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -58,21 +60,16 @@ def depth_from_pointcloud(points, R, t, h: int, w: int, *, min_range: float = 1e
     cam = pts @ R.T + t
     rng = np.linalg.norm(cam, axis=-1)
     keep = np.isfinite(rng) & (rng > min_range)
-    cam, rng, order = cam[keep], rng[keep], np.nonzero(keep)[0]
+    cam, rng = cam[keep], rng[keep]
     elev = np.arctan2(cam[:, 2], np.linalg.norm(cam[:, :2], axis=-1))
     azim = np.arctan2(cam[:, 1], cam[:, 0])
     row = (np.pi / 2 - elev) * h / np.pi - 0.5
     col = (np.pi - azim) * w / (2 * np.pi) - 0.5
     r = np.clip(np.rint(row), 0, h - 1).astype(np.int64)
     c = np.mod(np.rint(col), w).astype(np.int64)
-    pix = r * w + c
-    # Sort by pixel, then range, then point index: the first of each pixel wins.
-    srt = np.lexsort((order, rng, pix))
-    pix_s = pix[srt]
-    first = np.ones(len(pix_s), bool)
-    first[1:] = pix_s[1:] != pix_s[:-1]
-    depth = np.zeros(h * w, np.float64)
-    depth[pix_s[first]] = rng[srt][first]
+    depth = np.full(h * w, np.inf)
+    np.minimum.at(depth, r * w + c, rng)
+    depth[np.isinf(depth)] = 0.0
     return depth.reshape(h, w).astype(np.float32)
 
 
