@@ -118,6 +118,13 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
         help="diagnostic: draw the `large` domain's ceilings from [LO, HI] m in this run "
         "(default: the world's 5-9 m), to test whether its error comes from the ceiling",
     )
+    p.add_argument(
+        "--restore",
+        type=float,
+        default=C.OptimConfig().restore,
+        help="stochastic restoration: after each step reset every parameter element to "
+        "the reference network's with this probability (OptimConfig.restore; 0: off)",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 2 domains, 2 methods, tiny")
     p.add_argument("--out", type=Path, default=RESULTS / name)
     return p
@@ -184,7 +191,9 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     loss = dataclasses.replace(
         kw.pop("loss", C.LossConfig()), geometry_grad=grad, stretch_sigma=sigma
     )
-    optim = C.OptimConfig(lr=args.lr, epochs=getattr(args, "epochs", 1))
+    optim = C.OptimConfig(
+        lr=args.lr, epochs=getattr(args, "epochs", 1), restore=getattr(args, "restore", 0.0)
+    )
     calib = C.CalibConfig(method=method, optim=optim, loss=loss, **kw)
     # As the jobs do: no levelling outside the checkpoint's sizes (one warning line);
     # no --height is the checkpoint's native size, where it levels.

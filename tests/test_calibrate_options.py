@@ -184,3 +184,51 @@ def test_default_ours_changes_only_the_geometric_gradient(setup):
         _grads(setup, "chamfer-only", geometry_scale="half")
     with pytest.raises(ValueError, match="LossConfig fields"):
         C.Method("bad", ("chamfer",), loss=(("no_such_field", 1),))
+
+
+def test_restore_resets_each_element_to_the_reference_with_its_probability(setup):
+    """``OptimConfig.restore`` (stochastic restoration): after an accepted update each
+    parameter element takes the reference network's value with probability ``p``; the
+    rest keep the update (0, the default, is the original's step: the restoration is
+    not traced); 1 keeps the network at the reference; the draws depend on the step
+    count."""
+    from jpanocal.calibrate import step as S
+
+    model, variables, batch = setup
+    key = jax.random.key(3)
+
+    def one_step(p):
+        cfg = C.CalibConfig(method="ours-original", optim=C.OptimConfig(lr=1e-2, restore=p))
+        state = C.init_state(variables, cfg)
+        new, metrics = S.make_step(model, cfg, split=False)(state, batch, key)
+        assert bool(metrics["accepted"])
+        return np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(new.params)])
+
+    ref = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(variables["params"])])
+    plain, half = one_step(0.0), one_step(0.5)
+    moved = plain != ref
+    assert moved.mean() > 0.9  # at lr 1e-2 nearly every element moves
+    # p = 0.5: every element is the update's or the reference's, and about half are reset
+    # (of the moved ones; n in the hundreds, so ±0.15 is over 3 standard deviations).
+    assert np.all((half == plain) | (half == ref))
+    frac = np.mean(half[moved] == ref[moved])
+    assert abs(frac - 0.5) < 0.15, frac
+
+    # restored() alone: the same masks for the same step, others for the next one, and
+    # nothing where the update was rejected.
+    tree = {"a": jnp.ones((64, 64)), "b": jnp.ones(256)}
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, tree)
+    r0 = S.restored(tree, zeros, 0.25, jnp.int32(0))
+    again = S.restored(tree, zeros, 0.25, jnp.int32(0))
+    r1 = S.restored(tree, zeros, 0.25, jnp.int32(1))
+    for k in tree:
+        np.testing.assert_array_equal(r0[k], again[k])
+        assert abs(float(jnp.mean(r0[k] == 0)) - 0.25) < 0.05
+    assert not np.array_equal(r0["a"], r1["a"])
+    kept = S.restored(tree, zeros, 0.25, jnp.int32(0), apply_if=False)
+    np.testing.assert_array_equal(kept["a"], tree["a"])
+    every = S.restored(tree, zeros, 1.0, jnp.int32(5))
+    assert all(not np.any(np.asarray(v)) for v in every.values())
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="restore"):
+            S.make_step(model, C.CalibConfig(optim=C.OptimConfig(restore=bad)))

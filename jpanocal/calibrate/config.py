@@ -126,6 +126,12 @@ class OptimConfig:
     """Adam with coupled L2 weight decay, as torch ``Adam(weight_decay=…)``.
 
     ``lr=None`` takes the preset: ``"code"`` 1e-5 (the original) or ``"paper"`` 1e-4.
+
+    ``restore`` (0: off, the original's): after each accepted update, every parameter
+    element is reset to the frozen reference network's value (the source weights, or the
+    network at the start of the epoch) with this probability, as CoTTA's stochastic
+    restoration (Wang et al., CVPR 2022) bounds the drift of a long online stream. Not
+    in the paper; a named option (BENCHMARKS.md, "Online `white_balance`").
     """
 
     lr_preset: str = "code"
@@ -133,6 +139,7 @@ class OptimConfig:
     weight_decay: float = 1e-4
     batch_size: int = 4
     epochs: int = 1
+    restore: float = 0.0
 
     @property
     def learning_rate(self) -> float:

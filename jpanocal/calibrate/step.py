@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -336,6 +337,32 @@ def _searches_on_host(config: CalibConfig) -> bool:
     return bool(geometric) and on_host
 
 
+#: The seed of :func:`restored`'s masks (folded with the step count, then the leaf).
+RESTORE_SEED = 20221
+
+
+def check_restore(p) -> float:
+    """``OptimConfig.restore`` as a float in [0, 1], or a ``ValueError``."""
+    if not (isinstance(p, int | float) and math.isfinite(p) and 0 <= p <= 1):
+        raise ValueError(f"expected OptimConfig.restore in [0, 1], got {p!r}")
+    return float(p)
+
+
+def restored(params, ref_params, p: float, step, *, apply_if=True):
+    """``params`` with each element reset to ``ref_params``' with probability ``p``
+    (stochastic restoration, ``OptimConfig.restore``), where ``apply_if``. The masks are
+    Bernoulli draws from ``RESTORE_SEED`` folded with ``step`` (the state's step count, so
+    the fused and the split step draw the same masks) and the leaf's position. Pure."""
+    base = jax.random.fold_in(jax.random.key(RESTORE_SEED), step)
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    refs = jax.tree_util.tree_leaves(ref_params)
+    out = []
+    for i, (x, r) in enumerate(zip(leaves, refs, strict=True)):
+        mask = jax.random.bernoulli(jax.random.fold_in(base, i), p, jnp.shape(x)) & apply_if
+        out.append(jnp.where(mask, r, x))
+    return jax.tree_util.tree_unflatten(tree, out)
+
+
 def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Callable:
     """The compiled ``step(state, batch, key) -> (state, metrics)``; it donates ``state``.
 
@@ -368,6 +395,7 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
     tx = make_optimizer(config)
     loss_config = resolve(config).loss
     level.check_level(loss_config.level)
+    restore = check_restore(config.optim.restore)
 
     def step(state: CalibState, batch, key):
         if method.trains == "bn-stats":
@@ -423,6 +451,12 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
             reverted=state.reverted + (finite & ~healthy).astype(jnp.int32),
             coverage0=coverage0,
         )
+        if restore > 0:
+            new = new._replace(
+                params=restored(
+                    new.params, state.ref_params, restore, state.step, apply_if=accepted
+                )
+            )
         metrics = {k: v for k, v in aux.items() if k != "per_panorama"}
         if loss_config.level == "source":
             # After the update (a rejected one left the network as it was, and the
