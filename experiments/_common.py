@@ -152,6 +152,14 @@ def panoramas(args, domain: str) -> list:
     return pipeline.load_panoramas(data_config(args, domain), progress=False)
 
 
+def rooms(args, domain: str, *, seed: int | None = None) -> dict[str, list]:
+    """``domain``'s panoramas (:func:`data_config`) grouped by room, in the order loaded."""
+    out: dict[str, list] = {}
+    for p in pipeline.load_panoramas(data_config(args, domain, seed=seed), progress=False):
+        out.setdefault(p.room, []).append(p)
+    return out
+
+
 def world_seed(args, domain: str) -> int:
     """The seed of ``domain``'s synthetic world: each target domain has its own."""
     return args.seed + 1000 * (TARGETS.index(domain) if domain in TARGETS else 0)

@@ -41,9 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
+from upright import mae
 
 from jpanocal import calibrate as C
-from jpanocal import pipeline
 from jpanocal.calibrate import step as S
 from jpanocal.calibrate.network import cached_predict
 from jpanocal.calibrate.shallow_bn import reestimate, shallow_layers
@@ -67,11 +67,6 @@ def parse(argv):
     p = E.parser("stats_select", __doc__.splitlines()[0])
     p.set_defaults(rooms=10, cameras=10, seed=20_000, domains=list(DOMAINS))
     return p.parse_args(argv)
-
-
-def mae(pred, gt) -> float:
-    m = gt > 0
-    return float(np.abs(pred[m] - gt[m]).mean())
 
 
 def signals(predict, loss, x) -> dict:
@@ -131,11 +126,7 @@ def main(argv=None) -> int:
     layers = shallow_layers(model, variables["batch_stats"])
     rows = []
     for d in tqdm(E.domains_of(args), desc="domains"):
-        pans = pipeline.load_panoramas(E.data_config(args, d, seed=args.seed), progress=False)
-        rooms: dict = {}
-        for p in pans:
-            rooms.setdefault(p.room, []).append(p)
-        for room, ps in rooms.items():
+        for room, ps in E.rooms(args, d, seed=args.seed).items():
             train, held = ps[0], ps[1:]
             x = np.asarray(train.image, np.float32)[None]
             cands = {"source": variables, "shallow": reestimate(model, variables, x, layers)}

@@ -163,12 +163,8 @@ def main(argv=None) -> int:
     args.height, args.width = h, w
     seqs, oracle = {}, {}
     for d in tqdm(args.domains, desc="domains"):
-        pans = pipeline.load_panoramas(E.data_config(args, d, seed=args.seed), progress=False)
-        rooms: dict = {}
-        for p in pans:
-            rooms.setdefault(p.room, []).append(p)
         out = []
-        for room in rooms.values():
+        for room in E.rooms(args, d, seed=args.seed).values():
             # ours's noise gate, as a run on this room would apply it (its first camera).
             v, _ = noise_prepass(model, variables, np.stack([room[0].image]))
 

@@ -94,22 +94,20 @@ def _check_prepass_flags(calib: Any) -> None:
     from jpanocal.upright import UPRIGHT_THRESHOLD
 
     method = get_method(calib.method)
+    per_batch = ("--noise-per-batch", not calib.noise_per_image)
     if not method.noise_bn:
-        for flag, set_ in (
-            ("--no-noise-gate", not calib.noise_gate),
-            ("--noise-per-batch", not calib.noise_per_image),
-        ):
-            if set_:
+        for flag, given in (("--no-noise-gate", not calib.noise_gate), per_batch):
+            if given:
                 raise ValueError(
                     f"{flag} is read by the noise gate only; method {calib.method!r} has none"
                 )
     elif not calib.noise_gate:
-        for flag, value in (
-            ("--noise-threshold", calib.noise_threshold),
-            ("--impulse-threshold", calib.impulse_threshold),
-            ("--noise-per-batch", None if calib.noise_per_image else True),
+        for flag, given in (
+            ("--noise-threshold", calib.noise_threshold is not None),
+            ("--impulse-threshold", calib.impulse_threshold is not None),
+            per_batch,
         ):
-            if value is not None:
+            if given:
                 raise ValueError(f"{flag} sets the noise gate, which --no-noise-gate turns off")
     t = calib.upright_threshold
     if not (isinstance(t, numbers.Real) and math.isfinite(t) and 0 <= t <= 180):

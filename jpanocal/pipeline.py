@@ -711,6 +711,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     printer(note if note else table({"before": means["before"], "after": means["after"]}))
     printer(calibration_line(unlabelled["calibration"]))
     printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
+    prepasses = C.get_method(method)  # which pre-passes the method has
     if res.prepass:
         per = None
         if res.clean is not None and eval_pans:  # the statistics chosen per image
@@ -719,11 +720,11 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
             )
             per = (int((~noisy).sum()), len(noisy))
         printer(noise_gate_line(res.prepass, clean_images=per))
-    elif C.get_method(method).noise_bn and not config.noise_gate:
+    elif prepasses.noise_bn and not config.noise_gate:
         printer("noise gate: off (BatchNorm statistics unchanged)")
     if res.upright:
         printer(upright_line(res.upright, config.upright_threshold))
-    elif C.get_method(method).upright and not config.upright:
+    elif prepasses.upright and not config.upright:
         printer("levelling: off (no panorama rotated)")
     if isinstance(ck, str):
         ckpts = "checkpoint/"

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -343,7 +344,7 @@ RESTORE_SEED = 20221
 
 def check_restore(p) -> float:
     """``OptimConfig.restore`` as a float in [0, 1], or a ``ValueError``."""
-    if not (isinstance(p, int | float) and math.isfinite(p) and 0 <= p <= 1):
+    if not (isinstance(p, numbers.Real) and math.isfinite(p) and 0 <= p <= 1):
         raise ValueError(f"expected OptimConfig.restore in [0, 1], got {p!r}")
     return float(p)
 
