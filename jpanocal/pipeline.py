@@ -648,8 +648,13 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     means = {"before": summarize(before_rows), "after": summarize(after_rows)}
     if res.online:
         means["online"] = summarize(res.online)
-    meta_out = {**dict(meta or {}), "calibrated": method}
-    if C.get_method(method).upright and config.upright:  # how it predicts (predict_levelled)
+    # How the written network predicts is how this run scored it: levelled (predict_levelled)
+    # only where this run's method levelled. An input checkpoint's own "upright" (one
+    # calibrated by ours, calibrated again by tent) is dropped with the levelling it
+    # described; the job's "after" was scored without it.
+    meta_out = {k: v for k, v in dict(meta or {}).items() if k != "upright"}
+    meta_out["calibrated"] = method
+    if C.get_method(method).upright and config.upright:
         meta_out["upright"] = {
             "iterations": config.upright_iterations,
             "threshold": config.upright_threshold,

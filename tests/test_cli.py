@@ -135,6 +135,28 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, ca
     assert summary["steps"] == 1  # --steps 1 stops the 3-step schedule early
     assert summary["config"]["aug"]["n_aug"] == 2
     assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 2
+    assert "upright" in checkpoint.restore_checkpoint(out / "checkpoint")["extra"]
+
+    # Calibrated again by a method that does not level (tent): the written network
+    # predicts as that run scored it, unlevelled, so the input's meta["upright"] is not
+    # carried over (it was, and `predict` then levelled a network the job scored upright).
+    again = tmp_path / "again"
+    argv = ["calibrate", *common(str(out / "checkpoint")), *CFG_FLAGS, "--method", "tent"]
+    argv += ["--mode", "offline", "--steps", "1", "--out", str(again)]
+    assert cli.main(argv) == 0
+    extra = checkpoint.restore_checkpoint(again / "checkpoint")["extra"]
+    assert extra["calibrated"] == "tent" and "upright" not in extra
+    model, variables, meta = pipeline.load_model(str(again / "checkpoint"))
+    assert pipeline.prediction_setting(meta, H, W, doing="test")["upright"] is None
+    data = pipeline.DataConfig(h=H, w=W, rooms=1, cameras=4, seed=0)  # the job's data
+    pans = pipeline.load_panoramas(data)
+    rows = list(csv.DictReader(open(again / "metrics.csv")))
+    per, _ = C.evaluate(model, variables, [pans[int(r["index"])] for r in rows], batch_size=2)
+    np.testing.assert_allclose(
+        [r["mae"] for r in per], [float(r["after_mae"]) for r in rows], rtol=1e-6
+    )
+    capsys.readouterr()
+
     ev = tmp_path / "ev"
     # --checkpoint takes several values: the tiny one and the calibrated one.
     argv = ["evaluate", *common(small_ckpt, str(out / "checkpoint")), "--out", str(ev)]
