@@ -116,6 +116,11 @@ def _drift(source_room, method):
         split=0.34,  # one training camera, two held out
         optim=C.OptimConfig(lr=1e-4, epochs=2),
         aug=C.AugConfig(n_aug=3),
+        # The guard is on the level anchor of the steps; ours' pre-passes (the levelling of
+        # tilted cameras, the noise gate) do not touch it and would only add their passes
+        # (about 10 s) on these upright, clean renders.
+        upright=False,
+        noise_gate=False,
     )
     res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(1), progress=False)
     out = {}
