@@ -5,6 +5,12 @@ batch is predicted and scored against ground truth, then one calibration step is
 taken. The reported MAE is the mean over the stream of those online scores.
 
     PYTHONPATH=. python experiments/online_adaptation.py [--quick] [--data PATH --format F]
+
+Superseded for claims by ``paper_tables.py --mode online`` (one stream a domain, each
+room's online scores paired with its own "before", bootstrap intervals over rooms). This
+script scores a domain's stream as a whole and gives no interval; it is kept because
+BENCHMARKS.md's earlier online table was made with it, and that table's command must
+still run.
 """
 
 from __future__ import annotations
