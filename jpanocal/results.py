@@ -189,7 +189,13 @@ def calibration_report(history: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """The run's ``steps`` and its ``loss`` and ``coverage`` at the first and the last
     step: what a run reports when there is no ground truth to score it. With rooms
     adapted separately (steps carrying a ``room``), first and last are each room's,
-    averaged over the rooms."""
+    averaged over the rooms. ``loss_range`` is ``[min, max]`` of every step's finite loss.
+
+    Each step's loss is on that step's own batch (other panoramas, other augmented views
+    and poses), so first → last is not a descent measure: on 15 rooms of three domains the
+    steps' own losses spread by up to 105 % of their mean, while the loss of the same views
+    and poses moved by at most 6 % from the first network to the last (lr 1e-5, six steps;
+    ``experiments/loss_views.py``, BENCHMARKS.md). The range says how large that spread is."""
     runs: dict[Any, list[Mapping[str, Any]]] = {}
     for h in history:
         runs.setdefault(h.get("room"), []).append(h)
@@ -199,6 +205,8 @@ def calibration_report(history: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             vals = [float(r[pick][key]) for r in runs.values() if key in r[pick]]
             vals = [v for v in vals if np.isfinite(v)]
             report[f"{key}_{end}"] = float(np.mean(vals)) if vals else None
+    losses = [float(h["loss"]) for h in history if "loss" in h and np.isfinite(h["loss"])]
+    report["loss_range"] = [min(losses), max(losses)] if losses else None
     return report
 
 
@@ -209,6 +217,10 @@ def calibration_line(report: Mapping[str, Any]) -> str:
         text += f" over {report['rooms']} rooms (first and last step averaged over the rooms)"
     if report.get("loss_first") is not None:
         text += f", loss {report['loss_first']:.4g} → {report['loss_last']:.4g}"
+        lo_hi = report.get("loss_range")
+        if report["steps"] > 1 and lo_hi is not None:
+            # Each step's loss is on its own batch: the range shows how far they spread.
+            text += f" (each step on its own views; every step {lo_hi[0]:.4g}–{lo_hi[1]:.4g})"
     if report.get("coverage_first") is not None:
         text += f", coverage {report['coverage_first']:.1%} → {report['coverage_last']:.1%}"
     return text

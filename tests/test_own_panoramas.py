@@ -107,8 +107,10 @@ def test_calibrate_rgb_only_folder(ck, pans, tmp_path, capsys):
         "loss_last": last["loss"],
         "coverage_first": first["coverage"],
         "coverage_last": last["coverage"],
+        "loss_range": [first["loss"], first["loss"]],
     }
     assert f"calibration: 1 steps, loss {first['loss']:.4g}" in printed
+    assert "every step" not in printed  # one step: no spread to show
     assert (
         f"scale drift (mean over images of Δ mean ln D̂, after − before): {s['scale_drift']:+.4f}"
         in printed
@@ -337,3 +339,26 @@ def test_figure_picks_panoramas_round_robin_over_rooms(pans, tmp_path, monkeypat
         round((3.4 * 4 + 0.4) * 90),
         round((1.9 * 3 + 0.8) * 90),
     )
+
+
+def test_the_calibration_line_gives_the_spread_of_the_steps_own_losses():
+    """Each step's loss is on its own batch, so the line gives the range of every step's
+    loss beside first → last (experiments/loss_views.py: first → last is no descent
+    measure). Rooms adapted separately: first and last are each room's, averaged; the
+    range is over every step; a non-finite loss is left out."""
+    from jpanocal import results
+
+    history = [
+        {"room": "a", "loss": 0.5, "coverage": 0.9},
+        {"room": "a", "loss": float("nan"), "coverage": 0.9},
+        {"room": "a", "loss": 0.3, "coverage": 0.95},
+        {"room": "b", "loss": 0.7, "coverage": 0.8},
+        {"room": "b", "loss": 0.6, "coverage": 0.85},
+    ]
+    rep = results.calibration_report(history)
+    assert rep["loss_first"] == pytest.approx(0.6) and rep["loss_last"] == pytest.approx(0.45)
+    assert rep["loss_range"] == [0.3, 0.7]
+    line = results.calibration_line(rep)
+    assert line.startswith("calibration: 5 steps over 2 rooms")
+    assert "loss 0.6 → 0.45 (each step on its own views; every step 0.3–0.7)" in line
+    assert results.calibration_report([])["loss_range"] is None
