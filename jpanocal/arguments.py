@@ -95,8 +95,9 @@ def _check_prepass_flags(calib: Any) -> None:
 
     method = get_method(calib.method)
     per_batch = ("--noise-per-batch", not calib.noise_per_image)
+    blend = ("--noise-blend", calib.noise_blend != type(calib)().noise_blend)
     if not method.noise_bn:
-        for flag, given in (("--no-noise-gate", not calib.noise_gate), per_batch):
+        for flag, given in (("--no-noise-gate", not calib.noise_gate), per_batch, blend):
             if given:
                 raise ValueError(
                     f"{flag} is read by the noise gate only; method {calib.method!r} has none"
@@ -106,6 +107,7 @@ def _check_prepass_flags(calib: Any) -> None:
             ("--noise-threshold", calib.noise_threshold is not None),
             ("--impulse-threshold", calib.impulse_threshold is not None),
             per_batch,
+            blend,
         ):
             if given:
                 raise ValueError(f"{flag} sets the noise gate, which --no-noise-gate turns off")

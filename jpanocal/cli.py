@@ -99,6 +99,7 @@ def calibrate_configs(args: argparse.Namespace):
         impulse_threshold=args.impulse_threshold,
         noise_gate=not args.no_noise_gate,
         noise_per_image=not args.noise_per_batch,
+        noise_blend=args.noise_blend,
         upright_threshold=args.level_threshold,
         loss=C.LossConfig(shared_pose=args.shared_pose),
         optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
@@ -418,6 +419,14 @@ def build_parser() -> argparse.ArgumentParser:
                 help="where the noise gate fired, predict every image with the re-estimated "
                 "statistics, not each image with the set its own noise verdict asks for "
                 "(the behaviour before 2026-12-17; the checkpoint then carries one set)",
+            )
+            p.add_argument(
+                "--noise-blend",
+                default=calib.noise_blend,
+                choices=C.NOISE_BLENDS,
+                help="where the noise gate fired by sigma: ramp (the default) blends the "
+                "re-estimated statistics in, by how far sigma is above the threshold (fully "
+                "from twice it); full replaces the source's outright (before 2026-12-18)",
             )
             p.add_argument(
                 "--level-threshold",

@@ -494,9 +494,16 @@ def noise_gate_line(prepass, *, clean_images: tuple[int, int] | None = None) -> 
                 f"; {clean_images[0]} of {clean_images[1]} evaluated images read clean on "
                 "their own: predicted with the source's"
             )
+        # The weight of the re-estimated statistics (shallow_bn.blend_weight), where the
+        # blend kept some of the source's.
+        alphas = [g.get("alpha", 1.0) for g in fired]
+        weight = ""
+        if min(alphas) < 1.0:
+            lo, hi = min(alphas), max(alphas)
+            weight = f", blended in with weight {lo:.2f}" + (f"–{hi:.2f}" if hi > lo else "")
         return (
             head + f": the shallow BatchNorm statistics ({len(fired[0]['layers'])} blocks) "
-            f"re-estimated ({' and '.join(why)}){where}{per}"
+            f"re-estimated ({' and '.join(why)}){weight}{where}{per}"
         )
     return head + ": BatchNorm statistics unchanged"
 

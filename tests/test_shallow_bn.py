@@ -262,6 +262,44 @@ def _flat(tree):
     return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree.leaves_with_path(tree)}
 
 
+def test_the_ramp_blends_the_statistics_by_how_far_sigma_is_above_the_threshold(net):
+    """``blend="ramp"`` (the default): α rises linearly from 0 at the σ threshold to 1 at
+    NOISE_FULL_FACTOR × it, and the shallow statistics are ``(1 − α) · source + α ·
+    re-estimated`` (means and variances); ``"full"`` and a gate fired by impulses give the
+    re-estimated statistics as they are (the gate before the ramp, bit for bit)."""
+    model, variables = net
+    t = 0.02
+    info = {"fired": True, "reasons": ["sigma"], "threshold": t}
+    assert B.NOISE_FULL_FACTOR == 2.0  # the ramp's top, which the values below assume
+    got = [B.blend_weight({**info, "noise_sigma": f * t}) for f in (1.0, 1.25, 1.5, 2.0, 3.0)]
+    assert got == pytest.approx([0.0, 0.25, 0.5, 1.0, 1.0])
+    assert B.blend_weight({**info, "noise_sigma": 1.5 * t}, blend="full") == 1.0
+    assert B.blend_weight({**info, "noise_sigma": 1.5 * t, "reasons": ["impulse", "sigma"]}) == 1.0
+    assert B.blend_weight({**info, "fired": False, "noise_sigma": 0.0}) == 0.0
+    with pytest.raises(ValueError, match="noise blend"):
+        B.blend_weight({**info, "noise_sigma": 0.03}, blend="half")
+
+    noisy = np.stack([p.image for p in _rooms("gaussian", 2)])
+    sigma = float(np.median([B.noise_sigma(im) for im in noisy]))
+    layers = B.shallow_layers(model, variables["batch_stats"])
+    full = B.reestimate(model, variables, noisy, layers)
+    # A threshold that puts the images' σ halfway up the ramp: α = 0.5.
+    new, info = B.noise_prepass(model, variables, noisy, threshold=sigma / 1.5)
+    assert info["fired"] and info["alpha"] == pytest.approx(0.5, rel=1e-9)
+    for k, own in variables["batch_stats"].items():
+        want = own
+        if k in layers:
+            want = jax.tree.map(lambda s, f: 0.5 * s + 0.5 * f, own, full["batch_stats"][k])
+        for a, b in zip(jax.tree.leaves(new["batch_stats"][k]), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert new["params"] is variables["params"]
+    new, info = B.noise_prepass(model, variables, noisy, threshold=sigma / 1.5, blend="full")
+    assert info["alpha"] == 1.0
+    jax.tree.map(np.testing.assert_array_equal, new, full)
+    with pytest.raises(ValueError, match="noise blend"):
+        B.noise_prepass(model, variables, noisy, blend="half")
+
+
 def test_ours_is_ours_no_bn_on_a_clean_room(small):
     model, variables = small
     room = _rooms("source", 4)
@@ -291,6 +329,22 @@ def test_ours_reestimates_a_noisy_room_from_its_training_images(small):
         for x, y in zip(jax.tree.leaves(v), jax.tree.leaves(ref), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, err_msg=k)
     assert res.steps > 0 and np.isfinite(res.history[-1]["loss"])
+    assert info["alpha"] == 1.0  # σ ≈ 0.07, beyond twice the threshold (0.02): the full set
+
+    # With a threshold that puts the room's σ halfway up the ramp, the run blends: the
+    # calibrated network holds (source + re-estimated) / 2 in the shallow blocks.
+    sigma = float(np.median([B.noise_sigma(x) for x in train]))
+    cfg = CFG.replace(noise_threshold=sigma / 1.5)
+    res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(3), progress=False)
+    (info,) = res.prepass
+    assert info["fired"] and info["alpha"] == pytest.approx(0.5, rel=1e-9)
+    for k, v in res.variables["batch_stats"].items():
+        own = variables["batch_stats"][k]
+        ref = own
+        if k in info["layers"]:
+            ref = jax.tree.map(lambda a, b: 0.5 * a + 0.5 * b, own, want["batch_stats"][k])
+        for x, y in zip(jax.tree.leaves(v), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, err_msg=k)
 
 
 def test_ours_online_gates_on_the_first_batch(small):
@@ -385,6 +439,7 @@ def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
         {"noise_per_image": False},
         {"upright": False, "upright_threshold": 20.0},
         {"method": "ours-no-bn", "noise_threshold": 0.05},
+        {"noise_blend": "full"},
     ):
         assert C.cached_step(model, C.CalibConfig(**kw)) is one, kw
     assert C.cached_step(model, C.CalibConfig(method="tent")) is not one
@@ -423,11 +478,17 @@ def test_the_prepass_flags_reach_the_config_and_refuse_what_they_cannot_do():
     _, calib, _ = configs("--noise-per-batch")
     assert calib.noise_gate and not calib.noise_per_image
     arguments.check_calibrate(job, calib, data)
+    assert calib.noise_blend == "ramp"
+    _, calib, _ = configs("--noise-blend", "full")
+    assert calib.noise_blend == "full"
+    arguments.check_calibrate(job, calib, data)
     refused = {
         ("--method", "tent", "--no-noise-gate"): "--no-noise-gate is read by the noise gate only",
         ("--method", "ours-no-bn", "--noise-per-batch"): "--noise-per-batch is read by the noise",
         ("--no-noise-gate", "--noise-threshold", "0.05"): "--noise-threshold sets the noise gate",
         ("--no-noise-gate", "--noise-per-batch"): "--noise-per-batch sets the noise gate",
+        ("--method", "ours-no-bn", "--noise-blend", "full"): "--noise-blend is read by the noise",
+        ("--no-noise-gate", "--noise-blend", "full"): "--noise-blend sets the noise gate",
         ("--method", "ours-no-upright", "--level-threshold", "5"): "read by the levelling only",
         ("--level-threshold", "-1"): r"--level-threshold in \[0, 180\]",
         ("--level-threshold", "nan"): r"--level-threshold in \[0, 180\]",
@@ -457,6 +518,12 @@ def test_the_jobs_line_on_the_gate():
         "impulses 0.00000–0.00000, threshold 0.00100)"
     )
     assert line.endswith("(2 blocks) re-estimated (sigma)")
+    # The ramp's weight, where it kept some of the source's statistics.
+    line = pipeline.noise_gate_line([{**fired, "alpha": 0.25}])
+    assert line.endswith("re-estimated (sigma), blended in with weight 0.25")
+    line = pipeline.noise_gate_line([{**fired, "alpha": 0.25}, {**fired, "alpha": 1.0}])
+    assert line.endswith("re-estimated (sigma), blended in with weight 0.25–1.00")
+    assert pipeline.noise_gate_line([{**fired, "alpha": 1.0}]).endswith("re-estimated (sigma)")
     line = pipeline.noise_gate_line([fired, salt, silent])
     assert "fired on 2 of 3" in line and line.endswith("re-estimated (impulse and sigma)")
     assert pipeline.noise_gate_line([silent]).endswith("BatchNorm statistics unchanged")

@@ -285,6 +285,10 @@ class CalibConfig:
     # re-estimates.
     noise_threshold: float | None = None
     impulse_threshold: float | None = None
+    # How the re-estimated statistics replace the source's where σ fired the gate:
+    # "ramp" blends them in by how far σ is above the threshold (fully from twice it),
+    # "full" replaces them outright (shallow_bn.NOISE_BLENDS).
+    noise_blend: str = "ramp"
     # Whether the gate runs where the method has it (Method.noise_bn; the jobs turn it off
     # at sizes the checkpoint was not fitted at, resolution.gates_at).
     noise_gate: bool = True

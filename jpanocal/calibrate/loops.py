@@ -209,6 +209,7 @@ def _prepass(model, variables, method, config, images, *, quiet=False) -> tuple[
         threshold=threshold,
         impulse_threshold=impulse,
         levels=config.shallow_levels,
+        blend=config.noise_blend,
     )
     if not quiet:
         _log_gate(info)
@@ -227,7 +228,9 @@ def _log_gate(info: dict) -> None:
         info["impulse_fraction"],
         info["impulse_threshold"],
         where,
-        f": re-estimated {len(info['layers'])} shallow BatchNorm blocks" if info["fired"] else "",
+        f": re-estimated {len(info['layers'])} shallow BatchNorm blocks (weight {info['alpha']:.2f})"
+        if info["fired"]
+        else "",
     )
 
 

@@ -22,6 +22,19 @@ measures, each the median over the images:
   out from their 3 × 3 median) above :data:`IMPULSE_THRESHOLD`. The wavelet MAD is robust
   to sparse impulses by design, so salt-and-pepper noise reads as clean to the first.
 
+How much. Where σ fired the gate, the re-estimated statistics are blended with the
+source's, ``(1 − α) · source + α · re-estimated``, with α rising linearly from 0 at the
+threshold to 1 at :data:`NOISE_FULL_FACTOR` times it (``blend="ramp"``, the default;
+``"full"`` is α = 1 always, the gate before the ramp). Statistics from the one or two
+images a room trains on carry those images' content as well as their noise, and where the
+noise is mild the content's share dominates: at σ just above the threshold a full
+replacement made MAE 14 % worse, a blend with α = 0.1 2 % better; from twice the
+threshold on, α = 1 was best (``experiments/noise_strength.py``, BENCHMARKS.md). A user's
+camera is often mildly noisy at the model's size once its panoramas are resized (the
+``gaussian`` domain's noise at 256×512 reads σ ≈ 0.025 at 128×256). Impulses re-estimate
+fully, and so do all but one of the paired benchmark's noise-domain rooms (one
+``speckle`` training camera reads σ 0.041: α 0.82).
+
 A clean image never moves the statistics, so on every other shift (with an upright camera,
 which ``ours`` does not level: ``jpanocal/upright.py``) ``ours`` is ``ours-no-bn`` exactly.
 
@@ -63,11 +76,16 @@ __all__ = [
     "CLEAN_KEY",
     "IMPULSE_JUMP",
     "IMPULSE_THRESHOLD",
+    "NOISE_BLENDS",
     "NOISE_FACTOR",
+    "NOISE_FULL_FACTOR",
     "NOISE_KEY",
     "NOISE_THRESHOLD",
     "SHALLOW_LEVELS",
     "batch_statistics",
+    "blend_weight",
+    "blended",
+    "check_blend",
     "clean_choice",
     "clean_verdicts",
     "gate",
@@ -104,6 +122,18 @@ IMPULSE_JUMP = 0.5
 CLEAN_KEY = "clean_batch_stats"
 #: Encoder stages whose BatchNorm statistics are re-estimated (finest first).
 SHALLOW_LEVELS = 3
+#: How the re-estimated statistics replace the source's where the gate fires by σ:
+#: ``"ramp"`` (the default) blends them, ``(1 − α) · source + α · re-estimated`` (means and
+#: variances alike), with α rising linearly from 0 at the σ threshold to 1 at
+#: :data:`NOISE_FULL_FACTOR` × the threshold; ``"full"`` replaces them outright (α = 1, the
+#: gate before the ramp). Statistics from one or two noisy images carry their content as
+#: well as their noise; where the noise is mild the content's share is what a full
+#: replacement adds (experiments/noise_strength.py: σ just above the threshold, +14 % MAE
+#: with α = 1, −2 % with α = 0.1; from twice the threshold α = 1 is best). A gate fired by
+#: impulses re-estimates fully under either rule.
+NOISE_BLENDS = ("ramp", "full")
+#: The ramp's top, as a multiple of the σ threshold: from there on α = 1.
+NOISE_FULL_FACTOR = 2.0
 #: Flax BatchNorm momentum of the jpanocal UNet (the torch default 0.1, as Flax 0.9).
 _MOMENTUM = 0.9
 
@@ -360,6 +390,37 @@ def ungated(variables, meta: dict | None) -> tuple[dict, dict]:
     return with_statistics(variables, choice["stats"]), rest
 
 
+def check_blend(blend: str) -> str:
+    if blend not in NOISE_BLENDS:
+        raise ValueError(f"expected a noise blend in {NOISE_BLENDS}, got {blend!r}")
+    return blend
+
+
+def blend_weight(info: dict, *, blend: str = "ramp") -> float:
+    """The weight α of the re-estimated statistics for a gate verdict ``info``
+    (:func:`gate`): 0 where it did not fire; 1 under ``blend="full"`` or where impulses
+    fired it; else (``"ramp"``, :data:`NOISE_BLENDS`) ``(σ − t) / ((F − 1) t)`` clipped to
+    [0, 1], ``t`` the σ threshold and ``F`` :data:`NOISE_FULL_FACTOR`."""
+    check_blend(blend)
+    if not info["fired"]:
+        return 0.0
+    if blend == "full" or "impulse" in info["reasons"]:
+        return 1.0
+    t, sigma = float(info["threshold"]), float(info["noise_sigma"])
+    return float(np.clip((sigma - t) / ((NOISE_FULL_FACTOR - 1.0) * t), 0.0, 1.0))
+
+
+def blended(variables, target, layers: Sequence[str], alpha: float) -> dict:
+    """``variables`` with the statistics of the blocks ``layers`` ``(1 − α) · own + α ·
+    target``'s (``target``: the same network with them re-estimated, :func:`reestimate`),
+    means and variances alike; α = 1 gives ``target``'s, α = 0 ``variables``' own."""
+    own, new = variables["batch_stats"], target["batch_stats"]
+    mix = {
+        k: jax.tree.map(lambda s, t: (1.0 - alpha) * s + alpha * t, own[k], new[k]) for k in layers
+    }
+    return with_statistics(variables, mix)
+
+
 def noise_prepass(
     model,
     variables,
@@ -368,18 +429,25 @@ def noise_prepass(
     threshold: float = NOISE_THRESHOLD,
     impulse_threshold: float = IMPULSE_THRESHOLD,
     levels: int = SHALLOW_LEVELS,
+    blend: str = "ramp",
 ) -> tuple[dict, dict]:
     """The gate and the re-estimation: ``(variables', info)``.
 
     ``info``: ``noise_sigma`` (the images' median :func:`noise_sigma`) and its
     ``threshold``; ``impulse_fraction`` (the median :func:`impulse_fraction`) and its
     ``impulse_threshold``; ``fired``; ``reasons`` (which measures were above their
-    thresholds: ``"sigma"``, ``"impulse"``) and ``layers`` (the blocks re-estimated;
-    empty when the gate is silent, and then ``variables`` is returned as given)."""
+    thresholds: ``"sigma"``, ``"impulse"``), ``layers`` (the blocks re-estimated;
+    empty when the gate is silent, and then ``variables`` is returned as given) and
+    ``alpha``, the weight of the re-estimated statistics (:func:`blend_weight` under
+    ``blend``, :data:`NOISE_BLENDS`)."""
+    check_blend(blend)
     x = np.asarray(images, dtype=np.float32)
-    info = gate(x, threshold=threshold, impulse_threshold=impulse_threshold) | {"layers": []}
+    info = gate(x, threshold=threshold, impulse_threshold=impulse_threshold)
+    info |= {"layers": [], "alpha": 0.0}
     if not info["fired"]:
         return variables, info
     layers = shallow_layers(model, variables["batch_stats"], levels=levels)
-    info |= {"fired": True, "layers": list(layers)}
-    return reestimate(model, variables, x, layers), info
+    alpha = blend_weight(info, blend=blend)
+    info |= {"fired": True, "layers": list(layers), "alpha": alpha}
+    target = reestimate(model, variables, x, layers)
+    return (target if alpha == 1.0 else blended(variables, target, layers, alpha)), info

@@ -572,6 +572,7 @@ def cached_step(model, config: CalibConfig) -> Callable:
         impulse_threshold=base.impulse_threshold,
         noise_gate=base.noise_gate,
         noise_per_image=base.noise_per_image,
+        noise_blend=base.noise_blend,
         upright=base.upright,
         upright_iterations=base.upright_iterations,
         upright_threshold=base.upright_threshold,
