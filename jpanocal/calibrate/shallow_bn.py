@@ -391,6 +391,7 @@ def ungated(variables, meta: dict | None) -> tuple[dict, dict]:
 
 
 def check_blend(blend: str) -> str:
+    """``blend`` if it is one of :data:`NOISE_BLENDS`, else a ``ValueError``."""
     if blend not in NOISE_BLENDS:
         raise ValueError(f"expected a noise blend in {NOISE_BLENDS}, got {blend!r}")
     return blend
