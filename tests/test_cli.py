@@ -137,15 +137,16 @@ def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, ca
     assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 2
     assert "upright" in checkpoint.restore_checkpoint(out / "checkpoint")["extra"]
 
-    # Calibrated again by a method that does not level (tent): the written network
-    # predicts as that run scored it, unlevelled, so the input's meta["upright"] is not
-    # carried over (it was, and `predict` then levelled a network the job scored upright).
+    # Calibrated again by a method that does not level (ours-no-bn, which shares ours's
+    # compiled step): the written network predicts as that run scored it, unlevelled, so
+    # the input's meta["upright"] is not carried over (it was, and `predict` then levelled
+    # a network the job had scored unlevelled).
     again = tmp_path / "again"
-    argv = ["calibrate", *common(str(out / "checkpoint")), *CFG_FLAGS, "--method", "tent"]
+    argv = ["calibrate", *common(str(out / "checkpoint")), *CFG_FLAGS, "--method", "ours-no-bn"]
     argv += ["--mode", "offline", "--steps", "1", "--out", str(again)]
     assert cli.main(argv) == 0
     extra = checkpoint.restore_checkpoint(again / "checkpoint")["extra"]
-    assert extra["calibrated"] == "tent" and "upright" not in extra
+    assert extra["calibrated"] == "ours-no-bn" and "upright" not in extra
     model, variables, meta = pipeline.load_model(str(again / "checkpoint"))
     assert pipeline.prediction_setting(meta, H, W, doing="test")["upright"] is None
     data = pipeline.DataConfig(h=H, w=W, rooms=1, cameras=4, seed=0)  # the job's data

@@ -334,7 +334,7 @@ def test_ours_reestimates_a_noisy_room_from_its_training_images(small):
     # With a threshold that puts the room's σ halfway up the ramp, the run blends: the
     # calibrated network holds (source + re-estimated) / 2 in the shallow blocks.
     sigma = float(np.median([B.noise_sigma(x) for x in train]))
-    cfg = CFG.replace(noise_threshold=sigma / 1.5)
+    cfg = CFG.replace(noise_threshold=sigma / 1.5, upright=False)  # (no levelling: faster)
     res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(3), progress=False)
     (info,) = res.prepass
     assert info["fired"] and info["alpha"] == pytest.approx(0.5, rel=1e-9)
