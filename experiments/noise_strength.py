@@ -42,9 +42,10 @@ NOISES = {"gaussian": shifts.gaussian, "speckle": shifts.speckle}
 
 
 def room_rows(model, variables, room, *, var, alphas, threshold, key, noise="gaussian") -> dict:
-    """One room at one variance: σ of its training camera, whether the gate fires, the
-    held-out MAE unadapted, with each fixed α, and with the library's gate
-    (``noise_prepass``: its ramp, ``"ramp"``, and a full replacement, ``"full"``)."""
+    """One room at one variance: σ of its training camera and whether the gate fires (the
+    gate's own verdict), the held-out MAE unadapted, with each fixed α, and with the
+    library's gate (``noise_prepass``: its ramp, ``"ramp"``, and a full replacement,
+    ``"full"``)."""
     keys = jax.random.split(key, len(room))
     noisy = [
         p._replace(image=np.asarray(NOISES[noise](k, p.image, var=var)))
@@ -52,17 +53,17 @@ def room_rows(model, variables, room, *, var, alphas, threshold, key, noise="gau
     ]
     train, held = noisy[:1], noisy[1:]
     x = np.stack([p.image for p in train])
-    sigma = B.noise_sigma(x[0])
     layers = B.shallow_layers(model, variables["batch_stats"])
     target = B.reestimate(model, variables, x, layers)
     mae = lambda v: C.summarize(C.evaluate(model, v, held)[0])["mae"]
-    row = {"var": var, "sigma": sigma, "fires": bool(sigma > threshold), "before": mae(variables)}
+    row = {"var": var, "before": mae(variables)}
     for a in alphas:
         row[f"alpha_{a:g}"] = mae(B.blended(variables, target, layers, a))
     for blend in B.NOISE_BLENDS:
         v, info = B.noise_prepass(model, variables, x, threshold=threshold, blend=blend)
         row[blend] = mae(v)
         row[f"{blend}_alpha"] = info["alpha"]
+    row |= {"sigma": info["noise_sigma"], "fires": bool(info["fired"])}
     return row
 
 

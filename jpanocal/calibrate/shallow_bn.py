@@ -122,15 +122,9 @@ IMPULSE_JUMP = 0.5
 CLEAN_KEY = "clean_batch_stats"
 #: Encoder stages whose BatchNorm statistics are re-estimated (finest first).
 SHALLOW_LEVELS = 3
-#: How the re-estimated statistics replace the source's where the gate fires by σ:
-#: ``"ramp"`` (the default) blends them, ``(1 − α) · source + α · re-estimated`` (means and
-#: variances alike), with α rising linearly from 0 at the σ threshold to 1 at
-#: :data:`NOISE_FULL_FACTOR` × the threshold; ``"full"`` replaces them outright (α = 1, the
-#: gate before the ramp). Statistics from one or two noisy images carry their content as
-#: well as their noise; where the noise is mild the content's share is what a full
-#: replacement adds (experiments/noise_strength.py: σ just above the threshold, +14 % MAE
-#: with α = 1, −2 % with α = 0.1; from twice the threshold α = 1 is best). A gate fired by
-#: impulses re-estimates fully under either rule.
+#: How the re-estimated statistics replace the source's where the gate fires by σ
+#: (:func:`blend_weight`; why: the module docstring, "How much"): ``"ramp"``, the default,
+#: blends them in; ``"full"`` replaces them outright, the gate before the ramp.
 NOISE_BLENDS = ("ramp", "full")
 #: The ramp's top, as a multiple of the σ threshold: from there on α = 1.
 NOISE_FULL_FACTOR = 2.0
