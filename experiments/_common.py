@@ -186,8 +186,25 @@ def load_at_size(args):
     return pipeline.load_model(args.checkpoint, size=(args.height, args.width))
 
 
+#: A method spec's suffix for "with both pre-passes" (``ours+pre``, ``none+pre``): the
+#: experiments' tables name each row by its spec.
+WITH_PREPASSES = "+pre"
+
+
+def method_spec(spec: str) -> tuple[str, tuple[str, ...]]:
+    """``(method, prepasses)`` of a table row's spec: ``NAME`` is the method alone,
+    ``NAME+pre`` the method with both pre-passes (``C.DEFAULT_PREPASSES``); ``none+pre``
+    is the pre-passes alone."""
+    if spec.endswith(WITH_PREPASSES):
+        return spec[: -len(WITH_PREPASSES)], C.DEFAULT_PREPASSES
+    return spec, ()
+
+
 def config(args, method: str, **kw) -> C.CalibConfig:
-    """The experiments' CalibConfig: the paper's lr, thresholds resolved as the CLI does."""
+    """The experiments' CalibConfig for a method spec (:func:`method_spec`): the paper's
+    lr, thresholds resolved as the CLI does."""
+    method, prepasses = method_spec(method)
+    kw.setdefault("prepasses", prepasses)
     job = pipeline.JobConfig(
         checkpoint=args.checkpoint,
         stretch_thresholds=getattr(args, "stretch_thresholds", "code"),

@@ -1,6 +1,7 @@
 """Table 1: ours and its five ablations, offline on the 10% split, MAE/AbsRel/RMSE/SqRel.
 
-The ablations remove one part each: a loss term, the augmented views, the noise gate.
+The ablations remove one part of ours (the paper's method) each: a loss term or the
+augmented views.
 
 Averaged over the target domains (per-domain numbers in the JSON/CSV).
 
@@ -21,8 +22,6 @@ METHODS = [
     "ours-no-chamfer",
     "ours-no-normal",
     "ours-no-aug",
-    "ours-no-bn",
-    "ours-no-upright",
 ]
 COLS = ["mae", "abs_rel", "rmse", "sq_rel"]
 

@@ -21,7 +21,8 @@ SPLITS = {0.05: 20, 0.1: 10}
 
 def run(args, methods, splits, name, title):
     model, variables, _ = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
-    source = E.source_set(args) if any(C.get_method(m).source for m in methods) else None
+    names = [E.method_spec(m)[0] for m in methods]
+    source = E.source_set(args) if any(C.get_method(m).source for m in names) else None
     table: dict[str, dict[str, float]] = {}
     rows, full = [], {}
     for domain in E.domains_of(args):

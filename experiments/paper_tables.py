@@ -67,9 +67,16 @@ from jpanocal import calibrate as C
 from jpanocal import pipeline
 
 TABLES = {
-    "main": ("ours",),
+    # no adaptation is every row's "before"; `none+pre` is the pre-passes alone.
+    "main": ("gt", "ours", "ours+pre", "none+pre"),
     "ablation": tuple(ABLATION),
-    "baselines": ("ours", *E.TEST_TIME),
+    "baselines": (
+        "ours",
+        *E.TEST_TIME,
+        "ours+pre",
+        *(m + E.WITH_PREPASSES for m in E.TEST_TIME),
+        "none+pre",
+    ),
 }
 #: The control domain: the source itself, where adaptation has nothing to fix.
 CONTROL = "source"
@@ -77,15 +84,32 @@ CONTROL = "source"
 #: and validated on seed + 10 000 (pretrain_source.py), so these rooms are unseen.
 CONTROL_SEED = 50_000
 QUICK = {"rooms": 2, "cameras": 4}
-FULL = {"rooms": 10, "cameras": 10}
+#: The offline protocols (``--protocol``; each flag given explicitly wins). ``paper``:
+#: the paper's Sec. 5.1 offline protocol as a room of OmniScenes runs it, scaled to this
+#: machine: 100 cameras a room, 10 % of them (10 images) train with N_aug 10, one epoch of
+#: batch 4 (28 steps), Adam at the paper's lr 1e-4. ``stanford``: the paper's Stanford
+#: case ("often a single image"), the benchmark of sessions 9-17: 10 cameras a room, one
+#: training image, 3 steps.
+PROTOCOLS = {
+    "paper": {"rooms": 6, "cameras": 100, "split": 0.1},
+    "stanford": {"rooms": 10, "cameras": 10, "split": 0.1},
+}
 
 
 def parse(argv):
     p = E.parser("paper_tables", __doc__.splitlines()[0])
     p.add_argument(
-        "--rooms-per-domain", dest="rooms", type=int, help="rooms per domain (default 10; quick 2)"
+        "--rooms-per-domain", dest="rooms", type=int, help="rooms per domain (default: the protocol's; quick 2)"
     )
-    p.add_argument("--split", type=float, default=0.1, help="training fraction of each room")
+    p.add_argument(
+        "--protocol",
+        choices=sorted(PROTOCOLS),
+        default="paper",
+        help="the offline protocol: paper (6 rooms × 100 cameras, 10 %% train, N_aug 10, one "
+        "epoch: 28 steps a room) or stanford (10 rooms × 10 cameras: one image, 3 steps); "
+        "--rooms-per-domain, --cameras and --split override its settings",
+    )
+    p.add_argument("--split", type=float, default=None, help="training fraction of each room")
     p.add_argument(
         "--epochs",
         type=int,
@@ -103,7 +127,10 @@ def parse(argv):
     p.add_argument("--resamples", type=int, default=S.N_RESAMPLES, help="bootstrap resamples")
     p.set_defaults(rooms=None, cameras=None)
     args = p.parse_args(argv)
-    for k, v in (QUICK if args.quick else FULL).items():
+    for k, v in ((QUICK if args.quick else {}) | {"split": 0.1}).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    for k, v in PROTOCOLS[args.protocol].items():
         if getattr(args, k) is None:
             setattr(args, k, v)
     if args.data is not None:
@@ -125,7 +152,9 @@ def same_rooms(args, rooms_per_domain: int) -> argparse.Namespace:
     ``--checkpoint``, ``--height`` and ``--width``, the latter two resolved), with
     ``rooms_per_domain`` rooms: :func:`rooms_of` and :func:`room_seed` then give that
     script this table's rooms, splits and seeds."""
-    ns = parse(["--rooms-per-domain", str(rooms_per_domain), "--seed", str(args.seed)])
+    ns = parse(
+        ["--protocol", "stanford", "--rooms-per-domain", str(rooms_per_domain), "--seed", str(args.seed)]
+    )
     ns.checkpoint, ns.height, ns.width = args.checkpoint, args.height, args.width
     return ns
 
@@ -405,6 +434,7 @@ def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
     n_aug = C.supplement_n_aug(args.split)
     config = {
         "table": args.table,
+        "protocol": args.protocol,
         "mode": args.mode,
         "methods": args.methods,
         "domains": args.domains,
@@ -412,6 +442,9 @@ def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
         "cameras": args.cameras,
         "split": args.split,
         "n_aug": n_aug,
+        "lr": args.lr,
+        "epochs": args.epochs,
+        "prepasses": {m: list(E.method_spec(m)[1]) for m in args.methods},
         "resamples": args.resamples,
         "control": CONTROL,
         "control_seed": args.seed + CONTROL_SEED,
@@ -461,15 +494,15 @@ def estimate(first_s: float, rows: list[dict], n_rooms: int, render_s: float, n_
 def main(argv=None) -> int:
     args = parse(argv)
     t_start = time.perf_counter()
-    name = (
-        args.table + ("_online" if args.mode == "online" else "") + ("_quick" if args.quick else "")
-    )
+    mode = "_online" if args.mode == "online" else f"_{args.protocol}"
+    name = args.table + mode + ("_quick" if args.quick else "")
     model, variables, _ = pipeline.load_model(args.checkpoint, size=(args.height, args.width))
     n_aug = C.supplement_n_aug(args.split)
     configs = {
         m: E.config(args, m, split=args.split, aug=C.AugConfig(n_aug=n_aug)) for m in args.methods
     }
-    source = E.source_set(args) if any(C.get_method(m).source for m in args.methods) else None
+    methods = [E.method_spec(m)[0] for m in args.methods]
+    source = E.source_set(args) if any(C.get_method(m).source for m in methods) else None
     n_rooms = len(args.domains) * args.rooms
     print(
         f"{args.table}: {len(args.domains)} domains × {args.rooms} rooms × {args.cameras} cameras, "

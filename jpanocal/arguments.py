@@ -20,6 +20,7 @@ __all__ = [
     "check_fraction",
     "check_positive",
     "check_seed",
+    "parse_prepasses",
 ]
 
 #: Seeds go to ``jax.random.key`` and NumPy's generators, which take 0 ≤ seed < 2³².
@@ -87,38 +88,43 @@ def check_data(data: Any) -> None:
 
 
 def _check_prepass_flags(calib: Any) -> None:
-    """The switches of ``ours``'s two pre-passes (``--no-noise-gate``, ``--noise-per-batch``,
-    ``--level-threshold``): each needs a method that has its pre-pass, and the gate's
-    thresholds mean nothing with the gate off."""
-    from jpanocal.calibrate import get_method
+    """The settings of the two pre-passes (``--noise-threshold``, ``--impulse-threshold``,
+    ``--noise-per-batch``, ``--noise-blend``, ``--level-threshold``): each is read by its
+    pre-pass only, so it is refused where ``--prepass`` leaves that pre-pass out."""
     from jpanocal.upright import UPRIGHT_THRESHOLD
 
-    method = get_method(calib.method)
-    per_batch = ("--noise-per-batch", not calib.noise_per_image)
-    blend = ("--noise-blend", calib.noise_blend != type(calib)().noise_blend)
-    if not method.noise_bn:
-        for flag, given in (("--no-noise-gate", not calib.noise_gate), per_batch, blend):
-            if given:
-                raise ValueError(
-                    f"{flag} is read by the noise gate only; method {calib.method!r} has none"
-                )
-    elif not calib.noise_gate:
-        for flag, given in (
-            ("--noise-threshold", calib.noise_threshold is not None),
-            ("--impulse-threshold", calib.impulse_threshold is not None),
-            per_batch,
-            blend,
-        ):
-            if given:
-                raise ValueError(f"{flag} sets the noise gate, which --no-noise-gate turns off")
+    default = type(calib)()
+    for flag, given in (
+        ("--noise-threshold", calib.noise_threshold is not None),
+        ("--impulse-threshold", calib.impulse_threshold is not None),
+        ("--noise-per-batch", not calib.noise_per_image),
+        ("--noise-blend", calib.noise_blend != default.noise_blend),
+    ):
+        if given and not calib.gates:
+            raise ValueError(
+                f"{flag} sets the noise gate, which does not run (add noise-gate to --prepass)"
+            )
     t = calib.upright_threshold
     if not (isinstance(t, numbers.Real) and math.isfinite(t) and 0 <= t <= 180):
         raise ValueError(f"expected --level-threshold in [0, 180] degrees, got {t!r}")
-    if t != UPRIGHT_THRESHOLD and not method.upright:
+    if t != UPRIGHT_THRESHOLD and not calib.levels:
         raise ValueError(
-            f"--level-threshold is read by the levelling only; method {calib.method!r} has "
-            "none (use --method ours)"
+            "--level-threshold sets the levelling, which does not run (add level to --prepass)"
         )
+
+
+def parse_prepasses(text: str) -> tuple[str, ...]:
+    """``--prepass``'s value: ``none`` or comma-separated names (``noise-gate,level``)."""
+    from jpanocal.calibrate import PREPASSES
+
+    if text.strip() == "none":
+        return ()
+    names = [t.strip().replace("-", "_") for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in PREPASSES]
+    if bad or not names:
+        spelled = ", ".join(p.replace("_", "-") for p in PREPASSES)
+        raise ValueError(f"expected --prepass 'none' or names from {spelled}, got {text!r}")
+    return tuple(dict.fromkeys(names))
 
 
 def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> None:
@@ -144,27 +150,12 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
                 f"--camera-height is read by the floor trigger only; method {calib.method!r} "
                 f"triggers the stretch loss with {trigger!r} (use --method ours-floor)"
             )
-    for flag, value in (
-        ("--noise-threshold", calib.noise_threshold),
-        ("--impulse-threshold", calib.impulse_threshold),
-    ):
-        if value is None:
-            continue
-        from jpanocal.calibrate import (
-            get_method,
-            resolve_impulse_threshold,
-            resolve_noise_threshold,
-        )
+    from jpanocal.calibrate import resolve_impulse_threshold, resolve_noise_threshold
 
-        if flag == "--noise-threshold":
-            resolve_noise_threshold(threshold=value)
-        else:
-            resolve_impulse_threshold(threshold=value)
-        if not get_method(calib.method).noise_bn:
-            raise ValueError(
-                f"{flag} is read by the noise gate only; method {calib.method!r} "
-                "has none (use --method ours)"
-            )
+    if calib.noise_threshold is not None:
+        resolve_noise_threshold(threshold=calib.noise_threshold)
+    if calib.impulse_threshold is not None:
+        resolve_impulse_threshold(threshold=calib.impulse_threshold)
     _check_prepass_flags(calib)
     o = calib.optim
     check_positive("--lr", o.learning_rate)

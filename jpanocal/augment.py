@@ -21,7 +21,7 @@ from jpanocal._signature import forwards_to
 
 # The scene-scale trigger and its thresholds are defined once, in jpanocal.stretch
 # (below both this module and jpanocal.losses); re-exported here as augment's API.
-from jpanocal.stretch import LOG_THRESHOLDS, MEAN_THRESHOLDS, scene_scale
+from jpanocal.stretch import HEIGHT_BAND, LOG_THRESHOLDS, MEAN_THRESHOLDS, scene_scale
 
 __all__ = [
     "LOG_THRESHOLDS",
@@ -31,6 +31,7 @@ __all__ = [
     "stretch_range",
     "synthesis_params",
     "synthesize",
+    "synthesize_with_depth",
 ]
 
 
@@ -67,6 +68,7 @@ def synthesis_params(
     delta: tuple[float, float] = MEAN_THRESHOLDS,
     trigger: str = "log",
     thresholds: tuple[float, float] = LOG_THRESHOLDS,
+    height_band: tuple[float, float] = HEIGHT_BAND,
     direction: str = "code",
     max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5),
     yaw_range: tuple[float, float] = (0.0, 2 * math.pi),
@@ -74,7 +76,9 @@ def synthesis_params(
     roll_range: tuple[float, float] = (0.0, 0.0),
 ) -> SynthesisParams:
     """Draw the branch, k and pose that :func:`synthesize` uses with the same key."""
-    large, small = scene_scale(depth, trigger=trigger, thresholds=thresholds, delta=delta)
+    large, small = scene_scale(
+        depth, trigger=trigger, thresholds=thresholds, delta=delta, height_band=height_band
+    )
     (l_lo, l_hi), (s_lo, s_hi) = stretch_range(sigma, direction)
     k_pose, k_k = jax.random.split(key)
     R, t = poses.sample_pose(
@@ -118,3 +122,32 @@ def synthesize(
     warped = warp.warp(image, depth, p.R, p.t, mode=mode).image
     stretched = stretch.stretch_image(image, p.k)
     return jnp.where(p.stretched, stretched, warped)
+
+
+@forwards_to(synthesis_params)
+def synthesize_with_depth(
+    key: jax.Array,
+    image: Float[ArrayLike, "h w c"],
+    depth: Float[ArrayLike, "h w"],
+    **draw,
+) -> tuple[Float[Array, "h w c"], Float[Array, "h w"]]:
+    """A(I, D) with the *true* depth ``D``: the new panorama and its depth, ``(h, w, C)``
+    and ``(h, w)`` (0 where the view shows nothing), the supervised bound's pair.
+
+    The same draw as :func:`synthesize` with the same key and ``depth`` (the branch, k and
+    pose of :func:`synthesis_params`), but the geometry is ``depth``'s: a stretched view is
+    ``(S_img^k(I), S_dpt^k(D))``, a warped one is the z-buffer splat of ``I`` and ``D``
+    together (``warp(..., mode="zbuffer")``: one splat gives the image and the range from
+    the new viewpoint, the nearest surface winning, holes 0), so every pixel's depth is the
+    depth of the surface that pixel shows. Used by the ``gt`` method, whose target must
+    be the depth of the image it sees (issue 39: with the original camera's depth as the
+    target of a view rendered elsewhere, "supervision" trained on misaligned pairs).
+    """
+    h, w, _ = v.check_image("image", image)
+    if v.check_depth("depth", depth) != (h, w):
+        raise ValueError(f"expected depth of shape {(h, w)} to match image, got {jnp.shape(depth)}")
+    p = synthesis_params(key, depth, **draw)
+    warped = warp.warp(image, depth, p.R, p.t, mode="zbuffer")
+    stretched = stretch.stretch_image(image, p.k), stretch.stretch_depth(depth, p.k)
+    pick = lambda a, b: jnp.where(p.stretched, a, b)
+    return pick(stretched[0], warped.image), pick(stretched[1], warped.depth)

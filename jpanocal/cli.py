@@ -80,6 +80,7 @@ def calibrate_configs(args: argparse.Namespace):
     the one place where flags become configs."""
     from jpanocal import calibrate as C
     from jpanocal import pipeline
+    from jpanocal.arguments import parse_prepasses
 
     job = pipeline.JobConfig(
         checkpoint=args.checkpoint,
@@ -97,7 +98,7 @@ def calibrate_configs(args: argparse.Namespace):
         skip_bad=args.skip_bad,
         noise_threshold=args.noise_threshold,
         impulse_threshold=args.impulse_threshold,
-        noise_gate=not args.no_noise_gate,
+        prepasses=parse_prepasses(args.prepass),
         noise_per_image=not args.noise_per_batch,
         noise_blend=args.noise_blend,
         upright_threshold=args.level_threshold,
@@ -353,7 +354,16 @@ def build_parser() -> argparse.ArgumentParser:
             "anything else is refused)" + ("" if ev else "; discards an interrupted run's state"),
         )
         if not ev:
-            p.add_argument("--method", default=calib.method, help="a name of calibrate.METHODS")
+            p.add_argument(
+                "--method",
+                default=calib.method,
+                choices=list(C.METHODS),
+                metavar="NAME",
+                help="the calibration method (calibrate.METHODS): ours (the paper's), "
+                "ours-pinned, gt (supervised bound), none, the baselines (tent, bn-stats, "
+                "flip, mask, pseudo-label, photometric, t2net, crdoco, feature-consistency), "
+                "the ablations ours-no-*",
+            )
             p.add_argument("--mode", default=job.mode, help="online | offline")
             _typed_flags(
                 p,
@@ -396,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "--noise-threshold",
                 type=float,
                 default=calib.noise_threshold,
-                help="the noise gate of --method ours (and its variants): re-estimate the shallow BatchNorm "
+                help="the noise-gate pre-pass: re-estimate the shallow BatchNorm "
                 "statistics where the images' noise sigma exceeds this (default: 3x the "
                 "model's source band, from its meta.json)",
             )
@@ -408,10 +418,14 @@ def build_parser() -> argparse.ArgumentParser:
                 "where the images' fraction of impulse elements exceeds this (default 0.001)",
             )
             p.add_argument(
-                "--no-noise-gate",
-                action="store_true",
-                help="turn the noise gate of --method ours (and its variants) off, keeping the "
-                "levelling (--method ours-no-bn turns both off)",
+                "--prepass",
+                default=",".join(x.replace("_", "-") for x in C.DEFAULT_PREPASSES),
+                metavar="NAMES",
+                help="the pre-passes run around the method, before its first step and on what "
+                "it predicts (they compose with every method): 'none', or comma-separated "
+                "names of noise-gate (re-estimate the shallow BatchNorm statistics where the "
+                "images are noisier than the source's) and level (rotate tilted cameras "
+                "upright); default: both. Not the paper's: jpanocal's (docs/decisions.md)",
             )
             p.add_argument(
                 "--noise-per-batch",
@@ -433,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
                 type=float,
                 default=calib.upright_threshold,
                 metavar="DEG",
-                help="the levelling of --method ours (and its variants): rotate a panorama "
+                help="the level pre-pass: rotate a panorama "
                 "upright where its estimated tilt exceeds this many degrees",
             )
             p.add_argument(

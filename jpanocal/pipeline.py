@@ -396,30 +396,24 @@ def calibration_config(
     threshold: ``calib.noise_threshold`` when set, else from the meta's source band
     (``calibrate.shallow_bn.resolve_noise_threshold``).
 
-    ``size`` ``(h, w)``, the size the run calibrates at: a method that levels tilted
-    cameras (``Method.upright``) has its levelling turned off where the checkpoint was
-    not fitted at that size (:func:`jpanocal.resolution.levels_at`, which prints one
-    warning line naming ``doing``), and a method with the noise gate (``Method.noise_bn``)
-    its gate (``calib.noise_gate``, :func:`jpanocal.resolution.gates_at`). None leaves
-    both as they are."""
+    ``size`` ``(h, w)``, the size the run calibrates at: the ``"level"`` pre-pass is
+    dropped where the checkpoint was not fitted at that size
+    (:func:`jpanocal.resolution.levels_at`, which prints one warning line naming
+    ``doing``), and so is the ``"noise_gate"`` pre-pass (:func:`jpanocal.resolution.
+    gates_at`). None leaves both as they are."""
     from jpanocal.calibrate.shallow_bn import resolve_noise_threshold
 
     thr = C.resolve_stretch_thresholds(job.stretch_thresholds, meta=meta)
     band = C.resolve_height_band(meta=meta, camera_height=job.camera_height)
     calib = calib.replace(
         loss=dataclasses.replace(calib.loss, stretch_thresholds=thr, stretch_height_band=band),
-        aug=dataclasses.replace(calib.aug, thresholds=thr),
         noise_threshold=resolve_noise_threshold(meta=meta, threshold=calib.noise_threshold),
     )
-    method = C.get_method(calib.method)
-    # (the config's switch, whether the method has the pre-pass, its size rule)
-    for switch, has, fitted in (
-        ("upright", "upright", levels_at),
-        ("noise_gate", "noise_bn", gates_at),
-    ):
-        if size is not None and getattr(calib, switch) and getattr(method, has):
+    # Each pre-pass with its size rule.
+    for name, fitted in (("level", levels_at), ("noise_gate", gates_at)):
+        if size is not None and name in calib.prepasses:
             if not fitted(meta, *size, doing=doing):
-                calib = calib.replace(**{switch: False})
+                calib = calib.replace(prepasses=tuple(p for p in calib.prepasses if p != name))
     return calib
 
 
@@ -450,6 +444,17 @@ def predicted_metrics(
         for d, p in zip(preds, panoramas, strict=True)
     ]
     return rows, preds
+
+
+def prepass_line(asked: Sequence[str], ran: Sequence[str]) -> str:
+    """One line on which pre-passes ran (``CalibConfig.prepasses``): ``asked`` those the
+    run was given, ``ran`` those left after the size rules (:func:`calibration_config`)."""
+    names = lambda ps: ", ".join(p.replace("_", "-") for p in ps)
+    line = f"pre-passes: {names(ran) or 'none'}"
+    off = [p for p in asked if p not in ran]
+    if off:
+        line += f" ({names(off)} off: the checkpoint was not fitted at this size)"
+    return line
 
 
 def upright_line(upright, threshold: float) -> str:
@@ -661,7 +666,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     # described; the job's "after" was scored without it.
     meta_out = {k: v for k, v in dict(meta or {}).items() if k != "upright"}
     meta_out["calibrated"] = method
-    if C.get_method(method).upright and config.upright:
+    if config.levels:
         meta_out["upright"] = {
             "iterations": config.upright_iterations,
             "threshold": config.upright_threshold,
@@ -700,8 +705,9 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
         "steps": res.steps,
         "skipped_steps": res.skipped,
         "reverted_steps": res.reverted,
-        "noise_gate": list(res.prepass),  # ours's noise gate, one entry per network
-        "upright": list(res.upright),  # ours's levelling, one entry per panorama
+        "prepasses": list(config.prepasses),  # the pre-passes that ran (after size rules)
+        "noise_gate": list(res.prepass),  # the noise gate's record, one entry per network
+        "upright": list(res.upright),  # the levelling's record, one entry per panorama
         "skipped_images": n_loaded - len(pans),  # (file-level skips are logged by the loader)
         "metrics": means,
         "scale_drift": drift,
@@ -723,7 +729,7 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
     printer(note if note else table({"before": means["before"], "after": means["after"]}))
     printer(calibration_line(unlabelled["calibration"]))
     printer(f"scale drift (mean over images of Δ mean ln D̂, after − before): {drift:+.4f}")
-    prepasses = C.get_method(method)  # which pre-passes the method has
+    printer(prepass_line(calib.prepasses, config.prepasses))
     if res.prepass:
         per = None
         if res.clean is not None and eval_pans:  # the statistics chosen per image
@@ -732,12 +738,8 @@ def _calibrate_in(folder, job, calib, data, out, progress, printer, resuming, sa
             )
             per = (int((~noisy).sum()), len(noisy))
         printer(noise_gate_line(res.prepass, clean_images=per))
-    elif prepasses.noise_bn and not config.noise_gate:
-        printer("noise gate: off (BatchNorm statistics unchanged)")
     if res.upright:
         printer(upright_line(res.upright, config.upright_threshold))
-    elif prepasses.upright and not config.upright:
-        printer("levelling: off (no panorama rotated)")
     if isinstance(ck, str):
         ckpts = "checkpoint/"
     elif ck:

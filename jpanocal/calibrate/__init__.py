@@ -6,7 +6,7 @@ One concern per module, in dependency order:
 * :mod:`~jpanocal.calibrate.network`: inference-mode network calls;
 * :mod:`~jpanocal.calibrate.methods`: the loss terms (``TERMS``) and the methods built
   from them (``METHODS``), the only name → behaviour maps; the paper's Eq. 1 is there;
-* :mod:`~jpanocal.calibrate.shallow_bn`: ``ours``'s noise gate and the re-estimation
+* :mod:`~jpanocal.calibrate.shallow_bn`: the noise-gate pre-pass and the re-estimation
   of the shallow BatchNorm statistics;
 * :mod:`~jpanocal.calibrate.step`: the state, the optimizer and the jitted step factory;
 * :mod:`~jpanocal.calibrate.evaluate`: sharded prediction, per-image metrics, summaries;
@@ -27,11 +27,13 @@ from jpanocal.calibrate.checkpoints import (
 )
 from jpanocal.calibrate.config import (
     CODE_THRESHOLDS,
+    DEFAULT_PREPASSES,
     HEIGHT_BAND_KEY,
     HEIGHT_TOLERANCE,
     LR_PRESETS,
     MEAN_THRESHOLDS,
     OFFLINE_SPLIT,
+    PREPASSES,
     SIGMA,
     SOURCE_THRESHOLDS_KEY,
     WEIGHT_PRESETS,
@@ -67,7 +69,14 @@ from jpanocal.calibrate.loops import (
     room_folder,
     split_rooms,
 )
-from jpanocal.calibrate.methods import METHODS, Method, get_method, resolve, term_names
+from jpanocal.calibrate.methods import (
+    METHODS,
+    PIN_SCALE,
+    Method,
+    get_method,
+    resolve,
+    term_names,
+)
 from jpanocal.calibrate.network import make_predict
 from jpanocal.calibrate.shallow_bn import (
     CLEAN_KEY,
@@ -110,6 +119,7 @@ from jpanocal.calibrate.terms import TERMS, Context, Term, adain, freeze_scale, 
 __all__ = [
     "AugConfig",
     "CODE_THRESHOLDS",
+    "DEFAULT_PREPASSES",
     "HEIGHT_BAND_KEY",
     "HEIGHT_TOLERANCE",
     "COLLAPSE_RATIO",
@@ -122,6 +132,8 @@ __all__ = [
     "MEAN_THRESHOLDS",
     "OFFLINE_SPLIT",
     "METHODS",
+    "PIN_SCALE",
+    "PREPASSES",
     "LEVELS",
     "NOISE_FACTOR",
     "NOISE_KEY",

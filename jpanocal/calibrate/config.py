@@ -23,6 +23,7 @@ __all__ = [
     "AugConfig",
     "CODE_THRESHOLDS",
     "CalibConfig",
+    "DEFAULT_PREPASSES",
     "HEIGHT_BAND_KEY",
     "HEIGHT_TOLERANCE",
     "LR_PRESETS",
@@ -30,6 +31,7 @@ __all__ = [
     "MEAN_THRESHOLDS",
     "OFFLINE_SPLIT",
     "OptimConfig",
+    "PREPASSES",
     "SIGMA",
     "SOURCE_THRESHOLDS_KEY",
     "WEIGHT_PRESETS",
@@ -157,15 +159,15 @@ class AugConfig:
     ``n_aug``: augmented copies per training panorama (offline; the supplement uses
     20 for the 5% split and 10 for the 10% split). ``direction``: ``"code"`` (a large
     scene is stretched larger still, the original's parity default) or ``"paper"``.
+    The augmentation decides large/small with the stretch loss's own trigger, thresholds,
+    δ, σ and camera-height band (``LossConfig.stretch_*``): one setting, read by both
+    (``augment.synthesize``'s ``trigger``, ``thresholds``, ``delta``, ``sigma``,
+    ``height_band``), so the two can never disagree on which scenes are large.
     """
 
     n_aug: int = supplement_n_aug(OFFLINE_SPLIT)  # augmented copies per training panorama
     max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5)
     yaw_range: tuple[float, float] = (0.0, 2 * math.pi)
-    sigma: float = SIGMA
-    delta: tuple[float, float] = MEAN_THRESHOLDS  # m, for trigger="mean"
-    trigger: str = "log"
-    thresholds: tuple[float, float] = CODE_THRESHOLDS
     direction: str = "code"
     warp_mode: str = "soft"
 
@@ -278,8 +280,12 @@ class CalibConfig:
     rooms: str = "separate"
     skip_bad: bool = False
     source_domain: str = "source"  # synthetic domain of the UDA baselines' labelled data
-    # ours's noise gate (calibrate.shallow_bn): the threshold on the images' noise σ
-    # (None: shallow_bn.NOISE_THRESHOLD; pipeline.calibration_config reads the model's
+    # The pre-passes (PREPASSES) that run around the method, before its first step and on
+    # what it predicts; none by default: the method alone. They compose with every method,
+    # ours and the baselines alike; the compiled step never sees them (step.cached_step).
+    prepasses: tuple[str, ...] = ()
+    # The noise gate (calibrate.shallow_bn, the "noise_gate" pre-pass): the threshold on
+    # the images' noise σ (None: shallow_bn.NOISE_THRESHOLD; the jobs read the model's
     # source band), the threshold on their fraction of impulses (None:
     # shallow_bn.IMPULSE_THRESHOLD) and how many encoder stages' BatchNorm statistics it
     # re-estimates.
@@ -289,21 +295,48 @@ class CalibConfig:
     # "ramp" blends them in by how far σ is above the threshold (fully from twice it),
     # "full" replaces them outright (shallow_bn.NOISE_BLENDS).
     noise_blend: str = "ramp"
-    # Whether the gate runs where the method has it (Method.noise_bn; the jobs turn it off
-    # at sizes the checkpoint was not fitted at, resolution.gates_at).
-    noise_gate: bool = True
     # Where the gate fired, each image is predicted with the statistics its own verdict asks
     # for (the re-estimated ones if it is noisy, the source's if clean: shallow_bn, "Per
-    # image at prediction"); False: every image with the network's own, as before.
+    # image at prediction"); False: every image with the network's own.
     noise_per_image: bool = True
-    # ours's levelling of tilted cameras (jpanocal.upright.level): whether it runs where
-    # the method has it (Method.upright; the jobs turn it off at sizes the checkpoint was
-    # not fitted at, resolution.levels_at), predictions per image and the tilt (degrees)
-    # above which an image is levelled.
-    upright: bool = True
+    # The levelling of tilted cameras (jpanocal.upright.level, the "level" pre-pass): its
+    # fixed-point iterations and the tilt (degrees) above which an image is levelled.
     upright_iterations: int = UPRIGHT_ITERATIONS
     upright_threshold: float = UPRIGHT_THRESHOLD
     shallow_levels: int = SHALLOW_LEVELS
 
+    def __post_init__(self):
+        given = self.prepasses
+        if isinstance(given, str) or not all(isinstance(p, str) for p in given):
+            raise ValueError(f"expected prepasses a tuple of names from {PREPASSES}, got {given!r}")
+        bad = [p for p in given if p not in PREPASSES]
+        if bad or len(set(given)) != len(given):
+            raise ValueError(
+                f"expected prepasses distinct names from {PREPASSES}, got {tuple(given)!r}"
+            )
+        # One spelling per set (they always run in PREPASSES' order): equal configs hash
+        # equal, whatever order they were given in.
+        object.__setattr__(self, "prepasses", tuple(p for p in PREPASSES if p in given))
+
+    @property
+    def gates(self) -> bool:
+        """The noise gate runs (``"noise_gate"`` in :attr:`prepasses`)."""
+        return "noise_gate" in self.prepasses
+
+    @property
+    def levels(self) -> bool:
+        """The levelling of tilted cameras runs (``"level"`` in :attr:`prepasses`)."""
+        return "level" in self.prepasses
+
     def replace(self, **kwargs) -> CalibConfig:
         return dataclasses.replace(self, **kwargs)
+
+
+#: The pre-passes that compose with any method (``CalibConfig.prepasses``), in the order
+#: they run: the noise gate (re-estimate the shallow BatchNorm statistics where the images
+#: are noisier than the source's, ``calibrate.shallow_bn``), then the levelling of tilted
+#: cameras (``jpanocal.upright``). Not the paper's: jpanocal's (docs/decisions.md).
+PREPASSES: tuple[str, ...] = ("noise_gate", "level")
+#: The pre-passes ``jpanocal calibrate`` runs unless ``--prepass`` says otherwise (the
+#: Python API's default is none: ``CalibConfig.prepasses``).
+DEFAULT_PREPASSES: tuple[str, ...] = PREPASSES

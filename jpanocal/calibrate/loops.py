@@ -96,17 +96,17 @@ class CalibResult(NamedTuple):
     step (offline per-room runs add the ``room``), the steps before a resume included.
     ``skipped``/``reverted``: updates not applied (non-finite loss or gradient) / undone
     by the divergence guard (``calibrate.step``). ``eval_indices``/``train_indices``:
-    which input panoramas were evaluated / trained on. ``prepass``: for a method with
-    ``noise_bn`` (``ours``), one dict per adapted network (offline rooms: with their
+    which input panoramas were evaluated / trained on. ``prepass``: with the
+    ``"noise_gate"`` pre-pass (``CalibConfig.prepasses``), one dict per adapted network (offline rooms: with their
     ``room``) of :func:`~jpanocal.calibrate.shallow_bn.noise_prepass`'s gate: the images'
     ``noise_sigma`` and ``impulse_fraction`` with their thresholds, whether it ``fired``
-    (and for which ``reasons``) and the ``layers`` re-estimated. ``upright``: for a method
-    with ``upright`` (``ours``), one dict per input panorama (``index``) of
+    (and for which ``reasons``) and the ``layers`` re-estimated. ``upright``: with the
+    ``"level"`` pre-pass, one dict per input panorama (``index``) of
     :func:`jpanocal.upright.level` run by the *final* network (as its checkpoint
     predicts): the estimated ``tilt`` (degrees), whether it ``fired`` (the panorama was
     scored and written levelled, its predictions rotated back) and the ``rotation``. The
     steps trained on the panoramas as the starting network levelled them. ``clean``: where
-    ``ours``'s gate fired (and ``config.noise_per_image``), how the network(s) choose
+    the noise gate fired (and ``config.noise_per_image``), how the network(s) choose
     statistics per image (``evaluate.predict_chosen``'s ``clean``: the source's shallow
     ``stats`` and the gate's thresholds), which ``after`` was predicted with and the
     calibrated checkpoint carries; None otherwise.
@@ -134,7 +134,7 @@ def _choice(method, config, source, prepass) -> dict | None:
     started from ``source``: the source's statistics of the blocks the gate re-estimated,
     with its thresholds; None where no gate fired or ``config.noise_per_image`` is off."""
     fired = [info for info in prepass if info["fired"]]
-    if not (method.noise_bn and config.noise_per_image and fired):
+    if not (config.gates and config.noise_per_image and fired):
         return None
     layers = sorted({k for info in fired for k in info["layers"]})
     return {
@@ -158,16 +158,16 @@ def _clean_variables(variables, clean) -> dict | None:
 def _level(
     model, variables, method, config, panoramas, *, clean_variables=None, noisy=None
 ) -> tuple[list, list, tuple]:
-    """``ours``'s levelling of tilted cameras by the network ``variables`` (before the
+    """The levelling pre-pass: tilted cameras levelled by the network ``variables`` (before the
     first step, the network the steps start from; at the end, the final one):
     ``(panoramas', rotations, infos)``, each panorama's image
     levelled where :func:`jpanocal.upright.level` fires (its depth, for scoring, stays in
-    the camera's frame) and its rotation (None where it did not fire). Other methods:
-    ``(panoramas, [None, ...], ())``, and so does ``ours`` with ``config.upright`` off.
+    the camera's frame) and its rotation (None where it did not fire). Without the ``"level"`` pre-pass:
+    ``(panoramas, [None, ...], ())``.
     ``clean_variables`` (with ``noisy``, each panorama's own verdict): the panoramas read
     as clean are levelled by that network instead (:func:`~jpanocal.calibrate.evaluate.
     by_verdict`)."""
-    if not (method.upright and config.upright) or not panoramas:
+    if not config.levels or not panoramas:
         return list(panoramas), [None] * len(panoramas), ()
 
     def run(v, idx):
@@ -194,10 +194,10 @@ def _level(
 
 
 def _prepass(model, variables, method, config, images, *, quiet=False) -> tuple[dict, tuple]:
-    """``ours``'s noise gate on the images the run trains on (before the first step):
-    ``(variables, (info,))``; other methods ``(variables, ())``. ``quiet``: no log line
-    (the online gate logs its verdict once). ``config.noise_gate`` off: as other methods."""
-    if not (method.noise_bn and config.noise_gate):
+    """The noise-gate pre-pass on the images the run trains on (before the first step):
+    ``(variables, (info,))``; without the ``"noise_gate"`` pre-pass ``(variables, ())``.
+    ``quiet``: no log line (the online gate logs its verdict once)."""
+    if not config.gates:
         return variables, ()
     threshold = resolve_noise_threshold(threshold=config.noise_threshold)
     impulse = resolve_impulse_threshold(threshold=config.impulse_threshold)
@@ -252,17 +252,17 @@ def _floats(metrics: dict) -> dict:
 def _online_gate(
     model, variables, method, config, stream, batches
 ) -> tuple[int | None, dict, tuple]:
-    """``ours``'s noise gate on a stream, read batch by batch as the batches arrive (the
+    """The noise gate on a stream, read batch by batch as the batches arrive (the
     first pass): ``(k, variables', (info,))``. ``k`` is the first batch whose images the
     gate finds noisy (None: none), ``variables'`` the network the stream starts from with
     its shallow statistics re-estimated on that batch (``variables`` when none fires), and
     ``info`` the gate's record of that batch (of the first batch when none fires), with
-    its ``batch`` index and the ``batches_read``. Other methods: ``(None, variables, ())``.
+    its ``batch`` index and the ``batches_read``. Without the pre-pass: ``(None, variables, ())``.
 
     The gate reads only images (their noise σ and impulses), and the re-estimation the
     network the stream starts from, as the levelling does, so both are made up front and
     what a gate on arrival would give is known before the first step."""
-    if not (method.noise_bn and config.noise_gate):
+    if not config.gates:
         return None, variables, ()
     first = None
     for k, indices in enumerate(batches):
@@ -437,7 +437,7 @@ def calibrate_online(
     step — the original's protocol. No augmentation (``n_aug`` is an offline notion).
     ``after`` re-evaluates the final network on the whole stream.
 
-    ``ours``'s noise gate reads the stream batch by batch as it arrives: at the first
+    The noise gate (``"noise_gate"`` in ``config.prepasses``) reads the stream batch by batch as it arrives: at the first
     batch whose images are noisy (a camera that turns noisy mid-stream, say in a dark
     corridor), the shallow BatchNorm statistics are re-estimated on that batch and kept
     for the rest of the stream; the batches before it are predicted and trained on with
@@ -681,6 +681,8 @@ def _offline_run(
         config.optim.epochs,
         key=jax.random.fold_in(key, 2**21),
     )
+    if method.trains == "none":  # no adaptation: nothing to step (the pre-passes still run)
+        schedule = []
     source_variables = variables
     variables, prepass = _prepass(
         model, variables, method, config, [panoramas[i].image for i in train]
@@ -751,8 +753,8 @@ def _result(
     clean=None,
 ) -> CalibResult:
     """The :class:`CalibResult` of one run: the final network evaluated on
-    ``panoramas[eval_indices]``. With ``level=(method, config)`` of a method with
-    ``upright``, the final network levels every panorama of the run (as its checkpoint
+    ``panoramas[eval_indices]``. With ``level=(method, config)`` of a config with the
+    ``"level"`` pre-pass, the final network levels every panorama of the run (as its checkpoint
     predicts: ``meta["upright"]``), and the held-out ones are scored on their levelled
     images, the predictions rotated back. With ``clean`` (:func:`_choice`), both are done
     per image with the statistics its own verdict asks for, as the checkpoint predicts."""

@@ -6,16 +6,14 @@ A **method** (:class:`Method`) is a name, the tuple of its term names
 one :class:`~jpanocal.calibrate.terms.Term` (two functions) in :data:`TERMS` and one
 :class:`Method` line in :data:`METHODS`; nothing else dispatches on strings.
 
-The default ``ours`` and the original. The original's Chamfer and normal terms pull
-``D̂`` inwards on every domain (BENCHMARKS.md, "Drift study"), so the default ``ours``
-leaves the global scale to the stretch loss: its geometric terms see scale-frozen clouds
-(``LossConfig.geometry_scale="frozen"``, :func:`~jpanocal.calibrate.terms.freeze_scale`) and after each step the
-level is reset to the frozen network's where the stretch loss is silent
-(``LossConfig.level="source"``, ``calibrate/level.py``); :data:`OURS_LOSS`. Before the
-first step it re-estimates the shallow BatchNorm layers' statistics where the calibration
-images are noisier than the source's (``Method.noise_bn``, ``calibrate/shallow_bn.py``),
-which leaves it the same as ``ours-no-bn`` on clean images. ``ours-original`` is the
-original's objective exactly (parity).
+``ours`` is the paper's method: Eq. 1 (stretch + Chamfer + normal) with the offline
+augmentation A(I, D̂), as the original's code runs it (``ours-original`` is the same
+method under its parity name, checked against the torch twin). The pre-passes (the
+noise gate and the levelling of tilted cameras) are not part of any method: they compose
+with every one of them (``CalibConfig.prepasses``). The scale pinning of earlier
+versions' default (scale-frozen geometric terms, the level reset to the frozen
+network's where the stretch loss is silent: :data:`PIN_SCALE`) is its own method,
+``ours-pinned``.
 """
 
 from __future__ import annotations
@@ -29,7 +27,7 @@ from jpanocal.calibrate.terms import TERMS
 __all__ = [
     "METHODS",
     "METHOD_FIELDS",
-    "OURS_LOSS",
+    "PIN_SCALE",
     "Method",
     "get_method",
     "resolve",
@@ -47,18 +45,13 @@ __all__ = [
 class Method:
     """A calibration method: its loss terms (names in :data:`TERMS`) and what trains.
 
-    ``trains``: ``"all"``, ``"bn-affine"`` (BatchNorm scale/bias only) or ``"bn-stats"``
-    (no loss; running statistics only). ``augment``: whether offline mode adds the
-    N_aug augmented views. ``loss``: ``(field, value)`` pairs of :class:`LossConfig`
-    that the method fixes (``ours`` fixes :data:`OURS_LOSS`; its parity twin
-    ``ours-original`` fixes nothing), applied by :func:`resolve` inside the step.
-    ``noise_bn``: before the first step, re-estimate the shallow BatchNorm layers'
-    statistics on the training images where they are noisier than the source's
-    (:func:`~jpanocal.calibrate.shallow_bn.noise_prepass`; ``ours`` and the variants that
-    follow it, not ``ours-no-bn``). ``upright``: before the first step, level every
-    panorama whose camera the network reads as tilted (:func:`jpanocal.upright.level`),
-    train and predict on the levelled panoramas, and rotate the predictions back
-    (``ours`` and the variants that follow it, not ``ours-no-upright``).
+    ``trains``: ``"all"``, ``"bn-affine"`` (BatchNorm scale/bias only), ``"bn-stats"``
+    (no loss; running statistics only) or ``"none"`` (no step at all: ``none``, the
+    unadapted network, which with pre-passes is "the pre-passes alone"). ``augment``:
+    whether offline mode adds the N_aug augmented views. ``loss``: ``(field, value)``
+    pairs of :class:`LossConfig` that the method fixes (``ours-pinned`` fixes
+    :data:`PIN_SCALE`; ``ours`` fixes nothing), applied by :func:`resolve` inside the
+    step.
     """
 
     name: str
@@ -67,8 +60,6 @@ class Method:
     augment: bool = True
     description: str = ""
     loss: tuple[tuple[str, object], ...] = ()
-    noise_bn: bool = False
-    upright: bool = False
 
     def __post_init__(self):
         unknown = [t for t in self.terms if t not in TERMS]
@@ -96,11 +87,11 @@ class Method:
 
 
 OURS = ("stretch", "chamfer", "normal")
-#: What the default ``ours`` changes in the loss against the original (``ours-original``, parity):
-#: the Chamfer and normal terms cannot move the global scale, and after each step the
-#: level is reset to the frozen network's where the stretch loss is silent (issue 14;
-#: docs/decisions.md, BENCHMARKS.md "Scale left to the stretch loss").
-OURS_LOSS: tuple[tuple[str, object], ...] = (("geometry_scale", "frozen"), ("level", "source"))
+#: ``ours-pinned``'s changes to the loss: the Chamfer and normal terms cannot move the
+#: global scale, and after each step the level is reset to the frozen network's where the
+#: stretch loss is silent (BENCHMARKS.md "Scale left to the stretch loss"; the default
+#: ``ours`` of sessions 9-17, before issue 39).
+PIN_SCALE: tuple[tuple[str, object], ...] = (("geometry_scale", "frozen"), ("level", "source"))
 #: Every method, by name.
 METHODS: dict[str, Method] = {
     m.name: m
@@ -108,72 +99,47 @@ METHODS: dict[str, Method] = {
         Method(
             "ours",
             OURS,
-            description="stretch + Chamfer + normal (Eq. 1); the stretch loss alone sets the "
-            "scale (scale-frozen geometric terms, the source level elsewhere); the shallow "
-            "BatchNorm statistics re-estimated where the images are noisier than the source's; "
-            "tilted cameras levelled",
-            loss=OURS_LOSS,
-            noise_bn=True,
-            upright=True,
+            description="the paper's method: stretch + Chamfer + normal (Eq. 1) with the "
+            "augmentation A(I, D̂), as the original's code runs it",
+        ),
+        Method(
+            "ours-original",
+            OURS,
+            description="the PyTorch original's objective exactly (parity; today the same as "
+            "ours)",
+        ),
+        Method(
+            "ours-pinned",
+            OURS,
+            description="ours with the scale pinned: scale-frozen Chamfer and normal terms, the "
+            "level reset to the frozen network's where the stretch loss is silent",
+            loss=PIN_SCALE,
         ),
         Method(
             "ours-floor",
             OURS,
             description="ours with the stretch trigger read from the camera height the "
             "prediction implies (stretch.scene_scale trigger='floor'), then the level",
-            loss=(*OURS_LOSS, ("stretch_trigger", "floor")),
-            noise_bn=True,
-            upright=True,
-        ),
-        Method(
-            "ours-original",
-            OURS,
-            description="the PyTorch original's objective (Eq. 1 as its code runs it)",
+            loss=(("stretch_trigger", "floor"),),
         ),
         Method(
             "ours-anchored",
             (*OURS, "anchor"),
-            description="ours-original + a log-depth anchor to the frozen network where "
-            "stretch is silent",
+            description="ours + a log-depth anchor to the frozen network where stretch is silent",
         ),
-        # The ablation (Table 1) removes one part of the default at a time.
+        # The ablation (Table 1) removes one part of ours at a time.
+        Method("ours-no-stretch", ("chamfer", "normal"), description="ours without L_stretch"),
+        Method("ours-no-chamfer", ("stretch", "normal"), description="ours without L_chamfer"),
+        Method("ours-no-normal", ("stretch", "chamfer"), description="ours without L_normal"),
+        Method("ours-no-aug", OURS, augment=False, description="ours without augmented views"),
         Method(
-            "ours-no-stretch", ("chamfer", "normal"), loss=OURS_LOSS, noise_bn=True, upright=True
-        ),
-        Method(
-            "ours-no-chamfer", ("stretch", "normal"), loss=OURS_LOSS, noise_bn=True, upright=True
-        ),
-        Method(
-            "ours-no-normal", ("stretch", "chamfer"), loss=OURS_LOSS, noise_bn=True, upright=True
-        ),
-        Method(
-            "ours-no-aug",
-            OURS,
+            "none",
+            (),
+            trains="none",
             augment=False,
-            description="ours without augmented views",
-            loss=OURS_LOSS,
-            noise_bn=True,
-            upright=True,
+            description="no adaptation (with pre-passes: the pre-passes alone)",
         ),
-        Method(
-            "ours-no-upright",
-            OURS,
-            description="ours without levelling tilted cameras (the default ours before it)",
-            loss=OURS_LOSS,
-            noise_bn=True,
-        ),
-        Method(
-            "ours-no-bn",
-            OURS,
-            description="ours without the noise gate and the levelling: BatchNorm statistics "
-            "never move, cameras are taken as they come (the default ours before the gate)",
-            loss=OURS_LOSS,
-        ),
-        # tent keeps the original's objective: the source level rescales the depth head,
-        # which tent does not train.
-        Method(
-            "tent", OURS, trains="bn-affine", description="ours-original's loss, BN affine only"
-        ),
+        Method("tent", OURS, trains="bn-affine", description="ours' loss, BN affine only"),
         Method("bn-stats", (), trains="bn-stats", description="BN running statistics only"),
         Method("flip", ("flip",), description="flip consistency (Li et al.)"),
         Method("mask", ("mask",), description="mask consistency (MATE-style)"),
@@ -244,17 +210,13 @@ def resolve(config):
 
 
 def step_twin(name: str) -> str:
-    """The method whose compiled step ``name``'s is: a method with ``noise_bn`` or
-    ``upright`` differs from its twin only before the first step and in what it predicts
-    on (``ours`` → ``ours-no-bn``), so the two share one compile (``step.cached_step``)."""
+    """The first registered method whose compiled step is ``name``'s: the same terms, the
+    same trainables and loss settings (``ours-original`` and ``ours-no-aug`` → ``ours``:
+    whether a batch holds augmented views is the batch's ``aug``, not the step's), so they
+    share one compile (``step.cached_step``)."""
     method = get_method(name)
-    if not (method.noise_bn or method.upright):
-        return name
-    plain = dataclasses.replace(method, noise_bn=False, upright=False)
-    for other in METHODS.values():
-        if dataclasses.replace(other, name=method.name, description=method.description) == plain:
-            return other.name
-    return name
+    same = lambda m: (m.terms, m.trains, m.loss)
+    return next(m.name for m in METHODS.values() if same(m) == same(method))
 
 
 def term_names(method: Method, config: LossConfig) -> tuple[str, ...]:

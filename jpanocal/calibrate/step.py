@@ -58,9 +58,13 @@ __all__ = [
     "resync_reference",
     "with_batch_stats",
     "state_variables",
-    "synthesized_images",
+    "synthesized_batch",
     "trainable_labels",
 ]
+
+
+#: What a method may train (``Method.trains``).
+TRAINS = ("all", "bn-affine", "bn-stats", "none")
 
 
 def _is_norm_affine(module: Any) -> bool:
@@ -70,8 +74,8 @@ def _is_norm_affine(module: Any) -> bool:
 
 def trainable_labels(params: Any, trains: str) -> Any:
     """A pytree of ``"train"``/``"freeze"`` labels with the structure of ``params``."""
-    if trains not in ("all", "bn-affine", "bn-stats"):
-        raise ValueError(f"expected trains in ('all', 'bn-affine', 'bn-stats'), got {trains!r}")
+    if trains not in TRAINS:
+        raise ValueError(f"expected trains in {TRAINS}, got {trains!r}")
 
     def label(tree, inside_bn=False):
         if isinstance(tree, dict):
@@ -177,69 +181,92 @@ def with_batch_stats(state: CalibState, batch_stats) -> CalibState:
 # ----------------------------------------------------------------------------
 
 
-def synthesized_images(model, config: CalibConfig, params, state: CalibState, batch, key):
-    """The batch's images with its offline augmented views synthesised (no gradient).
+def _draw(config: CalibConfig) -> dict:
+    """The keyword arguments of ``augment.synthesis_params`` for ``config``: the
+    augmentation's own settings (``AugConfig``) and the stretch loss's trigger, thresholds,
+    δ, σ and camera-height band (``LossConfig``; one setting read by both)."""
+    ac, lc = config.aug, config.loss
+    return {
+        "sigma": lc.stretch_sigma,
+        "delta": lc.stretch_delta,
+        "trigger": lc.stretch_trigger or "log",
+        "thresholds": lc.stretch_thresholds,
+        "height_band": lc.stretch_height_band,
+        "direction": ac.direction,
+        "max_translation": ac.max_translation,
+        "yaw_range": ac.yaw_range,
+    }
+
+
+def synthesized_batch(model, config: CalibConfig, params, state: CalibState, batch, key) -> dict:
+    """``batch`` with its offline augmented views synthesised (no gradient).
 
     ``batch["aug"]`` marks the views to re-render: ``A(I, D̂)`` with the current network
-    (DESIGN.md §3). Without ``"aug"`` the images are returned as they are.
+    (DESIGN.md §3). For a method that reads ground truth (``gt``), each view is
+    synthesised from the true depth instead, and its ``depth`` becomes the depth of the
+    view (``augment.synthesize_with_depth``), so that every entry is supervised by the
+    depth of the image it sees. Without ``"aug"`` the batch is returned as it is.
     """
     config = resolve(config)
-    ac = config.aug
-    images = batch["image"]
     if "aug" not in batch:
-        return images
+        return batch
     sg = jax.lax.stop_gradient
-    sample_keys = jax.random.split(key, images.shape[0])
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, SYNTH_STREAM))(
+        jax.random.split(key, batch["image"].shape[0])
+    )
+    draw = _draw(config)
+    flag = lambda x: batch["aug"].reshape((-1,) + (1,) * (x.ndim - 1))
+    supervised = get_method(config.method).supervised
 
-    # Offline augmentation A(I, D̂), online with the current network (no gradient).
-    # Under lax.cond a batch without augmented views (online mode, ours-no-aug)
-    # skips the extra forward pass at run time while sharing the compiled step.
-    def synthesize(images):
-        d0 = sg(apply(model, params, state.batch_stats, images))
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, SYNTH_STREAM))(sample_keys)
-        synth = jax.vmap(
-            lambda k, im, d: augment.synthesize(
-                k,
-                im,
-                d,
-                sigma=ac.sigma,
-                delta=ac.delta,
-                trigger=ac.trigger,
-                thresholds=ac.thresholds,
-                direction=ac.direction,
-                mode=ac.warp_mode,
-                max_translation=ac.max_translation,
-                yaw_range=ac.yaw_range,
+    # Under lax.cond a batch without augmented views (online mode, ours-no-aug) skips
+    # the extra forward pass at run time while sharing the compiled step.
+    def synthesize(xs):
+        images, depth = xs
+        if supervised:
+            im, d = jax.vmap(lambda k, i, d: augment.synthesize_with_depth(k, i, d, **draw))(
+                keys, images, depth
             )
-        )(keys, images, d0)
-        return sg(jnp.where(batch["aug"][:, None, None, None], synth, images))
+        else:
+            d0 = sg(apply(model, params, state.batch_stats, images))
+            im = jax.vmap(
+                lambda k, i, d: augment.synthesize(k, i, d, mode=config.aug.warp_mode, **draw)
+            )(keys, images, d0)
+            d = depth
+        return sg(jnp.where(flag(im), im, images)), jnp.where(flag(d), d, depth)
 
-    return jax.lax.cond(jnp.any(batch["aug"]), synthesize, lambda x: x, images)
+    depth = batch.get("depth", jnp.zeros(batch["image"].shape[:3], jnp.float32))
+    images, depth = jax.lax.cond(
+        jnp.any(batch["aug"]), synthesize, lambda xs: xs, (batch["image"], depth)
+    )
+    out = {**batch, "image": images}
+    if "depth" in batch:
+        out["depth"] = depth
+    return out
 
 
 def batch_terms(
-    model, config: CalibConfig, params, state: CalibState, batch, key, *, images=None
+    model, config: CalibConfig, params, state: CalibState, batch, key, *, synthesized=None
 ) -> dict:
     """Run the network on the batch and build every term's inputs ``{name: {…(B, …)}}``.
 
-    ``images``: the batch's images with the augmented views already synthesised
-    (:func:`synthesized_images` with the same ``key``); computed here when None.
+    ``synthesized``: the batch with its augmented views already synthesised
+    (:func:`synthesized_batch` with the same ``key``); computed here when None.
     """
     config = resolve(config)
     method = get_method(config.method)
     b = batch["image"].shape[0]
     sample_keys = jax.random.split(key, b)
-    if images is None:
-        images = synthesized_images(model, config, params, state, batch, key)
+    if synthesized is None:
+        synthesized = synthesized_batch(model, config, params, state, batch, key)
     names = term_names(method, config.loss)
     ctx = Context(
         model,
         config,
         params,
         state,
-        batch,
+        synthesized,
         sample_keys,
-        images,
+        synthesized["image"],
         features=method.features,
         terms=names,
     )
@@ -399,6 +426,11 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
     restore = check_restore(config.optim.restore)
 
     def step(state: CalibState, batch, key):
+        if method.trains == "none":  # no adaptation: the state as it was, one step counted
+            new = state._replace(step=state.step + 1)
+            ok = jnp.ones((), bool)
+            return new, {"loss": jnp.zeros((), jnp.float32), "finite": ok, "accepted": ok,
+                         "skipped": new.skipped, "reverted": new.reverted}
         if method.trains == "bn-stats":
             # Schneider et al.: re-estimate the running statistics in train mode; no loss.
             variables = {"params": state.params, "batch_stats": state.batch_stats}
@@ -478,7 +510,7 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
 
     if split is None:
         split = os.environ.get(SPLIT_ENV, "1").strip() != "0" and _searches_on_host(config)
-    if not split or method.trains == "bn-stats":
+    if not split or method.trains in ("bn-stats", "none"):
         return jax.jit(step, donate_argnums=0)
 
     # Trace-time constants of the split, set whenever prepare is traced: the searches'
@@ -490,10 +522,10 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
     def prepare(state: CalibState, batch, key):
         # Every forward pass of the step's loss, with its VJP: update() runs only the
         # loss (indices given) and the backward pass, no forward pass twice.
-        images = synthesized_images(model, config, state.params, state, batch, key)
+        synthesized = synthesized_batch(model, config, state.params, state, batch, key)
 
         def forward(params):
-            return batch_terms(model, config, params, state, batch, key, images=images)
+            return batch_terms(model, config, params, state, batch, key, synthesized=synthesized)
 
         (terms, pred), pullback = jax.vjp(forward, state.params)
         searches, found = _record_searches(resolved, terms)
@@ -561,19 +593,17 @@ def cached_step(model, config: CalibConfig) -> Callable:
     """The compiled :func:`make_step` of ``(model, config)``, shared across runs."""
     # Fields that never enter the step (the split, rooms, n_aug, epochs, skip_bad) are
     # normalised away so that, e.g., the 5% and 10% offline runs and the online run share
-    # one compile.
-    # A method with a noise gate compiles its twin's step (methods.step_twin): the gate,
-    # the levelling and their settings (on or off, thresholds, statistics per image) act
-    # before the first step or on what the loops predict, never inside the step.
+    # one compile. So are the pre-passes and their settings (on or off, thresholds,
+    # statistics per image): they act before the first step or on what the loops predict,
+    # never inside the step. Methods whose steps are the same share one (methods.step_twin).
     base = CalibConfig()
     step_config = config.replace(
         method=step_twin(config.method),
+        prepasses=base.prepasses,
         noise_threshold=base.noise_threshold,
         impulse_threshold=base.impulse_threshold,
-        noise_gate=base.noise_gate,
         noise_per_image=base.noise_per_image,
         noise_blend=base.noise_blend,
-        upright=base.upright,
         upright_iterations=base.upright_iterations,
         upright_threshold=base.upright_threshold,
         shallow_levels=base.shallow_levels,
