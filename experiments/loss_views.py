@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     p.add_argument("--keys", type=int, default=8, help="fixed keys per batch")
     args = p.parse_args(argv)
     model, variables, _ = E.load_at_size(args)
-    cfg = E.config(args, "ours")
+    cfg = E.config(args, "ours-pinned+pre")  # the default ours of sessions 9-17
     loss = jax.jit(lambda prm, st, b, k: S.batch_loss(model, cfg, prm, st, b, k)[0])
     out = {"env": E.environment(), "domains": {}}
     print(

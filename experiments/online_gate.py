@@ -282,7 +282,7 @@ def main(argv=None) -> int:
 
     ns = P.same_rooms(args, args.rooms_per_domain)
     rooms = P.rooms_of(ns, P.CONTROL)
-    cfg = E.config(args, "ours")
+    cfg = E.config(args, "ours-pinned+pre")  # the default ours of sessions 9-17
     cfg = cfg.replace(optim=dataclasses.replace(cfg.optim, batch_size=args.batch_size))
     rows, per_room = (
         mixed(args, model, variables, rooms, cfg) if args.part != "streams" else ([], {})

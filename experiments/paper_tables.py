@@ -125,6 +125,13 @@ def parse(argv):
         "stream each domain's rooms in turn (predict, score, step), score the stream",
     )
     p.add_argument("--resamples", type=int, default=S.N_RESAMPLES, help="bootstrap resamples")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="offline: keep the rows of --out's table from an earlier run with the same "
+        "settings and run only the rooms and methods it lacks (results are written after "
+        "every room)",
+    )
     p.set_defaults(rooms=None, cameras=None)
     args = p.parse_args(argv)
     for k, v in ((QUICK if args.quick else {}) | {"split": 0.1}).items():
@@ -479,6 +486,40 @@ def write(args, name: str, rows: list[dict], timing: dict, wall: float) -> dict:
     return summary
 
 
+#: The settings that must match for ``--resume`` to keep an earlier run's rows.
+RESUME_KEYS = ("protocol", "mode", "cameras", "split", "n_aug", "lr", "epochs")
+
+
+def resumed(args, name: str) -> list[dict]:
+    """The rows of an earlier run of this table in ``args.out`` (``--resume``), if its
+    settings (:data:`RESUME_KEYS`, the checkpoint, size and seed) are this run's; else a
+    ``SystemExit`` saying which differ. No earlier run: no rows."""
+    import json
+
+    path = args.out / f"{name}.json"
+    if not path.is_file():
+        return []
+    old = json.loads(path.read_text())
+    mine = {
+        "protocol": args.protocol,
+        "mode": args.mode,
+        "cameras": args.cameras,
+        "split": args.split,
+        "n_aug": C.supplement_n_aug(args.split),
+        "lr": args.lr,
+        "epochs": args.epochs,
+    }
+    theirs = {k: old["config"].get(k) for k in RESUME_KEYS}
+    for k in ("checkpoint", "height", "width", "seed"):
+        mine[k], theirs[k] = getattr(args, k), old["args"].get(k)
+    differ = [k for k in mine if mine[k] != theirs[k]]
+    if differ:
+        raise SystemExit(f"--resume: {path} was run with other settings ({', '.join(differ)})")
+    rows = [r for r in old["rows"] if r["domain"] in args.domains and r["method"] in args.methods]
+    print(f"resumed {len(rows)} rows from {path}", flush=True)
+    return rows
+
+
 def estimate(first_s: float, rows: list[dict], n_rooms: int, render_s: float, n_domains: int):
     """The run's length from its first room: compilation once, then every room like it."""
     compile_s = sum(r["compile_s"] for r in rows)
@@ -512,11 +553,16 @@ def main(argv=None) -> int:
         f"{args.height}×{args.width}",
         flush=True,
     )
-    rows: list[dict] = []
+    rows: list[dict] = resumed(args, name) if args.resume and args.mode == "offline" else []
+    done = {(r["domain"], r["room_index"], r["method"]) for r in rows}
     timing: dict = {"render_s": {}, "room_s": []}
     bar = tqdm(total=n_rooms, desc="rooms", unit="room")
     for domain in args.domains:
         bar.set_postfix_str(domain)
+        todo = lambda i, d=domain: {m: c for m, c in configs.items() if (d, i, m) not in done}
+        if all(not todo(i) for i in range(args.rooms)):
+            bar.update(args.rooms)
+            continue
         rooms, dt = E.timed(rooms_of, args, domain)
         timing["render_s"][domain] = dt
         if len(rooms) < args.rooms:
@@ -536,11 +582,14 @@ def main(argv=None) -> int:
                     )
                 got = streamed[i]
             else:
+                if not todo(i):
+                    bar.update()
+                    continue
                 got = room_rows(
                     model,
                     variables,
                     room,
-                    configs,
+                    todo(i),
                     split=args.split,
                     seed=room_seed(args, domain, i),
                     source=source,
@@ -565,6 +614,8 @@ def main(argv=None) -> int:
                     f"{(time.perf_counter() - t_start + left) / 60:.1f} min in all"
                 )
             bar.update()
+            if args.mode == "offline":  # partial results, after every room
+                write(args, name, rows, timing, time.perf_counter() - t_start)
         write(args, name, rows, timing, time.perf_counter() - t_start)  # partial results
     bar.close()
     wall = time.perf_counter() - t_start

@@ -13,7 +13,7 @@ computed on that camera alone, picks between them and the source's:
 * ``flip``: the network's equivariance error under a horizontal mirror,
   ``mean |D̂(x) − mirror(D̂(mirror x))| / mean D̂(x)``;
 * ``roll``: the same under a quarter-turn yaw (a column roll, exact on a panorama);
-* ``loss``: ``ours``' own loss (``ours-no-bn``: Chamfer, normal and stretch terms, four
+* ``loss``: ``ours``' own loss (``ours-pinned``, then ``ours-no-bn``: Chamfer, normal and stretch terms, four
   random poses) divided by the prediction's mean depth, so that a change of scale alone
   does not lower it.
 
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     model, variables, _ = E.load_at_size(args)
     h, w = args.height, args.width
     fn = cached_predict(model)
-    cfg = C.CalibConfig(method="ours-no-bn")
+    cfg = C.CalibConfig(method="ours-pinned")  # ours-no-bn before issue 39
 
     @jax.jit
     def _loss(v, images, key):

@@ -31,7 +31,7 @@ KNOWN = {
 #: step factory's pieces share: the key goes last there on purpose (multinerf's
 #: ``train_step(model, config, state, batch, key)``).
 STEP_PIECES = {
-    ("calibrate/step.py", name) for name in ("batch_terms", "batch_loss", "synthesized_images")
+    ("calibrate/step.py", name) for name in ("batch_terms", "batch_loss", "synthesized_batch")
 }
 
 

@@ -103,6 +103,8 @@ def test_one_step_changes_only_intended_parameters(method, mini):
     trains = C.get_method(method).trains
     if trains == "bn-stats":
         assert not changed and stats_changed == set(s0)
+    elif trains == "none":  # no adaptation: nothing moves
+        assert not changed and not stats_changed
     else:
         assert not stats_changed, "running statistics must stay frozen (BN in inference mode)"
         assert changed, "a step with a finite loss must move some parameter"

@@ -18,7 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import oracles
+from jpanocal import augment, stretch, warp
 from jpanocal import calibrate as C
+from jpanocal.calibrate import step as S
+from jpanocal.calibrate.terms import SYNTH_STREAM
 from jpanocal.data import synthetic
 
 H, W = 16, 32
@@ -50,7 +54,7 @@ def test_head_path_refuses_a_network_without_one_head():
 
 def _state_and_batch(mini, thresholds):
     model, variables, room = mini
-    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(stretch_thresholds=thresholds))
+    cfg = C.CalibConfig(method="ours-pinned", loss=C.LossConfig(stretch_thresholds=thresholds))
     state = C.init_state(variables, cfg)
     # The network drifted: its head predicts 20 % nearer than the reference.
     state = state._replace(params=C.scale_head(state.params, jnp.float32(0.8)))
@@ -116,11 +120,6 @@ def _drift(source_room, method):
         split=0.34,  # one training camera, two held out
         optim=C.OptimConfig(lr=1e-4, epochs=2),
         aug=C.AugConfig(n_aug=3),
-        # The guard is on the level anchor of the steps; ours' pre-passes (the levelling of
-        # tilted cameras, the noise gate) do not touch it and would only add their passes
-        # (about 10 s) on these upright, clean renders.
-        upright=False,
-        noise_gate=False,
     )
     res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(1), progress=False)
     out = {}
@@ -133,7 +132,7 @@ def _drift(source_room, method):
 
 
 def test_drift_guard_source_level_holds_on_a_source_room(source_room):
-    drift, res = _drift(source_room, "ours")
+    drift, res = _drift(source_room, "ours-pinned")
     assert res.steps >= 2
     assert all(np.isfinite(h["level_shift"]) for h in res.history)
     # The training panorama: exact by construction, up to float32 rounding of the
@@ -152,7 +151,7 @@ def test_drift_guard_fails_for_the_original_objective(source_room):
 
 
 def test_resolve_is_idempotent_and_keeps_the_user_fields():
-    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(gate=0.3))
+    cfg = C.CalibConfig(method="ours-pinned", loss=C.LossConfig(gate=0.3))
     once = C.resolve(cfg)
     assert C.resolve(once) == once
     assert once.loss.gate == 0.3 and once.loss.level == "source"
@@ -165,8 +164,8 @@ def test_resolve_is_idempotent_and_keeps_the_user_fields():
 
 @pytest.mark.parametrize("field,value", [("level", "learned"), ("geometry_scale", "learned")])
 def test_resolve_refuses_a_setting_the_method_would_overwrite(field, value):
-    cfg = C.CalibConfig(method="ours", loss=C.LossConfig(**{field: value}))
-    with pytest.raises(ValueError, match=rf"'ours' fixes .*{field}={value!r}"):
+    cfg = C.CalibConfig(method="ours-pinned", loss=C.LossConfig(**{field: value}))
+    with pytest.raises(ValueError, match=rf"'ours-pinned' fixes .*{field}={value!r}"):
         C.resolve(cfg)
     # A method that fixes nothing takes the same setting as it is.
     free = C.resolve(dataclasses.replace(cfg, method="ours-original"))
@@ -177,7 +176,7 @@ def test_ours_floor_fixes_the_floor_trigger_and_the_band_comes_from_the_meta():
     from jpanocal import pipeline
 
     cfg = C.resolve(C.CalibConfig(method="ours-floor"))
-    assert cfg.loss.stretch_trigger == "floor" and cfg.loss.level == "source"
+    assert cfg.loss.stretch_trigger == "floor" and cfg.loss.level == "learned"
     assert C.resolve(C.CalibConfig(method="ours")).loss.stretch_trigger == "log"
     with pytest.raises(ValueError, match="stretch_trigger='log'"):
         C.resolve(C.CalibConfig(method="ours-floor", loss=C.LossConfig(stretch_trigger="log")))
@@ -191,6 +190,34 @@ def test_ours_floor_fixes_the_floor_trigger_and_the_band_comes_from_the_meta():
     )
     with pytest.raises(ValueError, match="0 < LO < HI"):
         C.resolve_height_band(meta={C.HEIGHT_BAND_KEY: [1.6, 1.1]})
+
+
+def test_the_augmentation_reads_the_loss_trigger(mini, monkeypatch):
+    """One trigger for the stretch loss and A(I, D̂) (issue 39: ``ours-floor`` set the
+    loss's to ``"floor"`` while the augmentation kept reading its own ``"log"``). D̂ is an
+    analytic box seen from 0.5 m above its floor: medium by mean ln D̂ (0.48), large by
+    the floor rule (the camera reads below the 1.0–1.7 m band). Under ``ours-floor`` the
+    augmented view is the stretch; under ``ours`` (the log trigger) the warp."""
+    model, variables, room = mini
+    d = jnp.asarray(oracles.box_depth(oracles.rays(H, W), (-2.0, -1.6, -0.5), (2.4, 1.8, 2.5)))
+    large_log, _ = augment.scene_scale(d)
+    large_floor, _ = augment.scene_scale(d, trigger="floor")
+    assert not bool(large_log) and bool(large_floor)
+    monkeypatch.setattr(S, "apply", lambda m, p, bs, x: jnp.broadcast_to(d, x.shape[:3]))
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0], 1, aug=[True]))
+    key = jax.random.key(4)
+    k0 = jax.random.fold_in(jax.random.split(key, 1)[0], SYNTH_STREAM)
+    image = batch["image"][0]
+    for method, stretched in (("ours-floor", True), ("ours", False)):
+        cfg = C.CalibConfig(method=method)
+        state = C.init_state(variables, cfg)
+        got = S.synthesized_batch(model, cfg, state.params, state, batch, key)["image"][0]
+        p = augment.synthesis_params(k0, d, trigger="floor" if stretched else "log")
+        assert bool(p.stretched) == stretched
+        want = (
+            stretch.stretch_image(image, p.k) if stretched else warp.warp(image, d, p.R, p.t).image
+        )
+        np.testing.assert_allclose(got, want, atol=1e-4)
 
 
 @pytest.mark.parametrize(

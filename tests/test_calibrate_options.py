@@ -167,10 +167,12 @@ def test_freeze_scale_keeps_the_value_and_removes_the_scale_gradient():
         np.testing.assert_allclose(g_frozen, expect, rtol=1e-4, atol=1e-4 * np.abs(g).max())
 
 
-def test_default_ours_changes_only_the_geometric_gradient(setup):
-    # The parity method is untouched by the new field; the new method only fixes it.
-    assert C.get_method("ours-original").loss == () and C.LossConfig().geometry_scale is None
-    cfg = C.resolve(C.CalibConfig(method="ours"))
+def test_ours_pinned_changes_only_the_geometric_gradient(setup):
+    # The paper's method (ours, and ours-original, its parity name) is untouched by the
+    # field; ours-pinned only fixes it.
+    assert C.get_method("ours-original").loss == () == C.get_method("ours").loss
+    assert C.LossConfig().geometry_scale is None
+    cfg = C.resolve(C.CalibConfig(method="ours-pinned"))
     assert cfg.loss.geometry_scale == "frozen" and cfg.loss.gate == C.LossConfig().gate
     orig = C.resolve(C.CalibConfig(method="ours-original"))
     assert orig.loss == C.LossConfig(

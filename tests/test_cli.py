@@ -42,18 +42,20 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert {"before_mae", "online_mae", "after_mae", "room", "camera_id"} <= set(rows[0])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 2 and summary["skipped_steps"] == 0  # 4 panoramas, batch 2
-    # ours's noise gate (tests/test_shallow_bn.py): silent on these clean renders
+    # The CLI's default pre-passes: both ran, and the job says so.
+    assert summary["prepasses"] == ["noise_gate", "level"] and "pre-passes: noise-gate, level" in printed
+    # The noise gate (tests/test_shallow_bn.py): silent on these clean renders
     assert [g["fired"] for g in summary["noise_gate"]] == [False]
     assert "noise gate: fired on 0 of 1" in printed and "statistics unchanged" in printed
-    # ours's levelling (tests/test_upright.py): one entry per panorama, and its line
+    # The levelling (tests/test_upright.py): one entry per panorama, and its line
     assert [u["index"] for u in summary["upright"]] == [0, 1, 2, 3]
     assert "levelling: " in printed and "panoramas tilted beyond 12°" in printed
     assert (
         summary["config"]["method"] == "ours" and summary["config"]["optim"]["lr_preset"] == "code"
     )
-    # The summary records what ran: the default ours's fixed loss fields (OURS_LOSS).
+    # The summary records what ran: ours is the paper's objective, nothing pinned.
     loss = summary["config"]["loss"]
-    assert loss["level"] == "source" and loss["geometry_scale"] == "frozen"
+    assert loss["level"] == "learned" and loss["geometry_scale"] == "learned"
     assert {"jax", "flax", "optax"} <= set(summary["versions"])
     assert summary["versions"]["kdtree"].startswith("pykdtree ")  # the test extra has it
     assert summary["timings"]["total_s"] > 0
@@ -61,7 +63,7 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
     assert (out / "before_after.png").stat().st_size > 1000
     ck = checkpoint.restore_checkpoint(out / "checkpoint")
     assert ck["extra"].get("calibrated") == "ours" and ck["config"]["preset"] == "small"
-    # The calibrated network predicts as ours scored it: levelling tilted cameras.
+    # The calibrated network predicts as the job scored it: levelling tilted cameras.
     assert ck["extra"]["upright"] == {"iterations": 5, "threshold": 12.0}
 
     # Content. One row per panorama of the stream, in order, every metric a finite float.
@@ -122,31 +124,32 @@ def test_calibrate_online_writes_every_output(small_ckpt, tmp_path, capsys):
 def test_calibrate_offline_and_evaluate_two_checkpoints(small_ckpt, tmp_path, capsys):
     out = tmp_path / "off"
     argv = ["calibrate", *common(small_ckpt), *CFG_FLAGS, "--mode", "offline", "--steps", "1"]
-    argv += ["--no-noise-gate", "--out", str(out)]
+    argv += ["--prepass", "level", "--out", str(out)]
     assert cli.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
-    # --no-noise-gate: the gate did not run, the job says so, and the levelling still ran.
-    assert summary["config"]["noise_gate"] is False and not summary.get("noise_gate")
-    assert len(summary["upright"]) == 4
+    # --prepass level: the gate did not run, the job says so, and the levelling ran.
+    assert summary["config"]["prepasses"] == ["level"] and not summary.get("noise_gate")
+    assert summary["prepasses"] == ["level"] and len(summary["upright"]) == 4
     printed = capsys.readouterr().out
-    assert "noise gate: off (BatchNorm statistics unchanged)" in printed
-    assert "levelling: " in printed and "levelling: off" not in printed
+    assert "pre-passes: level" in printed and "noise gate" not in printed
+    assert "levelling: " in printed
     assert len(summary["train_indices"]) == 2 and len(summary["eval_indices"]) == 2
     assert summary["steps"] == 1  # --steps 1 stops the 3-step schedule early
     assert summary["config"]["aug"]["n_aug"] == 2
     assert len(list(csv.DictReader(open(out / "metrics.csv")))) == 2
     assert "upright" in checkpoint.restore_checkpoint(out / "checkpoint")["extra"]
 
-    # Calibrated again by a method that does not level (ours-no-bn, which shares ours's
-    # compiled step): the written network predicts as that run scored it, unlevelled, so
-    # the input's meta["upright"] is not carried over (it was, and `predict` then levelled
-    # a network the job had scored unlevelled).
+    # Calibrated again without the levelling (--prepass none; ours' compiled step again):
+    # the written network predicts as that run scored it, unlevelled, so the input's
+    # meta["upright"] is not carried over (it was, and `predict` then levelled a network
+    # the job had scored unlevelled).
     again = tmp_path / "again"
-    argv = ["calibrate", *common(str(out / "checkpoint")), *CFG_FLAGS, "--method", "ours-no-bn"]
+    argv = ["calibrate", *common(str(out / "checkpoint")), *CFG_FLAGS, "--prepass", "none"]
     argv += ["--mode", "offline", "--steps", "1", "--out", str(again)]
     assert cli.main(argv) == 0
     extra = checkpoint.restore_checkpoint(again / "checkpoint")["extra"]
-    assert extra["calibrated"] == "ours-no-bn" and "upright" not in extra
+    assert extra["calibrated"] == "ours" and "upright" not in extra
+    assert "pre-passes: none" in capsys.readouterr().out
     model, variables, meta = pipeline.load_model(str(again / "checkpoint"))
     assert pipeline.prediction_setting(meta, H, W, doing="test")["upright"] is None
     data = pipeline.DataConfig(h=H, w=W, rooms=1, cameras=4, seed=0)  # the job's data
@@ -183,7 +186,7 @@ def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
     """--conv onednn swaps the convolutions only: one offline step from the same start
     gives the same metrics as XLA's convolutions, up to float32 summation order.
 
-    With ``ours-no-upright``: the levelling's decision is a threshold on an estimate that
+    With ``--prepass noise-gate`` (no levelling): the levelling's decision is a threshold on an estimate that
     the summation order moves, and at this size (outside the model's trained ones) the
     estimate sits near it, so one path may level a panorama that the other does not
     (seen: MAE 0.634 against 0.656). That is not what this test measures."""
@@ -191,7 +194,7 @@ def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
     for conv in ("default", "onednn"):
         out = tmp_path / conv
         argv = ["calibrate", *common(small_ckpt), *CFG_FLAGS, "--mode", "offline"]
-        argv += ["--method", "ours-no-upright"]
+        argv += ["--prepass", "noise-gate"]
         argv += ["--steps", "1", "--conv", conv, "--out", str(out)]
         assert cli.main(argv) == 0
         summaries[conv] = json.loads((out / "summary.json").read_text())
@@ -219,7 +222,7 @@ def test_calibrate_conv_onednn_trains_like_the_default(small_ckpt, tmp_path):
 @pytest.mark.parametrize(
     "extra, needle",
     [
-        (["--method", "magic"], "unknown method 'magic'"),
+        (["--method", "magic"], "--method: invalid choice: 'magic'"),
         (["--synthetic", "moon"], "unknown domain 'moon'"),
         (["--data", "/nonexistent/dataset"], "no such dataset folder"),
         (["--height", "30"], "divisible by 32"),

@@ -9,12 +9,12 @@ analytic box room (``tests/oracles.box_depth``) and through the step's own wirin
 
 from __future__ import annotations
 
+import _standins
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import _standins
 import oracles
 from jpanocal import augment
 from jpanocal import calibrate as C
@@ -69,7 +69,9 @@ def test_stretched_view_target_is_the_box_scaled_by_k():
         # against op by op: XLA fuses the row maps' atan2 differently (measured 3.8e-6).
         np.testing.assert_allclose(image, augment.synthesize(key, img, d), atol=1e-5)
         scale = np.asarray([k, k, 1.0])
-        analytic = oracles.box_depth(RAYS, np.multiply(LARGE[0], scale), np.multiply(LARGE[1], scale))
+        analytic = oracles.box_depth(
+            RAYS, np.multiply(LARGE[0], scale), np.multiply(LARGE[1], scale)
+        )
         rel = (np.abs(np.asarray(target) - analytic) / analytic)[1:-1]  # polar rows clamp
         # Bilinear resampling along a column: on a face off by second order in the row
         # spacing, across a crease by up to several per cent (stretch's own tests).

@@ -1,10 +1,11 @@
-"""The default ``ours``'s noise gate and the re-estimation of the shallow BatchNorm statistics
+"""The noise-gate pre-pass and the re-estimation of the shallow BatchNorm statistics
 (``calibrate/shallow_bn.py``), against closed forms and train-mode BatchNorm itself.
 
 The ``tiny`` UNet preset at 32×64 (five encoder stages of 4…64 channels, two BatchNorm
 blocks each) for the statistics; the calibration runs use the bundled model at 32×64 with
-test_calibrate.py's config, whose compiled step the suite's compilation cache already holds
-(``ours`` compiles the step of ``ours-no-bn``, its twin without the gate).
+test_calibrate.py's config with the pre-passes on (``CFG``), whose compiled step the suite's
+compilation cache already holds (the pre-passes never enter the step: ``ours`` with and
+without them is one compile).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from jpanocal.models.unet import create_model, init_variables
 H, W = 32, 64
 CFG = C.CalibConfig(
     method="ours",
+    prepasses=C.PREPASSES,
     split=0.5,
     aug=C.AugConfig(n_aug=2),
     optim=C.OptimConfig(lr=1e-4, batch_size=2),
@@ -140,7 +142,13 @@ def test_reestimating_every_layer_reproduces_train_mode(net):
     got = infer(new, jnp.asarray(x))
     want = train(variables, jnp.asarray(x))
     scale = float(jnp.abs(want).max())
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4 * scale)
+    # Two programs that normalise with the same statistics computed in another order (the
+    # re-estimate's batch pass, then inference; train mode's one pass), through ten
+    # BatchNorm blocks: on the Intel Xeon of sessions 1-17 within 1e-4 × the output's
+    # scale; on an AMD EPYC (no AVX-512; XLA's reductions vectorise differently) up to
+    # 2.9e-4, 0.6 % of the elements above 1e-4. 1e-3 × scale keeps the check's teeth: the
+    # old statistics are off by 1.0 × scale (below).
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-3 * scale)
     # ... and differs from inference with the old statistics.
     old = infer(variables, jnp.asarray(x))
     assert float(jnp.abs(old - want).max()) > 1e-2 * scale
@@ -300,13 +308,13 @@ def test_the_ramp_blends_the_statistics_by_how_far_sigma_is_above_the_threshold(
         B.noise_prepass(model, variables, noisy, blend="half")
 
 
-def test_ours_is_ours_no_bn_on_a_clean_room(small):
+def test_the_gate_changes_nothing_on_a_clean_room(small):
     model, variables = small
     room = _rooms("source", 4)
     key = jax.random.key(3)
     a = C.calibrate_offline(model, variables, room, CFG, key=key, progress=False)
     b = C.calibrate_offline(
-        model, variables, room, CFG.replace(method="ours-no-bn"), key=key, progress=False
+        model, variables, room, CFG.replace(prepasses=()), key=key, progress=False
     )
     assert len(a.prepass) == 1 and not a.prepass[0]["fired"] and b.prepass == ()
     fa, fb = _flat(a.variables), _flat(b.variables)
@@ -334,7 +342,7 @@ def test_ours_reestimates_a_noisy_room_from_its_training_images(small):
     # With a threshold that puts the room's σ halfway up the ramp, the run blends: the
     # calibrated network holds (source + re-estimated) / 2 in the shallow blocks.
     sigma = float(np.median([B.noise_sigma(x) for x in train]))
-    cfg = CFG.replace(noise_threshold=sigma / 1.5, upright=False)  # (no levelling: faster)
+    cfg = CFG.replace(noise_threshold=sigma / 1.5, prepasses=("noise_gate",))  # (no levelling: faster)
     res = C.calibrate_offline(model, variables, room, cfg, key=jax.random.key(3), progress=False)
     (info,) = res.prepass
     assert info["fired"] and info["alpha"] == pytest.approx(0.5, rel=1e-9)
@@ -370,7 +378,7 @@ def _stats_of(variables, layer):
 def test_ours_online_gates_on_the_batch_where_the_stream_turns_noisy(small, tmp_path):
     """A camera that turns noisy mid-stream (two clean batches, then two noisy ones):
     the gate reads the batches as they arrive and fires on the first noisy one (batch 2).
-    Until then ``ours`` is ``ours-no-bn`` step for step (the same online rows); from it
+    Until then the run is the one without the gate step for step (the same online rows); from it
     on, the shallow statistics are the ones re-estimated on that batch by the network
     the stream started from, and the rows differ. A run stopped before the swap (after
     step 1) and one stopped after it (after step 3) resume to the uninterrupted result."""
@@ -382,7 +390,7 @@ def test_ours_online_gates_on_the_batch_where_the_stream_turns_noisy(small, tmp_
     (info,) = res.prepass
     assert info["fired"] and info["batch"] == 2 and info["batches_read"] == 3
     plain = C.calibrate_online(
-        model, variables, stream, cfg.replace(method="ours-no-bn"), key=key, progress=False
+        model, variables, stream, cfg.replace(prepasses=()), key=key, progress=False
     )
     for i in range(4):  # batches 0 and 1: the same network, the same rows
         assert res.online[i] == pytest.approx(plain.online[i], rel=1e-6), i
@@ -408,7 +416,7 @@ def test_ours_online_gates_on_the_batch_where_the_stream_turns_noisy(small, tmp_
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 
-def test_ours_online_reads_every_batch_of_a_clean_stream_and_is_ours_no_bn(small):
+def test_the_online_gate_reads_every_batch_of_a_clean_stream_and_changes_nothing(small):
     model, variables = small
     stream = _rooms("source", 4)
     cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2))
@@ -417,52 +425,60 @@ def test_ours_online_reads_every_batch_of_a_clean_stream_and_is_ours_no_bn(small
     (info,) = res.prepass
     assert not info["fired"] and info["batch"] == 0 and info["batches_read"] == 2
     plain = C.calibrate_online(
-        model, variables, stream, cfg.replace(method="ours-no-bn"), key=key, progress=False
+        model, variables, stream, cfg.replace(prepasses=()), key=key, progress=False
     )
     fa, fb = _flat(res.variables), _flat(plain.variables)
     for k in fa:
         np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
 
 
-def test_ours_shares_the_step_of_ours_no_bn_and_its_flag_needs_the_gate():
+def test_the_prepasses_share_the_step_and_their_settings_need_them():
     from jpanocal import arguments
     from jpanocal.calibrate.methods import step_twin
 
-    assert step_twin("ours") == "ours-no-bn" and step_twin("ours-no-bn") == "ours-no-bn"
+    assert step_twin("ours") == "ours" and step_twin("ours-original") == "ours"
     assert step_twin("tent") == "tent"
     # One compiled step for every setting of the pre-passes (they act outside the step):
     # the jobs turn the gate or the levelling off by size, the flags by choice.
     model = object()  # cached_step only hashes it: nothing is traced before the first call
     one = C.cached_step(model, C.CalibConfig())
     for kw in (
-        {"noise_gate": False},
-        {"noise_per_image": False},
-        {"upright": False, "upright_threshold": 20.0},
-        {"method": "ours-no-bn", "noise_threshold": 0.05},
+        {"prepasses": C.PREPASSES},
+        {"prepasses": ("level",), "noise_per_image": False},
+        {"prepasses": ("noise_gate",), "upright_threshold": 20.0},
+        {"method": "ours-original", "noise_threshold": 0.05},
         {"noise_blend": "full"},
     ):
         assert C.cached_step(model, C.CalibConfig(**kw)) is one, kw
     assert C.cached_step(model, C.CalibConfig(method="tent")) is not one
     data = pipeline.DataConfig()
     job = pipeline.JobConfig()
-    with pytest.raises(ValueError, match="noise gate only.*--method ours"):
-        arguments.check_calibrate(
-            job, C.CalibConfig(method="ours-no-bn", noise_threshold=0.05), data
-        )
-    arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=0.05), data)
+    gated = C.CalibConfig(prepasses=("noise_gate",), noise_threshold=0.05)
+    with pytest.raises(ValueError, match="noise gate, which does not run.*--prepass"):
+        arguments.check_calibrate(job, gated.replace(prepasses=()), data)
+    arguments.check_calibrate(job, gated, data)
+    arguments.check_calibrate(job, gated.replace(method="tent"), data)  # any method
     with pytest.raises(ValueError, match="threshold"):
-        arguments.check_calibrate(job, C.CalibConfig(method="ours", noise_threshold=-1.0), data)
-    with pytest.raises(ValueError, match="--impulse-threshold is read by the noise gate only"):
+        arguments.check_calibrate(job, gated.replace(noise_threshold=-1.0), data)
+    with pytest.raises(ValueError, match="--impulse-threshold sets the noise gate"):
         arguments.check_calibrate(job, C.CalibConfig(method="tent", impulse_threshold=0.01), data)
     with pytest.raises(ValueError, match="impulse threshold"):
-        arguments.check_calibrate(job, C.CalibConfig(method="ours", impulse_threshold=0.0), data)
+        arguments.check_calibrate(job, gated.replace(impulse_threshold=0.0), data)
+    with pytest.raises(ValueError, match="prepasses"):
+        C.CalibConfig(prepasses=("noise_gate", "noise_gate"))
+    with pytest.raises(ValueError, match="prepasses"):
+        C.CalibConfig(prepasses=("denoise",))
+    with pytest.raises(ValueError, match="prepasses"):
+        C.CalibConfig(prepasses="level")
+    # One spelling per set: the order they are given in does not matter.
+    assert C.CalibConfig(prepasses=("level", "noise_gate")) == C.CalibConfig(prepasses=C.PREPASSES)
 
 
 def test_the_prepass_flags_reach_the_config_and_refuse_what_they_cannot_do():
-    """``--no-noise-gate``, ``--noise-per-batch`` and ``--level-threshold`` become the
-    CalibConfig fields the loops read (``noise_gate``, ``noise_per_image``,
-    ``upright_threshold``); each is refused for a method without its pre-pass, and the
-    gate's thresholds with the gate off."""
+    """``--prepass``, ``--noise-per-batch`` and ``--level-threshold`` become the
+    CalibConfig fields the loops read (``prepasses``, ``noise_per_image``,
+    ``upright_threshold``); a pre-pass's setting is refused where that pre-pass does not
+    run. ``jpanocal calibrate`` runs both pre-passes by default, the API none."""
     from jpanocal import arguments, cli
     from jpanocal.upright import UPRIGHT_THRESHOLD
 
@@ -470,26 +486,29 @@ def test_the_prepass_flags_reach_the_config_and_refuse_what_they_cannot_do():
         return cli.calibrate_configs(cli.build_parser().parse_args(["calibrate", *flags]))
 
     job, calib, data = configs()
-    assert calib.noise_gate and calib.noise_per_image
-    assert calib.upright_threshold == UPRIGHT_THRESHOLD
-    job, calib, data = configs("--no-noise-gate", "--level-threshold", "20")
-    assert not calib.noise_gate and calib.noise_per_image and calib.upright_threshold == 20.0
+    assert calib.prepasses == C.DEFAULT_PREPASSES == ("noise_gate", "level")
+    assert C.CalibConfig().prepasses == ()
+    assert calib.noise_per_image and calib.upright_threshold == UPRIGHT_THRESHOLD
+    job, calib, data = configs("--prepass", "level", "--level-threshold", "20")
+    assert calib.prepasses == ("level",) and calib.upright_threshold == 20.0
     arguments.check_calibrate(job, calib, data)
-    _, calib, _ = configs("--noise-per-batch")
-    assert calib.noise_gate and not calib.noise_per_image
+    _, calib, _ = configs("--method", "tent", "--prepass", "none")
+    assert calib.prepasses == () and calib.method == "tent"
+    _, calib, _ = configs("--prepass", "level,noise-gate", "--noise-per-batch")
+    assert calib.prepasses == C.PREPASSES and not calib.noise_per_image
     arguments.check_calibrate(job, calib, data)
     assert calib.noise_blend == "ramp"
     _, calib, _ = configs("--noise-blend", "full")
     assert calib.noise_blend == "full"
     arguments.check_calibrate(job, calib, data)
+    for bad in ("denoise", "level,,x", ""):
+        with pytest.raises(ValueError, match="--prepass"):
+            configs("--prepass", bad)
     refused = {
-        ("--method", "tent", "--no-noise-gate"): "--no-noise-gate is read by the noise gate only",
-        ("--method", "ours-no-bn", "--noise-per-batch"): "--noise-per-batch is read by the noise",
-        ("--no-noise-gate", "--noise-threshold", "0.05"): "--noise-threshold sets the noise gate",
-        ("--no-noise-gate", "--noise-per-batch"): "--noise-per-batch sets the noise gate",
-        ("--method", "ours-no-bn", "--noise-blend", "full"): "--noise-blend is read by the noise",
-        ("--no-noise-gate", "--noise-blend", "full"): "--noise-blend sets the noise gate",
-        ("--method", "ours-no-upright", "--level-threshold", "5"): "read by the levelling only",
+        ("--prepass", "level", "--noise-per-batch"): "--noise-per-batch sets the noise gate",
+        ("--prepass", "none", "--noise-threshold", "0.05"): "--noise-threshold sets the noise gate",
+        ("--prepass", "level", "--noise-blend", "full"): "--noise-blend sets the noise gate",
+        ("--prepass", "noise-gate", "--level-threshold", "5"): "--level-threshold sets the levelling",
         ("--level-threshold", "-1"): r"--level-threshold in \[0, 180\]",
         ("--level-threshold", "nan"): r"--level-threshold in \[0, 180\]",
     }
@@ -642,7 +661,7 @@ def test_online_predicts_the_clean_cameras_after_the_gate_with_the_source_statis
     statistics, exactly."""
     model, variables = small
     stream = _rooms("gaussian", 4) + _rooms("source", 4, seed=1)
-    cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2), upright=False)
+    cfg = CFG.replace(optim=C.OptimConfig(lr=1e-4, batch_size=2), prepasses=("noise_gate",))
     key = jax.random.key(0)
     res = C.calibrate_online(model, variables, stream, cfg, key=key, progress=False)
     (info,) = res.prepass
@@ -713,24 +732,23 @@ def test_a_calibrated_checkpoint_carries_both_statistics_and_predicts_per_image(
 
 def test_the_gate_runs_only_at_the_checkpoints_sizes(small, caplog):
     """``pipeline.calibration_config(…, size=)`` (the calibrate job's and the experiments'):
-    ``ours``'s noise gate stays on at the checkpoint's native size, at a size with its own
-    statistics and without ``size``; at 64×128 it is turned off with one warning
-    (``resolution.gates_at``: it did not help there). Off
-    (``CalibConfig.noise_gate``), ``ours`` on a noisy room records no gate and, without
-    its levelling, is ``ours-no-bn`` bit for bit."""
+    the noise gate stays on at the checkpoint's native size, at a size with its own
+    statistics and without ``size``; at 64×128 it is taken out of ``prepasses`` with one
+    warning (``resolution.gates_at``: it did not help there). Off, a run on a noisy room
+    records no gate and is the run without it bit for bit."""
     import logging
 
     meta = {"h": 128, "w": 256, "batch_stats_sizes": [[256, 512]]}
     job = pipeline.JobConfig()
 
-    def gates(method, size, **kw):
-        cfg = C.CalibConfig(method=method, upright=False, **kw)
-        return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").noise_gate
+    def gates(method, size, prepasses=("noise_gate",)):
+        cfg = C.CalibConfig(method=method, prepasses=prepasses)
+        return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").gates
 
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
         assert gates("ours", (128, 256)) and gates("ours", (256, 512)) and gates("ours", None)
-        assert gates("tent", (64, 128))  # tent has no gate
-        assert not gates("ours", (64, 128), noise_gate=False)  # already off
+        assert gates("tent", (128, 256))  # the gate composes with any method
+        assert not gates("ours", (64, 128), prepasses=())  # already off
         assert not caplog.records
         assert not gates("ours", (64, 128))
     assert [r.getMessage() for r in caplog.records] == [
@@ -740,10 +758,10 @@ def test_the_gate_runs_only_at_the_checkpoints_sizes(small, caplog):
     model, variables = small
     room = _rooms("gaussian", 4)
     key = jax.random.key(3)
-    off = CFG.replace(noise_gate=False, upright=False)
+    off = CFG.replace(prepasses=())
     a = C.calibrate_offline(model, variables, room, off, key=key, progress=False)
     b = C.calibrate_offline(
-        model, variables, room, off.replace(method="ours-no-bn"), key=key, progress=False
+        model, variables, room, off.replace(prepasses=()), key=key, progress=False
     )
     assert a.prepass == () and a.clean is None
     fa, fb = _flat(a.variables), _flat(b.variables)

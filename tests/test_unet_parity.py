@@ -52,6 +52,22 @@ def _torch_forward(tm, x):
         return copy.deepcopy(tm).double()(xt)[:, 0].numpy()
 
 
+def _torch32_forward(tm, x):
+    """torch's own float32 forward (the float32 implementation users compare with)."""
+    with torch.no_grad():
+        xt = torch.from_numpy(x.astype(np.float32)).permute(0, 3, 1, 2).contiguous()
+        return tm(xt)[:, 0].numpy()
+
+
+#: A float32 implementation is held to its bound, or to this multiple of torch's own
+#: float32 error on the same machine where that is larger: on the AMD EPYC of session 18
+#: (no AVX-512) torch float32 itself is 1.37e-5 (forward, pano3d @ 256x512) and 7.1e-3
+#: (input gradient, pano3d) relative from float64, where Flax float32 measured 1.19e-5 and
+#: 7.0e-3; on the Intel Xeon of sessions 1-17, 7.3e-6 and ~3e-4 (the bounds below were set
+#: there). The function is the same (test_float64_semantics_are_exact: 1e-9).
+TORCH32_FACTOR = 1.5
+
+
 def test_parameter_count_is_pano3d():
     tm = ref.TorchUNet(*PRESETS["pano3d"])
     assert sum(p.numel() for p in tm.parameters()) == 29_010_433
@@ -77,13 +93,16 @@ def test_forward_matches_torch(pair, size):
     # torch float32 is itself an approximation: measured on this network, torch
     # float32 is 2.5e-6 (small) to 7.3e-6 (pano3d @ 256x512) relative from it,
     # Flax float32 2.3e-6 to 8.9e-6.
-    assert _rel_l2(y, y_torch) < 1e-5
+    y32 = _torch32_forward(tm, x)
+    assert _rel_l2(y, y_torch) < max(1e-5, TORCH32_FACTOR * _rel_l2(y32, y_torch))
     # Max abs: < 1e-4 m, as the issue asks, at 64x128. At 256x512 torch's own
     # float32 error reaches 1.2e-4 (small) and 1.6e-4 m (pano3d) on this network, so
     # no float32 implementation can meet 1e-4 there; 2.5e-4 m is the bound (Flax
     # measured 1.2e-4 and 1.5e-4). test_float64_semantics_are_exact proves the
     # functions equal.
-    assert np.abs(y - y_torch).max() < (1e-4 if size == (64, 128) else 2.5e-4)
+    bound = 1e-4 if size == (64, 128) else 2.5e-4
+    torch32 = float(np.abs(y32 - y_torch).max())
+    assert np.abs(y - y_torch).max() < max(bound, TORCH32_FACTOR * torch32)
 
 
 def test_float64_semantics_are_exact():
@@ -128,7 +147,12 @@ def test_input_gradient_matches_torch(pair):
     g_torch = xt.grad.permute(0, 2, 3, 1).numpy()
     g = np.asarray(jax.jit(jax.grad(lambda x: model.apply(variables, x).sum()))(x))
     assert np.abs(g_torch).max() > 0
-    assert _rel_l2(g, g_torch) < (1e-4 if preset == "small" else 2e-4)
+    xt32 = torch.from_numpy(x.astype(np.float32)).permute(0, 3, 1, 2).contiguous()
+    xt32.requires_grad_(True)
+    tm(xt32).sum().backward()
+    g32 = xt32.grad.permute(0, 2, 3, 1).numpy()
+    bound = 1e-4 if preset == "small" else 2e-4
+    assert _rel_l2(g, g_torch) < max(bound, TORCH32_FACTOR * _rel_l2(g32, g_torch))
 
 
 def test_exporter_round_trip(pair):

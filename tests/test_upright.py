@@ -247,6 +247,7 @@ def test_unlevel_and_evaluate_rotate_predictions_back():
 
 CFG = C.CalibConfig(
     method="ours",
+    prepasses=("level",),
     split=0.5,
     aug=C.AugConfig(n_aug=2),
     optim=C.OptimConfig(lr=1e-4, batch_size=2),
@@ -279,20 +280,21 @@ def test_ours_levels_a_tilted_room_and_scores_in_the_cameras_frame(monkeypatch):
     np.testing.assert_allclose(res.after_predictions, expect, rtol=1e-5, atol=1e-5)
     rows = [C.image_metrics(d, p.depth) for d, p in zip(expect, held, strict=True)]
     assert C.summarize(res.after)["mae"] == pytest.approx(C.summarize(rows)["mae"], rel=1e-5)
-    # Without the levelling the same run is ours-no-upright's.
+    # Without the pre-pass: no levelling.
     none = C.calibrate_offline(
         model,
         variables,
         room,
-        CFG.replace(method="ours-no-upright"),
+        CFG.replace(prepasses=()),
         key=jax.random.key(0),
         progress=False,
     )
     assert none.upright == ()
 
 
-def test_ours_is_ours_no_upright_where_nothing_is_levelled():
-    """Where no panorama is levelled, ``ours`` is ``ours-no-upright`` bit for bit. (At
+def test_the_levelling_changes_nothing_where_nothing_is_levelled():
+    """Where no panorama is levelled, the run with the pre-pass is the run without it bit
+    for bit. (At
     this size the model is outside its trained sizes and its estimate reads tilts on
     upright cameras, so the threshold is set above them all; at the native size the
     bundled model leaves an upright camera alone: the test above.)"""
@@ -303,19 +305,21 @@ def test_ours_is_ours_no_upright_where_nothing_is_levelled():
         model, variables, room, CFG.replace(upright_threshold=90.0), key=key, progress=False
     )
     b = C.calibrate_offline(
-        model, variables, room, CFG.replace(method="ours-no-upright"), key=key, progress=False
+        model, variables, room, CFG.replace(prepasses=()), key=key, progress=False
     )
     assert len(a.upright) == 4 and not any(u["fired"] for u in a.upright)
     np.testing.assert_array_equal(a.after_predictions, b.after_predictions)
-    # CalibConfig.upright=False (the jobs' switch at sizes the checkpoint was not fitted
-    # at) turns the levelling off: ours-no-upright's run, and no entries.
-    off = C.calibrate_offline(
-        model, variables, room, CFG.replace(upright=False), key=key, progress=False
+    assert b.upright == ()
+    # The pre-pass composes with any method: tent levels too.
+    t = C.calibrate_offline(
+        model,
+        variables,
+        room,
+        CFG.replace(method="tent", upright_threshold=90.0),
+        key=key,
+        progress=False,
     )
-    assert off.upright == ()
-    np.testing.assert_array_equal(off.after_predictions, b.after_predictions)
-    assert C.get_method("ours").upright and not C.get_method("ours-no-upright").upright
-    assert C.methods.step_twin("ours-no-upright") == "ours-no-bn"
+    assert len(t.upright) == 4
 
 
 def test_the_jobs_line_and_predict_folder_level_with_the_checkpoints_setting(tmp_path, monkeypatch):
@@ -390,7 +394,7 @@ def test_levelling_runs_only_at_the_checkpoints_sizes(tmp_path, caplog):
     """``resolution.levels_at``: on at the native size and the sizes with their own
     BatchNorm statistics, and for a checkpoint that records no size; off elsewhere, with
     one warning. ``run_predict`` with a calibrated checkpoint's ``meta["upright"]`` then
-    levels at its native size and not at twice it. (``CalibConfig.upright``, the
+    levels at its native size and not at twice it. (``CalibConfig.prepasses``, the
     calibration's switch: the test above.)"""
     import logging
 
@@ -444,12 +448,12 @@ def test_levelling_runs_only_at_the_checkpoints_sizes(tmp_path, caplog):
 
 def test_calibration_config_levels_only_at_the_checkpoints_sizes(caplog):
     """``pipeline.calibration_config(…, size=)``, which the calibrate job and
-    experiments/_common.config both call: ``ours``'s levelling stays on at the
-    checkpoint's native size and at a size with its own statistics, and at any size
-    without ``size``; it is turned off at 64×128 with one warning naming ``doing``; a
-    method that does not level, or a config whose levelling is already off, is left alone
-    and warns nothing. The experiments pass their ``--height``/``--width`` (none: the
-    native size)."""
+    experiments/_common.config both call: the levelling stays on at the checkpoint's
+    native size and at a size with its own statistics, and at any size without ``size``;
+    it is taken out of ``prepasses`` at 64×128 with one warning naming ``doing``; a
+    config without it is left alone and warns nothing. The experiments pass their
+    ``--height``/``--width`` (none: the native size) and turn both pre-passes on with a
+    ``+pre`` method spec."""
     import argparse
     import logging
     import sys
@@ -460,15 +464,15 @@ def test_calibration_config_levels_only_at_the_checkpoints_sizes(caplog):
     meta = {"h": 128, "w": 256, "batch_stats_sizes": [[256, 512]]}
     job = pipeline.JobConfig()
 
-    def upright(method, size, **kw):  # the noise gate's own size check is in test_shallow_bn
-        cfg = C.CalibConfig(method=method, noise_gate=False, **kw)
-        return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").upright
+    def upright(method, size, prepasses=("level",)):  # the gate's: in test_shallow_bn
+        cfg = C.CalibConfig(method=method, prepasses=prepasses)
+        return pipeline.calibration_config(job, cfg, meta, size=size, doing="here").levels
 
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
         assert upright("ours", (128, 256)) and upright("ours", (256, 512))
         assert upright("ours", None)
-        assert upright("tent", (64, 128))  # tent never levels
-        assert not upright("ours", (64, 128), upright=False)  # already off
+        assert upright("tent", (128, 256))  # any method levels with the pre-pass
+        assert not upright("ours", (64, 128), prepasses=())  # already off
         assert not caplog.records
         assert not upright("ours", (64, 128))
     messages = [r.getMessage() for r in caplog.records]
@@ -482,10 +486,11 @@ def test_calibration_config_levels_only_at_the_checkpoints_sizes(caplog):
 
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="jpanocal"):
-        native = E.config(args(None, None), "ours")  # the bundled model's native size
-        assert native.upright and native.noise_gate
-        half = E.config(args(64, None), "ours")  # 64×128: the levelling and the gate off
-        assert not half.upright and not half.noise_gate
+        native = E.config(args(None, None), "ours+pre")  # the bundled model's native size
+        assert native.levels and native.gates and native.method == "ours"
+        assert E.config(args(None, None), "ours").prepasses == ()
+        half = E.config(args(64, None), "ours+pre")  # 64×128: the levelling and the gate off
+        assert not half.levels and not half.gates
     messages = [r.getMessage() for r in caplog.records]
     assert len(messages) == 2 and all(
         m.startswith("ours (experiments) at 64×128") for m in messages
