@@ -186,25 +186,38 @@ def load_at_size(args):
     return pipeline.load_model(args.checkpoint, size=(args.height, args.width))
 
 
-#: A method spec's suffix for "with both pre-passes" (``ours+pre``, ``none+pre``): the
-#: experiments' tables name each row by its spec.
+#: A method spec's suffixes (the experiments' tables name each row by its spec, e.g.
+#: ``ours+fill+pre``): ``+pre`` runs both pre-passes (``C.DEFAULT_PREPASSES``); ``+fill``
+#: fills the warped views' holes (``AugConfig.hole_fill``, :data:`FILL_ROUNDS` rounds).
 WITH_PREPASSES = "+pre"
+WITH_FILL = "+fill"
+FILL_ROUNDS = 16
 
 
 def method_spec(spec: str) -> tuple[str, tuple[str, ...]]:
-    """``(method, prepasses)`` of a table row's spec: ``NAME`` is the method alone,
-    ``NAME+pre`` the method with both pre-passes (``C.DEFAULT_PREPASSES``); ``none+pre``
-    is the pre-passes alone."""
-    if spec.endswith(WITH_PREPASSES):
-        return spec[: -len(WITH_PREPASSES)], C.DEFAULT_PREPASSES
-    return spec, ()
+    """``(method, prepasses)`` of a table row's spec (see :data:`WITH_PREPASSES`): ``NAME``
+    is the method alone, ``NAME+pre`` with both pre-passes; ``none+pre`` is the pre-passes
+    alone. Other suffixes (``+fill``) are :func:`spec_aug`'s."""
+    name, *suffixes = spec.split("+")
+    unknown = [x for x in suffixes if "+" + x not in (WITH_PREPASSES, WITH_FILL)]
+    if unknown:
+        raise SystemExit(f"method spec {spec!r}: unknown suffix {unknown} (known: +pre, +fill)")
+    return name, C.DEFAULT_PREPASSES if WITH_PREPASSES[1:] in suffixes else ()
+
+
+def spec_aug(spec: str) -> dict:
+    """The ``AugConfig`` fields a spec's suffixes set (``+fill``: ``hole_fill``)."""
+    return {"hole_fill": FILL_ROUNDS} if WITH_FILL[1:] in spec.split("+")[1:] else {}
 
 
 def config(args, method: str, **kw) -> C.CalibConfig:
     """The experiments' CalibConfig for a method spec (:func:`method_spec`): the paper's
     lr, thresholds resolved as the CLI does."""
-    method, prepasses = method_spec(method)
+    spec = method
+    method, prepasses = method_spec(spec)
     kw.setdefault("prepasses", prepasses)
+    if spec_aug(spec):
+        kw["aug"] = dataclasses.replace(kw.get("aug", C.AugConfig()), **spec_aug(spec))
     job = pipeline.JobConfig(
         checkpoint=args.checkpoint,
         stretch_thresholds=getattr(args, "stretch_thresholds", "code"),

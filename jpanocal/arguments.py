@@ -165,5 +165,6 @@ def check_calibrate(job: Any, calib: Any, data: Any, *, save_every: int = 1) -> 
     check_count("--batch-size", o.batch_size)
     check_count("--epochs", o.epochs)
     check_count("--n-aug", calib.aug.n_aug, minimum=0)
+    check_count("--hole-fill", calib.aug.hole_fill, minimum=0)
     check_fraction("--split", calib.split)
     check_count("--save-every", save_every)

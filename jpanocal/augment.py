@@ -100,6 +100,7 @@ def synthesize(
     depth: Float[ArrayLike, "h w"],
     *,
     mode: str = "soft",
+    hole_fill: int = 0,
     **draw,
 ) -> Float[Array, "h w c"]:
     """The paper's augmentation A(I, D̂) (Eq. 7): one new panorama ``(h, w, C)``.
@@ -110,6 +111,9 @@ def synthesize(
     Pose ranges default to the paper's: yaw U[0, 2π), ``t ∈ [−0.5, 0.5]³`` m. The
     keyword arguments besides ``mode`` are :func:`synthesis_params`'s (the draw).
 
+    ``hole_fill``: rounds of :func:`jpanocal.warp.fill_holes` on a warped view (0, the
+    original's: its holes stay black; ``AugConfig.hole_fill``).
+
     Both branches are computed and the result is selected with ``jnp.where``, so a
     ``jax.vmap`` over a batch whose images take different branches is exact (and a
     single call costs one warp plus one stretch). No gradient flows into ``depth``
@@ -119,9 +123,14 @@ def synthesize(
     if v.check_depth("depth", depth) != (h, w):
         raise ValueError(f"expected depth of shape {(h, w)} to match image, got {jnp.shape(depth)}")
     p = synthesis_params(key, depth, **draw)
-    warped = warp.warp(image, depth, p.R, p.t, mode=mode).image
+    warped = _filled(warp.warp(image, depth, p.R, p.t, mode=mode), hole_fill)
     stretched = stretch.stretch_image(image, p.k)
     return jnp.where(p.stretched, stretched, warped)
+
+
+def _filled(res: warp.WarpResult, rounds: int):
+    """A warped view's image, its holes filled by ``rounds`` of :func:`warp.fill_holes`."""
+    return warp.fill_holes(res.image, res.mask, iterations=rounds) if rounds else res.image
 
 
 @forwards_to(synthesis_params)
@@ -129,6 +138,8 @@ def synthesize_with_depth(
     key: jax.Array,
     image: Float[ArrayLike, "h w c"],
     depth: Float[ArrayLike, "h w"],
+    *,
+    hole_fill: int = 0,
     **draw,
 ) -> tuple[Float[Array, "h w c"], Float[Array, "h w"]]:
     """A(I, D) with the *true* depth ``D``: the new panorama and its depth, ``(h, w, C)``
@@ -142,6 +153,7 @@ def synthesize_with_depth(
     depth of the surface that pixel shows. Used by the ``gt`` method, whose target must
     be the depth of the image it sees (issue 39: with the original camera's depth as the
     target of a view rendered elsewhere, "supervision" trained on misaligned pairs).
+    ``hole_fill`` fills the warped image's holes (:func:`synthesize`); their depth stays 0.
     """
     h, w, _ = v.check_image("image", image)
     if v.check_depth("depth", depth) != (h, w):
@@ -150,4 +162,4 @@ def synthesize_with_depth(
     warped = warp.warp(image, depth, p.R, p.t, mode="zbuffer")
     stretched = stretch.stretch_image(image, p.k), stretch.stretch_depth(depth, p.k)
     pick = lambda a, b: jnp.where(p.stretched, a, b)
-    return pick(stretched[0], warped.image), pick(stretched[1], warped.depth)
+    return pick(stretched[0], _filled(warped, hole_fill)), pick(stretched[1], warped.depth)

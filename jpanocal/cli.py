@@ -104,7 +104,7 @@ def calibrate_configs(args: argparse.Namespace):
         upright_threshold=args.level_threshold,
         loss=C.LossConfig(shared_pose=args.shared_pose),
         optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
-        aug=C.AugConfig(n_aug=n_aug),
+        aug=C.AugConfig(n_aug=n_aug, hole_fill=args.hole_fill),
     )
     return job, calib, _data_config(args)
 
@@ -449,6 +449,15 @@ def build_parser() -> argparse.ArgumentParser:
                 metavar="DEG",
                 help="the level pre-pass: rotate a panorama "
                 "upright where its estimated tilt exceeds this many degrees",
+            )
+            p.add_argument(
+                "--hole-fill",
+                type=int,
+                default=C.AugConfig().hole_fill,
+                metavar="N",
+                help="fill the holes of every warped view with N rounds of a masked 3x3 mean "
+                "before the network sees it (0, the original's: black holes, which make the "
+                "network predict nearer; AugConfig.hole_fill)",
             )
             p.add_argument(
                 "--shared-pose",

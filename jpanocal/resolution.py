@@ -115,7 +115,7 @@ def trained_sizes(meta: Mapping[str, Any] | None) -> list[tuple[int, int]]:
 
 
 def levels_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "running") -> bool:
-    """Whether ``ours``'s levelling of tilted cameras (``jpanocal.upright``) runs at
+    """Whether the levelling pre-pass (``jpanocal.upright``) runs at
     ``h``×``w``: at the sizes the checkpoint was fitted at (:func:`trained_sizes`), or
     when its meta records none. Elsewhere it is off, with one warning line.
 
@@ -130,7 +130,7 @@ def levels_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "r
 
 
 def gates_at(meta: Mapping[str, Any] | None, h: int, w: int, *, doing: str = "running") -> bool:
-    """Whether ``ours``'s noise gate (``calibrate.shallow_bn``) runs at ``h``×``w``: at the
+    """Whether the noise-gate pre-pass (``calibrate.shallow_bn``) runs at ``h``×``w``: at the
     sizes the checkpoint was fitted at (:func:`trained_sizes`), or when its meta records
     none. Elsewhere it is off, with one warning line, as the levelling is.
 

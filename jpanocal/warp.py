@@ -51,7 +51,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from jpanocal import _validate as v
 from jpanocal import equirect, poses
 
-__all__ = ["WarpResult", "warp", "DEPTH_WEIGHT_SCALE", "WEIGHT_THRESHOLD"]
+__all__ = ["WarpResult", "warp", "fill_holes", "DEPTH_WEIGHT_SCALE", "WEIGHT_THRESHOLD"]
 
 #: ``max_depth`` of the original's depth weight ``exp(−2 d / max_depth)``, metres.
 DEPTH_WEIGHT_SCALE = 20.0
@@ -226,3 +226,45 @@ def warp(
             img, valid, rng, row, col, h, w, wrap=wrap, surface_tol=surface_tol
         )
     return WarpResult(out_img.reshape(h, w, c), out_depth.reshape(h, w), mask.reshape(h, w))
+
+
+def fill_holes(
+    image: Float[ArrayLike, "h w c"], mask: Bool[ArrayLike, "h w"], *, iterations: int = 16
+) -> Float[Array, "h w c"]:
+    """A rendered view with its holes (``~mask``) filled from the pixels around them.
+
+    ``iterations`` rounds of a masked 3 × 3 mean: each round, every uncovered pixel with a
+    covered neighbour takes the mean of its covered neighbours and becomes covered, so a
+    hole up to ``2 · iterations`` pixels across is closed; covered pixels never change,
+    and what is still uncovered after the last round stays 0. Columns wrap at the seam,
+    rows clamp at the poles.
+
+    Why (issue 40): a network shown a forward-splatted view with black holes predicts
+    everything nearer, not only the holes: on the synthetic world 15–26 % nearer over the
+    covered pixels than on the real photograph of the same pose, and 2–4 % once the holes
+    are filled (``experiments/synth_view_bias.py``, BENCHMARKS.md). The geometric terms
+    and the augmentation then train the network towards that bias.
+    """
+    h, w, _ = v.check_image("image", image)
+    m = jnp.asarray(mask, bool)
+    if m.shape != (h, w):
+        raise ValueError(f"expected mask of shape {(h, w)} to match image, got {m.shape}")
+    if not (isinstance(iterations, int) and iterations >= 0):
+        raise ValueError(f"expected iterations an integer >= 0, got {iterations!r}")
+    x = jnp.where(m[..., None], jnp.asarray(image, jnp.float32), 0.0)
+    cov = m.astype(jnp.float32)[..., None]
+
+    def box(a):  # 3 × 3 sum, columns wrapped, rows clamped (edge-padded)
+        a = jnp.concatenate([a[:, -1:], a, a[:, :1]], axis=1)
+        a = jnp.concatenate([a[:1], a, a[-1:]], axis=0)
+        return sum(a[i : i + h, j : j + w] for i in range(3) for j in range(3))
+
+    def round_(_, carry):
+        x, cov = carry
+        sx, sc = box(x * cov), box(cov)
+        grown = sx / jnp.maximum(sc, 1.0)
+        new = (cov == 0) & (sc > 0)
+        return jnp.where(new, grown, x), jnp.where(new, 1.0, cov)
+
+    x, _ = jax.lax.fori_loop(0, iterations, round_, (x, cov))
+    return x

@@ -246,3 +246,23 @@ def test_bad_input_raises():
         augment.synthesize(key, img[..., 0], d)
     with pytest.raises(ValueError, match="floating"):
         augment.scene_scale(np.ones((4, 4), np.int32))
+
+
+def test_hole_fill_fills_only_the_warps_holes():
+    """``hole_fill`` (``AugConfig.hole_fill``): a warped view's covered pixels are the
+    plain warp's, its holes are filled from around them (no black pixel left in a convex
+    room); a stretched view is unchanged."""
+    img = jnp.asarray(np.random.default_rng(2).random((H, W, 3)) * 0.8 + 0.1, jnp.float32)
+    _, d = box_room(MEDIUM)
+    key = jax.random.key(2)
+    # Both op by op (jitted and eager splats round differently, ~5e-5).
+    plain = np.asarray(augment.synthesize(key, img, d, mode="zbuffer"))
+    filled = np.asarray(augment.synthesize(key, img, d, mode="zbuffer", hole_fill=8))
+    holes = np.all(plain == 0, axis=-1)
+    assert 0 < holes.mean() < 0.2
+    np.testing.assert_allclose(filled[~holes], plain[~holes], atol=1e-6)
+    assert np.all(filled[holes].max(axis=-1) > 0.05)  # filled with the room's colours
+    _, large = box_room(LARGE)
+    np.testing.assert_array_equal(
+        augment.synthesize(key, img, large, hole_fill=8), augment.synthesize(key, img, large)
+    )

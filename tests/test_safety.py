@@ -81,6 +81,9 @@ def _calibrate(ckpt, out, *extra):
         (["--batch-size", "0"], "--batch-size"),  # case 10
         (["--batch-size", "-1"], "--batch-size"),
         (["--n-aug", "-1"], "--n-aug"),
+        (["--hole-fill", "-1"], "--hole-fill"),
+        (["--prepass", "denoise"], "--prepass"),
+        (["--prepass", "none", "--level-threshold", "5"], "--level-threshold"),
         (["--epochs", "0"], "--epochs"),
         (["--steps", "0"], "--steps"),
         (["--steps", "-5"], "--steps"),

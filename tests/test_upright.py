@@ -425,7 +425,10 @@ def test_levelling_runs_only_at_the_checkpoints_sizes(tmp_path, caplog):
         model=model,
         params=variables["params"],
         batch_stats=variables["batch_stats"],
-        extra={"h": 32, "w": 64, "upright": setting},
+        # As a checkpoint calibrated before issue 39 records it, by a method name that no
+        # longer exists. It predicts as before: how a checkpoint predicts is its meta's
+        # "upright" (and second set of statistics), never a method name.
+        extra={"h": 32, "w": 64, "upright": setting, "calibrated": "ours-no-upright"},
     )
     pans = synthetic.make_panoramas("rotation", n_rooms=1, cameras_per_room=1, h=32, w=64)
     folder = tmp_path / "in"

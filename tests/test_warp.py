@@ -357,3 +357,53 @@ def test_bad_input_raises(args, kwargs, msg):
     args = tuple(a.astype(np.float32) if a.dtype == np.float64 else a for a in args)
     with pytest.raises(ValueError, match=msg):
         wp.warp(*args, **kwargs)
+
+
+def _fill_oracle(image, mask, iterations):
+    """wp.fill_holes in plain NumPy loops: each round, each uncovered pixel with a
+    covered 3 × 3 neighbour (columns wrapped, rows clamped) takes their mean."""
+    x = np.where(mask[..., None], image, 0.0).astype(np.float64)
+    cov = mask.copy()
+    h, w = mask.shape
+    for _ in range(iterations):
+        nx, ncov = x.copy(), cov.copy()
+        for r in range(h):
+            for c in range(w):
+                if cov[r, c]:
+                    continue
+                nb = [
+                    (min(max(r + i, 0), h - 1), (c + j) % w) for i in (-1, 0, 1) for j in (-1, 0, 1)
+                ]
+                vals = [x[p] for p in nb if cov[p]]
+                if vals:
+                    nx[r, c], ncov[r, c] = np.mean(vals, axis=0), True
+        x, cov = nx, ncov
+    return x
+
+
+@pytest.mark.parametrize("iterations", [0, 1, 3])
+def test_fill_holes_matches_a_numpy_loop(iterations, maybe_jit):
+    rng = np.random.default_rng(5)
+    image = rng.random((8, 16, 3)).astype(np.float32)
+    mask = rng.random((8, 16)) > 0.4
+    mask[:, 0] = mask[:, -1] = False  # the seam: its holes fill across it
+    got = maybe_jit(lambda a, m: wp.fill_holes(a, m, iterations=iterations))(image, mask)
+    want = _fill_oracle(image, mask, iterations)
+    # The oracle sums neighbours in another order: float32 rounding (~1e-7 on [0, 1]).
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(got)[mask], image[mask])  # covered: untouched
+
+
+def test_fill_holes_closes_a_hole_in_a_constant_view_and_refuses_bad_input():
+    image = np.full((16, 32, 3), 0.4, np.float32)
+    mask = np.ones((16, 32), bool)
+    mask[4:10, 10:20] = False  # a 6 × 10 hole: 3 rounds close it from its rim
+    np.testing.assert_allclose(wp.fill_holes(image, mask, iterations=3), 0.4, atol=1e-6)
+    left = np.asarray(wp.fill_holes(image, mask, iterations=2))
+    assert np.all(left[6:8, 14:16] == 0)  # not reached yet: still black
+    empty = wp.fill_holes(image, np.zeros((16, 32), bool), iterations=4)
+    assert np.all(np.asarray(empty) == 0)  # nothing to fill from
+    with pytest.raises(ValueError, match=r"mask of shape \(16, 32\)"):
+        wp.fill_holes(image, mask[:8])
+    with pytest.raises(ValueError, match="iterations"):
+        wp.fill_holes(image, mask, iterations=-1)

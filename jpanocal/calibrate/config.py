@@ -170,6 +170,11 @@ class AugConfig:
     yaw_range: tuple[float, float] = (0.0, 2 * math.pi)
     direction: str = "code"
     warp_mode: str = "soft"
+    # Rounds of warp.fill_holes applied to every warped view before the network sees it
+    # (the geometric terms' views and A(I, D̂)'s): 0, the original's, leaves the splat's
+    # holes black, which makes the network predict every pixel nearer (issue 40,
+    # experiments/synth_view_bias.py); 16 closes holes up to 32 pixels across.
+    hole_fill: int = 0
 
 
 #: Key of a model's ``meta.json`` holding its own source-domain thresholds.

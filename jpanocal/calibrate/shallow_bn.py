@@ -1,9 +1,10 @@
-"""Noise-gated re-estimation of the shallow BatchNorm statistics (the default ``ours``, issue 14).
+"""Noise-gated re-estimation of the shallow BatchNorm statistics: the ``"noise_gate"``
+pre-pass (``CalibConfig.prepasses``; issue 14, composable with any method since issue 39).
 
 Why. Sensor noise (Gaussian, speckle) is a shift of the image's low-level statistics.
 The network's shallow layers see it as a change of their activations' mean and
 variance, and normalise it with the source's running statistics, which no longer fit.
-``ours-no-bn`` keeps BatchNorm in inference mode (as the original), so its updates cannot
+``ours`` keeps BatchNorm in inference mode (as the original), so its updates cannot
 reach this, and ``bn-stats`` (Schneider et al. 2020) re-estimates *every* layer, which on
 a room of one or two calibration images also replaces the deep layers' statistics with
 those of one scene (BENCHMARKS.md: +38 % on ``small``, +23 % on the source). Here only
@@ -36,7 +37,8 @@ fully, and so do all but one of the paired benchmark's noise-domain rooms (one
 ``speckle`` training camera reads σ 0.041: α 0.82).
 
 A clean image never moves the statistics, so on every other shift (with an upright camera,
-which ``ours`` does not level: ``jpanocal/upright.py``) ``ours`` is ``ours-no-bn`` exactly.
+which the levelling leaves alone: ``jpanocal/upright.py``) a run with the gate is the run
+without it exactly.
 
 Offline, the pre-pass runs once, before the first step, on the images the run trains on
 (the room's training originals). Online it reads the stream's first pass batch by batch,

@@ -223,13 +223,17 @@ def synthesized_batch(model, config: CalibConfig, params, state: CalibState, bat
     def synthesize(xs):
         images, depth = xs
         if supervised:
-            im, d = jax.vmap(lambda k, i, d: augment.synthesize_with_depth(k, i, d, **draw))(
-                keys, images, depth
-            )
+            im, d = jax.vmap(
+                lambda k, i, d: augment.synthesize_with_depth(
+                    k, i, d, hole_fill=config.aug.hole_fill, **draw
+                )
+            )(keys, images, depth)
         else:
             d0 = sg(apply(model, params, state.batch_stats, images))
             im = jax.vmap(
-                lambda k, i, d: augment.synthesize(k, i, d, mode=config.aug.warp_mode, **draw)
+                lambda k, i, d: augment.synthesize(
+                    k, i, d, mode=config.aug.warp_mode, hole_fill=config.aug.hole_fill, **draw
+                )
             )(keys, images, d0)
             d = depth
         return sg(jnp.where(flag(im), im, images)), jnp.where(flag(d), d, depth)

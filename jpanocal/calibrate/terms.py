@@ -152,12 +152,19 @@ class Context:
         )(self.keys(stream))
 
     def warped(self, stream: int):
-        """The batch re-rendered from a random pose with ``D̂`` (no gradient): ``(R, t, res)``."""
+        """The batch re-rendered from a random pose with ``D̂`` (no gradient): ``(R, t, res)``;
+        with ``AugConfig.hole_fill``, ``res.image`` has its holes filled (``res.mask`` still
+        marks what the splat covered)."""
         R, t = self.pose(stream)
-        mode = self.config.aug.warp_mode
-        res = jax.vmap(lambda im, d, R_, t_: warp.warp(im, d, R_, t_, mode=mode))(
-            self.images, self.pred_sg, R, t
-        )
+        mode, rounds = self.config.aug.warp_mode, self.config.aug.hole_fill
+
+        def one(im, d, R_, t_):
+            res = warp.warp(im, d, R_, t_, mode=mode)
+            if rounds:  # AugConfig.hole_fill: the network sees the view with its holes filled
+                res = res._replace(image=warp.fill_holes(res.image, res.mask, iterations=rounds))
+            return res
+
+        res = jax.vmap(one)(self.images, self.pred_sg, R, t)
         return R, t, res
 
 
