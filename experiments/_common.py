@@ -188,10 +188,13 @@ def load_at_size(args):
 
 #: A method spec's suffixes (the experiments' tables name each row by its spec, e.g.
 #: ``ours+fill+pre``): ``+pre`` runs both pre-passes (``C.DEFAULT_PREPASSES``); ``+fill``
-#: fills the warped views' holes (``AugConfig.hole_fill``, :data:`FILL_ROUNDS` rounds).
+#: fills the warped views' holes (``AugConfig.hole_fill``, :data:`FILL_ROUNDS` rounds);
+#: ``+rel`` makes the geometric residuals relative (``LossConfig.geometry_residual``).
 WITH_PREPASSES = "+pre"
 WITH_FILL = "+fill"
+WITH_RELATIVE = "+rel"
 FILL_ROUNDS = 16
+_SUFFIXES = (WITH_PREPASSES, WITH_FILL, WITH_RELATIVE)
 
 
 def method_spec(spec: str) -> tuple[str, tuple[str, ...]]:
@@ -199,15 +202,20 @@ def method_spec(spec: str) -> tuple[str, tuple[str, ...]]:
     is the method alone, ``NAME+pre`` with both pre-passes; ``none+pre`` is the pre-passes
     alone. Other suffixes (``+fill``) are :func:`spec_aug`'s."""
     name, *suffixes = spec.split("+")
-    unknown = [x for x in suffixes if "+" + x not in (WITH_PREPASSES, WITH_FILL)]
+    unknown = [x for x in suffixes if "+" + x not in _SUFFIXES]
     if unknown:
-        raise SystemExit(f"method spec {spec!r}: unknown suffix {unknown} (known: +pre, +fill)")
+        raise SystemExit(f"method spec {spec!r}: unknown suffix {unknown} (known: {_SUFFIXES})")
     return name, C.DEFAULT_PREPASSES if WITH_PREPASSES[1:] in suffixes else ()
 
 
 def spec_aug(spec: str) -> dict:
     """The ``AugConfig`` fields a spec's suffixes set (``+fill``: ``hole_fill``)."""
     return {"hole_fill": FILL_ROUNDS} if WITH_FILL[1:] in spec.split("+")[1:] else {}
+
+
+def spec_loss(spec: str) -> dict:
+    """The ``LossConfig`` fields a spec's suffixes set (``+rel``: ``geometry_residual``)."""
+    return {"geometry_residual": "relative"} if WITH_RELATIVE[1:] in spec.split("+")[1:] else {}
 
 
 def config(args, method: str, **kw) -> C.CalibConfig:
@@ -227,7 +235,7 @@ def config(args, method: str, **kw) -> C.CalibConfig:
     grad = getattr(args, "geometry_grad", C.LossConfig().geometry_grad)
     sigma = getattr(args, "stretch_sigma", C.LossConfig().stretch_sigma)
     loss = dataclasses.replace(
-        kw.pop("loss", C.LossConfig()), geometry_grad=grad, stretch_sigma=sigma
+        kw.pop("loss", C.LossConfig()), geometry_grad=grad, stretch_sigma=sigma, **spec_loss(spec)
     )
     optim = C.OptimConfig(
         lr=args.lr, epochs=getattr(args, "epochs", 1), restore=getattr(args, "restore", 0.0)

@@ -174,6 +174,7 @@ def chamfer_terms(
     gate: float = 0.5,
     knn_method: str = "auto",
     block_size: int | None = None,
+    relative: bool = False,
 ) -> tuple[Float[Array, " n"], Bool[Array, " n"]]:
     """One-way Chamfer residuals: ``‖T(p) − NN(T(p))‖²`` per source point (m²).
 
@@ -181,12 +182,32 @@ def chamfer_terms(
     ``tgt_points = B(F(warp(I)))`` live; ``tgt_mask`` is the splat mask (and depth
     validity). The mask is True where the source point is valid, a valid target
     exists, and the squared distance is ``< gate`` (the original's 0.5 m² gate).
+
+    ``relative=True`` (not the original's): each residual is divided by ``‖T(p)‖²``, the
+    squared range of the point from the synthetic camera (with its gradient), and ``gate``
+    bounds that ratio. Scaling both clouds and ``t`` together leaves it unchanged, so,
+    unlike the metric residual, a noisy prediction does not lower it by shrinking
+    (``_relative``).
     """
     moved, src_ok, tgt, tgt_ok = _moved_pair(src_points, R, t, tgt_points, tgt_mask, src_mask, gate)
     d, _ = neighbors.knn(moved, tgt, 1, ref_mask=tgt_ok, method=knn_method, block_size=block_size)
-    d = d[:, 0]
+    d = d[:, 0] / _range2(moved) if relative else d[:, 0]
     keep = src_ok & (d < gate)
     return jnp.where(keep, d, 0.0), keep
+
+
+def _range2(points):
+    """``‖p‖²`` per point, floored at 1 mm² (a point at the camera has no scale to divide by)."""
+    return jnp.maximum(jnp.sum(jnp.square(points), axis=-1), 1e-6)
+
+
+def _relative(moved, d2, plane):
+    """The relative forms of the geometric residuals at the points ``moved (n, 3)``:
+    ``d2 / ‖p‖²`` (squared distances ``(n,)``) and ``plane / ‖p‖`` (point-to-plane
+    distances ``(n, k)``). Dimensionless, and invariant when the clouds and ``t`` scale
+    together."""
+    r2 = _range2(moved)
+    return d2 / r2, plane / jnp.sqrt(r2)[:, None]
 
 
 @forwards_to(chamfer_terms)
@@ -207,7 +228,7 @@ def chamfer_loss(*args, direction: str = "one-way", **kwargs) -> Float[Array, ""
         moved = poses.transform(src, a["R"], a["t"])
         src_mask = _mask("src_mask", a["src_mask"], n, "(n,)")
         eye, zero = jnp.eye(3, dtype=jnp.float32), jnp.zeros((3,), jnp.float32)
-        kw = {k: a[k] for k in ("gate", "knn_method", "block_size")}
+        kw = {k: a[k] for k in ("gate", "knn_method", "block_size", "relative")}
         loss = loss + masked_mean(
             *chamfer_terms(
                 a["tgt_points"], eye, zero, moved, src_mask, src_mask=a["tgt_mask"], **kw
@@ -237,16 +258,19 @@ def normal_terms(*args, k: int = 15, **kwargs) -> tuple[Float[Array, "n k"], Boo
     d, idx = neighbors.knn(
         moved, tgt, k, ref_mask=tgt_ok, method=knn_method, block_size=a["block_size"]
     )
-    return _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method)
+    return _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method, a["relative"])
 
 
-def _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method):
+def _normal_terms(moved, src_ok, tgt, tgt_ok, d, idx, gate, knn_method, relative):
     """Point-to-plane residuals from the ``k``-NN ``(d, idx)`` of ``moved`` in ``tgt``."""
     nrm = normals.estimate_normals(moved, k=idx.shape[1], mask=src_ok, knn_method=knn_method)
     valid = idx >= 0
     diff = neighbors.offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)
     res = jnp.abs(_dot_xyz(nrm, diff))
-    keep = (src_ok & (d[:, 0] < gate))[:, None] & valid
+    first = d[:, 0]
+    if relative:
+        first, res = _relative(moved, first, res)
+    keep = (src_ok & (first < gate))[:, None] & valid
     return jnp.where(keep, res, 0.0), keep
 
 
@@ -295,9 +319,11 @@ def chamfer_and_normal_loss(*args, **kwargs) -> tuple[Float[Array, ""], Float[Ar
     valid = idx >= 0
     diff = neighbors.offsets_xyz(moved, jnp.where(tgt_ok[:, None], tgt, 0.0), idx)  # one gather
     d1 = sum(jnp.square(c[:, 0]) for c in diff)
+    res = jnp.abs(_dot_xyz(nrm, diff))
+    if a["relative"]:
+        d1, res = _relative(moved, d1, res)
     keep1 = src_ok & valid[:, 0] & (d1 < gate)
     chamfer = masked_mean(jnp.where(keep1, d1, 0.0), keep1)
-    res = jnp.abs(_dot_xyz(nrm, diff))
     keep = keep1[:, None] & valid
     normal = masked_mean(jnp.where(keep, res, 0.0), keep)
     return chamfer, normal

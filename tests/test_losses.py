@@ -472,3 +472,32 @@ def test_masked_log_mean_matches_numpy_and_ignores_masked_zeros():
     assert np.all(np.isfinite(g)) and np.all(np.asarray(g)[~mask] == 0)
     np.testing.assert_allclose(np.asarray(g)[mask], 1.0 / (mask.sum() * d[mask]), rtol=1e-5)
     assert float(losses.masked_log_mean(d, np.zeros_like(mask))) == 0.0
+
+
+def test_relative_residuals_match_oracle_and_ignore_a_common_scale():
+    """``relative=True`` (``LossConfig.geometry_residual="relative"``): each Chamfer residual
+    is divided by the moved point's squared range, each point-to-plane one by its range,
+    and the gate bounds the ratio (NumPy oracle). Scaling both clouds and t by s leaves
+    both losses unchanged, where the metric ones scale by s² and s: a common shrink
+    buys the relative loss nothing."""
+    moved = SRC.astype(np.float64) @ R.T + T
+    r2 = np.sum(moved**2, axis=1)
+    d, idx = oracles.knn_brute(moved, TGT, 15, TMASK)
+    rel = d[:, 0] / r2
+    keep = rel < 0.05
+    got = jax.jit(lambda s: losses.chamfer_loss(s, R, T, TGT, TMASK, gate=0.05, relative=True))(SRC)
+    np.testing.assert_allclose(float(got), rel[keep].mean(), rtol=1e-4)
+    n = oracles.pca_normals(moved, 15)
+    plane = np.abs(np.einsum("nd,nkd->nk", n, TGT[idx] - moved[:, None])) / np.sqrt(r2)[:, None]
+    got_n = losses.normal_loss(SRC, R, T, TGT, TMASK, gate=0.05, relative=True)
+    np.testing.assert_allclose(float(got_n), plane[keep].mean(), rtol=1e-4)  # as above
+    both = losses.chamfer_and_normal_loss(SRC, R, T, TGT, TMASK, gate=0.05, relative=True)
+    np.testing.assert_allclose([float(x) for x in both], [float(got), float(got_n)], rtol=1e-5)
+    for s in (0.5, 2.0):
+        args = (SRC * s, R, T * s, TGT * s, TMASK)
+        scaled = losses.chamfer_and_normal_loss(*args, gate=0.05, relative=True)
+        np.testing.assert_allclose([float(x) for x in scaled], [float(x) for x in both], rtol=1e-4)
+        metric = losses.chamfer_loss(*args, gate=0.5 * s * s)
+        assert float(metric) == pytest.approx(
+            s * s * float(losses.chamfer_loss(SRC, R, T, TGT, TMASK)), rel=1e-4
+        )

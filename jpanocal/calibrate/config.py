@@ -74,6 +74,12 @@ class LossConfig:
 
     weights: str = "code"
     gate: float = 0.5  # m², squared-distance gate of Chamfer and normal losses
+    # The Chamfer and normal residuals: "metric" (parity: m² and m) or "relative" (each
+    # divided by the point's range from the synthetic camera, squared for Chamfer: scaling
+    # both clouds and the pose's t together leaves them unchanged, so a noisy prediction
+    # gains nothing by shrinking; losses.chamfer_terms). "relative" gates at relative_gate.
+    geometry_residual: str = "metric"
+    relative_gate: float = 0.05  # (distance / range)², the gate of geometry_residual="relative"
     normal_k: int = 15
     knn_method: str = "auto"
     # False (parity): Chamfer and normal terms each draw their own pose and warped

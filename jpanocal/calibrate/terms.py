@@ -315,8 +315,17 @@ def _clouds(x, config):
     return src, src_mask, tgt, tgt_valid & x["warp_mask"].reshape(-1)
 
 
+GEOMETRY_RESIDUALS = ("metric", "relative")
+
+
 def _geometric(fn, x, config, **kw):
-    # One panorama's clouds through a geometric loss, with the config's gate and search.
+    # One panorama's clouds through a geometric loss, with the config's residual, gate
+    # and search.
+    if config.geometry_residual not in GEOMETRY_RESIDUALS:
+        raise ValueError(
+            f"expected geometry_residual in {GEOMETRY_RESIDUALS}, got {config.geometry_residual!r}"
+        )
+    relative = config.geometry_residual == "relative"
     src, src_mask, tgt, tgt_mask = _clouds(x, config)
     return fn(
         src,
@@ -325,8 +334,9 @@ def _geometric(fn, x, config, **kw):
         tgt,
         tgt_mask,
         src_mask=src_mask,
-        gate=config.gate,
+        gate=config.relative_gate if relative else config.gate,
         knn_method=config.knn_method,
+        relative=relative,
         **kw,
     )
 
