@@ -68,7 +68,9 @@ from jpanocal import pipeline
 
 TABLES = {
     # no adaptation is every row's "before"; `none+pre` is the pre-passes alone.
-    "main": ("gt", "ours", "ours+pre", "none+pre"),
+    # gt+fill is the bound: ground truth itself made views with black holes a worse teacher
+    # (BENCHMARKS.md, "The supervised bound needs filled views"); gt is kept beside it.
+    "main": ("gt+fill", "gt", "ours", "ours+pre", "none+pre"),
     "ablation": tuple(ABLATION),
     "baselines": (
         "ours",

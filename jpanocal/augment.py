@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jpanocal import _validate as v
-from jpanocal import poses, stretch, warp
+from jpanocal import equirect, poses, stretch, warp
 from jpanocal._signature import forwards_to
 
 # The scene-scale trigger and its thresholds are defined once, in jpanocal.stretch
@@ -25,6 +25,7 @@ from jpanocal.stretch import HEIGHT_BAND, LOG_THRESHOLDS, MEAN_THRESHOLDS, scene
 
 __all__ = [
     "LOG_THRESHOLDS",
+    "room_translation",
     "MEAN_THRESHOLDS",
     "SynthesisParams",
     "scene_scale",
@@ -50,6 +51,29 @@ def stretch_range(sigma: float, direction: str) -> tuple[tuple[float, float], tu
     raise ValueError(f"expected direction 'code' or 'paper', got {direction!r}")
 
 
+def room_translation(
+    depth: Float[ArrayLike, "h w"],
+    max_translation: tuple[float, float, float],
+    fraction: float,
+) -> Float[Array, "3"]:
+    """The translation range per axis scaled to the room the prediction shows:
+    ``min(max_translation, fraction · m)``, ``m`` the median horizontal distance
+    ``D · cos(elevation)`` over the valid pixels (``max_translation`` where none is valid).
+
+    Why (issue 40): the paper's ``t̃ ~ U[−0.5, 0.5]³`` m puts the synthetic camera outside
+    a 0.8 m closet; a quarter of the median distance to the walls keeps it inside rooms of
+    every size, and caps at the paper's range in ordinary ones.
+    """
+    v.check_depth("depth", depth)
+    h, w = jnp.shape(depth)
+    d, ok = equirect.valid_depth(jnp.asarray(depth, jnp.float32))
+    e, _ = equirect.angles(h, w)
+    horizontal = jnp.where(ok, d * jnp.cos(e)[:, None], jnp.nan)
+    m = jnp.nanmedian(horizontal)
+    cap = jnp.asarray(max_translation, jnp.float32)
+    return jnp.where(jnp.any(ok), jnp.minimum(cap, fraction * m), cap)
+
+
 class SynthesisParams(NamedTuple):
     """The random choices of one A(I, D̂): ``stretched`` (bool scalar, else warped),
     ``k`` (stretch factor, 1 for a warp), and the pose ``R (3, 3)``, ``t (3,)``."""
@@ -71,16 +95,22 @@ def synthesis_params(
     height_band: tuple[float, float] = HEIGHT_BAND,
     direction: str = "code",
     max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5),
+    room_fraction: float | None = None,
     yaw_range: tuple[float, float] = (0.0, 2 * math.pi),
     pitch_range: tuple[float, float] = (0.0, 0.0),
     roll_range: tuple[float, float] = (0.0, 0.0),
 ) -> SynthesisParams:
-    """Draw the branch, k and pose that :func:`synthesize` uses with the same key."""
+    """Draw the branch, k and pose that :func:`synthesize` uses with the same key.
+
+    ``room_fraction`` (None: the paper's fixed range): the translation's range is
+    :func:`room_translation` of ``depth`` (``AugConfig.translation="room"``)."""
     large, small = scene_scale(
         depth, trigger=trigger, thresholds=thresholds, delta=delta, height_band=height_band
     )
     (l_lo, l_hi), (s_lo, s_hi) = stretch_range(sigma, direction)
     k_pose, k_k = jax.random.split(key)
+    if room_fraction is not None:
+        max_translation = room_translation(depth, max_translation, room_fraction)
     R, t = poses.sample_pose(
         k_pose,
         max_translation=max_translation,

@@ -266,3 +266,33 @@ def test_hole_fill_fills_only_the_warps_holes():
     np.testing.assert_array_equal(
         augment.synthesize(key, img, large, hole_fill=8), augment.synthesize(key, img, large)
     )
+
+
+CLOSET = ((-0.4, -0.35, -1.2), (0.45, 0.4, 1.1))  # 0.85 × 0.75 m, a camera at 1.2 m
+
+
+def test_room_translation_scales_to_the_room_and_caps_at_the_paper_range():
+    """``AugConfig.translation="room"``: the range is ``fraction ×`` the median horizontal
+    distance (NumPy), so in a closet every drawn camera stays well inside the walls; in an
+    ordinary room the paper's 0.5 m cap holds; an empty map keeps the cap."""
+    for box in (CLOSET, MEDIUM):
+        _, d = box_room(box)
+        e = np.pi / 2 - np.pi * (np.arange(H) + 0.5) / H
+        m = np.median(np.asarray(d) * np.cos(e)[:, None])
+        got = np.asarray(augment.room_translation(d, (0.5, 0.5, 0.5), 0.25))
+        np.testing.assert_allclose(got, np.minimum(0.5, 0.25 * m), rtol=1e-5)
+    _, d = box_room(CLOSET)
+    keys = jax.random.split(jax.random.key(0), 64)
+    ts = np.asarray(jax.vmap(lambda k: augment.synthesis_params(k, d, room_fraction=0.25).t)(keys))
+    fixed = np.asarray(jax.vmap(lambda k: augment.synthesis_params(k, d).t)(keys))
+    hi = np.asarray(CLOSET[1])
+    # The new camera's centre is −Rᵀt: inside the closet for every draw with the room
+    # range, outside it for some with the paper's fixed one.
+    assert np.abs(ts).max() < 0.25 * 0.5 and np.all(np.abs(ts[:, :2]) < hi[:2] - 0.2)
+    assert np.any(np.abs(fixed[:, 0]) > hi[0]) or np.any(np.abs(fixed[:, 1]) > hi[1])
+    _, big = box_room(LARGE)
+    np.testing.assert_allclose(augment.room_translation(big, (0.5, 0.5, 0.5), 0.25), 0.5)
+    empty = np.zeros((H, W), np.float32)
+    np.testing.assert_allclose(
+        augment.room_translation(empty, (0.5, 0.4, 0.3), 0.25), [0.5, 0.4, 0.3]
+    )

@@ -234,3 +234,31 @@ def test_restore_resets_each_element_to_the_reference_with_its_probability(setup
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="restore"):
             S.make_step(model, C.CalibConfig(optim=C.OptimConfig(restore=bad)))
+
+
+def test_room_translation_reaches_the_geometric_terms_poses():
+    """``AugConfig(translation="room")``: the Chamfer and normal terms draw their poses
+    within ``augment.room_translation`` of each panorama's own prediction; "fixed" keeps
+    the paper's range; a bad setting is refused."""
+    import _standins
+
+    from jpanocal import augment
+
+    model, variables, room = _standins.mini_with_room(32, 64, cameras=2)
+    batch = jax.tree_util.tree_map(jnp.asarray, C.make_batch(room, [0, 1], 2))
+    for translation in ("room", "fixed"):
+        cfg = C.CalibConfig(
+            method="chamfer-only", aug=C.AugConfig(translation=translation, room_fraction=0.05)
+        )
+        state = C.init_state(variables, cfg)
+        terms, pred = C.batch_terms(model, cfg, state.params, state, batch, jax.random.key(1))
+        t = np.asarray(terms["chamfer"]["t"])
+        if translation == "room":
+            cap = np.stack([augment.room_translation(p, (0.5, 0.5, 0.5), 0.05) for p in pred])
+            assert np.all(np.abs(t) <= cap + 1e-6) and cap.max() < 0.5
+        else:
+            assert np.abs(t).max() > 0.1  # the paper's ±0.5 m
+    with pytest.raises(ValueError, match="translation"):
+        C.AugConfig(translation="far")
+    with pytest.raises(ValueError, match="room_fraction"):
+        C.AugConfig(room_fraction=0.0)

@@ -172,7 +172,12 @@ class AugConfig:
     """
 
     n_aug: int = supplement_n_aug(OFFLINE_SPLIT)  # augmented copies per training panorama
-    max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    max_translation: tuple[float, float, float] = (0.5, 0.5, 0.5)  # m, the range of t per axis
+    # "fixed" (the paper's: t ~ U[−max_translation, max_translation]) or "room" (that range
+    # capped at room_fraction × the median predicted horizontal distance, per panorama:
+    # augment.room_translation), for the geometric terms' poses and A(I, D̂)'s alike.
+    translation: str = "fixed"
+    room_fraction: float = 0.25
     yaw_range: tuple[float, float] = (0.0, 2 * math.pi)
     direction: str = "code"
     warp_mode: str = "soft"
@@ -181,6 +186,18 @@ class AugConfig:
     # holes black, which makes the network predict every pixel nearer (issue 40,
     # experiments/synth_view_bias.py); 16 closes holes up to 32 pixels across.
     hole_fill: int = 0
+
+    def __post_init__(self):
+        if self.translation not in TRANSLATIONS:
+            raise ValueError(
+                f"expected AugConfig.translation in {TRANSLATIONS}, got {self.translation!r}"
+            )
+        if not (isinstance(self.room_fraction, (int, float)) and self.room_fraction > 0):
+            raise ValueError(f"expected AugConfig.room_fraction > 0, got {self.room_fraction!r}")
+
+
+#: ``AugConfig.translation``: the paper's fixed range, or one scaled to the room.
+TRANSLATIONS = ("fixed", "room")
 
 
 #: Key of a model's ``meta.json`` holding its own source-domain thresholds.

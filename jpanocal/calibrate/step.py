@@ -194,8 +194,15 @@ def _draw(config: CalibConfig) -> dict:
         "height_band": lc.stretch_height_band,
         "direction": ac.direction,
         "max_translation": ac.max_translation,
+        "room_fraction": room_fraction(ac),
         "yaw_range": ac.yaw_range,
     }
+
+
+def room_fraction(ac) -> float | None:
+    """``augment.synthesis_params``' ``room_fraction`` of an ``AugConfig``: None for the
+    paper's fixed translation range, the fraction for ``translation="room"``."""
+    return ac.room_fraction if ac.translation == "room" else None
 
 
 def synthesized_batch(model, config: CalibConfig, params, state: CalibState, batch, key) -> dict:
@@ -433,8 +440,13 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
         if method.trains == "none":  # no adaptation: the state as it was, one step counted
             new = state._replace(step=state.step + 1)
             ok = jnp.ones((), bool)
-            return new, {"loss": jnp.zeros((), jnp.float32), "finite": ok, "accepted": ok,
-                         "skipped": new.skipped, "reverted": new.reverted}
+            return new, {
+                "loss": jnp.zeros((), jnp.float32),
+                "finite": ok,
+                "accepted": ok,
+                "skipped": new.skipped,
+                "reverted": new.reverted,
+            }
         if method.trains == "bn-stats":
             # Schneider et al.: re-estimate the running statistics in train mode; no loss.
             variables = {"params": state.params, "batch_stats": state.batch_stats}

@@ -53,7 +53,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from jpanocal import equirect, losses, poses, stretch, warp
+from jpanocal import augment, equirect, losses, poses, stretch, warp
 from jpanocal.calibrate.config import LossConfig
 from jpanocal.calibrate.network import apply
 
@@ -143,13 +143,20 @@ class Context:
         return jax.vmap(lambda d: equirect.valid_depth(d)[1])(depth)
 
     def pose(self, stream: int):
-        """A random pose per sample, ``R (B, 3, 3)``, ``t (B, 3)`` (DESIGN.md §4)."""
+        """A random pose per sample, ``R (B, 3, 3)``, ``t (B, 3)`` (DESIGN.md §4); with
+        ``AugConfig.translation="room"`` its range is scaled to the room ``D̂`` shows."""
         ac = self.config.aug
-        return jax.vmap(
-            lambda k: poses.sample_pose(
-                k, max_translation=ac.max_translation, yaw_range=ac.yaw_range
+        if ac.translation == "room":
+            scale = jax.vmap(
+                lambda d: augment.room_translation(d, ac.max_translation, ac.room_fraction)
+            )(self.pred_sg)
+        else:
+            scale = jnp.broadcast_to(
+                jnp.asarray(ac.max_translation, jnp.float32), (self.shape[0], 3)
             )
-        )(self.keys(stream))
+        return jax.vmap(
+            lambda k, m: poses.sample_pose(k, max_translation=m, yaw_range=ac.yaw_range)
+        )(self.keys(stream), scale)
 
     def warped(self, stream: int):
         """The batch re-rendered from a random pose with ``D̂`` (no gradient): ``(R, t, res)``;
