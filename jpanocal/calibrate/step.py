@@ -436,27 +436,26 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
     level.check_level(loss_config.level)
     restore = check_restore(config.optim.restore)
 
+    def lossless(new: CalibState, finite):
+        # The metrics of a step without a loss (bn-stats, none).
+        return new, {
+            "loss": jnp.zeros((), jnp.float32),
+            "finite": finite,
+            "accepted": finite,
+            "skipped": new.skipped,
+            "reverted": new.reverted,
+        }
+
     def step(state: CalibState, batch, key):
         if method.trains == "none":  # no adaptation: the state as it was, one step counted
-            new = state._replace(step=state.step + 1)
-            ok = jnp.ones((), bool)
-            return new, {
-                "loss": jnp.zeros((), jnp.float32),
-                "finite": ok,
-                "accepted": ok,
-                "skipped": new.skipped,
-                "reverted": new.reverted,
-            }
+            return lossless(state._replace(step=state.step + 1), jnp.ones((), bool))
         if method.trains == "bn-stats":
             # Schneider et al.: re-estimate the running statistics in train mode; no loss.
             variables = {"params": state.params, "batch_stats": state.batch_stats}
             valid = batch["valid"]
             _, upd = model.apply(variables, batch["image"], train=True, mutable=["batch_stats"])
             new_bs = upd["batch_stats"]
-            finite = jnp.all(
-                jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(new_bs)])
-            )
-            finite = finite & jnp.any(valid)
+            finite = _all_finite(new_bs) & jnp.any(valid)
             bs = jax.tree_util.tree_map(
                 lambda n, o: jnp.where(finite, n, o), new_bs, state.batch_stats
             )
@@ -465,13 +464,7 @@ def make_step(model, config: CalibConfig, *, split: bool | None = None) -> Calla
                 step=state.step + 1,
                 skipped=state.skipped + (~finite).astype(jnp.int32),
             )
-            return new, {
-                "loss": jnp.zeros((), jnp.float32),
-                "finite": finite,
-                "accepted": finite,
-                "skipped": new.skipped,
-                "reverted": new.reverted,
-            }
+            return lossless(new, finite)
 
         def loss_fn(params):
             return batch_loss(model, config, params, state, batch, key)
