@@ -115,7 +115,13 @@ def _forwarding():
         (
             augment.synthesize,
             augment.synthesis_params,
-            {"image", "mode"},
+            {"image", "mode", "hole_fill"},
+            ("key", "image", "depth"),
+        ),
+        (
+            augment.synthesize_with_depth,
+            augment.synthesis_params,
+            {"image", "hole_fill"},
             ("key", "image", "depth"),
         ),
         (
