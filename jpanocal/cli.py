@@ -102,7 +102,9 @@ def calibrate_configs(args: argparse.Namespace):
         noise_per_image=not args.noise_per_batch,
         noise_blend=args.noise_blend,
         upright_threshold=args.level_threshold,
-        loss=C.LossConfig(shared_pose=args.shared_pose),
+        loss=C.LossConfig(
+            shared_pose=args.shared_pose, geometry_residual=args.geometry_residual
+        ),
         optim=C.OptimConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs),
         aug=C.AugConfig(n_aug=n_aug, hole_fill=args.hole_fill),
     )
@@ -458,6 +460,15 @@ def build_parser() -> argparse.ArgumentParser:
                 help="fill the holes of every warped view with N rounds of a masked 3x3 mean "
                 "before the network sees it (0, the original's: black holes, which make the "
                 "network predict nearer; AugConfig.hole_fill)",
+            )
+            p.add_argument(
+                "--geometry-residual",
+                default=C.LossConfig().geometry_residual,
+                choices=C.GEOMETRY_RESIDUALS,
+                help="the Chamfer and point-to-plane residuals: metric (the original's, in "
+                "metres, which the terms can lower by shrinking the depth) or relative (divided "
+                "by the moved point's range: unchanged when the depth and the pose scale "
+                "together; LossConfig.geometry_residual)",
             )
             p.add_argument(
                 "--shared-pose",

@@ -262,3 +262,27 @@ def test_room_translation_reaches_the_geometric_terms_poses():
         C.AugConfig(translation="far")
     with pytest.raises(ValueError, match="room_fraction"):
         C.AugConfig(room_fraction=0.0)
+
+
+def test_the_cli_reaches_the_residual_and_hole_fill_options(setup):
+    """``--geometry-residual`` and ``--hole-fill`` become ``LossConfig.geometry_residual``
+    and ``AugConfig.hole_fill`` (defaults: the original's metric residual and black holes);
+    the relative residual changes the geometric gradient (so the flag is not a no-op); a
+    residual outside ``GEOMETRY_RESIDUALS`` is refused at parse time."""
+    from jpanocal import cli
+
+    def calib(*flags):
+        return cli.calibrate_configs(cli.build_parser().parse_args(["calibrate", *flags]))[1]
+
+    default = calib()
+    assert default.loss.geometry_residual == "metric" and default.aug.hole_fill == 0
+    chosen = calib("--geometry-residual", "relative", "--hole-fill", "16")
+    assert chosen.loss.geometry_residual == "relative" and chosen.aug.hole_fill == 16
+    assert C.GEOMETRY_RESIDUALS == ("metric", "relative")
+    metric = _grads(setup, "chamfer-only")
+    relative = _grads(setup, "chamfer-only", geometry_residual="relative")
+    assert np.all(np.isfinite(relative)) and np.linalg.norm(relative) > 0
+    cos = metric @ relative / (np.linalg.norm(metric) * np.linalg.norm(relative))
+    assert cos < 0.999  # a different objective, not the metric one rescaled
+    with pytest.raises(SystemExit):
+        calib("--geometry-residual", "percent")

@@ -114,12 +114,21 @@ from jpanocal.calibrate.step import (
     state_variables,
     trainable_labels,
 )
-from jpanocal.calibrate.terms import TERMS, Context, Term, adain, freeze_scale, panorama_loss
+from jpanocal.calibrate.terms import (
+    GEOMETRY_RESIDUALS,
+    TERMS,
+    Context,
+    Term,
+    adain,
+    freeze_scale,
+    panorama_loss,
+)
 
 __all__ = [
     "AugConfig",
     "CODE_THRESHOLDS",
     "DEFAULT_PREPASSES",
+    "GEOMETRY_RESIDUALS",
     "HEIGHT_BAND_KEY",
     "HEIGHT_TOLERANCE",
     "COLLAPSE_RATIO",
