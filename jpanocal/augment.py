@@ -25,9 +25,9 @@ from jpanocal.stretch import HEIGHT_BAND, LOG_THRESHOLDS, MEAN_THRESHOLDS, scene
 
 __all__ = [
     "LOG_THRESHOLDS",
-    "room_translation",
     "MEAN_THRESHOLDS",
     "SynthesisParams",
+    "room_translation",
     "scene_scale",
     "stretch_range",
     "synthesis_params",

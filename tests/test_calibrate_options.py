@@ -258,6 +258,8 @@ def test_room_translation_reaches_the_geometric_terms_poses():
             assert np.all(np.abs(t) <= cap + 1e-6) and cap.max() < 0.5
         else:
             assert np.abs(t).max() > 0.1  # the paper's ±0.5 m
+    assert C.AugConfig(translation="room", room_fraction=0.05).translation_fraction == 0.05
+    assert C.AugConfig(room_fraction=0.05).translation_fraction is None  # "fixed"
     with pytest.raises(ValueError, match="translation"):
         C.AugConfig(translation="far")
     with pytest.raises(ValueError, match="room_fraction"):

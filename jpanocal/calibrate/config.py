@@ -195,6 +195,13 @@ class AugConfig:
         if not (isinstance(self.room_fraction, (int, float)) and self.room_fraction > 0):
             raise ValueError(f"expected AugConfig.room_fraction > 0, got {self.room_fraction!r}")
 
+    @property
+    def translation_fraction(self) -> float | None:
+        """The ``room_fraction`` the translation's range is scaled by (``augment.
+        room_translation``), or None for the paper's fixed range: the one reading of
+        ``translation`` for A(I, D̂) and the geometric terms' poses alike."""
+        return self.room_fraction if self.translation == "room" else None
+
 
 #: ``AugConfig.translation``: the paper's fixed range, or one scaled to the room.
 TRANSLATIONS = ("fixed", "room")

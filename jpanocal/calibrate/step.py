@@ -194,15 +194,9 @@ def _draw(config: CalibConfig) -> dict:
         "height_band": lc.stretch_height_band,
         "direction": ac.direction,
         "max_translation": ac.max_translation,
-        "room_fraction": room_fraction(ac),
+        "room_fraction": ac.translation_fraction,
         "yaw_range": ac.yaw_range,
     }
-
-
-def room_fraction(ac) -> float | None:
-    """``augment.synthesis_params``' ``room_fraction`` of an ``AugConfig``: None for the
-    paper's fixed translation range, the fraction for ``translation="room"``."""
-    return ac.room_fraction if ac.translation == "room" else None
 
 
 def synthesized_batch(model, config: CalibConfig, params, state: CalibState, batch, key) -> dict:

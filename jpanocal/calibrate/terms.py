@@ -146,9 +146,10 @@ class Context:
         """A random pose per sample, ``R (B, 3, 3)``, ``t (B, 3)`` (DESIGN.md §4); with
         ``AugConfig.translation="room"`` its range is scaled to the room ``D̂`` shows."""
         ac = self.config.aug
-        if ac.translation == "room":
+        fraction = ac.translation_fraction
+        if fraction is not None:
             scale = jax.vmap(
-                lambda d: augment.room_translation(d, ac.max_translation, ac.room_fraction)
+                lambda d: augment.room_translation(d, ac.max_translation, fraction)
             )(self.pred_sg)
         else:
             scale = jnp.broadcast_to(
